@@ -1,0 +1,288 @@
+"""`microforce acquire`: the simulated ADC front end of one sensor, in a thin Zenoh shell.
+
+The core (`acquire.frontend.FrontEnd`) yields (adc, truth) frames; this shell paces them on a
+monotonic clock (or as fast as possible), publishes them with BLOCK/reliable QoS and reports
+status about once a second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from acquire.frontend import NOISE_SHAPES, Adc, FrontEnd, FrontEndConfig
+from acquire.profiles import parse_profile
+from bus import keys
+from bus.cli import parser_for
+from bus.errors import ConfigError
+from bus.frame import encode_frame
+from bus.model import load_model
+from bus.process import Stopper, liveliness_token, run_main
+from bus.session import (
+    ZenohOptions,
+    add_zenoh_arguments,
+    flush,
+    open_session,
+    zenoh_options_from_args,
+)
+from bus.status import StatusBoard, StatusPublisher
+
+log = logging.getLogger("microforce")
+PACES = ("realtime", "max")
+
+
+@dataclass(frozen=True)
+class AcquireConfig:
+    front_end: FrontEndConfig = field(default_factory=FrontEndConfig)
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
+    duration_secs: float | None = None
+    pace: str = "realtime"
+    status_interval_secs: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.pace not in PACES:
+            raise ConfigError(f"--pace must be realtime or max, got {self.pace!r}")
+        if self.duration_secs is not None and not (
+            math.isfinite(self.duration_secs) and self.duration_secs > 0
+        ):
+            raise ConfigError("--duration must be a positive number of seconds")
+
+    @property
+    def frame_secs(self) -> float:
+        return self.front_end.frame_samples * self.front_end.model.period_s
+
+    @property
+    def n_frames(self) -> int | None:
+        """Frames to produce: enough to cover the duration (None = until stopped)."""
+        if self.duration_secs is None:
+            return None
+        return max(1, math.ceil(self.duration_secs / self.frame_secs - 1e-9))
+
+
+def add_scenario_arguments(parser: argparse.ArgumentParser) -> None:
+    """The scenario flags shared by `acquire` and `up`."""
+    group = parser.add_argument_group("scenario")
+    group.add_argument("--sensor", default="s1", help="sensor id (default s1)")
+    group.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="SECS",
+        help="stop after this many seconds of samples (default: until stopped)",
+    )
+    group.add_argument("--seed", type=int, default=None, help="noise seed (default: random)")
+    group.add_argument(
+        "--pace",
+        choices=PACES,
+        default="realtime",
+        help="realtime (25 kHz on the wall clock) or max (as fast as possible)",
+    )
+    group.add_argument(
+        "--voltage",
+        default="zero",
+        metavar="PROFILE",
+        help="actuator voltage profile, e.g. step:15@0.05 (volts)",
+    )
+    group.add_argument(
+        "--force",
+        default="zero",
+        metavar="PROFILE",
+        help="tip force profile, e.g. step:1e-3@0.1 (newtons)",
+    )
+    group.add_argument(
+        "--model",
+        type=Path,
+        default=None,
+        metavar="MODEL.toml",
+        help="the simulated sensor (default: the paper's)",
+    )
+    group.add_argument(
+        "--frame-ms",
+        type=float,
+        default=10.0,
+        help="frame length in ms (default 10; 1 for low latency)",
+    )
+    group.add_argument(
+        "--noise-scale",
+        type=float,
+        default=1.0,
+        help="factor on both noise standard deviations (0 = no noise)",
+    )
+    group.add_argument(
+        "--noise-shape",
+        choices=NOISE_SHAPES,
+        default="gaussian",
+        help="distribution of the measurement noise (default gaussian)",
+    )
+    group.add_argument(
+        "--noise-corner-hz",
+        type=float,
+        default=0.0,
+        help="colour the measurement noise with a first-order low-pass at this "
+        "corner (default 0 = white)",
+    )
+    group.add_argument(
+        "--mismatch-gain",
+        type=float,
+        default=1.0,
+        help="simulated plant's static gain / the model's (default 1)",
+    )
+    group.add_argument(
+        "--mismatch-resonance",
+        type=float,
+        default=1.0,
+        help="simulated plant's resonance frequency / the model's (default 1)",
+    )
+    group.add_argument(
+        "--mismatch-damping",
+        type=float,
+        default=1.0,
+        help="simulated plant's damping ratio / the model's (default 1)",
+    )
+    group.add_argument("--vout-adc-bits", type=int, default=16)
+    group.add_argument("--vout-range-v", type=float, default=10.0, help="v_out ADC: ±range")
+    group.add_argument("--vin-adc-bits", type=int, default=24)
+    group.add_argument("--vin-range-v", type=float, default=20.0, help="v_in ADC: ±range")
+
+
+def front_end_from_args(args: argparse.Namespace) -> FrontEndConfig:
+    model = load_model(args.model)
+    samples = args.frame_ms * 1e-3 / model.period_s
+    if not math.isfinite(samples) or samples < 1 or abs(samples - round(samples)) > 1e-6:
+        raise ConfigError(
+            f"--frame-ms {args.frame_ms} is not a whole number of {model.period_s * 1e6:g} µs "
+            "sample periods"
+        )
+    return FrontEndConfig(
+        sensor=keys.check_sensor(args.sensor),
+        model=model,
+        voltage=parse_profile(args.voltage),
+        force=parse_profile(args.force),
+        frame_samples=round(samples),
+        seed=args.seed,
+        noise_scale=args.noise_scale,
+        measurement_noise_shape=args.noise_shape,
+        measurement_noise_corner_hz=args.noise_corner_hz,
+        gain_factor=args.mismatch_gain,
+        resonance_factor=args.mismatch_resonance,
+        damping_factor=args.mismatch_damping,
+        vout_adc=Adc(args.vout_adc_bits, args.vout_range_v),
+        vin_adc=Adc(args.vin_adc_bits, args.vin_range_v),
+    )
+
+
+def parse_args(argv: list[str] | None) -> AcquireConfig:
+    parser = parser_for("acquire", __doc__.splitlines()[0] if __doc__ else "")
+    add_scenario_arguments(parser)
+    add_zenoh_arguments(parser)
+    args = parser.parse_args(argv)
+    return AcquireConfig(
+        front_end=front_end_from_args(args),
+        zenoh=zenoh_options_from_args(args),
+        duration_secs=args.duration,
+        pace=args.pace,
+    )
+
+
+class LatenessStats:
+    """Publication lateness against each frame's deadline, kept for percentiles."""
+
+    def __init__(self, frame_secs: float) -> None:
+        self.frame_secs = frame_secs
+        self.values_ms: list[float] = []
+        self.late_frames = 0
+
+    def add(self, lateness_s: float) -> None:
+        self.values_ms.append(lateness_s * 1e3)
+        if lateness_s > self.frame_secs:
+            self.late_frames += 1
+            if self.late_frames == 1 or self.late_frames % 100 == 0:
+                log.error(
+                    "frame published %.1f ms late (%d late so far)",
+                    lateness_s * 1e3,
+                    self.late_frames,
+                )
+
+    def percentile_ms(self, q: float) -> float:
+        recent = self.values_ms[-10000:]
+        return float(np.percentile(recent, q)) if recent else 0.0
+
+
+def run(config: AcquireConfig) -> int:
+    fe_config = config.front_end
+    stopper = Stopper().install()
+    board = StatusBoard("acquire")
+    sensor = board.sensor(fe_config.sensor)
+    adc_stats = sensor.stream("adc", "out")
+    truth_stats = sensor.stream("truth", "out")
+    lateness = LatenessStats(config.frame_secs)
+
+    def refresh_info() -> None:
+        sensor.info.update(
+            pace=config.pace,
+            frame_samples=fe_config.frame_samples,
+            late_frames=lateness.late_frames,
+            lateness_p99_ms=round(lateness.percentile_ms(99), 3),
+            clipped_frames=front.clipped_frames,
+            voltage=fe_config.voltage.spec,
+            force=fe_config.force.spec,
+        )
+
+    try:
+        with open_session(config.zenoh) as session, liveliness_token(session, "acquire"):
+            adc_pub = keys.declare_stream_publisher(session, fe_config.sensor, keys.ADC)
+            truth_pub = keys.declare_stream_publisher(session, fe_config.sensor, keys.TRUTH)
+            front = FrontEnd(fe_config, start_ns=time.time_ns())
+            refresh_info()
+            board.state = "running"
+            log.info(
+                "sensor %s: %d-sample frames at %.0f Hz, pace %s, %s",
+                fe_config.sensor,
+                fe_config.frame_samples,
+                1 / fe_config.model.period_s,
+                config.pace,
+                f"{config.duration_secs} s" if config.duration_secs else "until stopped",
+            )
+            with StatusPublisher(
+                session, board, interval_secs=config.status_interval_secs, on_tick=refresh_info
+            ) as status:
+                start = time.monotonic()
+                total = config.n_frames
+                while total is None or front.seq < total:
+                    if stopper.requested:
+                        break
+                    adc, truth = front.next_frames()
+                    if config.pace == "realtime":
+                        deadline = start + (adc.seq + 1) * config.frame_secs
+                        if not stopper.sleep(deadline - time.monotonic()):
+                            break
+                        lateness.add(time.monotonic() - deadline)
+                    adc_pub.put(encode_frame(adc))
+                    truth_pub.put(encode_frame(truth))
+                    adc_stats.observe(adc.seq, adc.n_samples)
+                    truth_stats.observe(truth.seq, truth.n_samples)
+                board.state = "finished" if not stopper.requested else "stopped"
+                refresh_info()
+                flush(session)
+                status.close()
+                adc_pub.undeclare()
+                truth_pub.undeclare()
+            log.info(
+                "published %d frames (%d samples per stream), %d late",
+                adc_stats.frames,
+                adc_stats.samples,
+                lateness.late_frames,
+            )
+    finally:
+        stopper.restore()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main("acquire", lambda: run(parse_args(argv)))

@@ -1,0 +1,71 @@
+"""The `microforce` command: one subcommand per process or tool.
+
+Each subcommand lives in its own package and has its own ``main(argv) -> int`` (also reached
+as ``python -m PACKAGE``); this module only dispatches to it, importing nothing until needed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import NoReturn
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "router": ("deploy.router", "a Zenoh router for hosts without zenohd"),
+    "acquire": ("acquire.cli", "the simulated ADC front end of one sensor"),
+    "estimate": ("estimate.cli", "the Kalman estimator (live, or --input/--output offline)"),
+    "record": ("record.cli", "record microforce keys to an MCAP file"),
+    "replay": ("record.replay", "publish a recording back onto Zenoh"),
+    "export": ("record.export", "recorded streams as NPZ or CSV arrays"),
+    "recover": ("record.recover", "salvage a recording whose writer died"),
+    "visualize": ("visualize.cli", "the Rerun visualiser (live, or --input FILE.mcap)"),
+    "up": ("deploy.up", "the whole pipeline on this host (the demo)"),
+    "status": ("deploy.status", "live processes and streams, rates and losses"),
+    "launch": ("deploy.launch", "start one host's share of a deployment file"),
+    "identify": ("estimate.identify", "identify the cantilever model from a recording"),
+    "characterize": ("estimate.characterize", "characterise the noise from a recording"),
+    "tare": ("estimate.tare", "zero the force offset"),
+    "report": ("visualize.report", "the paper's figures and table for a recording"),
+    "bench": ("bus.bench", "run a benchmark and print one JSON object"),
+}
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with a one-line error (``microforce CMD: error: ...``) and exit status 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def parser_for(command: str, description: str) -> ArgumentParser:
+    return ArgumentParser(prog=f"microforce {command}", description=description)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    if not args or args[0] in ("-h", "--help"):
+        print("usage: microforce COMMAND [OPTIONS]  (microforce COMMAND --help for its options)")
+        print()
+        for name, (_module, summary) in COMMANDS.items():
+            print(f"  {name:<13} {summary}")
+        return 0 if args else 2
+    if args[0] == "--version":
+        from importlib.metadata import version
+
+        print(f"microforce {version('microforce')}")
+        return 0
+    command, rest = args[0], args[1:]
+    if command not in COMMANDS:
+        print(
+            f"microforce: error: unknown command {command!r}; one of: {', '.join(COMMANDS)}",
+            file=sys.stderr,
+        )
+        return 2
+    module = importlib.import_module(COMMANDS[command][0])
+    result: int = module.main(rest)
+    return result
+
+
+if __name__ == "__main__":
+    sys.exit(main())

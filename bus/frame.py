@@ -1,0 +1,257 @@
+"""The frame: a block of consecutive samples of one stream, and its binary codec.
+
+Wire format ``microforce.frame.v1`` (all integers little-endian; documented byte by byte in
+docs/frame-format.md so that a C, Rust or JS client can follow it)::
+
+    offset size  field
+    0      4     magic  b"MFRM"
+    4      1     version (1)
+    5      1     n_channels (1..32)
+    6      2     flags (u16, FLAG_* below)
+    8      8     seq (u64): frame sequence number, consecutive per stream
+    16     8     t0_ns (i64): acquisition time of the first sample, ns since the Unix epoch
+    24     8     period_ns (i64, > 0): sample period
+    32     4     n_samples (u32, 1..MAX_SAMPLES)
+    36     2     header_len (u16): offset of the sample data, a multiple of 8
+    38     1     sensor_len (u8, 1..64)
+    39     1     reserved (0)
+    40     ...   sensor id (ASCII), then per channel: name_len (u8) + name (ASCII),
+                 then zero padding up to header_len
+    header_len   n_channels blocks of n_samples float64 (IEEE 754, little-endian),
+                 one block per channel in header order
+
+The payload's length must be exactly header_len + 8 * n_channels * n_samples.
+"""
+
+from __future__ import annotations
+
+import re
+import struct
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+
+import numpy as np
+import numpy.typing as npt
+
+from bus.errors import FrameError
+
+ENCODING = "microforce.frame.v1"
+"""Versioned encoding string: the Zenoh encoding schema and the MCAP message encoding."""
+
+MAGIC = b"MFRM"
+VERSION = 1
+MAX_CHANNELS = 32
+MAX_SAMPLES = 1 << 20
+MAX_NAME_LEN = 64
+FIXED_HEADER = struct.Struct("<4sBBHQqqIHBB")
+assert FIXED_HEADER.size == 40
+
+FLAG_CLIPPED = 0x0001
+"""At least one sample of this frame sat on an ADC rail: the values there are not the signal."""
+FLAG_REPLAYED = 0x0002
+"""The frame was republished from a recording, not acquired live."""
+
+NAME_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
+SENSOR_PATTERN = re.compile(r"[A-Za-z0-9-][A-Za-z0-9_-]{0,63}")
+"""Sensor ids: letters, digits, '-', '_'; a leading '_' is reserved (see bus.keys)."""
+
+FloatArray = npt.NDArray[np.float64]
+
+
+def _check_name(kind: str, name: str, pattern: re.Pattern[str] = NAME_PATTERN) -> None:
+    if not pattern.fullmatch(name):
+        raise FrameError(f"frame: invalid {kind} {name!r} (letters, digits, '-', '_', 1-64)")
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """A block of `n_samples` consecutive samples of one stream of one sensor.
+
+    `channels` maps each channel name (e.g. ``v_out_v``) to a 1-D float64 array; all have the
+    same length. Sample i was acquired at ``t0_ns + i * period_ns``.
+    """
+
+    sensor: str
+    seq: int
+    t0_ns: int
+    period_ns: int
+    channels: Mapping[str, FloatArray]
+    flags: int = 0
+    n_samples: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        _check_name("sensor id", self.sensor, SENSOR_PATTERN)
+        if not 0 <= self.seq < 1 << 64:
+            raise FrameError(f"frame: seq {self.seq} is outside 0..2^64-1")
+        if not -(1 << 63) <= self.t0_ns < 1 << 63:
+            raise FrameError(f"frame: t0_ns {self.t0_ns} does not fit in int64")
+        if not 0 < self.period_ns < 1 << 63:
+            raise FrameError(f"frame: period_ns must be positive, got {self.period_ns}")
+        if not 0 <= self.flags < 1 << 16:
+            raise FrameError(f"frame: flags {self.flags} do not fit in u16")
+        if not 1 <= len(self.channels) <= MAX_CHANNELS:
+            raise FrameError(f"frame: needs 1..{MAX_CHANNELS} channels, got {len(self.channels)}")
+        arrays: dict[str, FloatArray] = {}
+        n: int | None = None
+        for name, values in self.channels.items():
+            _check_name("channel name", name)
+            array = np.asarray(values, dtype=np.float64)
+            if array.ndim != 1:
+                raise FrameError(f"frame: channel {name!r} must be 1-D, got shape {array.shape}")
+            if n is None:
+                n = array.shape[0]
+            elif array.shape[0] != n:
+                raise FrameError(
+                    f"frame: channel {name!r} has {array.shape[0]} samples, others have {n}"
+                )
+            arrays[name] = array
+        assert n is not None
+        if not 1 <= n <= MAX_SAMPLES:
+            raise FrameError(f"frame: needs 1..{MAX_SAMPLES} samples, got {n}")
+        object.__setattr__(self, "channels", MappingProxyType(arrays))
+        object.__setattr__(self, "n_samples", n)
+
+    @property
+    def duration_ns(self) -> int:
+        """Time covered by the frame: n_samples periods."""
+        return self.n_samples * self.period_ns
+
+    def t_ns(self) -> npt.NDArray[np.int64]:
+        """Acquisition time of every sample, int64 ns since the Unix epoch."""
+        return self.t0_ns + np.arange(self.n_samples, dtype=np.int64) * self.period_ns
+
+    def __repr__(self) -> str:
+        names = ",".join(self.channels)
+        return (
+            f"Frame(sensor={self.sensor!r}, seq={self.seq}, t0_ns={self.t0_ns}, "
+            f"period_ns={self.period_ns}, n_samples={self.n_samples}, channels=[{names}], "
+            f"flags={self.flags:#x})"
+        )
+
+
+def header_length(sensor: str, channel_names: list[str]) -> int:
+    """Bytes before the sample data for these names, padded to a multiple of 8."""
+    raw = FIXED_HEADER.size + len(sensor) + sum(1 + len(name) for name in channel_names)
+    return (raw + 7) // 8 * 8
+
+
+def encode_frame(frame: Frame) -> bytes:
+    """Serialise a frame to the ``microforce.frame.v1`` wire format."""
+    names = list(frame.channels)
+    header_len = header_length(frame.sensor, names)
+    if header_len > 0xFFFF:  # pragma: no cover - impossible with the name limits above
+        raise FrameError("frame: header too long")
+    parts = [
+        FIXED_HEADER.pack(
+            MAGIC,
+            VERSION,
+            len(names),
+            frame.flags,
+            frame.seq,
+            frame.t0_ns,
+            frame.period_ns,
+            frame.n_samples,
+            header_len,
+            len(frame.sensor),
+            0,
+        ),
+        frame.sensor.encode("ascii"),
+    ]
+    for name in names:
+        parts.append(bytes([len(name)]))
+        parts.append(name.encode("ascii"))
+    head = b"".join(parts)
+    data = np.empty((len(names), frame.n_samples), dtype="<f8")
+    for row, name in enumerate(names):
+        data[row] = frame.channels[name]
+    return head + bytes(header_len - len(head)) + data.tobytes()
+
+
+def decode_frame(payload: bytes | bytearray | memoryview) -> Frame:
+    """Parse a ``microforce.frame.v1`` payload.
+
+    Raises `FrameError` (a `ValueError`) naming the problem for a payload that is truncated,
+    oversized, inconsistent or of another version. The channel arrays are read-only views of
+    the payload (no copy).
+    """
+    buf = memoryview(payload).cast("B")
+    size = len(buf)
+    if size < FIXED_HEADER.size:
+        raise FrameError(f"frame: truncated: {size} bytes, the fixed header alone is 40")
+    (
+        magic,
+        version,
+        n_channels,
+        flags,
+        seq,
+        t0_ns,
+        period_ns,
+        n_samples,
+        header_len,
+        sensor_len,
+        _reserved,
+    ) = FIXED_HEADER.unpack_from(buf)
+    if magic != MAGIC:
+        raise FrameError(f"frame: bad magic {bytes(magic)!r}, not a microforce frame")
+    if version != VERSION:
+        raise FrameError(f"frame: version {version} is not supported (this reader knows 1)")
+    if not 1 <= n_channels <= MAX_CHANNELS:
+        raise FrameError(f"frame: {n_channels} channels, must be 1..{MAX_CHANNELS}")
+    if not 1 <= n_samples <= MAX_SAMPLES:
+        raise FrameError(f"frame: {n_samples} samples, must be 1..{MAX_SAMPLES}")
+    if header_len % 8 or header_len < FIXED_HEADER.size:
+        raise FrameError(f"frame: header_len {header_len} is not a multiple of 8 >= 40")
+    expected = header_len + 8 * n_channels * n_samples
+    if size < expected:
+        raise FrameError(
+            f"frame: truncated: {size} bytes, header says {header_len} + 8*{n_channels}*"
+            f"{n_samples} = {expected}"
+        )
+    if size > expected:
+        raise FrameError(
+            f"frame: oversized: {size} bytes, header says {header_len} + 8*{n_channels}*"
+            f"{n_samples} = {expected}"
+        )
+    pos = FIXED_HEADER.size
+    end = pos + sensor_len
+    if sensor_len == 0 or end > header_len:
+        raise FrameError(f"frame: sensor id length {sensor_len} does not fit the header")
+    sensor = _ascii(buf[pos:end], "sensor id")
+    pos = end
+    names: list[str] = []
+    for index in range(n_channels):
+        if pos >= header_len:
+            raise FrameError(f"frame: channel name {index} lies beyond header_len {header_len}")
+        name_len = buf[pos]
+        end = pos + 1 + name_len
+        if name_len == 0 or end > header_len:
+            raise FrameError(f"frame: channel name {index} (length {name_len}) overruns header")
+        names.append(_ascii(buf[pos + 1 : end], "channel name"))
+        pos = end
+    if len(set(names)) != len(names):
+        raise FrameError(f"frame: duplicate channel names {names}")
+    if any(buf[pos:header_len]):
+        raise FrameError("frame: non-zero header padding")
+    data = np.frombuffer(buf, dtype="<f8", count=n_channels * n_samples, offset=header_len)
+    data = data.reshape(n_channels, n_samples)
+    try:
+        return Frame(
+            sensor=sensor,
+            seq=seq,
+            t0_ns=t0_ns,
+            period_ns=period_ns,
+            channels={name: data[row] for row, name in enumerate(names)},
+            flags=flags,
+        )
+    except FrameError:
+        raise
+    except ValueError as error:  # pragma: no cover - Frame raises FrameError itself
+        raise FrameError(f"frame: {error}") from error
+
+
+def _ascii(raw: memoryview, kind: str) -> str:
+    try:
+        return bytes(raw).decode("ascii")
+    except UnicodeDecodeError as error:
+        raise FrameError(f"frame: {kind} is not ASCII") from error

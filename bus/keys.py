@@ -1,0 +1,156 @@
+"""The Zenoh key space of microforce, declared once, each key with its quality of service.
+
+No other module spells a key expression: they all call the functions here.
+
+| key                                   | payload              | QoS                        |
+|---------------------------------------|----------------------|----------------------------|
+| microforce/<s>/adc                    | frame v_in_v, v_out_v| reliable, BLOCK, data_high |
+| microforce/<s>/truth                  | frame deflection_m, force_n | reliable, BLOCK     |
+| microforce/<s>/deflection             | frame deflection_m, sigma_m | reliable, BLOCK     |
+| microforce/<s>/force                  | frame force_n, sigma_n      | reliable, BLOCK     |
+| microforce/<s>/status/<process>       | JSON status, ~1 Hz   | reliable, DROP (newest wins)|
+| microforce/<s>/model                  | JSON (queryable)     |                            |
+| microforce/<s>/control/<process>      | queryable: commands  |                            |
+| microforce/_proc/<process>/<host>/<pid> | liveliness token   |                            |
+
+Sensor ids starting with '_' are reserved: ``microforce/_proc`` holds the liveliness tokens.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import zenoh
+
+from bus.errors import ConfigError
+from bus.frame import SENSOR_PATTERN
+
+ROOT = "microforce"
+PROCESS_SCOPE = "_proc"
+
+
+@dataclass(frozen=True)
+class Stream:
+    """A frame stream: its key suffix, its channels and how it is published."""
+
+    name: str
+    channels: tuple[str, ...]
+    congestion_control: zenoh.CongestionControl
+    priority: zenoh.Priority
+    reliability: zenoh.Reliability
+
+
+def _data_stream(name: str, *channels: str, priority: zenoh.Priority) -> Stream:
+    # Loss on these paths matters: BLOCK slows the publisher instead of dropping silently.
+    return Stream(
+        name,
+        channels,
+        zenoh.CongestionControl.BLOCK,
+        priority,
+        zenoh.Reliability.RELIABLE,
+    )
+
+
+ADC = _data_stream("adc", "v_in_v", "v_out_v", priority=zenoh.Priority.DATA_HIGH)
+TRUTH = _data_stream("truth", "deflection_m", "force_n", priority=zenoh.Priority.DATA)
+DEFLECTION = _data_stream("deflection", "deflection_m", "sigma_m", priority=zenoh.Priority.DATA)
+FORCE = _data_stream("force", "force_n", "sigma_n", priority=zenoh.Priority.DATA_HIGH)
+
+STREAMS: dict[str, Stream] = {s.name: s for s in (ADC, TRUTH, DEFLECTION, FORCE)}
+
+
+def check_sensor(sensor: str) -> str:
+    """Return `sensor` if it is a valid sensor id, else raise ConfigError."""
+    if not SENSOR_PATTERN.fullmatch(sensor):
+        raise ConfigError(
+            f"invalid sensor id {sensor!r}: use 1-64 letters, digits, '-' or '_' "
+            "(not starting with '_', which is reserved)"
+        )
+    return sensor
+
+
+def _selector(sensor: str) -> str:
+    """A sensor id or the wildcard '*' (every sensor)."""
+    return sensor if sensor == "*" else check_sensor(sensor)
+
+
+def stream_key(sensor: str, stream: Stream | str) -> str:
+    """``microforce/<sensor>/<stream>``; sensor may be '*' to subscribe to every sensor."""
+    name = stream if isinstance(stream, str) else stream.name
+    if name not in STREAMS:
+        raise ConfigError(f"unknown stream {name!r}; known: {', '.join(STREAMS)}")
+    return f"{ROOT}/{_selector(sensor)}/{name}"
+
+
+def status_key(sensor: str, process: str) -> str:
+    """``microforce/<sensor>/status/<process>``; either part may be '*'."""
+    return f"{ROOT}/{_selector(sensor)}/status/{process}"
+
+
+def model_key(sensor: str) -> str:
+    """``microforce/<sensor>/model``: the estimator's queryable for the model in use."""
+    return f"{ROOT}/{_selector(sensor)}/model"
+
+
+def control_key(sensor: str, process: str) -> str:
+    """``microforce/<sensor>/control/<process>``: a process's command queryable."""
+    return f"{ROOT}/{_selector(sensor)}/control/{process}"
+
+
+def liveliness_key(process: str, host: str, pid: int) -> str:
+    """The liveliness token a running process holds."""
+    return f"{ROOT}/{PROCESS_SCOPE}/{process}/{_token(host)}/{pid}"
+
+
+LIVELINESS_ALL = f"{ROOT}/{PROCESS_SCOPE}/**"
+ALL_KEYS = f"{ROOT}/**"
+
+
+@dataclass(frozen=True)
+class KeyInfo:
+    """What a microforce key names. `prefix` is what stands before ``microforce/`` (replay's
+    --key-prefix), with its trailing '/'; kind is a stream name, 'status', 'model' or 'control'."""
+
+    prefix: str
+    sensor: str
+    kind: str
+    process: str | None
+
+
+def parse_key(key: str) -> KeyInfo:
+    """Split a microforce key (optionally behind a prefix); raise ConfigError otherwise."""
+    parts = key.split("/")
+    for start in range(len(parts) - 2):
+        if parts[start] != ROOT:
+            continue
+        prefix = "/".join(parts[:start]) + ("/" if start else "")
+        rest = parts[start + 1 :]
+        sensor, kind = rest[0], rest[1]
+        if kind in STREAMS and len(rest) == 2:
+            return KeyInfo(prefix, sensor, kind, None)
+        if kind in ("status", "control") and len(rest) == 3:
+            return KeyInfo(prefix, sensor, kind, rest[2])
+        if kind == "model" and len(rest) == 2:
+            return KeyInfo(prefix, sensor, kind, None)
+    raise ConfigError(f"not a microforce key: {key!r}")
+
+
+def _token(text: str) -> str:
+    """A host name made safe as one key chunk."""
+    safe = "".join(c if c.isalnum() or c in "-_." else "-" for c in text)
+    return safe or "unknown"
+
+
+def declare_stream_publisher(
+    session: zenoh.Session, sensor: str, stream: Stream, *, key_prefix: str = ""
+) -> zenoh.Publisher:
+    """A publisher for one stream of one sensor, with the stream's QoS and encoding."""
+    from bus.frame import ENCODING
+
+    return session.declare_publisher(
+        key_prefix + stream_key(sensor, stream),
+        encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(ENCODING),
+        congestion_control=stream.congestion_control,
+        priority=stream.priority,
+        reliability=stream.reliability,
+    )

@@ -1,0 +1,145 @@
+"""The shape every microforce process shares: logging, stop signals, liveliness, status.
+
+A command's `main(argv)` parses its flags into a frozen config, then calls `run_main`, which
+maps errors to one line and an exit code::
+
+    def main(argv=None) -> int:
+        return run_main("acquire", lambda: run(parse(argv)))
+
+SIGINT and SIGTERM both set a stop request (`Stopper`); blocking waits done inside
+``stopper.waiting()`` are interrupted by it, everything else checks ``stopper.requested``
+between frames, so files are finished and sessions closed on the same path either way.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from types import FrameType
+
+import zenoh
+
+from bus import keys
+from bus.errors import MicroforceError
+
+log = logging.getLogger("microforce")
+
+
+class StopRequested(BaseException):
+    """Raised inside `Stopper.waiting()` when SIGINT or SIGTERM arrives (not an error)."""
+
+
+class Stopper:
+    """Turns SIGINT and SIGTERM into a stop request, honoured at safe points."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self.signal_name: str | None = None
+        self._in_wait = False
+        self._event = threading.Event()
+        self._previous: dict[int, object] = {}
+
+    def install(self) -> Stopper:
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                self._previous[signum] = signal.signal(signum, self._handle)
+        return self
+
+    def restore(self) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)  # type: ignore[arg-type]
+        self._previous.clear()
+
+    def _handle(self, signum: int, _frame: FrameType | None) -> None:
+        self.request(signal.Signals(signum).name)
+        if self._in_wait:
+            raise StopRequested
+
+    def request(self, reason: str = "request") -> None:
+        """Ask the process to stop (from a signal, a control query or a test)."""
+        if not self.requested:
+            self.signal_name = reason
+            log.info("stopping (%s)", reason)
+        self.requested = True
+        self._event.set()
+
+    @contextmanager
+    def waiting(self) -> Iterator[None]:
+        """A block whose blocking call may be cut short by a stop signal."""
+        self._in_wait = True  # set before the check: no signal can slip between them
+        try:
+            if self.requested:
+                raise StopRequested
+            yield
+        finally:
+            self._in_wait = False
+
+    def sleep(self, seconds: float) -> bool:
+        """Sleep up to `seconds`; False if a stop was requested (then return at once)."""
+        if seconds > 0:
+            self._event.wait(seconds)
+        return not self.requested
+
+
+def configure_logging(process: str, *, verbose: bool = False) -> None:
+    """One line per record on stderr, prefixed with the process name."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter(f"microforce {process}: %(levelname)s: %(message)s"))
+    root = logging.getLogger("microforce")
+    root.handlers[:] = [handler]
+    root.setLevel(logging.DEBUG if verbose else logging.INFO)
+    root.propagate = False
+
+
+def run_main(process: str, body: Callable[[], int]) -> int:
+    """Run a command body; map our errors to a one-line message and exit status 2.
+
+    StopRequested and KeyboardInterrupt are a normal stop (status 0). Only this function
+    catches broadly, so each error is handled exactly once.
+    """
+    if not logging.getLogger("microforce").handlers:
+        configure_logging(process)
+    try:
+        return body()
+    except (StopRequested, KeyboardInterrupt):
+        return 0
+    except MicroforceError as error:
+        print(f"microforce {process}: error: {error}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:  # stdout closed by a pager or `head`: not our error
+        return 0
+
+
+def host_name() -> str:
+    return socket.gethostname()
+
+
+@contextmanager
+def liveliness_token(session: zenoh.Session, process: str) -> Iterator[str]:
+    """Hold this process's liveliness token (``microforce/_proc/<process>/<host>/<pid>``)."""
+    key = keys.liveliness_key(process, host_name(), os.getpid())
+    token = session.liveliness().declare_token(key)
+    try:
+        yield key
+    finally:
+        token.undeclare()
+
+
+class Deadline:
+    """A monotonic deadline, for loops that must end in bounded time."""
+
+    def __init__(self, seconds: float | None) -> None:
+        self.end = None if seconds is None else time.monotonic() + seconds
+
+    def remaining(self) -> float | None:
+        return None if self.end is None else max(0.0, self.end - time.monotonic())
+
+    def expired(self) -> bool:
+        return self.end is not None and time.monotonic() >= self.end

@@ -1,0 +1,201 @@
+"""Zenoh session helpers shared by every networked command.
+
+Every command takes the same four network options (`add_zenoh_arguments`), which become one
+frozen `ZenohOptions`, which becomes one `zenoh.Config` (`zenoh_config`). Zenoh's own JSON5
+file (``--zenoh-config``) is the base; flags given on the command line override it.
+
+Defaults, chosen so that nothing reaches beyond this host unless asked to:
+- mode ``client``, connecting to ``tcp/127.0.0.1:7447`` (`microforce router`'s default);
+- multicast scouting off (a lab network asks for it in its own config file);
+- peers and routers listen on 127.0.0.1 only unless ``--listen`` says otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+from bus.errors import ConfigError
+
+log = logging.getLogger("microforce")
+
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+MODES = ("peer", "client", "router")
+
+
+@dataclass(frozen=True)
+class ZenohOptions:
+    """The network part of every command's configuration."""
+
+    mode: str = "client"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    config_file: Path | None = None
+    connect_timeout_secs: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(f"--mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        for endpoint in (*self.connect, *self.listen):
+            if "/" not in endpoint:
+                raise ConfigError(
+                    f"invalid endpoint {endpoint!r}: expected PROTO/ADDRESS, e.g. "
+                    "tcp/127.0.0.1:7447"
+                )
+
+    def as_args(self) -> list[str]:
+        """These options as command-line flags (to start a child process with them)."""
+        args = ["--mode", self.mode]
+        for endpoint in self.connect:
+            args += ["--connect", endpoint]
+        for endpoint in self.listen:
+            args += ["--listen", endpoint]
+        if self.config_file is not None:
+            args += ["--zenoh-config", str(self.config_file)]
+        return args
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser, *, default_mode: str = "client") -> None:
+    group = parser.add_argument_group("network (Zenoh)")
+    group.add_argument(
+        "--mode",
+        choices=MODES,
+        default=None,
+        help=f"Zenoh session mode (default: {default_mode}, or the config file's)",
+    )
+    group.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help=f"endpoint to connect to, repeatable (default for clients: {DEFAULT_ROUTER})",
+    )
+    group.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to listen on, repeatable (e.g. tcp/0.0.0.0:7447 to serve a network)",
+    )
+    group.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        metavar="FILE.json5",
+        help="Zenoh configuration file (Zenoh's own format); flags override it",
+    )
+    parser.set_defaults(_default_mode=default_mode)
+
+
+def zenoh_options_from_args(args: argparse.Namespace) -> ZenohOptions:
+    mode = args.mode or (None if args.zenoh_config else args._default_mode)
+    if mode is None:  # the config file decides; read its mode so we know it
+        mode = _mode_in_file(args.zenoh_config) or args._default_mode
+    return ZenohOptions(
+        mode=mode,
+        connect=tuple(args.connect),
+        listen=tuple(args.listen),
+        config_file=args.zenoh_config,
+    )
+
+
+def _mode_in_file(path: Path) -> str | None:
+    config = _load_config_file(path)
+    mode = config.get_json("mode") if hasattr(config, "get_json") else None
+    return json.loads(mode) if isinstance(mode, str) else None
+
+
+def _load_config_file(path: Path) -> zenoh.Config:
+    if not path.is_file():
+        raise ConfigError(f"--zenoh-config {path}: no such file")
+    try:
+        return zenoh.Config.from_file(str(path))
+    except Exception as error:  # zenoh raises its own ZError; keep its text on one line
+        message = " ".join(str(error).split())
+        raise ConfigError(f"--zenoh-config {path}: invalid Zenoh config: {message}") from error
+
+
+def zenoh_config(options: ZenohOptions) -> zenoh.Config:
+    """Build the Zenoh config: file first, then our defaults where it is silent, then flags."""
+    if options.config_file is not None:
+        config = _load_config_file(options.config_file)
+        from_file = True
+    else:
+        config = zenoh.Config()
+        from_file = False
+
+    def insert(key: str, value: object) -> None:
+        try:
+            config.insert_json5(key, json.dumps(value))
+        except Exception as error:  # zenoh's ZError; report which setting failed
+            raise ConfigError(f"zenoh config {key}={value!r}: {error}") from error
+
+    insert("mode", options.mode)
+    if not from_file:
+        insert("scouting/multicast/enabled", False)
+    if options.connect:
+        insert("connect/endpoints", list(options.connect))
+    elif not from_file and options.mode == "client":
+        insert("connect/endpoints", [DEFAULT_ROUTER])
+    if options.listen:
+        insert("listen/endpoints", list(options.listen))
+    elif not from_file and options.mode in ("peer", "router"):
+        # Zenoh's default binds every interface; nothing here is served beyond this host
+        # unless --listen or the config file says so.
+        default = "tcp/127.0.0.1:7447" if options.mode == "router" else "tcp/127.0.0.1:0"
+        insert("listen/endpoints", [default])
+    if options.mode == "router" and not from_file:
+        # Lets clients' `flush` ask the router whether their data has arrived (read only).
+        insert("adminspace", {"enabled": True, "permissions": {"read": True, "write": False}})
+    if options.mode == "client" and not from_file:
+        # Wait a bounded time for a router at start-up, then fail with a clear message,
+        # and keep retrying for ever once connected (a router restart must not end us).
+        insert("connect/timeout_ms", {"client": int(options.connect_timeout_secs * 1000)})
+        insert("connect/exit_on_failure", {"client": True})
+    return config
+
+
+@contextmanager
+def open_session(options: ZenohOptions) -> Iterator[zenoh.Session]:
+    """Open a Zenoh session and close it on the way out, whatever happens."""
+    config = zenoh_config(options)
+    try:
+        session = zenoh.open(config)
+    except Exception as error:  # zenoh's ZError: unreachable router, port in use, bad TLS
+        message = " ".join(str(error).split())
+        where = ", ".join(options.connect or options.listen) or "the configured endpoints"
+        raise ConfigError(
+            f"cannot open a Zenoh {options.mode} session ({where}): {message}"
+        ) from error
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def flush(session: zenoh.Session, *, timeout_secs: float = 2.0) -> bool:
+    """Wait until what this session has put so far has reached the routers it talks to.
+
+    ``session.close()`` does not flush. A query to the routers' admin space travels behind
+    the data already queued on the same links, so its reply means the data got there (the
+    router then delivers it whatever we do). Returns False if no router answered in time
+    (peer mode, or a router that does not answer admin queries).
+    """
+    if not list(session.info.routers_zid()):
+        return False
+    answered = 0
+    # Lowest priority: it leaves after everything queued at the data priorities.
+    replies = session.get("@/*/router", timeout=timeout_secs, priority=zenoh.Priority.BACKGROUND)
+    for reply in replies:
+        if reply.ok is not None:
+            answered += 1
+    if not answered:
+        log.warning("flush: no router answered within %.1f s; the tail may be late", timeout_secs)
+    return answered > 0

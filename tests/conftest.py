@@ -1,0 +1,166 @@
+"""Shared test fixtures: a real Zenoh router on 127.0.0.1, real subprocesses, deadlines.
+
+Every process a test starts is stopped by its PID; every wait has a deadline and watches
+something observable (a TCP port, a seq, a file, an exit status).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PYTHON = sys.executable
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 right now."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def wait_until(predicate: Callable[[], Any], timeout_secs: float, what: str) -> Any:
+    """Poll `predicate` until it returns something truthy; fail the test at the deadline."""
+    deadline = time.monotonic() + timeout_secs
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() >= deadline:
+            pytest.fail(f"timed out after {timeout_secs} s waiting for {what}")
+        time.sleep(0.02)
+
+
+def port_open(port: int, host: str = "127.0.0.1") -> bool:
+    with socket.socket() as sock:
+        sock.settimeout(0.2)
+        return sock.connect_ex((host, port)) == 0
+
+
+@dataclass
+class Proc:
+    """A microforce command running as a subprocess, its output going to files."""
+
+    popen: subprocess.Popen[bytes]
+    stdout_path: Path
+    stderr_path: Path
+    args: list[str]
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def stdout(self) -> str:
+        return self.stdout_path.read_text(errors="replace")
+
+    def stderr(self) -> str:
+        return self.stderr_path.read_text(errors="replace")
+
+    def stop(self, sig: int = signal.SIGTERM, timeout_secs: float = 10.0) -> int:
+        """Send `sig` to the PID and wait; SIGKILL (and fail) if it does not exit in time."""
+        if self.popen.poll() is None:
+            os.kill(self.popen.pid, sig)
+            try:
+                self.popen.wait(timeout=timeout_secs)
+            except subprocess.TimeoutExpired:
+                os.kill(self.popen.pid, signal.SIGKILL)
+                self.popen.wait(timeout=5)
+                pytest.fail(f"{self.args[:2]} did not exit within {timeout_secs} s of {sig}")
+        return int(self.popen.returncode)
+
+    def wait(self, timeout_secs: float) -> int:
+        try:
+            return int(self.popen.wait(timeout=timeout_secs))
+        except subprocess.TimeoutExpired:
+            self.stop(signal.SIGKILL)
+            pytest.fail(f"{self.args[:2]} still running after {timeout_secs} s:\n{self.stderr()}")
+
+
+class Launcher:
+    """Starts `microforce` subcommands; stops every one left running at teardown."""
+
+    def __init__(self, tmp_path: Path) -> None:
+        self.tmp_path = tmp_path
+        self.procs: list[Proc] = []
+
+    def start(self, *args: str, env: dict[str, str] | None = None) -> Proc:
+        index = len(self.procs)
+        name = f"{index}-{args[0] if args else 'cmd'}"
+        out, err = self.tmp_path / f"{name}.out", self.tmp_path / f"{name}.err"
+        argv = [PYTHON, "-m", "bus.cli", *args]
+        with open(out, "wb") as out_f, open(err, "wb") as err_f:
+            popen = subprocess.Popen(
+                argv,
+                stdout=out_f,
+                stderr=err_f,
+                stdin=subprocess.DEVNULL,
+                cwd=ROOT,
+                env={**os.environ, **(env or {})},
+            )
+        proc = Proc(popen, out, err, list(args))
+        self.procs.append(proc)
+        return proc
+
+    def run(self, *args: str, timeout_secs: float = 60.0) -> subprocess.CompletedProcess[str]:
+        """Run a command to completion (bounded) and return its output."""
+        return subprocess.run(
+            [PYTHON, "-m", "bus.cli", *args],
+            capture_output=True,
+            text=True,
+            timeout=timeout_secs,
+            cwd=ROOT,
+            stdin=subprocess.DEVNULL,
+        )
+
+    def stop_all(self) -> None:
+        for proc in reversed(self.procs):
+            if proc.popen.poll() is None:
+                os.kill(proc.pid, signal.SIGTERM)
+        for proc in reversed(self.procs):
+            try:
+                proc.popen.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.kill(proc.pid, signal.SIGKILL)
+                proc.popen.wait(timeout=5)
+
+
+@pytest.fixture
+def launcher(tmp_path: Path) -> Iterator[Launcher]:
+    runner = Launcher(tmp_path)
+    yield runner
+    runner.stop_all()
+
+
+@dataclass
+class Router:
+    endpoint: str
+    port: int
+    proc: Proc
+
+
+@pytest.fixture
+def router(launcher: Launcher) -> Router:
+    """A `microforce router` listening on a free 127.0.0.1 port, ready to accept."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    proc = launcher.start("router", "--listen", endpoint)
+    wait_until(lambda: port_open(port) or proc.popen.poll() is not None, 15, "router port")
+    assert proc.popen.poll() is None, proc.stderr()
+    return Router(endpoint, port, proc)
+
+
+@pytest.fixture
+def client_args(router: Router) -> list[str]:
+    """Network flags for a command that talks through the test router."""
+    return ["--mode", "client", "--connect", router.endpoint]

@@ -1,0 +1,150 @@
+"""The frame codec round-trips every field and rejects each kind of malformed payload."""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+import pytest
+from numpy.testing import assert_array_equal
+
+import bus
+from bus.frame import FIXED_HEADER, FLAG_CLIPPED, MAX_SAMPLES, Frame, decode_frame, encode_frame
+
+pytestmark = pytest.mark.unit
+
+
+def make_frame(n: int = 250, **overrides: object) -> Frame:
+    rng = np.random.default_rng(7)
+    fields: dict[str, object] = {
+        "sensor": "s1",
+        "seq": 42,
+        "t0_ns": 1_765_000_000_123_456_789,
+        "period_ns": 40_000,
+        "channels": {"v_in_v": rng.normal(size=n), "v_out_v": rng.normal(size=n)},
+        "flags": FLAG_CLIPPED,
+    }
+    fields.update(overrides)
+    return Frame(**fields)  # type: ignore[arg-type]
+
+
+def test_round_trip_keeps_every_field_and_bit() -> None:
+    frame = make_frame()
+    decoded = bus.decode_frame(bus.encode_frame(frame))
+    assert (decoded.sensor, decoded.seq, decoded.t0_ns, decoded.period_ns, decoded.flags) == (
+        "s1",
+        42,
+        frame.t0_ns,
+        40_000,
+        FLAG_CLIPPED,
+    )
+    assert list(decoded.channels) == ["v_in_v", "v_out_v"]
+    for name in frame.channels:
+        assert_array_equal(decoded.channels[name], frame.channels[name])
+    assert decoded.n_samples == 250
+    assert_array_equal(decoded.t_ns(), frame.t0_ns + 40_000 * np.arange(250))
+
+
+def test_round_trip_of_nan_inf_and_extremes() -> None:
+    values = np.array([np.nan, np.inf, -np.inf, 5e-324, -0.0, 1.7976931348623157e308])
+    frame = make_frame(channels={"x": values}, seq=2**64 - 1, t0_ns=-(2**63))
+    decoded = decode_frame(encode_frame(frame))
+    assert decoded.seq == 2**64 - 1 and decoded.t0_ns == -(2**63)
+    assert_array_equal(decoded.channels["x"].view(np.uint64), values.view(np.uint64))
+
+
+def test_layout_matches_the_documented_table() -> None:
+    frame = make_frame(n=3, channels={"ab": np.array([1.0, 2.0, 3.0])}, sensor="s1", flags=0)
+    payload = encode_frame(frame)
+    magic, version, n_ch, flags, seq, _t0, _period, n, header_len, sensor_len, reserved = (
+        FIXED_HEADER.unpack_from(payload)
+    )
+    assert (magic, version, n_ch, flags, seq, n, sensor_len, reserved) == (
+        b"MFRM",
+        1,
+        1,
+        0,
+        42,
+        3,
+        2,
+        0,
+    )
+    assert payload[40:42] == b"s1" and payload[42] == 2 and payload[43:45] == b"ab"
+    assert header_len == 48 and payload[45:48] == b"\0\0\0"
+    assert struct.unpack_from("<3d", payload, 48) == (1.0, 2.0, 3.0)
+    assert len(payload) == 48 + 24
+
+
+def corrupt(payload: bytes, offset: int, fmt: str, value: int) -> bytes:
+    data = bytearray(payload)
+    struct.pack_into(fmt, data, offset, value)
+    return bytes(data)
+
+
+GOOD = encode_frame(make_frame(n=10))
+
+
+@pytest.mark.parametrize(
+    ("payload", "message"),
+    [
+        (b"", "truncated"),
+        (GOOD[:39], "truncated"),
+        (GOOD[:-1], "truncated"),
+        (GOOD[:-8], "truncated"),
+        (GOOD + b"\0" * 8, "oversized"),
+        (b"XXXX" + GOOD[4:], "bad magic"),
+        (corrupt(GOOD, 4, "<B", 2), "version 2"),
+        (corrupt(GOOD, 5, "<B", 0), "channels"),
+        (corrupt(GOOD, 5, "<B", 3), "truncated"),
+        (corrupt(GOOD, 32, "<I", 0), "samples"),
+        (corrupt(GOOD, 32, "<I", MAX_SAMPLES + 1), "samples"),
+        (corrupt(GOOD, 32, "<I", 11), "truncated"),
+        (corrupt(GOOD, 32, "<I", 9), "oversized"),
+        (corrupt(GOOD, 36, "<H", 41), "header_len"),
+        (corrupt(GOOD, 38, "<B", 0), "sensor id length"),
+        (corrupt(GOOD, 38, "<B", 200), "sensor id length"),
+        (corrupt(GOOD, 24, "<q", 0), "period_ns"),
+        (corrupt(GOOD, 24, "<q", -5), "period_ns"),
+        (corrupt(GOOD, 40, "<B", ord("/")), "sensor id"),
+        (corrupt(GOOD, 42, "<B", 0), "channel name 0"),
+        (corrupt(GOOD, 42, "<B", 250), "channel name 0"),
+    ],
+)
+def test_malformed_payloads_raise_one_documented_error(payload: bytes, message: str) -> None:
+    with pytest.raises(bus.FrameError, match=message) as info:
+        decode_frame(payload)
+    assert isinstance(info.value, ValueError)
+    assert "\n" not in str(info.value)
+
+
+def test_duplicate_channel_names_are_rejected() -> None:
+    good = encode_frame(make_frame(n=2, channels={"aa": [1.0, 2.0], "bb": [3.0, 4.0]}))
+    payload = good.replace(b"\x02bb", b"\x02aa", 1)
+    assert payload != good
+    with pytest.raises(bus.FrameError, match="duplicate"):
+        decode_frame(payload)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"sensor": "a/b"}, "sensor id"),
+        ({"sensor": "_proc"}, "sensor id"),
+        ({"seq": -1}, "seq"),
+        ({"period_ns": 0}, "period_ns"),
+        ({"channels": {}}, "channels"),
+        ({"channels": {"a": [1.0, 2.0], "b": [1.0]}}, "samples"),
+        ({"channels": {"a": [[1.0]]}}, "1-D"),
+        ({"channels": {"a": []}}, "samples"),
+        ({"channels": {"bad name": [1.0]}}, "channel name"),
+    ],
+)
+def test_invalid_frames_cannot_be_built(overrides: dict[str, object], message: str) -> None:
+    with pytest.raises(bus.FrameError, match=message):
+        make_frame(**overrides)
+
+
+def test_decoded_channels_are_read_only_views() -> None:
+    decoded = decode_frame(GOOD)
+    with pytest.raises(ValueError):
+        decoded.channels["v_in_v"][0] = 1.0
