@@ -164,3 +164,16 @@ def router(launcher: Launcher) -> Router:
 def client_args(router: Router) -> list[str]:
     """Network flags for a command that talks through the test router."""
     return ["--mode", "client", "--connect", router.endpoint]
+
+
+def require_tool(path_or_name: str, why: str) -> str:
+    """The tool's path; skip the test where it is missing, but fail in CI (CI=true), where
+    .ci/run installs it: a CI run must not pass by skipping."""
+    import shutil
+
+    found = shutil.which(path_or_name)
+    if found:
+        return found
+    if os.environ.get("CI") == "true":
+        pytest.fail(f"{path_or_name} is missing in CI ({why}); .ci/run must install it")
+    pytest.skip(f"{path_or_name} not installed ({why})")
