@@ -228,6 +228,7 @@ def run(config: AcquireConfig) -> int:
             pace=config.pace,
             frame_samples=fe_config.frame_samples,
             late_frames=lateness.late_frames,
+            lateness_p50_ms=round(lateness.percentile_ms(50), 3),
             lateness_p99_ms=round(lateness.percentile_ms(99), 3),
             clipped_frames=front.clipped_frames,
             voltage=fe_config.voltage.spec,

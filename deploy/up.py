@@ -10,6 +10,7 @@ recording and the estimate are complete; the router goes last.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ctypes
 import importlib.util
 import logging
@@ -28,6 +29,7 @@ from acquire.cli import add_scenario_arguments
 from bus import keys
 from bus.cli import parser_for
 from bus.errors import ConfigError
+from bus.localrouter import free_port
 from bus.process import Deadline, Stopper, run_main
 from bus.session import ZenohOptions, open_session
 from bus.status import decode_status
@@ -183,18 +185,8 @@ def pipeline(config: UpConfig) -> list[Child]:
 
 def _die_with_parent() -> None:
     """In the child: get SIGTERM if `up` itself dies (Linux prctl PR_SET_PDEATHSIG)."""
-    try:
+    with contextlib.suppress(OSError):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)
-    except OSError:
-        pass
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 class Supervisor:
