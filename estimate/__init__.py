@@ -1,0 +1,1 @@
+"""estimate: Kalman estimation of deflection and tip force, live from Zenoh or offline."""

@@ -1,0 +1,1 @@
+"""visualize: Rerun visualisation of live and recorded microforce sessions."""
