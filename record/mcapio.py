@@ -1,14 +1,18 @@
 """Writing and reading microforce sessions as MCAP files.
 
-Layout of a recording (docs/recording-format.md):
+Layout of a recording (docs/recording.md):
 - one channel per Zenoh key (topic = the key, e.g. ``microforce/s1/adc``), message encoding
   ``microforce.frame.v1`` for frames (payload = the frame bytes, unchanged) or ``json`` for
   status messages;
 - one schema record per encoding: ``microforce.frame.v1`` carries the byte layout table;
 - publish_time = acquisition time of the frame's first sample, log_time = receive time,
   sequence = frame seq (low 32 bits);
-- zstd chunks; metadata records ``microforce.run`` (configuration, host, versions) and
-  ``microforce.model.<sensor>`` (the model in use, as JSON under the key ``json``).
+- zstd chunks; metadata records ``microforce.run`` (configuration, host, versions),
+  ``microforce.model.<sensor>`` (the model in use, as JSON under the key ``json``) and, written
+  when the file is finished, ``microforce.stats`` (frames, gaps and rejections per stream).
+
+A file whose disk filled up is cut back to its last flush and given a footer without a
+summary: every message up to that flush stays readable here and by any MCAP reader.
 
 Reading::
 
@@ -20,13 +24,18 @@ Reading::
 from __future__ import annotations
 
 import json
+import os
+import struct
 from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from mcap.data_stream import RecordBuilder
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
+from mcap.records import DataEnd, Footer
 from mcap.writer import CompressionType, Writer
 
 from bus import frame as wire
@@ -41,12 +50,65 @@ STATUS_SCHEMA_NAME = "microforce.status.v1"
 RUN_METADATA = "microforce.run"
 MODEL_METADATA_PREFIX = "microforce.model."
 KNOWN_ENCODINGS = (FRAME_ENCODING, STATUS_ENCODING)
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+STATS_METADATA = "microforce.stats"
+
+
+class _SafeFile:
+    """An unbuffered output file that knows how much of it is really on disk.
+
+    mcap's Writer writes whole records (a chunk at a time), so no buffering is lost by
+    writing straight to the descriptor, and after a failed write (a full disk) we can cut the
+    file back to the end of its last complete record without a buffer flushing garbage later.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self.position = 0
+
+    def write(self, data: bytes | bytearray | memoryview) -> int:
+        view = memoryview(data).cast("B")
+        total = len(view)
+        while view:
+            written = os.write(self.fd, view)
+            self.position += written
+            view = view[written:]
+        return total
+
+    def tell(self) -> int:
+        return self.position
+
+    def flush(self) -> None:
+        """Nothing is buffered here; see `sync` for the disk."""
+
+    def sync(self) -> None:
+        os.fsync(self.fd)
+
+    def cut(self, offset: int, tail: bytes) -> None:
+        os.ftruncate(self.fd, offset)
+        os.lseek(self.fd, offset, os.SEEK_SET)
+        self.position = offset
+        self.write(tail)
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
+def _footer_only_tail() -> bytes:
+    """DataEnd + Footer (no summary) + magic: ends a file cut back to a record boundary."""
+    builder = RecordBuilder()
+    DataEnd(data_section_crc=0).write(builder)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(builder)
+    return bytes(builder.end()) + MCAP_MAGIC
 
 
 class SessionWriter:
     """An MCAP writer for microforce keys. Not thread-safe: one owner thread.
 
     Use as a context manager, or call `finish()`: an unfinished file has no footer.
+    Any failure to write (a full disk, a vanished mount) raises `RecordingError`; the file is
+    then cut back to its last `flush()` and ended with a footer, so what was flushed stays
+    readable (`messages_lost` says how many messages were not).
     """
 
     def __init__(
@@ -56,89 +118,157 @@ class SessionWriter:
         chunk_size: int = 1 << 20,
         compression: CompressionType = CompressionType.ZSTD,
     ) -> None:
+        self._safe: _SafeFile | None = None
         if isinstance(output, str | Path):
             self.path: Path | None = Path(output)
             try:
-                self._file: IO[bytes] = open(output, "wb")  # noqa: SIM115 - closed in finish()
+                self._safe = _SafeFile(self.path)
             except OSError as error:
                 raise RecordingError(f"cannot write {output}: {error.strerror}") from error
-            self._owns_file = True
+            self._file: IO[bytes] | _SafeFile = self._safe
         else:
             self.path = None
             self._file = output
-            self._owns_file = False
         self._writer = Writer(
-            self._file, chunk_size=chunk_size, compression=compression, enable_data_crcs=True
-        )
-        self._writer.start(profile="", library="microforce")
-        self._frame_schema = self._writer.register_schema(
-            FRAME_SCHEMA_NAME, FRAME_SCHEMA_ENCODING, (wire.__doc__ or "").encode("utf-8")
-        )
-        self._status_schema = self._writer.register_schema(
-            STATUS_SCHEMA_NAME, "jsonschema", json.dumps({"type": "object"}).encode("utf-8")
+            self._file,  # type: ignore[arg-type]  # mcap only calls write(), tell(), flush()
+            chunk_size=chunk_size,
+            compression=compression,
+            enable_data_crcs=True,
         )
         self._channels: dict[str, int] = {}
         self.messages_written = 0
         self.bytes_written = 0
+        self.messages_flushed = 0
+        self.messages_lost = 0
+        self._good_offset = 0
         self._finished = False
+        self._failed: RecordingError | None = None
+        with self._guard():
+            self._writer.start(profile="", library="microforce")
+            self._frame_schema = self._writer.register_schema(
+                FRAME_SCHEMA_NAME, FRAME_SCHEMA_ENCODING, (wire.__doc__ or "").encode("utf-8")
+            )
+            self._status_schema = self._writer.register_schema(
+                STATUS_SCHEMA_NAME, "jsonschema", json.dumps({"type": "object"}).encode("utf-8")
+            )
+        self._good_offset = self._file.tell()
+
+    @contextmanager
+    def _guard(self) -> Iterator[None]:
+        """Turn an OSError from a write into one RecordingError, keeping the file readable."""
+        if self._failed is not None:
+            raise self._failed
+        try:
+            yield
+        except OSError as error:
+            self._failed = self._fail(error)
+            raise self._failed from error
+
+    def _fail(self, error: OSError) -> RecordingError:
+        name = self.path if self.path is not None else "the output"
+        reason = error.strerror or str(error)
+        self.messages_lost = self.messages_written - self.messages_flushed
+        self._finished = True
+        if self._safe is None:
+            return RecordingError(f"cannot write {name}: {reason}")
+        try:
+            self._safe.cut(self._good_offset, _footer_only_tail())
+            kept = (
+                f"the file keeps the {self.messages_flushed} messages written up to the last "
+                f"flush ({self.messages_lost} lost) and stays readable"
+            )
+        except OSError as second:
+            kept = (
+                f"could not end the file either ({second.strerror}); "
+                f"`microforce recover` salvages its first {self.messages_flushed} messages"
+            )
+        finally:
+            self._safe.close()
+        return RecordingError(f"cannot write {name}: {reason}; {kept}")
 
     def channel(self, key: str, encoding: str = FRAME_ENCODING) -> int:
         channel_id = self._channels.get(key)
         if channel_id is None:
             schema = self._frame_schema if encoding == FRAME_ENCODING else self._status_schema
-            channel_id = self._writer.register_channel(key, encoding, schema, {"key": key})
+            with self._guard():
+                channel_id = self._writer.register_channel(key, encoding, schema, {"key": key})
             self._channels[key] = channel_id
         return channel_id
 
     def write_frame(self, key: str, payload: bytes, *, log_time_ns: int, frame: Frame) -> None:
         """Store one frame's bytes unchanged on the key's channel."""
-        self._writer.add_message(
-            self.channel(key, FRAME_ENCODING),
-            log_time=log_time_ns,
-            data=payload,
-            publish_time=frame.t0_ns,
-            sequence=frame.seq & 0xFFFFFFFF,
+        self.write_raw(
+            key,
+            FRAME_ENCODING,
+            payload,
+            log_time_ns=log_time_ns,
+            publish_time_ns=frame.t0_ns,
+            sequence=frame.seq,
         )
-        self.messages_written += 1
-        self.bytes_written += len(payload)
 
     def write_json(self, key: str, payload: bytes, *, log_time_ns: int) -> None:
         """Store a JSON message (status) with publish_time = log_time."""
-        self._writer.add_message(
-            self.channel(key, STATUS_ENCODING),
-            log_time=log_time_ns,
-            data=payload,
-            publish_time=log_time_ns,
+        self.write_raw(
+            key, STATUS_ENCODING, payload, log_time_ns=log_time_ns, publish_time_ns=log_time_ns
         )
+
+    def write_raw(
+        self,
+        key: str,
+        encoding: str,
+        payload: bytes,
+        *,
+        log_time_ns: int,
+        publish_time_ns: int,
+        sequence: int = 0,
+    ) -> None:
+        """Store a message as given (replay and recover keep the original times)."""
+        channel_id = self.channel(key, encoding)
+        with self._guard():
+            self._writer.add_message(
+                channel_id,
+                log_time=log_time_ns,
+                data=payload,
+                publish_time=publish_time_ns,
+                sequence=sequence & 0xFFFFFFFF,
+            )
         self.messages_written += 1
         self.bytes_written += len(payload)
 
     def write_metadata(self, name: str, data: dict[str, Any]) -> None:
         """A metadata record; non-string values are stored as JSON text."""
-        self._writer.add_metadata(
-            name, {k: v if isinstance(v, str) else json.dumps(v) for k, v in data.items()}
-        )
+        with self._guard():
+            self._writer.add_metadata(
+                name, {k: v if isinstance(v, str) else json.dumps(v) for k, v in data.items()}
+            )
 
     def write_model(self, sensor: str, model_json: str) -> None:
         self.write_metadata(MODEL_METADATA_PREFIX + sensor, {"json": model_json})
 
-    def flush(self) -> None:
-        """Close the open chunk and push it to the OS (bounds what a crash can lose)."""
-        if hasattr(self._writer, "_finalize_chunk"):
-            self._writer._finalize_chunk()  # mcap's flush point for the open chunk
-        self._file.flush()
+    def flush(self, *, sync: bool = False) -> None:
+        """Close the open chunk and hand it to the OS (bounds what a crash can lose);
+        with `sync`, also fsync it (bounds what a power cut can lose)."""
+        with self._guard():
+            self._writer.flush()
+            if sync and self._safe is not None:
+                self._safe.sync()
+        self._good_offset = self._file.tell()
+        self.messages_flushed = self.messages_written
 
     def finish(self) -> None:
         """Write the summary and footer, and close the file if we opened it."""
         if self._finished:
             return
-        self._finished = True
-        try:
+        with self._guard():
             self._writer.finish()
+            if self._safe is not None:
+                self._safe.sync()
+        self._finished = True
+        self.messages_flushed = self.messages_written
+        if self._safe is not None:
+            self._safe.close()
+        else:
             self._file.flush()
-        finally:
-            if self._owns_file:
-                self._file.close()
 
     def __enter__(self) -> SessionWriter:
         return self
@@ -182,10 +312,38 @@ def _open(path: str | Path) -> IO[bytes]:
         raise RecordingError(f"cannot read {path}: {error.strerror}") from error
     head = handle.read(8)
     handle.seek(0)
-    if head != b"\x89MCAP0\r\n":
+    if head != MCAP_MAGIC:
         handle.close()
         raise RecordingError(f"{path}: not an MCAP file (bad magic)")
     return handle
+
+
+def _unreadable(path: str | Path, error: BaseException) -> RecordingError:
+    text = " ".join(str(error).split()) or type(error).__name__
+    return RecordingError(
+        f"{path}: unreadable or truncated MCAP ({text}); try `microforce recover`"
+    )
+
+
+def _check_encoding(path: str | Path, topic: str, encoding: str) -> None:
+    if encoding not in KNOWN_ENCODINGS:
+        raise RecordingError(
+            f"{path}: channel {topic!r} has unknown encoding {encoding!r} "
+            "(not a microforce recording?)"
+        )
+
+
+def _has_footer(handle: IO[bytes]) -> bool:
+    """Whether the file ends with the MCAP magic (a writer that died leaves none)."""
+    handle.seek(0, os.SEEK_END)
+    size = handle.tell()
+    if size < 2 * len(MCAP_MAGIC):
+        handle.seek(0)
+        return False
+    handle.seek(size - len(MCAP_MAGIC))
+    tail = handle.read(len(MCAP_MAGIC))
+    handle.seek(0)
+    return tail == MCAP_MAGIC
 
 
 def read_messages(
@@ -193,8 +351,11 @@ def read_messages(
     *,
     keys: Iterable[str] | None = None,
     frames_only: bool = False,
+    start_time_ns: int | None = None,
+    end_time_ns: int | None = None,
 ) -> Iterator[RecordedMessage]:
-    """Every message of a finished recording, in log-time order.
+    """Every message of a finished recording, in log-time order (file order for a file that
+    was cut back after a full disk), optionally only log times in [start, end).
 
     Raises RecordingError for a file that is not MCAP, is truncated (no footer: run
     `microforce recover`), or holds a channel of an unknown encoding.
@@ -202,18 +363,21 @@ def read_messages(
     wanted = None if keys is None else set(keys)
     with _open(path) as handle:
         try:
+            if not _has_footer(handle):
+                raise RecordingError(
+                    f"{path}: truncated (no footer: its writer died?); try `microforce recover`"
+                )
             reader = make_reader(handle)
             summary = reader.get_summary()
-            if summary is None:
-                raise RecordingError(f"{path}: truncated (no summary); try `microforce recover`")
-            for channel in summary.channels.values():
-                if channel.message_encoding not in KNOWN_ENCODINGS:
-                    raise RecordingError(
-                        f"{path}: channel {channel.topic!r} has unknown encoding "
-                        f"{channel.message_encoding!r} (not a microforce recording?)"
-                    )
-            for _schema, channel, message in reader.iter_messages(topics=wanted):
+            if summary is not None:
+                for channel in summary.channels.values():
+                    _check_encoding(path, channel.topic, channel.message_encoding)
+            for _schema, channel, message in reader.iter_messages(
+                topics=wanted, start_time=start_time_ns, end_time=end_time_ns
+            ):
                 encoding = channel.message_encoding
+                if summary is None:
+                    _check_encoding(path, channel.topic, encoding)
                 if frames_only and encoding != FRAME_ENCODING:
                     continue
                 yield RecordedMessage(
@@ -224,34 +388,65 @@ def read_messages(
                     publish_time_ns=message.publish_time,
                     sequence=message.sequence,
                 )
-        except (McapError, EOFError, ValueError, OSError) as error:
-            if isinstance(error, RecordingError):
-                raise
-            text = " ".join(str(error).split()) or type(error).__name__
-            raise RecordingError(
-                f"{path}: unreadable or truncated MCAP ({text}); try `microforce recover`"
-            ) from error
+        except RecordingError:
+            raise
+        except (McapError, EOFError, ValueError, OSError, struct.error) as error:
+            raise _unreadable(path, error) from error
+
+
+def read_summary(path: str | Path) -> dict[str, int]:
+    """Message count per key of a finished recording (from its summary, or by reading it)."""
+    with _open(path) as handle:
+        try:
+            if not _has_footer(handle):
+                raise RecordingError(
+                    f"{path}: truncated (no footer: its writer died?); try `microforce recover`"
+                )
+            summary = make_reader(handle).get_summary()
+        except RecordingError:
+            raise
+        except (McapError, EOFError, ValueError, OSError, struct.error) as error:
+            raise _unreadable(path, error) from error
+    if summary is not None and summary.statistics is not None:
+        counts: dict[str, int] = {}
+        for channel_id, count in summary.statistics.channel_message_counts.items():
+            channel = summary.channels[channel_id]
+            _check_encoding(path, channel.topic, channel.message_encoding)
+            counts[channel.topic] = counts.get(channel.topic, 0) + count
+        return counts
+    counts = {}
+    for message in read_messages(path):
+        counts[message.key] = counts.get(message.key, 0) + 1
+    return counts
 
 
 def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
-    """Every metadata record of a finished recording, by name."""
+    """Every metadata record of a finished recording, by name (a later record of the same
+    name, e.g. a model re-read after a restart, replaces an earlier one)."""
     with _open(path) as handle:
         try:
+            if not _has_footer(handle):
+                raise RecordingError(
+                    f"{path}: truncated (no footer: its writer died?); try `microforce recover`"
+                )
             reader = make_reader(handle)
             return {record.name: dict(record.metadata) for record in reader.iter_metadata()}
-        except (McapError, EOFError, ValueError, OSError) as error:
-            text = " ".join(str(error).split()) or type(error).__name__
-            raise RecordingError(f"{path}: unreadable or truncated MCAP ({text})") from error
+        except RecordingError:
+            raise
+        except (McapError, EOFError, ValueError, OSError, struct.error) as error:
+            raise _unreadable(path, error) from error
 
 
 def stream_messages(handle: IO[bytes]) -> Iterator[tuple[Any, Any]]:
     """(channel, message) of every complete record of a possibly broken file, in file order.
 
-    For `recover`: no footer or index needed; stops quietly at the first incomplete record.
+    No footer or index needed; stops at the first incomplete record (RecordingError if a
+    complete-looking record is damaged). `record.recover` goes further (it also salvages the
+    messages of a truncated last chunk).
     """
     reader = NonSeekingReader(handle, validate_crcs=True)
     try:
         for _schema, channel, message in reader.iter_messages():
             yield channel, message
-    except (McapError, EOFError, ValueError) as error:
+    except (McapError, EOFError, ValueError, struct.error) as error:
         raise RecordingError(f"stopped at a damaged record: {error}") from error
