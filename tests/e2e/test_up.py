@@ -1,0 +1,48 @@
+"""`microforce up` runs the pipeline as separate processes and stops every one of them."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+
+import pytest
+
+from tests.conftest import Launcher, wait_until
+
+pytestmark = pytest.mark.e2e
+
+
+def child_pids(stderr: str) -> dict[str, int]:
+    return {m[1]: int(m[2]) for m in re.finditer(r"started (\w+) \(pid (\d+)\)", stderr)}
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie is dead for our purpose: only `up` could reap it, and `up` has exited.
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().split()[2] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_up_ends_by_itself_after_duration_with_every_child_stopped(launcher: Launcher) -> None:
+    proc = launcher.start("up", "--duration", "2", "--no-viz", "--seed", "1")
+    assert proc.wait(90) == 0, proc.stderr()
+    pids = child_pids(proc.stderr())
+    assert {"router", "acquire"} <= set(pids), proc.stderr()
+    assert not [name for name, pid in pids.items() if alive(pid)]
+    assert "published 200 frames" in proc.stderr()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_up_stops_cleanly_on_a_signal(launcher: Launcher, sig: int) -> None:
+    proc = launcher.start("up", "--no-viz")
+    wait_until(lambda: "frames at" in proc.stderr(), 60, "acquire running under up")
+    assert proc.stop(sig, timeout_secs=30) == 0, proc.stderr()
+    pids = child_pids(proc.stderr())
+    assert pids and not [name for name, pid in pids.items() if alive(pid)]
