@@ -8,6 +8,14 @@ Defaults, chosen so that nothing reaches beyond this host unless asked to:
 - mode ``client``, connecting to ``tcp/127.0.0.1:7447`` (`microforce router`'s default);
 - multicast scouting off (a lab network asks for it in its own config file);
 - peers and routers listen on 127.0.0.1 only unless ``--listen`` says otherwise.
+
+Reconnection (measured with eclipse-zenoh 1.10.2, see deploy/README.md): a client whose
+router dies keeps its subscribers, publishers and liveliness tokens and re-declares them when
+it reconnects; its puts meanwhile return at once (nothing routes them: those frames are lost,
+and consumers count the seq gap). How soon it reconnects is set by ``connect/retry``: Zenoh's
+default backs off to 4 s between attempts (3.0 s measured after a 6 s outage); ours caps it at
+1 s (0.3 s measured), so a pipeline resumes within about a second of its router's return.
+These defaults also apply under a ``--zenoh-config`` file wherever the file is silent.
 """
 
 from __future__ import annotations
@@ -28,6 +36,8 @@ log = logging.getLogger("microforce")
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 MODES = ("peer", "client", "router")
+RECONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+"""``connect/retry``: how often a lost router (or peer) endpoint is tried again."""
 
 
 @dataclass(frozen=True)
@@ -137,6 +147,10 @@ def zenoh_config(options: ZenohOptions) -> zenoh.Config:
         except Exception as error:  # zenoh's ZError; report which setting failed
             raise ConfigError(f"zenoh config {key}={value!r}: {error}") from error
 
+    def silent(key: str) -> bool:
+        """True if neither the file nor Zenoh gives `key` a value (its JSON is null)."""
+        return not from_file or config.get_json(key) == "null"
+
     insert("mode", options.mode)
     if not from_file:
         insert("scouting/multicast/enabled", False)
@@ -154,12 +168,22 @@ def zenoh_config(options: ZenohOptions) -> zenoh.Config:
     if options.mode == "router" and not from_file:
         # Lets clients' `flush` ask the router whether their data has arrived (read only).
         insert("adminspace", {"enabled": True, "permissions": {"read": True, "write": False}})
-    if options.mode == "client" and not from_file:
+    if options.mode == "client":
         # Wait a bounded time for a router at start-up, then fail with a clear message,
         # and keep retrying for ever once connected (a router restart must not end us).
-        insert("connect/timeout_ms", {"client": int(options.connect_timeout_secs * 1000)})
-        insert("connect/exit_on_failure", {"client": True})
+        if silent("connect/timeout_ms"):
+            insert("connect/timeout_ms", {"client": int(options.connect_timeout_secs * 1000)})
+        if silent("connect/exit_on_failure"):
+            insert("connect/exit_on_failure", {"client": True})
+    if silent("connect/retry"):
+        insert("connect/retry", RECONNECT_RETRY)
     return config
+
+
+def _uses_security(config: zenoh.Config, options: ZenohOptions) -> bool:
+    endpoints = (*options.connect, *options.listen, config.get_json("connect/endpoints"))
+    user = config.get_json("transport/auth/usrpwd/user")
+    return any("tls/" in str(e) or "quic/" in str(e) for e in endpoints) or user != "null"
 
 
 @contextmanager
@@ -171,6 +195,13 @@ def open_session(options: ZenohOptions) -> Iterator[zenoh.Session]:
     except Exception as error:  # zenoh's ZError: unreachable router, port in use, bad TLS
         message = " ".join(str(error).split())
         where = ", ".join(options.connect or options.listen) or "the configured endpoints"
+        if _uses_security(config, options):
+            # A refused TLS handshake or password shows only as a timeout: say so.
+            message += (
+                " (with TLS or a password, a refusal looks like this timeout: check the CA,"
+                " the certificate and key, the router's name in its certificate, the user"
+                " and password)"
+            )
         raise ConfigError(
             f"cannot open a Zenoh {options.mode} session ({where}): {message}"
         ) from error
