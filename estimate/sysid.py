@@ -1,0 +1,555 @@
+"""System identification of the cantilever: ARX and ARMAX fits of a discrete transfer function.
+
+A pure core (arrays in, a `Fit` out; no Zenoh, no files) plus `read_session`, which turns a
+recording into the arrays. The model structure is Ljung's, in powers of q⁻¹::
+
+    A(q) y(k) = B(q) u(k) + A(1)·d + C(q) e(k)
+    A = 1 + a1 q⁻¹ + … + a_na q⁻ⁿᵃ,  B = q⁻ⁿᵏ (b1 + b2 q⁻¹ + … + b_nb q⁻ⁿᵇ⁺¹),  C = 1 + c1 q⁻¹ + …
+
+y is the measured deflection (m), u the actuator voltage (V), d a constant output offset (m)
+and e white. The paper's G (numerator degree 3 over degree 4, a zero at z = 0) is na = 4,
+nb = 3, nk = 1, the default. ARX is C = 1 (one least-squares solve; biased when the noise is
+on the output, as a gauge's is). ARMAX with nc = na contains the output-error case
+(C = A) exactly; it is fitted by the prediction-error method: a Hannan–Rissanen start (a long
+ARX for the innovations, then least squares on y, u and innovation lags), then Gauss–Newton
+on the one-step prediction errors::
+
+    e(θ) = (A y − B u − A(1) d) / C
+    ψ = −∂e/∂θ:  ∂e/∂a_i = (y(k−i) − d)/C,  ∂e/∂b_j = −u(k−nk−j+1)/C,  ∂e/∂c_i = −e(k−i)/C
+    θ ← θ + μ (ψᵀψ)⁻¹ ψᵀ e      (μ halved until the loss falls and C stays stable)
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+from scipy import signal, stats
+
+from bus.errors import ConfigError, RecordingError
+from bus.frame import FLAG_CLIPPED
+from bus.keys import parse_key
+from bus.model import Matrix, Model, Resonance, canonical_state_space, dominant_resonance
+
+FloatArray = npt.NDArray[np.float64]
+METHODS = ("armax", "arx")
+
+
+@dataclass(frozen=True)
+class Orders:
+    """Polynomial orders: na poles, nb numerator coefficients, nk samples of delay, nc noise."""
+
+    na: int = 4
+    nb: int = 3
+    nk: int = 1
+    nc: int = 4
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.na <= 20:
+            raise ConfigError(f"na must be 1..20, got {self.na}")
+        if not 1 <= self.nb <= 20:
+            raise ConfigError(f"nb must be 1..20, got {self.nb}")
+        if not 1 <= self.nk <= 20:
+            raise ConfigError(
+                f"nk must be 1..20 (a sampled cantilever has no feedthrough), got {self.nk}"
+            )
+        if not 0 <= self.nc <= 20:
+            raise ConfigError(f"nc must be 0..20, got {self.nc}")
+
+    @property
+    def n_parameters(self) -> int:
+        return self.na + self.nb + self.nc + 1  # + the offset d
+
+
+@dataclass(frozen=True)
+class Whiteness:
+    """Autocorrelation test of a sequence: is it white?
+
+    ρ_k for k = 1..lags against the bound ±z_{1−α/2}/√N, and the Ljung–Box statistic
+    Q = N (N + 2) Σ ρ_k² / (N − k), χ² with `lags` degrees of freedom under whiteness.
+    """
+
+    lags: int
+    autocorrelation: tuple[float, ...]
+    bound: float
+    max_abs_autocorrelation: float
+    fraction_outside: float
+    ljung_box_q: float
+    ljung_box_p: float
+
+    def white(self, alpha: float) -> bool:
+        return self.ljung_box_p >= alpha
+
+    def to_dict(self, alpha: float) -> dict[str, object]:
+        return {
+            "lags": self.lags,
+            "bound": self.bound,
+            "max_abs_autocorrelation": self.max_abs_autocorrelation,
+            "fraction_outside_bound": self.fraction_outside,
+            "ljung_box_q": self.ljung_box_q,
+            "ljung_box_p": self.ljung_box_p,
+            "white": self.white(alpha),
+        }
+
+
+def autocorrelation(x: FloatArray, lags: int) -> FloatArray:
+    """Normalised autocorrelation ρ_0..ρ_lags of x (mean removed), by FFT."""
+    x = np.asarray(x, dtype=np.float64) - np.mean(x)
+    n = x.size
+    size = 1 << (2 * n - 1).bit_length()
+    spectrum = np.fft.rfft(x, size)
+    acov = np.fft.irfft(spectrum * np.conj(spectrum), size)[: lags + 1]
+    if acov[0] <= 0:
+        raise ConfigError("cannot test the whiteness of a constant sequence")
+    return np.asarray(acov / acov[0], dtype=np.float64)
+
+
+def whiteness_test(x: FloatArray, *, lags: int = 25, alpha: float = 0.01) -> Whiteness:
+    """Autocorrelation bounds and Ljung–Box test of x."""
+    n = int(np.size(x))
+    if n <= 2 * lags:
+        raise ConfigError(f"whiteness test needs more than {2 * lags} samples, got {n}")
+    rho = autocorrelation(x, lags)[1:]
+    bound = float(stats.norm.ppf(1 - alpha / 2) / math.sqrt(n))
+    k = np.arange(1, lags + 1)
+    q = float(n * (n + 2) * np.sum(rho**2 / (n - k)))
+    return Whiteness(
+        lags=lags,
+        autocorrelation=tuple(float(r) for r in rho),
+        bound=bound,
+        max_abs_autocorrelation=float(np.max(np.abs(rho))),
+        fraction_outside=float(np.mean(np.abs(rho) > bound)),
+        ljung_box_q=q,
+        ljung_box_p=float(stats.chi2.sf(q, lags)),
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class Fit:
+    """An identified discrete model y = (B/A) u + d + (C/A) e, and how well it fits."""
+
+    method: str
+    orders: Orders
+    period_s: float
+    a: FloatArray  # [1, a1, ..., a_na]
+    b: FloatArray  # [0]*nk + [b1, ..., b_nb]: coefficients of q⁰, q⁻¹, ...
+    c: FloatArray  # [1, c1, ..., c_nc]
+    offset: float  # d, in the output's unit
+    residuals: FloatArray  # one-step prediction errors e(k)
+    simulated: FloatArray  # ŷ = (B/A) u + d, the noise-free simulation
+    fit_percent: float  # 100 (1 − ‖y − ŷ‖ / ‖y − mean y‖)
+    iterations: int
+    converged: bool
+    n_samples: int
+    extra: dict[str, float] = field(default_factory=dict)
+
+    # --- the transfer function ---------------------------------------------------------
+    def transfer_function(self) -> tuple[FloatArray, FloatArray]:
+        """(numerator, denominator) of G(z) in descending powers of z, same length."""
+        degree = max(self.a.size, self.b.size) - 1
+        num = np.concatenate([self.b, np.zeros(degree + 1 - self.b.size)])
+        den = np.concatenate([self.a, np.zeros(degree + 1 - self.a.size)])
+        return num, den
+
+    def state_space(self) -> tuple[Matrix, Matrix, Matrix]:
+        """Controllable canonical (A, B, C) of G, the form of a model file."""
+        num, den = self.transfer_function()
+        return canonical_state_space(num, den)
+
+    def poles(self) -> npt.NDArray[np.complex128]:
+        return np.asarray(np.roots(self.a), dtype=np.complex128)
+
+    def zeros(self) -> npt.NDArray[np.complex128]:
+        num, _ = self.transfer_function()
+        nonzero = np.flatnonzero(num)
+        if nonzero.size == 0:
+            return np.zeros(0, dtype=np.complex128)
+        return np.asarray(np.roots(num[nonzero[0] :]), dtype=np.complex128)
+
+    @property
+    def static_gain(self) -> float:
+        """G(1) = B(1)/A(1), in output units per input unit."""
+        return float(np.sum(self.b) / np.sum(self.a))
+
+    @property
+    def stable(self) -> bool:
+        return bool(np.all(np.abs(self.poles()) < 1))
+
+    def resonance(self) -> Resonance | None:
+        """The least damped complex pole pair, or None if every pole is real."""
+        poles = self.poles()
+        if not np.any(poles.imag > 1e-12):
+            return None
+        return dominant_resonance(poles, self.period_s)
+
+    @property
+    def residual_var(self) -> float:
+        return float(np.var(self.residuals))
+
+    def whiteness(self, *, lags: int = 25, alpha: float = 0.01) -> Whiteness:
+        return whiteness_test(self.residuals[self.skip :], lags=lags, alpha=alpha)
+
+    @property
+    def skip(self) -> int:
+        """Samples at the start whose residuals carry the zero initial conditions."""
+        return max(self.a.size, self.b.size, self.c.size)
+
+
+# --- fitting ------------------------------------------------------------------------------
+def _lags(x: FloatArray, lags: Iterable[int], start: int) -> FloatArray:
+    """Columns x(k − l) for k = start..N−1, one per lag l."""
+    n = x.size
+    columns = [x[start - lag : n - lag] for lag in lags]
+    if not columns:
+        return np.zeros((n - start, 0))
+    return np.column_stack(columns)
+
+
+def _shift(x: FloatArray, lag: int) -> FloatArray:
+    """x(k − lag), zero before the start."""
+    if lag == 0:
+        return x
+    return np.concatenate([np.zeros(lag), x[: x.size - lag]])
+
+
+def _check_data(u: FloatArray, y: FloatArray, orders: Orders) -> tuple[FloatArray, FloatArray]:
+    u = np.asarray(u, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if u.ndim != 1 or u.shape != y.shape:
+        raise ConfigError(f"input and output must be 1-D of equal length: {u.shape}, {y.shape}")
+    minimum = 20 * orders.n_parameters + 200
+    if u.size < minimum:
+        raise ConfigError(f"identification needs at least {minimum} samples, got {u.size}")
+    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
+        raise ConfigError("identification data has non-finite samples")
+    if np.ptp(u) == 0:
+        raise ConfigError("the input never moves: record a voltage step or a PRBS")
+    return u, y
+
+
+def _regress(
+    u: FloatArray, y: FloatArray, orders: Orders, e: FloatArray | None, start: int
+) -> tuple[FloatArray, FloatArray, FloatArray, float]:
+    """Least squares of y on −y lags, u lags, e lags and a constant, from sample `start`."""
+    na, nb, nk = orders.na, orders.nb, orders.nk
+    nc = 0 if e is None else orders.nc
+    blocks = [_lags(-y, range(1, na + 1), start), _lags(u, range(nk, nk + nb), start)]
+    if e is not None:
+        blocks.append(_lags(e, range(1, nc + 1), start))
+    blocks.append(np.ones((y.size - start, 1)))
+    phi = np.hstack(blocks)
+    # Columns differ by orders of magnitude (metres against volts): scale them.
+    scale = np.maximum(np.sqrt(np.mean(phi**2, axis=0)), 1e-300)
+    theta, *_ = np.linalg.lstsq(phi / scale, y[start:], rcond=None)
+    theta = theta / scale
+    a = np.concatenate([[1.0], theta[:na]])
+    b = np.concatenate([np.zeros(nk), theta[na : na + nb]])
+    c = np.concatenate([[1.0], theta[na + nb : na + nb + nc]])
+    # the constant is A(1) d
+    offset = float(theta[-1] / np.sum(a))
+    return a, b, c, offset
+
+
+def _stabilise(c: FloatArray) -> FloatArray:
+    """Reflect roots of C outside the unit circle inside (same spectrum, invertible)."""
+    if c.size <= 1:
+        return c
+    roots = np.roots(c)
+    outside = np.abs(roots) >= 1
+    if not np.any(outside):
+        return c
+    roots[outside] = 0.999 / np.conj(roots[outside])  # 0.999: a root on the circle moves in
+    return np.asarray(np.real(np.poly(roots)), dtype=np.float64)
+
+
+def _residuals(  # noqa: PLR0917 - the textbook's polynomials, in the textbook's order
+    u: FloatArray, y: FloatArray, a: FloatArray, b: FloatArray, c: FloatArray, d: float
+) -> FloatArray:
+    # e = (A y − B u − A(1) d) / C  ==  (A (y − d) − B u) / C
+    w = signal.lfilter(a, [1.0], y - d) - signal.lfilter(b, [1.0], u)
+    return np.asarray(signal.lfilter([1.0], c, w), dtype=np.float64)
+
+
+def fit_percent(y: FloatArray, simulated: FloatArray) -> float:
+    """Simulation fit: 100 (1 − ‖y − ŷ‖ / ‖y − mean y‖)."""
+    spread = float(np.linalg.norm(y - np.mean(y)))
+    if spread == 0:
+        return 0.0
+    return float(100 * (1 - np.linalg.norm(y - simulated) / spread))
+
+
+def _finish(  # noqa: PLR0917 - private: assembles a Fit from one fitting routine
+    method: str,
+    orders: Orders,
+    period_s: float,
+    u: FloatArray,
+    y: FloatArray,
+    parts: tuple[FloatArray, FloatArray, FloatArray, float],
+    iterations: int,
+    converged: bool,
+) -> Fit:
+    a, b, c, d = parts
+    simulated = np.asarray(signal.lfilter(b, a, u), dtype=np.float64) + d
+    return Fit(
+        method=method,
+        orders=orders,
+        period_s=period_s,
+        a=a,
+        b=b,
+        c=c,
+        offset=d,
+        residuals=_residuals(u, y, a, b, c, d),
+        simulated=simulated,
+        fit_percent=fit_percent(y, simulated),
+        iterations=iterations,
+        converged=converged,
+        n_samples=int(y.size),
+    )
+
+
+def fit_arx(u: FloatArray, y: FloatArray, orders: Orders, *, period_s: float) -> Fit:
+    """ARX: A y = B u + A(1) d + e, by one least-squares solve (orders.nc is ignored)."""
+    u, y = _check_data(u, y, orders)
+    orders = Orders(orders.na, orders.nb, orders.nk, 0)
+    start = max(orders.na, orders.nb + orders.nk - 1)
+    a, b, _c, d = _regress(u, y, orders, None, start)
+    return _finish("arx", orders, period_s, u, y, (a, b, np.ones(1), d), 1, True)
+
+
+def fit_armax(
+    u: FloatArray,
+    y: FloatArray,
+    orders: Orders,
+    *,
+    period_s: float,
+    max_iterations: int = 50,
+    tolerance: float = 1e-9,
+) -> Fit:
+    """ARMAX by the prediction-error method (Hannan–Rissanen start, then Gauss–Newton)."""
+    u, y = _check_data(u, y, orders)
+    na, nb, nk, nc = orders.na, orders.nb, orders.nk, orders.nc
+    if nc == 0:
+        return fit_arx(u, y, orders, period_s=period_s)
+    # 1. Innovations from a long ARX model.
+    long = Orders(min(3 * (na + nb), 20), min(3 * (na + nb), 20), nk, 0)
+    start = long.na + long.nb + nk
+    a0, b0, _c0, d0 = _regress(u, y, long, None, start)
+    innovations = _residuals(u, y, a0, b0, np.ones(1), d0)
+    innovations[:start] = 0.0
+    # 2. Least squares on y, u and innovation lags.
+    a, b, c, d = _regress(u, y, orders, innovations, start + max(na, nb + nk, nc))
+    c = _stabilise(c)
+    e = _residuals(u, y, a, b, c, d)
+    loss = float(e @ e)
+    n = y.size
+    ones = np.ones(n)
+    converged = False
+    iteration = 0
+    for iteration in range(1, max_iterations + 1):  # noqa: B007 - reported after the loop
+        # ψ = −∂e/∂θ, every regressor filtered by 1/C
+        yf = signal.lfilter([1.0], c, y - d)
+        uf = signal.lfilter([1.0], c, u)
+        ef = signal.lfilter([1.0], c, e)
+        onef = signal.lfilter([1.0], c, ones)
+        columns = [-_shift(yf, i) for i in range(1, na + 1)]
+        columns += [_shift(uf, nk + j) for j in range(nb)]
+        columns += [_shift(ef, i) for i in range(1, nc + 1)]
+        columns.append(np.sum(a) * onef)
+        psi = np.column_stack(columns)
+        scale = np.maximum(np.sqrt(np.mean(psi**2, axis=0)), 1e-300)
+        step, *_ = np.linalg.lstsq(psi / scale, e, rcond=None)
+        step = step / scale
+        theta = np.concatenate([a[1:], b[nk:], c[1:], [d]])
+        mu = 1.0
+        accepted = False
+        while mu > 1e-6:
+            trial = theta + mu * step
+            a1 = np.concatenate([[1.0], trial[:na]])
+            b1 = np.concatenate([np.zeros(nk), trial[na : na + nb]])
+            c1 = np.concatenate([[1.0], trial[na + nb : na + nb + nc]])
+            d1 = float(trial[-1])
+            if np.max(np.abs(np.roots(c1))) < 1:
+                e1 = _residuals(u, y, a1, b1, c1, d1)
+                loss1 = float(e1 @ e1)
+                if loss1 <= loss:
+                    accepted = True
+                    break
+            mu /= 2
+        if not accepted:
+            converged = True  # no descent direction left: a (local) minimum
+            break
+        improvement = (loss - loss1) / loss if loss > 0 else 0.0
+        a, b, c, d, e, loss = a1, b1, c1, d1, e1, loss1
+        if improvement < tolerance:
+            converged = True
+            break
+    return _finish("armax", orders, period_s, u, y, (a, b, c, d), iteration, converged)
+
+
+def identify(
+    u: FloatArray,
+    y: FloatArray,
+    orders: Orders,
+    *,
+    period_s: float,
+    method: str = "armax",
+    max_iterations: int = 50,
+) -> Fit:
+    """Fit G from input u and output y with `method` ('armax' or 'arx')."""
+    if method not in METHODS:
+        raise ConfigError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    if method == "arx":
+        return fit_arx(u, y, orders, period_s=period_s)
+    return fit_armax(u, y, orders, period_s=period_s, max_iterations=max_iterations)
+
+
+def prefilter_lowpass(u: FloatArray, pole: float) -> FloatArray:
+    """u through the gauge chain's first-order low-pass (1 − a) q⁻¹ / (1 − a q⁻¹).
+
+    Used when the chain's low-pass is known: since G and the low-pass commute, fitting y on
+    the filtered input identifies the cantilever's G alone.
+    """
+    return np.asarray(signal.lfilter([0.0, 1.0 - pole], [1.0, -pole], u), dtype=np.float64)
+
+
+def to_model(fit: Fit, base: Model, *, lowpass_hz: float, description: str) -> Model:
+    """A model file's Model: `base` with the identified cantilever (and period, offset).
+
+    The fit's output is in metres and its input in volts, so C of the canonical form is
+    already in metres per state (it includes k2); k1, k2, volts_per_m, the noise and the
+    force tuning come from `base`.
+    """
+    A, B, C = fit.state_space()
+    return base.with_values(
+        A=A,
+        B=B,
+        C=C,
+        period_s=fit.period_s,
+        lowpass_hz=lowpass_hz,
+        offset_v=fit.offset * base.volts_per_m + 0.0,
+        name=f"{base.name}+identified",
+        description=description,
+        source="<identified>",
+    )
+
+
+# --- recordings to arrays ---------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class SessionArrays:
+    """One sensor's adc (and truth, when simulated) streams of a recording, contiguous."""
+
+    sensor: str
+    period_s: float
+    t0_ns: int
+    v_in_v: FloatArray
+    v_out_v: FloatArray
+    truth_deflection_m: FloatArray | None
+    truth_force_n: FloatArray | None
+    clipped_frames: int
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.v_in_v.size)
+
+    def window(self, start_s: float, duration_s: float | None) -> SessionArrays:
+        """The samples from start_s (seconds from the first sample) for duration_s."""
+        first = round(start_s / self.period_s)
+        last = self.n_samples if duration_s is None else first + round(duration_s / self.period_s)
+        if not 0 <= first < last <= self.n_samples:
+            raise ConfigError(
+                f"window {start_s:g} s + {duration_s if duration_s is not None else 'rest'} "
+                f"is outside the recording's {self.n_samples * self.period_s:g} s"
+            )
+
+        def cut(x: FloatArray | None) -> FloatArray | None:
+            return None if x is None else x[first:last]
+
+        return SessionArrays(
+            sensor=self.sensor,
+            period_s=self.period_s,
+            t0_ns=self.t0_ns + round(first * self.period_s * 1e9),
+            v_in_v=self.v_in_v[first:last],
+            v_out_v=self.v_out_v[first:last],
+            truth_deflection_m=cut(self.truth_deflection_m),
+            truth_force_n=cut(self.truth_force_n),
+            clipped_frames=self.clipped_frames,
+        )
+
+
+def _concatenate(
+    frames: list[tuple[int, int, int, int, dict[str, FloatArray]]], key: str, path: Path
+) -> tuple[int, int, dict[str, FloatArray], int]:
+    frames.sort(key=lambda item: item[0])
+    seqs = [f[0] for f in frames]
+    for previous, current in itertools.pairwise(seqs):
+        if current != previous + 1:
+            raise RecordingError(
+                f"{path}: {key} has a gap (frame {previous} then {current}); "
+                "identification and characterisation need contiguous samples"
+            )
+    periods = {f[2] for f in frames}
+    if len(periods) != 1:
+        raise RecordingError(f"{path}: {key} changes its sample period {sorted(periods)}")
+    names = frames[0][4].keys()
+    channels = {name: np.concatenate([f[4][name] for f in frames]) for name in names}
+    clipped = sum(1 for f in frames if f[3] & FLAG_CLIPPED)
+    return frames[0][1], periods.pop(), channels, clipped
+
+
+def read_session(path: str | Path, sensor: str | None = None) -> SessionArrays:
+    """The adc and truth streams of one sensor (default: the only one) as arrays."""
+    from record.mcapio import read_messages
+
+    path = Path(path)
+    streams: dict[tuple[str, str], list[tuple[int, int, int, int, dict[str, FloatArray]]]] = {}
+    for message in read_messages(path, frames_only=True):
+        try:
+            info = parse_key(message.key)
+        except ConfigError:
+            continue
+        if info.kind not in ("adc", "truth") or info.prefix:
+            continue
+        if sensor is not None and info.sensor != sensor:
+            continue
+        frame = message.frame()
+        streams.setdefault((info.sensor, info.kind), []).append(
+            (frame.seq, frame.t0_ns, frame.period_ns, frame.flags, dict(frame.channels))
+        )
+    sensors = sorted({s for s, kind in streams if kind == "adc"})
+    if not sensors:
+        which = f"sensor {sensor!r}" if sensor else "any sensor"
+        raise RecordingError(f"{path}: no adc stream of {which} in this recording")
+    if len(sensors) > 1:
+        raise ConfigError(
+            f"{path}: the recording holds sensors {', '.join(sensors)}; pick one with --sensor"
+        )
+    chosen = sensors[0]
+    t0_ns, period_ns, adc, clipped = _concatenate(
+        streams[(chosen, "adc")], f"microforce/{chosen}/adc", path
+    )
+    for name in ("v_in_v", "v_out_v"):
+        if name not in adc:
+            raise RecordingError(f"{path}: the adc stream has no {name} channel")
+    truth_d: FloatArray | None = None
+    truth_f: FloatArray | None = None
+    if (chosen, "truth") in streams:
+        _t, _p, truth, _c = _concatenate(
+            streams[(chosen, "truth")], f"microforce/{chosen}/truth", path
+        )
+        if truth["deflection_m"].size == adc["v_in_v"].size:
+            truth_d, truth_f = truth["deflection_m"], truth["force_n"]
+    return SessionArrays(
+        sensor=chosen,
+        period_s=period_ns * 1e-9,
+        t0_ns=t0_ns,
+        v_in_v=adc["v_in_v"],
+        v_out_v=adc["v_out_v"],
+        truth_deflection_m=truth_d,
+        truth_force_n=truth_f,
+        clipped_frames=clipped,
+    )
