@@ -186,6 +186,11 @@ class SessionWriter:
             self._safe.close()
         return RecordingError(f"cannot write {name}: {reason}; {kept}")
 
+    @property
+    def bytes_on_disk(self) -> int:
+        """Bytes handed to the file so far (the open chunk is not counted)."""
+        return self._file.tell()
+
     def channel(self, key: str, encoding: str = FRAME_ENCODING) -> int:
         channel_id = self._channels.get(key)
         if channel_id is None:

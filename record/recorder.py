@@ -1,0 +1,209 @@
+"""The recorder's core, without Zenoh: received (key, payload, time) in, MCAP segments out.
+
+`Recorder.handle` sorts each message by its key (`bus.keys.parse_key`): a frame stream's
+payload is validated with `bus.decode_frame`, counted (`StreamStats.observe`: gaps are logged)
+and stored unchanged; a status message is stored as JSON; anything else, and any payload that
+fails validation, is counted as rejected, logged and dropped (a recording holds only what its
+schema describes, so every reader can trust it; the status and the file's ``microforce.stats``
+metadata say how many were dropped and why).
+
+`SegmentedWriter` writes one file, or a series of them when rotated (by size, by age or on
+request): ``FILE.mcap``, then ``FILE-001.mcap``, ``FILE-002.mcap``... Each segment is a complete
+recording on its own (schemas, channels, the run and model metadata repeated); the writer is
+single-threaded, so the message after the last one of a segment is the first of the next.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from bus import keys
+from bus.errors import ConfigError, FrameError
+from bus.frame import decode_frame
+from bus.status import StatusBoard, StreamStats
+from record.mcapio import RUN_METADATA, STATS_METADATA, SessionWriter
+
+log = logging.getLogger("microforce")
+
+
+def segment_path(base: Path, index: int) -> Path:
+    """The path of segment `index`: the base itself first, then ``<stem>-NNN<suffix>``."""
+    if index == 0:
+        return base
+    return base.with_name(f"{base.stem}-{index:03d}{base.suffix}")
+
+
+@dataclass(frozen=True)
+class Rotation:
+    """When to start a new segment (None = never, except on request)."""
+
+    max_bytes: int | None = None
+    max_secs: float | None = None
+
+
+class SegmentedWriter:
+    """A `SessionWriter` that can be rotated to a new file without losing a message."""
+
+    def __init__(
+        self,
+        base: Path,
+        *,
+        run_metadata: dict[str, Any],
+        rotation: Rotation = Rotation(),
+        chunk_size: int = 1 << 20,
+    ) -> None:
+        self.base = base
+        self.rotation = rotation
+        self.chunk_size = chunk_size
+        self.run_metadata = run_metadata
+        self.models: dict[str, str] = {}
+        self.paths: list[Path] = []
+        self.messages_total = 0
+        self.stats_provider: Any = None  # () -> dict, written into each finished segment
+        self._writer = self._open(0)
+
+    def _open(self, index: int) -> SessionWriter:
+        path = segment_path(self.base, index)
+        writer = SessionWriter(path, chunk_size=self.chunk_size)
+        self.paths.append(path)
+        self._opened = time.monotonic()
+        previous = str(self.paths[-2].name) if len(self.paths) > 1 else ""
+        writer.write_metadata(
+            RUN_METADATA,
+            {**self.run_metadata, "segment": index, "previous_segment": previous},
+        )
+        for sensor, model_json in self.models.items():
+            writer.write_model(sensor, model_json)
+        log.info("recording to %s", path)
+        return writer
+
+    @property
+    def current(self) -> SessionWriter:
+        return self._writer
+
+    @property
+    def path(self) -> Path:
+        return self.paths[-1]
+
+    def write_model(self, sensor: str, model_json: str) -> None:
+        if self.models.get(sensor) == model_json:
+            return
+        self.models[sensor] = model_json
+        self._writer.write_model(sensor, model_json)
+
+    def due(self) -> bool:
+        """Whether the rotation policy asks for a new segment now."""
+        rotation = self.rotation
+        if rotation.max_secs is not None and time.monotonic() - self._opened >= rotation.max_secs:
+            return True
+        return rotation.max_bytes is not None and self._writer.bytes_on_disk >= rotation.max_bytes
+
+    def rotate(self) -> None:
+        """Finish this segment and open the next one."""
+        self._finish_current()
+        self._writer = self._open(len(self.paths))
+
+    def _finish_current(self) -> None:
+        writer = self._writer
+        stats = self.stats_provider() if self.stats_provider is not None else {}
+        writer.write_metadata(STATS_METADATA, {"messages": writer.messages_written, **stats})
+        writer.finish()
+        self.messages_total += writer.messages_written
+        log.info("finished %s: %d messages", self.path, writer.messages_written)
+
+    def finish(self) -> None:
+        self._finish_current()
+
+
+class Recorder:
+    """Validates, counts and stores received messages; single-threaded."""
+
+    def __init__(self, writer: SegmentedWriter, board: StatusBoard) -> None:
+        self.writer = writer
+        self.board = board
+        self.rejected_keys = 0
+        self.new_sensors: list[str] = []  # sensors seen for the first time, for the shell
+        self._routes: dict[str, tuple[str, StreamStats | None]] = {}
+        writer.stats_provider = self.stats
+
+    def _route(self, key: str) -> tuple[str, StreamStats | None]:
+        route = self._routes.get(key)
+        if route is not None:
+            return route
+        try:
+            info = keys.parse_key(key)
+        except ConfigError:
+            route = ("reject", None)
+        else:
+            if info.kind in keys.STREAMS:
+                if info.sensor not in self.board.sensors:
+                    self.new_sensors.append(info.sensor)
+                name = info.prefix + info.kind
+                route = ("frame", self.board.sensor(info.sensor).stream(name, "in"))
+            elif info.kind == "status":
+                route = ("status", None)
+            else:
+                route = ("reject", None)
+        self._routes[key] = route
+        return route
+
+    def handle(self, key: str, payload: bytes, log_time_ns: int) -> bool:
+        """Store one received message; False if it was rejected (counted and logged)."""
+        kind, stats = self._route(key)
+        if kind == "frame":
+            assert stats is not None
+            try:
+                frame = decode_frame(payload)
+            except FrameError as error:
+                stats.reject("malformed", f"{key}: {error}")
+                return False
+            if frame.sensor != stats.sensor:
+                stats.reject("sensor-mismatch", f"{key}: the frame says sensor {frame.sensor!r}")
+                return False
+            stats.observe(frame.seq, frame.n_samples)
+            self.writer.current.write_frame(key, payload, log_time_ns=log_time_ns, frame=frame)
+            return True
+        if kind == "status":
+            try:
+                json.loads(payload)
+            except ValueError as error:
+                self._reject_key(key, f"status is not JSON ({error})")
+                return False
+            self.writer.current.write_json(key, payload, log_time_ns=log_time_ns)
+            return True
+        self._reject_key(key, "not a microforce frame stream or status key")
+        return False
+
+    def _reject_key(self, key: str, why: str) -> None:
+        self.rejected_keys += 1
+        if self.rejected_keys <= 10 or self.rejected_keys % 1000 == 0:
+            log.error("rejected a message on %s: %s (%d so far)", key, why, self.rejected_keys)
+
+    def stats(self) -> dict[str, Any]:
+        """Per-stream counters (``sensor/stream``) and the rejected-key count."""
+        streams = {
+            f"{sensor}/{name}": stats.snapshot()
+            for sensor, status in list(self.board.sensors.items())
+            for name, stats in list(status.streams.items())
+        }
+        return {"streams": streams, "rejected_messages": self.rejected_keys}
+
+
+def parse_size(text: str) -> int:
+    """``1000``, ``64K``, ``100M``, ``2G`` (binary multiples) as a positive byte count."""
+    units = {"K": 1 << 10, "M": 1 << 20, "G": 1 << 30}
+    spec = text.strip().upper().removesuffix("B")
+    factor = units.get(spec[-1:], 1)
+    number = spec[:-1] if spec[-1:] in units else spec
+    try:
+        value = int(float(number) * factor)
+    except ValueError:
+        raise ConfigError(f"--rotate-size {text!r}: expected bytes, e.g. 100M or 2G") from None
+    if value < 64 << 10:
+        raise ConfigError(f"--rotate-size {text!r}: must be at least 64K")
+    return value

@@ -1,0 +1,379 @@
+"""`microforce recover BROKEN.mcap -o FIXED.mcap`: salvage a recording whose writer died.
+
+A writer killed mid-run leaves no summary and no footer, often a last record cut short, and
+never the chunk it was still filling in memory. The salvage reads the file record by record
+from the start (no index needed) and rewrites every complete message, with its schema,
+channel and metadata records, to a new, finished file:
+
+- complete chunks are decompressed and CRC-checked; a damaged one is skipped (its length is
+  still known, so the records after it are read) and reported;
+- the last chunk, if cut short, is decompressed as far as its data goes and its complete
+  messages are kept too (they cannot be CRC-checked; the report counts them apart);
+- what is lost is reported: the bytes after the last complete record, the time span the cut
+  chunk announced but did not deliver, and the writer's unflushed tail (at most --flush-secs,
+  one second by default, with `microforce record`).
+
+The output gets a ``microforce.recovered`` metadata record holding the report.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import struct
+import sys
+import zlib
+from collections import Counter
+from dataclasses import dataclass, field
+from io import BytesIO
+from pathlib import Path
+from typing import IO, Any
+
+import lz4.frame  # type: ignore[import-untyped]  # lz4 ships no type information
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
+from mcap.writer import CompressionType, Writer
+
+from bus.cli import parser_for
+from bus.errors import ConfigError, FrameError, RecordingError
+from bus.frame import decode_frame
+from bus.process import run_main
+from record.mcapio import FRAME_ENCODING, MCAP_MAGIC
+
+log = logging.getLogger("microforce")
+RECORD_HEAD = struct.Struct("<BQ")
+RECOVERED_METADATA = "microforce.recovered"
+
+
+@dataclass
+class Report:
+    """What a salvage found, kept and lost."""
+
+    input_bytes: int = 0
+    complete: bool = False  # the file had its footer: nothing was lost
+    bytes_salvaged: int = 0  # offset of the end of the last complete record
+    messages: Counter[str] = field(default_factory=Counter)
+    messages_from_cut_chunk: int = 0
+    damaged_chunks: int = 0
+    metadata_records: int = 0
+    first_log_time_ns: int | None = None
+    last_log_time_ns: int | None = None
+    cut_record: str | None = None  # what the incomplete last record was
+    cut_span_ns: tuple[int, int] | None = None  # log times the cut chunk covered
+    frame_gaps: dict[str, int] = field(default_factory=dict)
+    last_seq: dict[str, int] = field(default_factory=dict)
+    invalid_frames: int = 0
+
+    @property
+    def bytes_lost(self) -> int:
+        return self.input_bytes - self.bytes_salvaged if not self.complete else 0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "complete": self.complete,
+            "input_bytes": self.input_bytes,
+            "bytes_salvaged": self.bytes_salvaged,
+            "bytes_lost": self.bytes_lost,
+            "messages": sum(self.messages.values()),
+            "messages_per_key": dict(self.messages),
+            "messages_from_cut_chunk": self.messages_from_cut_chunk,
+            "damaged_chunks": self.damaged_chunks,
+            "metadata_records": self.metadata_records,
+            "first_log_time_ns": self.first_log_time_ns,
+            "last_log_time_ns": self.last_log_time_ns,
+            "cut_record": self.cut_record,
+            "cut_chunk_log_time_span_ns": list(self.cut_span_ns) if self.cut_span_ns else None,
+            "frame_gaps_per_key": self.frame_gaps,
+            "last_seq_per_key": self.last_seq,
+            "invalid_frames": self.invalid_frames,
+        }
+
+    def lost_text(self) -> str:
+        if self.complete:
+            return "nothing lost: the file was complete"
+        parts = [f"{self.bytes_lost} bytes after the last complete record"]
+        if self.cut_record:
+            parts.append(f"(a cut {self.cut_record} record)")
+        if self.cut_span_ns is not None and self.last_log_time_ns is not None:
+            missing_s = max(0, self.cut_span_ns[1] - self.last_log_time_ns) / 1e9
+            parts.append(f"{missing_s:.3f} s of the cut chunk's span")
+        if self.damaged_chunks:
+            parts.append(f"{self.damaged_chunks} damaged chunk(s)")
+        parts.append(
+            "and whatever the writer had not flushed when it died (microforce record "
+            "flushes every second)"
+        )
+        return "lost: " + ", ".join(parts)
+
+
+class Salvager:
+    """Reads a possibly broken MCAP file and copies its complete records to a new writer."""
+
+    def __init__(self, source: IO[bytes], writer: Writer, report: Report) -> None:
+        self.source = source
+        self.writer = writer
+        self.report = report
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self.schema_ids: dict[int, int] = {}
+        self.channel_ids: dict[int, int] = {}
+        self.header: Header | None = None
+        self._seq: dict[str, int] = {}
+
+    def run(self) -> None:
+        source = self.source
+        if source.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise RecordingError("not an MCAP file (bad magic)")
+        offset = len(MCAP_MAGIC)
+        self.report.bytes_salvaged = offset
+        while True:
+            head = source.read(RECORD_HEAD.size)
+            if not head:
+                return
+            if len(head) < RECORD_HEAD.size:
+                self.report.cut_record = "record header"
+                return
+            opcode, length = RECORD_HEAD.unpack(head)
+            body = source.read(length) if length < 1 << 33 else b""
+            if len(body) < length:
+                self.report.cut_record = _opcode_name(opcode)
+                if opcode == Opcode.CHUNK:
+                    self._cut_chunk(body)
+                return
+            offset += RECORD_HEAD.size + length
+            if opcode in (Opcode.DATA_END, Opcode.FOOTER):
+                self.report.complete = True
+                self.report.bytes_salvaged = self.report.input_bytes
+                return
+            self._record(opcode, body)
+            self.report.bytes_salvaged = offset
+
+    def _record(self, opcode: int, body: bytes) -> None:
+        stream = ReadDataStream(BytesIO(body))
+        if opcode == Opcode.HEADER:
+            self.header = Header.read(stream)
+        elif opcode == Opcode.CHUNK:
+            chunk = Chunk.read(stream)
+            try:
+                data = _decompress(chunk.compression, chunk.data, chunk.uncompressed_size)
+                if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+                    raise ValueError("CRC mismatch")
+            except (ValueError, zstandard.ZstdError, RuntimeError) as error:
+                self.report.damaged_chunks += 1
+                log.error("skipped a damaged chunk: %s", error)
+                return
+            self._inner(data, cut=False)
+        elif opcode == Opcode.METADATA:
+            metadata = Metadata.read(stream)
+            self.writer.add_metadata(metadata.name, dict(metadata.metadata))
+            self.report.metadata_records += 1
+        elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE):
+            self._inner_record(opcode, body, cut=False)
+        # indexes, statistics, attachments and unknown records are rebuilt or skipped
+
+    def _cut_chunk(self, body: bytes) -> None:
+        """Salvage the complete messages at the start of a chunk whose end is missing."""
+        fixed = struct.Struct("<QQQI")
+        if len(body) < fixed.size + 4:
+            return
+        start, end, _size, _crc = fixed.unpack_from(body)
+        self.report.cut_span_ns = (start, end)
+        pos = fixed.size
+        (name_len,) = struct.unpack_from("<I", body, pos)
+        pos += 4
+        compression = body[pos : pos + name_len].decode("utf-8", "replace")
+        pos += name_len + 8  # the records' length
+        if pos > len(body):
+            return
+        data = body[pos:]
+        try:
+            if compression == "zstd":
+                data = zstandard.ZstdDecompressor().decompressobj().decompress(data)
+            elif compression == "lz4":
+                data = lz4.frame.LZ4FrameDecompressor().decompress(data)
+            elif compression:
+                return
+        except (zstandard.ZstdError, RuntimeError) as error:
+            log.error("could not decompress the cut chunk: %s", error)
+            return
+        self._inner(data, cut=True)
+
+    def _inner(self, data: bytes, *, cut: bool) -> None:
+        pos = 0
+        while pos + RECORD_HEAD.size <= len(data):
+            opcode, length = RECORD_HEAD.unpack_from(data, pos)
+            pos += RECORD_HEAD.size
+            if pos + length > len(data):
+                return  # a cut chunk ends mid-record
+            self._inner_record(opcode, data[pos : pos + length], cut=cut)
+            pos += length
+
+    def _inner_record(self, opcode: int, body: bytes, *, cut: bool) -> None:
+        stream = ReadDataStream(BytesIO(body))
+        if opcode == Opcode.SCHEMA:
+            schema = Schema.read(stream)
+            if schema.id not in self.schemas:
+                self.schemas[schema.id] = schema
+                self.schema_ids[schema.id] = self.writer.register_schema(
+                    schema.name, schema.encoding, schema.data
+                )
+        elif opcode == Opcode.CHANNEL:
+            channel = Channel.read(stream)
+            if channel.id not in self.channels:
+                self.channels[channel.id] = channel
+                self.channel_ids[channel.id] = self.writer.register_channel(
+                    channel.topic,
+                    channel.message_encoding,
+                    self.schema_ids.get(channel.schema_id, 0),
+                    dict(channel.metadata),
+                )
+        elif opcode == Opcode.MESSAGE:
+            message = Message.read(stream, len(body))
+            channel = self.channels.get(message.channel_id)
+            if channel is None:
+                log.error("skipped a message of unknown channel %d", message.channel_id)
+                return
+            self.writer.add_message(
+                self.channel_ids[message.channel_id],
+                log_time=message.log_time,
+                data=message.data,
+                publish_time=message.publish_time,
+                sequence=message.sequence,
+            )
+            self._count(channel, message, cut=cut)
+
+    def _count(self, channel: Channel, message: Message, *, cut: bool) -> None:
+        report = self.report
+        key = channel.topic
+        report.messages[key] += 1
+        if cut:
+            report.messages_from_cut_chunk += 1
+        if report.first_log_time_ns is None:
+            report.first_log_time_ns = message.log_time
+        report.last_log_time_ns = max(report.last_log_time_ns or 0, message.log_time)
+        if channel.message_encoding != FRAME_ENCODING:
+            return
+        try:
+            seq = decode_frame(message.data).seq
+        except FrameError:
+            report.invalid_frames += 1
+            return
+        last = self._seq.get(key)
+        if last is not None and seq != last + 1:
+            report.frame_gaps[key] = report.frame_gaps.get(key, 0) + 1
+        self._seq[key] = seq
+        report.last_seq[key] = seq
+
+
+def _decompress(compression: str, data: bytes, size: int) -> bytes:
+    if compression == "zstd":
+        return bytes(zstandard.decompress(data, size))
+    if compression == "lz4":
+        return bytes(lz4.frame.decompress(data))
+    if compression == "":
+        return data
+    raise ValueError(f"unknown compression {compression!r}")
+
+
+def _opcode_name(opcode: int) -> str:
+    try:
+        return Opcode(opcode).name.lower()
+    except ValueError:
+        return f"opcode {opcode:#x}"
+
+
+def recover(source: Path, output: Path) -> Report:
+    """Salvage `source` into `output` (a finished recording); return what was found."""
+    if source.resolve() == output.resolve():
+        raise ConfigError("-o must differ from the broken file (it is read while writing)")
+    report = Report()
+    try:
+        handle = open(source, "rb")  # noqa: SIM115 - closed below
+    except OSError as error:
+        raise RecordingError(f"cannot read {source}: {error.strerror}") from error
+    try:
+        with handle:
+            handle.seek(0, 2)
+            report.input_bytes = handle.tell()
+            handle.seek(0)
+            try:
+                out = open(output, "wb")  # noqa: SIM115 - closed below
+            except OSError as error:
+                raise RecordingError(f"cannot write {output}: {error.strerror}") from error
+            with out:
+                writer = Writer(out, compression=CompressionType.ZSTD, enable_data_crcs=True)
+                salvager = Salvager(handle, writer, report)
+                if handle.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+                    raise RecordingError(f"{source}: not an MCAP file (bad magic)")
+                handle.seek(0)
+                first = _peek_header(handle)
+                writer.start(
+                    profile=first.profile if first else "",
+                    library=first.library if first else "microforce recover",
+                )
+                salvager.run()
+                writer.add_metadata(
+                    RECOVERED_METADATA,
+                    {"source": str(source), "report": json.dumps(report.as_dict())},
+                )
+                writer.finish()
+    except RecordingError:
+        output.unlink(missing_ok=True)
+        raise
+    except OSError as error:
+        raise RecordingError(f"cannot write {output}: {error.strerror or error}") from error
+    return report
+
+
+def _peek_header(handle: IO[bytes]) -> Header | None:
+    """The Header record (to keep its profile), leaving the file at its start."""
+    handle.seek(len(MCAP_MAGIC))
+    head = handle.read(RECORD_HEAD.size)
+    header = None
+    if len(head) == RECORD_HEAD.size:
+        opcode, length = RECORD_HEAD.unpack(head)
+        body = handle.read(min(length, 1 << 16))
+        if opcode == Opcode.HEADER and len(body) == length:
+            header = Header.read(ReadDataStream(BytesIO(body)))
+    handle.seek(0)
+    return header
+
+
+@dataclass(frozen=True)
+class RecoverConfig:
+    source: Path
+    output: Path
+    as_json: bool = False
+
+
+def parse_args(argv: list[str] | None) -> RecoverConfig:
+    parser = parser_for("recover", "salvage a recording whose writer died")
+    parser.add_argument("source", type=Path, metavar="BROKEN.mcap")
+    parser.add_argument("-o", "--output", type=Path, required=True, metavar="FIXED.mcap")
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    args = parser.parse_args(argv)
+    if not args.source.is_file():
+        raise ConfigError(f"{args.source}: no such file")
+    return RecoverConfig(args.source, args.output, args.json)
+
+
+def run(config: RecoverConfig) -> int:
+    report = recover(config.source, config.output)
+    if config.as_json:
+        print(json.dumps(report.as_dict()))
+    else:
+        total = sum(report.messages.values())
+        print(f"salvaged {total} messages to {config.output}", file=sys.stderr)
+        for key, count in sorted(report.messages.items()):
+            last = report.last_seq.get(key)
+            seq = f", last seq {last}" if last is not None else ""
+            gaps = report.frame_gaps.get(key, 0)
+            print(f"  {key}: {count} messages{seq}, {gaps} gap(s)", file=sys.stderr)
+        print(report.lost_text(), file=sys.stderr)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main("recover", lambda: run(parse_args(argv)))
