@@ -1,0 +1,151 @@
+"""Offline estimation of whole recordings: the causal filter, and the fixed-interval smoother.
+
+`estimate_arrays` is the pure entry point (numpy in, numpy out) other tools call; the
+`microforce estimate --input/--output` command applies it to every sensor of a recording
+(see estimate/recording.py).
+
+The smoother is the Rauch-Tung-Striebel fixed-interval smoother of the same filter, written
+for a plant with a known input (filterpy's ``rts_smoother`` omits B·u and is wrong here)::
+
+    X⁻(k+1) = A X(k) + B u(k)              P⁻(k+1) = A P(k) Aᵀ + Q
+    J(k)    = P(k) Aᵀ P⁻(k+1)⁻¹
+    Xs(k)   = X(k) + J(k) (Xs(k+1) - X⁻(k+1))
+    Ps(k)   = P(k) + J(k) (Ps(k+1) - P⁻(k+1)) J(k)ᵀ
+
+Once the filter has converged J is constant, so the backward pass is itself a linear
+time-invariant recursion and runs vectorised (`BlockLti`, in reverse time); only the
+filter's start-up stretch is smoothed sample by sample.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+from scipy import linalg
+
+from bus.errors import ConfigError
+from bus.model import Model
+from estimate.kalman import BlockLti, Design, KalmanRunner, design
+
+FloatArray = npt.NDArray[np.float64]
+SMOOTHER_COV_TOL = 1e-12
+
+
+def estimate_arrays(
+    model: Model,
+    v_in_v: npt.ArrayLike,
+    v_out_v: npt.ArrayLike,
+    *,
+    mode: str = "force",
+    smoother: bool = False,
+    random_walk_n2_per_sample: float | None = None,
+) -> dict[str, FloatArray]:
+    """Estimate deflection and force from one contiguous stretch of adc samples.
+
+    `v_in_v` (actuator voltage, V) and `v_out_v` (gauge-chain output, V) are equal-length
+    1-D arrays of consecutive samples at the model's period, with no gap (split a recording
+    at its gaps and call this once per piece). The filter starts from the plant's
+    equilibrium under the first input, as the live estimator does after a reset.
+
+    `mode` is ``"force"`` (the tip force is an estimated random-walk state of intensity
+    `random_walk_n2_per_sample`, N²/sample; None = the model's ``[force]`` value) or
+    ``"deflection"`` (the paper's filter: known input V, no force state). With
+    `smoother=True` the estimates are fixed-interval (RTS) smoothed: non-causal, far better
+    offline.
+
+    Returns, one value per sample (float64 arrays):
+
+    - ``deflection_m``: δ̂, the estimated tip deflection (m), and ``sigma_m`` its standard
+      deviation from the filter's (or smoother's) covariance;
+    - ``force_n``: F̂ minus the model's ``offset_n`` (N), and ``sigma_n``; NaN in deflection
+      mode, which has no force state (the paper quotes its force error as (δ̂ - δ)/k1);
+    - ``measured_m``: the measurement (v_out_v - offset_v)/volts_per_m (m), unfiltered;
+    - ``innovation_m``: z(k) - H X⁻(k), the filter's one-step prediction error (m).
+
+    Raises ConfigError for arrays of different lengths, empty, or not finite.
+    """
+    u = np.ascontiguousarray(v_in_v, dtype=np.float64)
+    v_out = np.ascontiguousarray(v_out_v, dtype=np.float64)
+    if u.ndim != 1 or v_out.ndim != 1 or u.shape != v_out.shape:
+        raise ConfigError(
+            f"v_in_v and v_out_v must be 1-D arrays of one length, got {u.shape} and {v_out.shape}"
+        )
+    if u.size == 0:
+        raise ConfigError("no samples to estimate")
+    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(v_out))):
+        raise ConfigError("v_in_v and v_out_v must be finite (NaN or inf found)")
+    d = design(model, mode, random_walk_n2_per_sample=random_walk_n2_per_sample)
+    z = d.measurement_m(v_out)
+    runner = KalmanRunner(d, rows=np.eye(d.n))
+    forward = runner.process(u, z)
+    states = forward.values  # posterior X(k), (N, n)
+    if smoother:
+        states, sig = smooth(d, states, u)
+    else:
+        sig = np.empty((u.size, d.rows.shape[0]))
+        M = min(u.size, len(d.schedule.K))
+        sig[:M] = d.sigmas(d.schedule.P_post[:M])
+        sig[M:] = d.steady_sigmas()
+    outputs = states @ d.rows.T
+    result = {
+        "deflection_m": np.ascontiguousarray(outputs[:, 0]),
+        "sigma_m": np.ascontiguousarray(sig[:, 0]),
+        "measured_m": z,
+        "innovation_m": forward.innovation_m,
+    }
+    if d.C_force is not None:
+        result["force_n"] = np.ascontiguousarray(outputs[:, 1] - model.offset_n)
+        result["sigma_n"] = np.ascontiguousarray(sig[:, 1])
+    else:
+        result["force_n"] = np.full(u.size, np.nan)
+        result["sigma_n"] = np.full(u.size, np.nan)
+    return result
+
+
+def smooth(d: Design, X: FloatArray, u: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """RTS-smooth the posterior states X (N, n) of the filter of `d` driven by u.
+
+    Returns the smoothed states (N, n) and the standard deviation of each output row of the
+    design (N, q) from the smoothed covariance.
+    """
+    N, n = X.shape
+    A, B, Q = d.A, d.B[:, 0], d.Q
+    M = min(N, len(d.schedule.K))
+    rows = d.rows
+
+    def post(k: int) -> FloatArray:
+        return d.schedule.P_post[k] if k < M else d.P_post
+
+    Xs = np.empty_like(X)
+    sig = np.empty((N, rows.shape[0]))
+    Xs[-1] = X[-1]
+    P_s = post(N - 1)  # smoothed covariance at the sample after the one being smoothed
+    sig[-1] = d.sigmas(P_s)
+    k = N - 2
+    if k >= M:
+        # Steady stretch M..N-2: J constant, Xs(k) = J Xs(k+1) + (I - J A) X(k) - J B u(k).
+        J = linalg.solve(d.P_prior.T, A @ d.P_post.T).T  # J = P Aᵀ (P⁻)⁻¹
+        D = X[M : N - 1] @ (np.eye(n) - J @ A).T - np.outer(u[M : N - 1], J @ B)
+        engine = BlockLti(J, np.eye(n), J, np.eye(n), block=32)
+        Y, _ = engine.run(Xs[-1], np.ascontiguousarray(D[::-1]))
+        Xs[M : N - 1] = Y[::-1]
+        # Covariance: the same recursion until it has converged, then constant.
+        while k >= M:
+            P_next = d.P_post + J @ (P_s - d.P_prior) @ J.T
+            converged = np.linalg.norm(P_next - P_s) <= SMOOTHER_COV_TOL * np.linalg.norm(P_next)
+            P_s = P_next
+            sig[k] = d.sigmas(P_s)
+            k -= 1
+            if converged:
+                sig[M : k + 1] = sig[k + 1]
+                k = M - 1
+    # Start-up stretch: time-varying gains, sample by sample.
+    for k in range(min(N - 2, M - 1), -1, -1):
+        P_k = post(k)
+        P_prior_next = A @ P_k @ A.T + Q
+        J = linalg.solve(P_prior_next.T, A @ P_k.T).T
+        x_prior_next = A @ X[k] + B * u[k]
+        Xs[k] = X[k] + J @ (Xs[k + 1] - x_prior_next)
+        P_s = P_k + J @ (P_s - P_prior_next) @ J.T
+        sig[k] = d.sigmas(P_s)
+    return Xs, sig
