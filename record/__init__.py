@@ -1,4 +1,14 @@
 """record: MCAP recording, replay, export and recovery of microforce sessions.
 
-`record.mcapio` is the small API every other package uses to write and read recordings.
+`record.mcapio` is the small API every other package uses to write and read recordings;
+`record.load` reads one into numpy arrays (see `record.arrays`)::
+
+    import record
+    rec = record.load("session.mcap")
+    adc = rec.stream("s1", "adc")
+    adc.t_ns, adc.channels["v_out_v"], adc.frame_seq
 """
+
+from record.arrays import Recording, StreamArrays, load
+
+__all__ = ["Recording", "StreamArrays", "load"]
