@@ -417,14 +417,61 @@ def prefilter_lowpass(u: FloatArray, pole: float) -> FloatArray:
     return np.asarray(signal.lfilter([0.0, 1.0 - pole], [1.0, -pole], u), dtype=np.float64)
 
 
+def modal_realisation(A: Matrix, B: Matrix, C: Matrix) -> tuple[Matrix, Matrix, Matrix]:
+    """The same system in real modal form (one 2×2 block per complex pair), each state
+    scaled so that its entry of B is ±1 (or left as is where B is 0).
+
+    The controllable canonical form of a 4th-order G with poles near z = 1 is badly
+    conditioned (its states are successive samples of one slow signal); the modal form is
+    not, which keeps a Kalman filter's Riccati recursion accurate. A defective A (repeated
+    poles) keeps its own coordinates.
+    """
+    n = A.shape[0]
+    w, V = np.linalg.eig(A)
+    columns: list[FloatArray] = []
+    used: set[int] = set()
+    for i in np.argsort(-np.abs(w), kind="stable"):
+        if int(i) in used:
+            continue
+        used.add(int(i))
+        if abs(w[i].imag) > 1e-12:
+            j = min((k for k in range(n) if k not in used), key=lambda k: abs(w[k] - np.conj(w[i])))
+            used.add(int(j))
+            vector = V[:, i] if w[i].imag > 0 else V[:, j]
+            columns += [vector.real, vector.imag]
+        else:
+            columns.append(V[:, i].real)
+    T_inv = np.array(columns).T
+    if np.linalg.cond(T_inv) > 1e8:
+        return A, B, C
+    T = np.linalg.inv(T_inv)
+    Am, Bm, Cm = T @ A @ T_inv, T @ B, C @ T_inv
+    scale = np.where(np.abs(Bm[:, 0]) > 0, np.abs(Bm[:, 0]), 1.0)
+    Am = Am * scale[np.newaxis, :] / scale[:, np.newaxis]  # S⁻¹ A S with S = diag(scale)
+    Bm = Bm / scale[:, np.newaxis]
+    Cm = Cm * scale[np.newaxis, :]
+    # Entries that are zero in exact arithmetic come out ~1e-17: make them exactly zero.
+    Am[np.abs(Am) < 1e-12 * np.max(np.abs(Am))] = 0.0
+    return Am, Bm, Cm
+
+
 def to_model(fit: Fit, base: Model, *, lowpass_hz: float, description: str) -> Model:
     """A model file's Model: `base` with the identified cantilever (and period, offset).
 
-    The fit's output is in metres and its input in volts, so C of the canonical form is
-    already in metres per state (it includes k2); k1, k2, volts_per_m, the noise and the
-    force tuning come from `base`.
+    The fit's output is in metres and its input in volts, so C is already in metres per
+    state (it includes k2); k1, k2, volts_per_m, the noise and the force tuning come from
+    `base`. The state space is written in real modal form (`modal_realisation`); the
+    transfer function itself goes into the file's [extra] table, for people to read.
     """
-    A, B, C = fit.state_space()
+    A, B, C = modal_realisation(*fit.state_space())
+    num, den = fit.transfer_function()
+    extra = {
+        "identified_numerator_m_per_v": [float(x) for x in num],
+        "identified_denominator": [float(x) for x in den],
+        "identified_fit_percent": fit.fit_percent,
+        "identified_method": fit.method,
+        "identified_orders": [fit.orders.na, fit.orders.nb, fit.orders.nk, fit.orders.nc],
+    }
     return base.with_values(
         A=A,
         B=B,
@@ -435,6 +482,7 @@ def to_model(fit: Fit, base: Model, *, lowpass_hz: float, description: str) -> M
         name=f"{base.name}+identified",
         description=description,
         source="<identified>",
+        extra=extra,
     )
 
 
