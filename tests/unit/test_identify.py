@@ -1,4 +1,4 @@
-"""identify recovers the simulated cantilever from a 15 V step, and its model serves the estimator."""
+"""identify recovers the simulated cantilever from a 15 V step; its model serves the estimator."""
 
 from __future__ import annotations
 
