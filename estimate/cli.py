@@ -1,0 +1,511 @@
+"""`microforce estimate`: the Kalman estimator, live from Zenoh or offline on a recording.
+
+Live: subscribes to ``microforce/<s>/adc`` of one sensor (``--sensor s1``) or of every
+sensor (``--sensor '*'``, each with its own filter state), publishes deflection (and in force
+mode force) frames carrying the adc frame's seq and times, serves the model in use on
+``microforce/<s>/model`` and takes commands on ``microforce/<s>/control/estimate``
+(docs/estimator.md). Offline: ``--input A.mcap --output B.mcap`` re-estimates a recording.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import queue
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from bus import keys
+from bus.cli import parser_for
+from bus.errors import ConfigError, FrameError
+from bus.frame import decode_frame, encode_frame
+from bus.model import Model, load_model
+from bus.process import Stopper, liveliness_token, run_main
+from bus.session import (
+    ZenohOptions,
+    add_zenoh_arguments,
+    flush,
+    open_session,
+    zenoh_options_from_args,
+)
+from bus.status import SensorStatus, StatusBoard, StatusPublisher
+from estimate.core import Estimates, SensorEstimator, new_estimator
+from estimate.kalman import MODES
+
+log = logging.getLogger("microforce")
+PROCESS = "estimate"
+MAX_COMMAND_SAMPLES = 100_000_000
+LATENCY_WINDOW = 10_000
+
+
+@dataclass(frozen=True)
+class EstimateConfig:
+    """Everything `microforce estimate` needs; validated before any session or file opens."""
+
+    sensor: str = "s1"
+    mode: str = "force"
+    model_path: Path | None = None
+    random_walk_n2_per_sample: float | None = None
+    smoother: bool = False
+    input_path: Path | None = None
+    output_path: Path | None = None
+    block: int = 32
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
+    status_interval_secs: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.sensor != "*":
+            keys.check_sensor(self.sensor)
+        if self.mode not in MODES:
+            raise ConfigError(f"--mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        q = self.random_walk_n2_per_sample
+        if q is not None and not (math.isfinite(q) and q > 0):
+            raise ConfigError(f"--random-walk-n2-per-sample must be positive, got {q!r}")
+        if (self.input_path is None) != (self.output_path is None):
+            raise ConfigError("--input and --output go together (offline re-estimation)")
+        if self.smoother and self.input_path is None:
+            raise ConfigError("--smoother is offline only: it needs --input and --output")
+        if self.input_path is not None and self.input_path == self.output_path:
+            raise ConfigError("--output must differ from --input")
+        if not 1 <= self.block <= 4096:
+            raise ConfigError("--block must be 1..4096 samples")
+
+    @property
+    def offline(self) -> bool:
+        return self.input_path is not None
+
+
+def parse_args(argv: list[str] | None) -> EstimateConfig:
+    parser = parser_for(PROCESS, __doc__.splitlines()[0] if __doc__ else "")
+    parser.add_argument(
+        "--sensor", default="s1", help="sensor id, or '*' for every sensor (default s1)"
+    )
+    parser.add_argument(
+        "--estimator-mode",
+        choices=MODES,
+        default="force",
+        help="force (tip force as an estimated state; publishes deflection and force) or "
+        "deflection (the paper's filter; publishes deflection only). Default force. "
+        "`--mode force|deflection` is accepted as a synonym (--mode peer|client|router "
+        "stays the Zenoh mode)",
+    )
+    parser.add_argument(
+        "--model",
+        type=Path,
+        default=None,
+        metavar="MODEL.toml",
+        help="the sensor model (default: the paper's; offline: the recording's, else the paper's)",
+    )
+    parser.add_argument(
+        "--random-walk-n2-per-sample",
+        type=float,
+        default=None,
+        metavar="Q",
+        help="force mode's tuning knob: the force random walk's variance increment per "
+        "sample, N² (default: the model's [force] value, 1e-10 for the paper's)",
+    )
+    parser.add_argument(
+        "--input", type=Path, default=None, metavar="A.mcap", help="re-estimate a recording"
+    )
+    parser.add_argument(
+        "--output", type=Path, default=None, metavar="B.mcap", help="where to write it"
+    )
+    parser.add_argument(
+        "--smoother",
+        action="store_true",
+        help="offline: fixed-interval (RTS) smoothing instead of the causal filter",
+    )
+    parser.add_argument(
+        "--block", type=int, default=32, help="steady-state sub-block length, samples"
+    )
+    add_zenoh_arguments(parser)
+    args = parser.parse_args(_estimator_mode_synonym(argv))
+    if args.model is not None:
+        load_model(args.model)  # a bad model file is a one-line error before anything runs
+    return EstimateConfig(
+        sensor=args.sensor,
+        mode=args.estimator_mode,
+        model_path=args.model,
+        random_walk_n2_per_sample=args.random_walk_n2_per_sample,
+        smoother=args.smoother,
+        input_path=args.input,
+        output_path=args.output,
+        block=args.block,
+        zenoh=zenoh_options_from_args(args),
+    )
+
+
+def _estimator_mode_synonym(argv: list[str] | None) -> list[str]:
+    """``--mode force|deflection`` → ``--estimator-mode ...``: --mode is Zenoh's flag on
+    every command (peer|client|router), and its values do not overlap the estimator's."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    out: list[str] = []
+    i = 0
+    while i < len(args):
+        token = args[i]
+        if token == "--mode" and i + 1 < len(args) and args[i + 1] in MODES:
+            out += ["--estimator-mode", args[i + 1]]
+            i += 2
+            continue
+        if token.startswith("--mode=") and token.split("=", 1)[1] in MODES:
+            out.append("--estimator-mode=" + token.split("=", 1)[1])
+        else:
+            out.append(token)
+        i += 1
+    return out
+
+
+class LatencyWindow:
+    """The latest receipt-to-publication latencies, for percentiles in status."""
+
+    def __init__(self, size: int = LATENCY_WINDOW) -> None:
+        self._values = np.zeros(size)
+        self._count = 0
+
+    def add(self, seconds: float) -> None:
+        self._values[self._count % self._values.size] = seconds
+        self._count += 1
+
+    def percentile_ms(self, q: float) -> float | None:
+        n = min(self._count, self._values.size)
+        return round(float(np.percentile(self._values[:n], q)) * 1e3, 4) if n else None
+
+
+class _Forwarder(threading.Thread):
+    """Moves items from a Zenoh FifoChannel to the main loop's inbox, doing nothing else.
+
+    The main loop then waits on one queue with a bounded timeout (queue.get), so it answers
+    control queries while no adc arrives without spinning, and every piece of state stays
+    on the main thread. The inbox is bounded: when the main loop falls behind, this thread
+    blocks, the FifoChannel fills and Zenoh pushes back on the publisher (BLOCK).
+    The thread ends when the session closes (recv raises).
+    """
+
+    def __init__(self, kind: str, handler: Any, inbox: queue.Queue[tuple[str, Any, int]]) -> None:
+        super().__init__(name=f"forward-{kind}", daemon=True)
+        self.kind, self.handler, self.inbox = kind, handler, inbox
+
+    def run(self) -> None:
+        try:
+            while True:
+                item = self.handler.recv()
+                self.inbox.put((self.kind, item, time.perf_counter_ns()))
+        except zenoh.ZError:
+            return  # the session closed: nothing more will come
+
+
+class LiveEstimator:
+    """The live shell's state: one `SensorEstimator` and two publishers per sensor."""
+
+    def __init__(self, config: EstimateConfig, session: zenoh.Session, board: StatusBoard):
+        self.config = config
+        self.session = session
+        self.board = board
+        self.model = load_model(config.model_path)
+        self.estimators: dict[str, SensorEstimator] = {}
+        self.publishers: dict[str, tuple[zenoh.Publisher, zenoh.Publisher | None]] = {}
+        self.latency = LatencyWindow()
+        self.lag = LatencyWindow()
+        self.rejected_unknown = 0
+
+    # --- sensors ---------------------------------------------------------------------------
+    def estimator(self, sensor: str) -> SensorEstimator:
+        found = self.estimators.get(sensor)
+        if found is None:
+            found = new_estimator(
+                sensor,
+                self.model,
+                self.config.mode,
+                random_walk_n2_per_sample=self.config.random_walk_n2_per_sample,
+                block=self.config.block,
+            )
+            self.estimators[sensor] = found
+            defl = keys.declare_stream_publisher(self.session, sensor, keys.DEFLECTION)
+            force = (
+                keys.declare_stream_publisher(self.session, sensor, keys.FORCE)
+                if found.design.C_force is not None
+                else None
+            )
+            self.publishers[sensor] = (defl, force)
+            self.status(sensor)
+            log.info(
+                "sensor %s: %s mode, model %s, start-up %d samples time-varying",
+                sensor,
+                found.mode,
+                found.design.model.name,
+                len(found.design.schedule.K),
+            )
+        return found
+
+    def status(self, sensor: str) -> SensorStatus:
+        status = self.board.sensor(sensor)
+        status.stream("adc", "in")
+        status.stream("deflection", "out")
+        if self.config.mode == "force":
+            status.stream("force", "out")
+        return status
+
+    def refresh_info(self) -> None:
+        self.board.info.update(
+            mode=self.config.mode,
+            sensors=len(self.estimators),
+            latency_p50_ms=self.latency.percentile_ms(50),
+            latency_p99_ms=self.latency.percentile_ms(99),
+            lag_p50_ms=self.lag.percentile_ms(50),
+            lag_p99_ms=self.lag.percentile_ms(99),
+        )
+        for sensor, est in list(self.estimators.items()):
+            self.board.sensor(sensor).info.update(est.info())
+
+    # --- adc -------------------------------------------------------------------------------
+    def on_adc(self, sample: zenoh.Sample, received_ns: int) -> None:
+        key = str(sample.key_expr)
+        try:
+            info = keys.parse_key(key)
+            sensor = keys.check_sensor(info.sensor)
+        except ConfigError as error:
+            self.rejected_unknown += 1
+            log.error("rejected a sample on %s: %s", key, error)
+            return
+        est = self.estimator(sensor)
+        stats = self.board.sensor(sensor).streams["adc"]
+        try:
+            frame = decode_frame(sample.payload.to_bytes())
+        except FrameError as error:
+            stats.reject("malformed", str(error))
+            est.invalidate()
+            return
+        stats.observe(frame.seq, frame.n_samples)
+        if frame.sensor != sensor:
+            stats.reject("sensor", f"seq {frame.seq}: frame of sensor {frame.sensor!r} on {key}")
+            est.invalidate()
+            return
+        result = est.process(frame)
+        if not isinstance(result, Estimates):
+            stats.reject(result.reason, result.detail)
+            return
+        if result.reset and est.frames > 1:
+            log.warning(
+                "%s: filter reset at seq %d (gap or rejected frame before)", sensor, frame.seq
+            )
+        self.publish(sensor, result)
+        done_ns = time.perf_counter_ns()
+        self.latency.add((done_ns - received_ns) * 1e-9)
+        self.lag.add((time.time_ns() - frame.t0_ns - frame.duration_ns) * 1e-9)
+        self.finish_commands(est)
+
+    def publish(self, sensor: str, result: Estimates) -> None:
+        defl_pub, force_pub = self.publishers[sensor]
+        streams = self.board.sensor(sensor).streams
+        # Force first: it is what the instrument is for (lowest latency).
+        if force_pub is not None and result.force is not None:
+            force_pub.put(encode_frame(result.force))
+            streams["force"].observe(result.force.seq, result.force.n_samples)
+        defl_pub.put(encode_frame(result.deflection))
+        streams["deflection"].observe(result.deflection.seq, result.deflection.n_samples)
+
+    # --- queries ---------------------------------------------------------------------------
+    def _query_sensor(self, query: zenoh.Query) -> str | None:
+        try:
+            sensor = keys.parse_key(str(query.key_expr)).sensor
+            return keys.check_sensor(sensor)
+        except ConfigError:
+            return None
+
+    def on_model_query(self, query: zenoh.Query) -> None:
+        sensor = self._query_sensor(query)
+        try:
+            if sensor is None:  # a wildcard: answer for every sensor handled
+                for name, est in self.estimators.items():
+                    query.reply(keys.model_key(name), est.model().to_json(), encoding=_JSON)
+                if self.config.sensor != "*" and self.config.sensor not in self.estimators:
+                    query.reply(
+                        keys.model_key(self.config.sensor), self.model.to_json(), encoding=_JSON
+                    )
+            else:
+                known = self.estimators.get(sensor)
+                model = known.model() if known is not None else self.model
+                query.reply(keys.model_key(sensor), model.to_json(), encoding=_JSON)
+        finally:
+            query.drop()
+
+    def on_control_query(self, query: zenoh.Query) -> None:
+        sensor = self._query_sensor(query)
+        try:
+            if sensor is None:
+                raise _CommandError("name one sensor in the key (no wildcard)")
+            command = _parse_command(query)
+            est = self.estimator(sensor)
+            name = command["command"]
+            if name == "reset":
+                for acc in est.cancel_pending():
+                    _reply_error(acc.token, "cancelled by a reset")
+                est.reset()
+                log.info("%s: reset on request", sensor)
+                _reply(query, sensor, {"ok": True, "command": "reset"})
+                return
+            if name == "tare" and est.design.C_force is None:
+                raise _CommandError("tare needs force mode (this estimator runs deflection)")
+            samples = command.get("samples", round(1.0 / est.design.model.period_s))
+            if isinstance(samples, bool) or not isinstance(samples, int):
+                raise _CommandError(f"samples must be an integer, got {samples!r}")
+            if not 1 <= samples <= MAX_COMMAND_SAMPLES:
+                raise _CommandError(f"samples must be 1..{MAX_COMMAND_SAMPLES}, got {samples}")
+            est.start(name, samples, token=Pending(query, sensor))
+            log.info("%s: %s over the next %d samples", sensor, name, samples)
+            return  # replied when the samples have been seen; the query is kept until then
+        except _CommandError as error:
+            _reply_error(Pending(query, sensor), str(error))
+
+    def finish_commands(self, est: SensorEstimator) -> None:
+        for acc, reply in est.finished():
+            token = acc.token
+            assert isinstance(token, Pending)
+            if reply.get("ok"):
+                log.info("%s: %s done: %s", token.sensor, acc.command, json.dumps(reply))
+                _reply(token.query, token.sensor or est.sensor, {"command": acc.command, **reply})
+            else:
+                _reply_error(acc.token, str(reply.get("error")))
+
+    def cancel_all(self) -> None:
+        for est in self.estimators.values():
+            for acc in est.cancel_pending():
+                _reply_error(acc.token, "the estimator is stopping")
+
+
+_JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+class _CommandError(Exception):
+    """A control query that cannot be honoured (answered with reply_err, not raised)."""
+
+
+def _parse_command(query: zenoh.Query) -> dict[str, Any]:
+    payload = query.payload
+    if payload is None:
+        raise _CommandError('send a JSON payload, e.g. {"command": "tare", "samples": 25000}')
+    try:
+        command = json.loads(payload.to_bytes())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise _CommandError(f"payload is not JSON: {error}") from error
+    if not isinstance(command, dict) or command.get("command") not in (
+        "tare",
+        "characterize",
+        "reset",
+    ):
+        raise _CommandError("command must be one of tare, characterize, reset")
+    return command
+
+
+def _reply(query: zenoh.Query, sensor: str, body: dict[str, Any]) -> None:
+    try:
+        query.reply(
+            keys.control_key(sensor, PROCESS), json.dumps(body, allow_nan=False), encoding=_JSON
+        )
+    finally:
+        query.drop()
+
+
+@dataclass(frozen=True)
+class Pending:
+    """A control query waiting for its reply, and the sensor it is about."""
+
+    query: zenoh.Query
+    sensor: str | None
+
+
+def _reply_error(token: object, message: str) -> None:
+    assert isinstance(token, Pending)
+    log.error("control %s: %s", token.sensor or "?", message)
+    try:
+        token.query.reply_err(json.dumps({"ok": False, "error": message}), encoding=_JSON)
+    finally:
+        token.query.drop()
+
+
+def run_live(config: EstimateConfig) -> int:
+    stopper = Stopper().install()
+    board = StatusBoard(PROCESS)
+    inbox: queue.Queue[tuple[str, Any, int]] = queue.Queue(maxsize=64)
+    try:
+        with open_session(config.zenoh) as session, liveliness_token(session, PROCESS):
+            live = LiveEstimator(config, session, board)
+            if config.sensor != "*":
+                live.estimator(config.sensor)  # status from the start (up waits for it)
+            adc = session.declare_subscriber(
+                keys.stream_key(config.sensor, keys.ADC), zenoh.handlers.FifoChannel(256)
+            )
+            models = session.declare_queryable(
+                keys.model_key(config.sensor), zenoh.handlers.FifoChannel(64)
+            )
+            controls = session.declare_queryable(
+                keys.control_key(config.sensor, PROCESS), zenoh.handlers.FifoChannel(64)
+            )
+            for kind, handler in (("adc", adc), ("model", models), ("control", controls)):
+                _Forwarder(kind, handler, inbox).start()
+            board.state = "running"
+            log.info(
+                "estimating %s in %s mode (model %s)",
+                "every sensor" if config.sensor == "*" else f"sensor {config.sensor}",
+                config.mode,
+                live.model.name,
+            )
+            with StatusPublisher(
+                session, board, interval_secs=config.status_interval_secs, on_tick=None
+            ) as status:
+                live.refresh_info()
+                next_info = time.monotonic()
+                while not stopper.requested:
+                    try:
+                        with stopper.waiting():
+                            kind, item, received_ns = inbox.get(timeout=0.2)
+                    except queue.Empty:
+                        item = None
+                    if item is not None:
+                        if kind == "adc":
+                            live.on_adc(item, received_ns)
+                        elif kind == "model":
+                            live.on_model_query(item)
+                        else:
+                            live.on_control_query(item)
+                    if time.monotonic() >= next_info:  # status info, on the main thread
+                        live.refresh_info()
+                        next_info = time.monotonic() + 0.5
+                board.state = "stopped"
+                live.cancel_all()
+                live.refresh_info()
+                flush(session)
+                status.close()
+    finally:
+        stopper.restore()
+    return 0
+
+
+def run(config: EstimateConfig) -> int:
+    if config.offline:
+        from estimate.recording import reestimate
+
+        assert config.input_path is not None and config.output_path is not None
+        model: Model | None = load_model(config.model_path) if config.model_path else None
+        reestimate(
+            config.input_path,
+            config.output_path,
+            model=model,
+            mode=config.mode,
+            smoother=config.smoother,
+            random_walk_n2_per_sample=config.random_walk_n2_per_sample,
+        )
+        return 0
+    return run_live(config)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main(PROCESS, lambda: run(parse_args(argv)))

@@ -1,0 +1,271 @@
+"""The estimator's pure core: adc frames in, deflection and force frames out, per sensor.
+
+No Zenoh here: `SensorEstimator.process(frame)` validates one adc frame, runs the filter over
+it and returns the derived frames (or the reason it was rejected), so it is tested with plain
+lists of frames. The live shell (estimate/cli.py) and the offline re-estimation
+(estimate/recording.py) both use it.
+
+Continuity (documented in docs/estimator.md): the filter state is carried from one frame to
+the next only when the new frame is the very next one, by seq and by time. After a seq gap,
+a seq going back, a time jump or a rejected frame, the next accepted frame *resets* the
+filter: it restarts from the plant's equilibrium under that frame's first input, with the
+start-up prior P0 and the time-varying gains. The inputs during the missing samples are
+unknown, so propagating across them would be a guess; a reset is honest and its σ says so.
+
+Rejected (counted by reason, logged, and the process goes on): ``channels`` (no v_in_v /
+v_out_v), ``clipped`` (FLAG_CLIPPED: a sample sat on an ADC rail, the values there are not
+the signal), ``period`` (sample period does not match the model), ``non_finite`` (NaN or
+inf samples). The shell adds ``malformed`` (undecodable payload) and ``sensor`` (the frame's
+sensor differs from its key's).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from bus import keys
+from bus.frame import FLAG_CLIPPED, Frame
+from bus.model import Model
+from estimate.kalman import Design, KalmanRunner, design
+
+FloatArray = npt.NDArray[np.float64]
+PERIOD_TOL_NS = 0.5
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """Why a frame was not filtered: a reason key (counted in status) and a one-line detail."""
+
+    reason: str
+    detail: str
+
+
+@dataclass(frozen=True)
+class Estimates:
+    """The derived frames of one adc frame (force is None in deflection mode)."""
+
+    deflection: Frame
+    force: Frame | None
+    reset: bool  # the filter was (re)started at this frame
+
+
+@dataclass
+class Accumulator:
+    """Collects a statistic over the next `samples` samples (tare, characterize)."""
+
+    command: str
+    samples: int
+    total: float = 0.0
+    total_sq: float = 0.0
+    count: int = 0
+    token: object = None  # what the shell needs to reply (the pending query)
+
+    def add(self, values: FloatArray) -> None:
+        take = values[: self.samples - self.count]
+        self.total += float(np.sum(take))
+        self.total_sq += float(np.dot(take, take))
+        self.count += int(take.size)
+
+    @property
+    def done(self) -> bool:
+        return self.count >= self.samples
+
+
+@dataclass
+class SensorEstimator:
+    """The estimator of one sensor: its design, filter state, offsets and counters."""
+
+    sensor: str
+    design: Design
+    block: int = 32
+    resets: int = 0
+    frames: int = 0
+    runner: KalmanRunner = field(init=False)
+    offset_n: float = field(init=False)
+    _last_seq: int | None = field(default=None, init=False)
+    _next_t0_ns: int | None = field(default=None, init=False)
+    _pending: list[Accumulator] = field(default_factory=list, init=False)
+
+    def __post_init__(self) -> None:
+        keys.check_sensor(self.sensor)
+        self.runner = KalmanRunner(self.design, block=self.block)
+        self.offset_n = self.design.model.offset_n
+
+    @property
+    def mode(self) -> str:
+        return self.design.mode
+
+    def model(self) -> Model:
+        """The model in use: the design's, with the current force offset and R."""
+        return self.design.model.with_values(offset_n=self.offset_n)
+
+    # --- the data path ---------------------------------------------------------------------
+    def check(self, frame: Frame) -> Rejection | None:
+        """Why `frame` cannot be filtered, or None if it can."""
+        missing = [c for c in ("v_in_v", "v_out_v") if c not in frame.channels]
+        if missing:
+            return Rejection(
+                "channels",
+                f"seq {frame.seq}: no {' or '.join(missing)} channel "
+                f"(has {', '.join(frame.channels)})",
+            )
+        if frame.flags & FLAG_CLIPPED:
+            return Rejection(
+                "clipped",
+                f"seq {frame.seq}: FLAG_CLIPPED: an ADC input sat on a rail; not filtered",
+            )
+        expected_ns = self.design.model.period_s * 1e9
+        if abs(frame.period_ns - expected_ns) > max(PERIOD_TOL_NS, 1e-6 * expected_ns):
+            return Rejection(
+                "period",
+                f"seq {frame.seq}: sample period {frame.period_ns} ns does not match the "
+                f"model's {expected_ns:g} ns ({self.design.model.name})",
+            )
+        for name in ("v_in_v", "v_out_v"):
+            values = frame.channels[name]
+            if not np.all(np.isfinite(values)):
+                bad = int(np.count_nonzero(~np.isfinite(values)))
+                return Rejection(
+                    "non_finite", f"seq {frame.seq}: {bad} NaN/inf sample(s) in {name}"
+                )
+        return None
+
+    def invalidate(self) -> None:
+        """A frame was lost or rejected: the next accepted frame restarts the filter."""
+        self._last_seq = None
+        self._next_t0_ns = None
+
+    def process(self, frame: Frame) -> Estimates | Rejection:
+        """Filter one adc frame; a rejected frame leaves the state to be reset."""
+        rejection = self.check(frame)
+        if rejection is not None:
+            self.invalidate()
+            return rejection
+        reset = (
+            self._last_seq is None
+            or frame.seq != self._last_seq + 1
+            or frame.t0_ns != self._next_t0_ns
+        )
+        if reset:
+            if self.runner.x_prior is not None:
+                self.resets += 1
+            self.runner.reset()
+        self._last_seq = frame.seq
+        self._next_t0_ns = frame.t0_ns + frame.n_samples * frame.period_ns
+        self.frames += 1
+        u = np.ascontiguousarray(frame.channels["v_in_v"], dtype=np.float64)
+        z = self.design.measurement_m(frame.channels["v_out_v"])
+        out = self.runner.process(u, z)
+        deflection = derived_frame(
+            frame, {"deflection_m": out.values[:, 0], "sigma_m": out.sigmas[:, 0]}
+        )
+        force = None
+        if self.design.C_force is not None:
+            raw_force = out.values[:, 1]
+            for acc in self._pending:
+                if acc.command == "tare":
+                    acc.add(raw_force)
+            force = derived_frame(
+                frame, {"force_n": raw_force - self.offset_n, "sigma_n": out.sigmas[:, 1]}
+            )
+        for acc in self._pending:
+            if acc.command == "characterize":
+                acc.add(out.innovation_m**2)
+        return Estimates(deflection, force, reset)
+
+    # --- commands --------------------------------------------------------------------------
+    def start(self, command: str, samples: int, token: object = None) -> Accumulator:
+        """Begin a tare or characterize over the next `samples` samples."""
+        acc = Accumulator(command, samples, token=token)
+        self._pending.append(acc)
+        return acc
+
+    def finished(self) -> list[tuple[Accumulator, dict[str, object]]]:
+        """Complete every finished command; return each with its reply."""
+        done = [acc for acc in self._pending if acc.done]
+        self._pending = [acc for acc in self._pending if not acc.done]
+        return [(acc, self._complete(acc)) for acc in done]
+
+    def _complete(self, acc: Accumulator) -> dict[str, object]:
+        if acc.command == "tare":
+            self.offset_n = acc.total / acc.count
+            return {"ok": True, "offset_n": self.offset_n, "samples": acc.count}
+        # characterize: E[ν²] = H P⁻ Hᵀ + R in steady state, so R = mean(ν²) - H P⁻ Hᵀ.
+        d = self.design
+        innovation_var = acc.total / acc.count
+        predicted = float((d.H @ d.P_prior @ d.H.T)[0, 0])
+        r_new = innovation_var - predicted
+        if not (math.isfinite(r_new) and r_new > 0):
+            return {"ok": False, "error": f"innovation variance {innovation_var:g} m² too small"}
+        previous = d.R
+        self.apply_design(d.with_measurement_var(r_new))
+        return {
+            "ok": True,
+            "measurement_noise_var_m2": r_new,
+            "previous_measurement_noise_var_m2": previous,
+            "innovation_var_m2": innovation_var,
+            "samples": acc.count,
+        }
+
+    def apply_design(self, new: Design) -> None:
+        """Swap in another design of the same states without a reset: the state estimate is
+        kept and the new steady-state gain applies at once (`characterize`)."""
+        x_prior, converged = self.runner.x_prior, self.runner.k
+        self.design = new
+        self.runner = KalmanRunner(new, block=self.block)
+        if x_prior is not None:
+            self.runner.x_prior = x_prior
+            self.runner.k = max(converged, len(new.schedule.K))
+
+    def reset(self) -> None:
+        """The `reset` command: restart the filter at the next frame."""
+        self.invalidate()
+
+    def cancel_pending(self) -> list[Accumulator]:
+        pending, self._pending = self._pending, []
+        return pending
+
+    def info(self) -> dict[str, object]:
+        d = self.design
+        return {
+            "mode": d.mode,
+            "model": d.model.name,
+            "resets": self.resets,
+            "converged": self.runner.converged,
+            "offset_n": self.offset_n,
+            "measurement_noise_var_m2": d.R,
+            "random_walk_n2_per_sample": d.random_walk_n2_per_sample
+            if d.C_force is not None
+            else None,
+            "steady_sigma_m": float(d.steady_sigmas()[0]),
+            "steady_sigma_n": float(d.steady_sigmas()[1]) if d.C_force is not None else None,
+            "startup_samples": len(d.schedule.K),
+        }
+
+
+def derived_frame(adc: Frame, channels: dict[str, FloatArray]) -> Frame:
+    """A derived frame carrying the seq and times of the adc frame it comes from."""
+    return Frame(
+        sensor=adc.sensor,
+        seq=adc.seq,
+        t0_ns=adc.t0_ns,
+        period_ns=adc.period_ns,
+        channels=channels,
+    )
+
+
+def new_estimator(
+    sensor: str,
+    model: Model,
+    mode: str,
+    *,
+    random_walk_n2_per_sample: float | None = None,
+    block: int = 32,
+) -> SensorEstimator:
+    """A sensor's estimator for `model` in `mode` (the design is shared between sensors)."""
+    d = design(model, mode, random_walk_n2_per_sample=random_walk_n2_per_sample)
+    return SensorEstimator(sensor, d, block=block)

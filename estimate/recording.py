@@ -1,0 +1,241 @@
+"""Offline re-estimation of a recording: `microforce estimate --input A.mcap --output B.mcap`.
+
+Every message of the input is copied unchanged, except the derived channels
+(``microforce/<s>/deflection`` and ``.../force`` of every sensor with an adc stream), which are
+recomputed from the adc frames with the chosen model, mode and tuning (optionally smoothed).
+Each sensor's adc stream is cut into runs of consecutive accepted frames (by seq and time);
+each run is estimated as one piece by `estimate_arrays`, so a gap or a rejected frame
+restarts the filter exactly as the live estimator does. A derived frame carries the seq and
+times of its adc frame and is logged at the adc frame's log time.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bus import keys
+from bus.errors import ConfigError, ModelError, RecordingError
+from bus.frame import Frame, decode_frame, encode_frame
+from bus.model import Model, model_from_json, paper_model
+from estimate.core import Rejection, SensorEstimator, derived_frame
+from estimate.kalman import design
+from estimate.offline import estimate_arrays
+from record.mcapio import (
+    MODEL_METADATA_PREFIX,
+    RecordedMessage,
+    SessionWriter,
+    read_messages,
+    read_metadata,
+)
+
+log = logging.getLogger("microforce")
+DERIVED = (keys.DEFLECTION.name, keys.FORCE.name)
+
+
+@dataclass
+class _Run:
+    """Consecutive accepted adc frames of one sensor."""
+
+    frames: list[tuple[RecordedMessage, Frame]] = field(default_factory=list)
+
+
+@dataclass
+class Summary:
+    sensors: dict[str, dict[str, Any]] = field(default_factory=dict)
+    copied_messages: int = 0
+    written_frames: int = 0
+
+
+def _model_for(sensor: str, metadata: dict[str, dict[str, str]], model: Model | None) -> Model:
+    if model is not None:
+        return model
+    record = metadata.get(MODEL_METADATA_PREFIX + sensor)
+    if record and "json" in record:
+        try:
+            return model_from_json(record["json"], source=f"recording model of {sensor}")
+        except ModelError as error:
+            log.warning("%s: recorded model unusable (%s); using the paper's", sensor, error)
+    return paper_model()
+
+
+def reestimate(
+    input_path: Path,
+    output_path: Path,
+    *,
+    model: Model | None = None,
+    mode: str = "force",
+    smoother: bool = False,
+    random_walk_n2_per_sample: float | None = None,
+) -> Summary:
+    """Re-estimate `input_path` into `output_path` (see the module docstring)."""
+    messages = list(read_messages(input_path))  # whole file first: a bad one writes nothing
+    metadata = read_metadata(input_path)
+    adc_by_sensor: dict[str, list[tuple[RecordedMessage, Frame]]] = {}
+    for message in messages:
+        if not message.is_frame:
+            continue
+        try:
+            info = keys.parse_key(message.key)
+        except ConfigError:
+            continue
+        if info.kind == keys.ADC.name and info.prefix == "":
+            adc_by_sensor.setdefault(info.sensor, []).append((message, message.frame()))
+    derived_keys = {keys.stream_key(sensor, name) for sensor in adc_by_sensor for name in DERIVED}
+    out: list[tuple[int, int, str, bytes, Frame | None]] = []
+    summary = Summary()
+    for order, message in enumerate(messages):
+        if message.key in derived_keys:
+            continue
+        out.append((message.log_time_ns, order, message.key, message.payload, None))
+    models: dict[str, Model] = {}
+    for sensor, frames in adc_by_sensor.items():
+        used = _model_for(sensor, metadata, model)
+        models[sensor] = used
+        frames.sort(key=lambda pair: pair[0].log_time_ns)
+        derived, facts = _estimate_sensor(
+            sensor,
+            frames,
+            used,
+            mode=mode,
+            smoother=smoother,
+            random_walk_n2_per_sample=random_walk_n2_per_sample,
+        )
+        summary.sensors[sensor] = facts
+        for log_time_ns, frame in derived:
+            key = keys.stream_key(sensor, "force" if "force_n" in frame.channels else "deflection")
+            out.append((log_time_ns, len(messages) + len(out), key, encode_frame(frame), frame))
+    out.sort(key=lambda item: (item[0], item[1]))
+    with SessionWriter(output_path) as writer:
+        for name, record in metadata.items():
+            if not name.startswith(MODEL_METADATA_PREFIX):
+                writer.write_metadata(name, dict(record))  # copied unchanged
+        for sensor, used in models.items():
+            writer.write_model(sensor, used.to_json())
+        writer.write_metadata(
+            "microforce.estimate",
+            {
+                "input": str(input_path),
+                "mode": mode,
+                "smoother": smoother,
+                "random_walk_n2_per_sample": random_walk_n2_per_sample,
+                "sensors": summary.sensors,
+            },
+        )
+        by_key = {m.key: m.encoding for m in messages}
+        for log_time_ns, _order, key, payload, new in out:
+            if new is not None:
+                writer.write_frame(key, payload, log_time_ns=log_time_ns, frame=new)
+                summary.written_frames += 1
+            elif by_key.get(key) == "json":
+                writer.write_json(key, payload, log_time_ns=log_time_ns)
+                summary.copied_messages += 1
+            else:
+                original = decode_frame(payload)
+                writer.write_frame(key, payload, log_time_ns=log_time_ns, frame=original)
+                summary.copied_messages += 1
+    log.info(
+        "re-estimated %d sensor(s) of %s into %s (%s mode%s): %s",
+        len(adc_by_sensor),
+        input_path,
+        output_path,
+        mode,
+        ", smoothed" if smoother else "",
+        json.dumps(summary.sensors),
+    )
+    return summary
+
+
+def _estimate_sensor(
+    sensor: str,
+    frames: list[tuple[RecordedMessage, Frame]],
+    model: Model,
+    *,
+    mode: str,
+    smoother: bool,
+    random_walk_n2_per_sample: float | None,
+) -> tuple[list[tuple[int, Frame]], dict[str, Any]]:
+    d = design(model, mode, random_walk_n2_per_sample=random_walk_n2_per_sample)
+    checker = SensorEstimator(sensor, d)
+    rejected: Counter[str] = Counter()
+    runs: list[_Run] = []
+    current: _Run | None = None
+    last: Frame | None = None
+    for message, frame in frames:
+        problem = checker.check(frame)
+        if problem is None and frame.sensor != sensor:
+            problem = Rejection(
+                "sensor", f"seq {frame.seq}: frame of sensor {frame.sensor!r} on {sensor}"
+            )
+        if problem is not None:
+            rejected[problem.reason] += 1
+            log.error("%s/adc: rejected frame: %s", sensor, problem.detail)
+            current = None
+            last = None
+            continue
+        contiguous = (
+            last is not None
+            and current is not None
+            and frame.seq == last.seq + 1
+            and frame.t0_ns == last.t0_ns + last.n_samples * last.period_ns
+        )
+        if not contiguous:
+            current = _Run()
+            runs.append(current)
+        assert current is not None
+        current.frames.append((message, frame))
+        last = frame
+    if frames and not runs:
+        reasons = ", ".join(f"{k}: {v}" for k, v in rejected.items())
+        raise RecordingError(f"{sensor}: every adc frame was rejected ({reasons})")
+    derived: list[tuple[int, Frame]] = []
+    for run in runs:
+        u = np.concatenate([f.channels["v_in_v"] for _m, f in run.frames])
+        v = np.concatenate([f.channels["v_out_v"] for _m, f in run.frames])
+        est = estimate_arrays(
+            model,
+            u,
+            v,
+            mode=mode,
+            smoother=smoother,
+            random_walk_n2_per_sample=random_walk_n2_per_sample,
+        )
+        start = 0
+        for message, frame in run.frames:
+            part = slice(start, start + frame.n_samples)
+            start += frame.n_samples
+            derived.append(
+                (
+                    message.log_time_ns,
+                    derived_frame(
+                        frame,
+                        {
+                            "deflection_m": est["deflection_m"][part],
+                            "sigma_m": est["sigma_m"][part],
+                        },
+                    ),
+                )
+            )
+            if d.C_force is not None:
+                derived.append(
+                    (
+                        message.log_time_ns,
+                        derived_frame(
+                            frame,
+                            {"force_n": est["force_n"][part], "sigma_n": est["sigma_n"][part]},
+                        ),
+                    )
+                )
+    facts = {
+        "adc_frames": len(frames),
+        "runs": len(runs),
+        "rejected": dict(rejected),
+        "model": model.name,
+    }
+    return derived, facts
