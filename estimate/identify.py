@@ -26,6 +26,7 @@ from bus.cli import parser_for
 from bus.errors import ConfigError, ModelError, RecordingError
 from bus.model import Model, load_model
 from bus.process import run_main
+from estimate.noise import input_moves
 from estimate.sysid import (
     METHODS,
     Fit,
@@ -206,6 +207,11 @@ def run_identification(config: IdentifyConfig) -> Identification:
             base.period_s,
         )
     u = session.v_in_v
+    if not input_moves(u):
+        raise ConfigError(
+            f"{config.recording}: the input never moves beyond its noise: record a voltage "
+            "step (e.g. --voltage step:15@0.05) or a PRBS to identify from"
+        )
     y = session.v_out_v / base.volts_per_m
     lowpass_hz = 0.0
     if config.gauge_lowpass == "known":

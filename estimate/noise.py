@@ -223,20 +223,30 @@ class NoiseReport:
         }
 
 
-def check_no_input(v_in_v: FloatArray, *, robust_sigmas: float = 10.0) -> None:
-    """Raise ConfigError if the actuator voltage moves beyond its noise (an input is on).
+def input_moves(v_in_v: FloatArray, *, robust_sigmas: float = 10.0) -> bool:
+    """True if the actuator voltage moves beyond its noise (a step, a PRBS, a ramp is on).
 
-    The spread is measured robustly (1.4826 × median absolute deviation); more than 0.1 % of
-    the samples beyond `robust_sigmas` of it means a step, a PRBS or a ramp.
+    The noise σ is estimated from the first differences, robustly (1.4826 × their median
+    absolute value / √2), which a step or a PRBS's few jumps do not move; more than 0.1 % of
+    the samples farther than `robust_sigmas` of it from the median counts as an input.
     """
-    median = float(np.median(v_in_v))
-    mad = 1.4826 * float(np.median(np.abs(v_in_v - median)))
-    far = np.abs(v_in_v - median) > robust_sigmas * max(mad, 1e-12)
-    if np.mean(far) > 1e-3:
+    sigma = noise_sigma(v_in_v)
+    far = np.abs(v_in_v - np.median(v_in_v)) > robust_sigmas * max(sigma, 1e-12)
+    return bool(np.mean(far) > 1e-3)
+
+
+def noise_sigma(x: FloatArray) -> float:
+    """A robust estimate of the white-noise σ of x, from its first differences."""
+    return 1.4826 * float(np.median(np.abs(np.diff(x)))) / math.sqrt(2)
+
+
+def check_no_input(v_in_v: FloatArray) -> None:
+    """Raise ConfigError if the actuator voltage moves beyond its noise (see `input_moves`)."""
+    if input_moves(v_in_v):
         raise ConfigError(
             f"the actuator voltage moves over {float(np.ptp(v_in_v)):.4g} V (noise σ about "
-            f"{mad:.3g} V): characterize needs a recording (or a --start/--duration window) "
-            "with no input"
+            f"{noise_sigma(v_in_v):.3g} V): characterize needs a recording (or a "
+            "--start/--duration window) with no input"
         )
 
 
