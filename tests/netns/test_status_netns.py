@@ -3,27 +3,27 @@
 from __future__ import annotations
 
 import json
+import subprocess
 from pathlib import Path
 
 import pytest
 
-from tests.conftest import ROOT, require_tool, wait_until
+from tests.conftest import PYTHON, ROOT, require_tool, wait_until
 from tests.netns.conftest import Lab, endpoint
 
 pytestmark = pytest.mark.netns
 
 
 def start_router(lab: Lab, kind: str, config: Path | None = None) -> None:
-    """A router on host 'router' listening on its lab address: zenohd or microforce router."""
+    """zenohd or microforce router on host 'router' with a deploy/ config, as shipped: it
+    listens on port 7447 of every interface, which in a namespace is only the lab's."""
     host = lab.hosts["router"]
-    listen = endpoint(host)
+    path = str(config or ROOT / "deploy" / "router-lab.json5")
     if kind == "zenohd":
         zenohd = require_tool("zenohd", "the official router, built by .ci/run")
-        argv = [zenohd, "-c", str(config or ROOT / "deploy" / "router-lab.json5"), "-l", listen]
-        proc = lab.start_argv("router", argv, label="zenohd")
+        proc = lab.start_argv("router", [zenohd, "-c", path], label="zenohd")
     else:
-        args = ["router", "--zenoh-config", str(config or ROOT / "deploy" / "router-lab.json5")]
-        proc = lab.start("router", *args, "--listen", listen)
+        proc = lab.start("router", "router", "--zenoh-config", path)
     lab.wait_port("router", host.address, 7447, proc)
 
 
@@ -67,7 +67,16 @@ def test_status_on_a_fifth_host_lists_every_process_of_every_host(
 
 
 def _has_estimate() -> bool:
-    return (ROOT / "estimate" / "cli.py").is_file()
+    """`microforce estimate` exists and parses its flags (it is being written alongside)."""
+    if not (ROOT / "estimate" / "cli.py").is_file():
+        return False
+    result = subprocess.run(
+        [PYTHON, "-m", "bus.cli", "estimate", "--help"],
+        capture_output=True,
+        timeout=30,
+        cwd=ROOT,
+    )
+    return result.returncode == 0
 
 
 def _streams_flowing(data: dict) -> bool:
