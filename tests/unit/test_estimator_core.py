@@ -1,0 +1,130 @@
+"""The estimator core rejects every kind of bad adc frame, counts it, resets across it, and
+keeps filtering the good frames; tare and characterize work on the next N samples."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from acquire.frontend import FrontEnd, FrontEndConfig
+from acquire.profiles import parse_profile
+from bus.frame import FLAG_CLIPPED, Frame
+from bus.model import paper_model
+from estimate.core import Estimates, Rejection, new_estimator
+
+pytestmark = pytest.mark.unit
+
+
+def frames(n: int, *, force: str = "zero", seed: int = 1, noise_scale: float = 1.0) -> list[Frame]:
+    config = FrontEndConfig(force=parse_profile(force), seed=seed, noise_scale=noise_scale)
+    front = FrontEnd(config)
+    return [front.next_frames()[0] for _ in range(n)]
+
+
+def altered(frame: Frame, **changes: object) -> Frame:
+    fields = {
+        "sensor": frame.sensor,
+        "seq": frame.seq,
+        "t0_ns": frame.t0_ns,
+        "period_ns": frame.period_ns,
+        "channels": dict(frame.channels),
+        "flags": frame.flags,
+    }
+    fields.update(changes)
+    return Frame(**fields)  # type: ignore[arg-type]
+
+
+def test_every_bad_frame_is_rejected_with_its_reason_and_good_ones_keep_flowing() -> None:
+    est = new_estimator("s1", paper_model(), "force")
+    good = frames(12)
+    nan_channels = dict(good[2].channels)
+    nan_channels["v_out_v"] = nan_channels["v_out_v"].copy()
+    nan_channels["v_out_v"][5] = np.nan
+    inf_channels = dict(good[4].channels)
+    inf_channels["v_in_v"] = inf_channels["v_in_v"].copy()
+    inf_channels["v_in_v"][0] = np.inf
+    stream = [
+        good[0],
+        good[1],
+        altered(good[2], channels=nan_channels),
+        good[3],
+        altered(good[4], channels=inf_channels),
+        good[5],
+        altered(good[6], flags=FLAG_CLIPPED),
+        good[7],
+        altered(good[8], period_ns=50_000),
+        good[9],
+        altered(good[10], channels={"v_out_v": good[10].channels["v_out_v"]}),
+        good[11],
+    ]
+    results = [est.process(frame) for frame in stream]
+    reasons = [r.reason for r in results if isinstance(r, Rejection)]
+    assert reasons == ["non_finite", "non_finite", "clipped", "period", "channels"]
+    accepted = [r for r in results if isinstance(r, Estimates)]
+    assert [r.deflection.seq for r in accepted] == [0, 1, 3, 5, 7, 9, 11]
+    # After each rejected frame the next accepted one restarts the filter.
+    assert [r.reset for r in accepted] == [True, False, True, True, True, True, True]
+    assert est.resets == 5
+    for r in accepted:
+        assert r.force is not None
+        assert (r.force.seq, r.force.t0_ns, r.force.period_ns) == (
+            r.deflection.seq,
+            r.deflection.t0_ns,
+            r.deflection.period_ns,
+        )
+        assert np.all(np.isfinite(r.deflection.channels["deflection_m"]))
+    assert "50000 ns does not match the model's 40000 ns" in next(
+        r.detail for r in results if isinstance(r, Rejection) and r.reason == "period"
+    )
+
+
+def test_a_seq_gap_or_time_jump_resets_and_contiguous_frames_do_not() -> None:
+    est = new_estimator("s1", paper_model(), "deflection")
+    good = frames(6)
+    r0, r1 = est.process(good[0]), est.process(good[1])
+    r3 = est.process(good[3])  # seq 2 lost
+    r4 = est.process(altered(good[4], t0_ns=good[4].t0_ns + 1))  # the clock jumped
+    r5 = est.process(good[5])
+    flags = [r.reset for r in (r0, r1, r3, r4, r5) if isinstance(r, Estimates)]
+    assert flags == [True, False, True, True, True]
+    assert isinstance(r5, Estimates) and r5.force is None  # deflection mode: no force frame
+
+
+def test_tare_averages_the_next_samples_and_subtracts_them() -> None:
+    est = new_estimator("s1", paper_model(), "force")
+    stream = frames(60, force="step:2e-3@0")
+    for frame in stream[:20]:
+        est.process(frame)
+    est.start("tare", 5000)
+    outputs = []
+    replies = []
+    for frame in stream[20:]:
+        result = est.process(frame)
+        assert isinstance(result, Estimates) and result.force is not None
+        outputs.append(result.force.channels["force_n"])
+        replies += est.finished()
+    assert len(replies) == 1
+    reply = replies[0][1]
+    assert reply["ok"] is True and reply["samples"] == 5000
+    assert_allclose(reply["offset_n"], 2e-3, atol=20e-6)  # F̂ static noise ≈ 34 µN, correlated
+    after = np.concatenate(outputs[-10:])
+    assert abs(after.mean()) < 20e-6
+
+
+def test_characterize_re_estimates_the_measurement_noise_and_applies_it() -> None:
+    model = paper_model()
+    est = new_estimator("s1", model, "force")
+    stream = frames(60, noise_scale=1.2)  # the sensor got noisier than its model says
+    for frame in stream[:10]:
+        est.process(frame)
+    est.start("characterize", 50 * 250)
+    replies = []
+    for frame in stream[10:]:
+        est.process(frame)
+        replies += est.finished()
+    reply = replies[0][1]
+    assert reply["ok"] is True
+    assert_allclose(reply["measurement_noise_var_m2"], 1.44 * 9.02e-14, rtol=0.05)
+    assert_allclose(est.design.R, reply["measurement_noise_var_m2"])
+    assert est.model().measurement_var_m2 == est.design.R
