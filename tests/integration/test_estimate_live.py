@@ -1,0 +1,176 @@
+"""The live estimator, through a real router: many sensors, every kind of bad frame rejected
+and counted while good frames keep flowing, the model served, control queries answered."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from acquire.frontend import FrontEnd, FrontEndConfig
+from acquire.profiles import parse_profile
+from bus import keys
+from bus.frame import FLAG_CLIPPED, Frame, decode_frame, encode_frame
+from bus.model import model_from_json
+from bus.session import ZenohOptions, open_session
+from bus.status import decode_status
+from tests.conftest import Launcher, Router, wait_until
+
+pytestmark = pytest.mark.integration
+
+
+def altered(frame: Frame, **changes: Any) -> Frame:
+    fields: dict[str, Any] = {
+        "sensor": frame.sensor,
+        "seq": frame.seq,
+        "t0_ns": frame.t0_ns,
+        "period_ns": frame.period_ns,
+        "channels": dict(frame.channels),
+        "flags": frame.flags,
+    }
+    fields.update(changes)
+    return Frame(**fields)
+
+
+def with_nan(frame: Frame) -> Frame:
+    v = frame.channels["v_out_v"].copy()
+    v[7] = np.nan
+    return altered(frame, channels={"v_in_v": frame.channels["v_in_v"], "v_out_v": v})
+
+
+def get_json(session: zenoh.Session, key: str, payload: dict[str, Any] | None = None) -> list:
+    replies = session.get(
+        key, payload=None if payload is None else json.dumps(payload), timeout=10.0
+    )
+    out = []
+    for reply in replies:
+        if reply.ok is not None:
+            out.append(("ok", json.loads(reply.ok.payload.to_bytes())))
+        else:
+            out.append(("err", json.loads(reply.err.payload.to_bytes())))
+    return out
+
+
+def test_two_sensors_bad_frames_rejected_counted_good_ones_flow_and_queries_answer(
+    launcher: Launcher, router: Router
+) -> None:
+    proc = launcher.start("estimate", "--sensor", "*", "--connect", router.endpoint)
+    options = ZenohOptions(mode="client", connect=(router.endpoint,))
+    with open_session(options) as session:
+        wait_until(
+            lambda: get_json(session, keys.model_key("s1")) or proc.popen.poll() is not None,
+            30,
+            "the estimator's model queryable",
+        )
+        assert proc.popen.poll() is None, proc.stderr()
+        subs = {
+            (s, name): session.declare_subscriber(
+                keys.stream_key(s, name), zenoh.handlers.FifoChannel(1024)
+            )
+            for s in ("s1", "s2")
+            for name in ("deflection", "force")
+        }
+        status_sub = session.declare_subscriber(
+            keys.status_key("*", "estimate"), zenoh.handlers.FifoChannel(1024)
+        )
+        pubs = {s: keys.declare_stream_publisher(session, s, keys.ADC) for s in ("s1", "s2")}
+        wait_until(lambda: all(p.matching_status.matching for p in pubs.values()), 10, "match")
+        good: dict[str, list[int]] = {"s1": [], "s2": []}
+        fronts = {}
+        for index, sensor in enumerate(("s1", "s2")):
+            front = fronts[sensor] = FrontEnd(
+                FrontEndConfig(sensor=sensor, seed=index, voltage=parse_profile("step:5@0.05"))
+            )
+            adc = [front.next_frames()[0] for _ in range(30)]
+            for original in adc:
+                frame, seq = original, original.seq
+                if sensor == "s2" and seq == 12:
+                    continue  # lost on the way: a gap
+                if seq == 5:
+                    pubs[sensor].put(b"MFRM garbage")  # malformed
+                if seq == 8:
+                    frame = with_nan(frame)
+                elif seq == 10:
+                    frame = altered(frame, flags=FLAG_CLIPPED)
+                elif seq == 15:
+                    frame = altered(frame, period_ns=20_000)
+                elif seq == 18:
+                    frame = altered(frame, channels={"v_in_v": frame.channels["v_in_v"]})
+                else:
+                    good[sensor].append(seq)
+                pubs[sensor].put(encode_frame(frame))
+
+        received: dict[tuple[str, str], list[Frame]] = {key: [] for key in subs}
+
+        def drained() -> bool:
+            for key, sub in subs.items():
+                sample = sub.try_recv()
+                while sample is not None:
+                    received[key].append(decode_frame(sample.payload.to_bytes()))
+                    sample = sub.try_recv()
+            return all(
+                [f.seq for f in received[(s, n)]] == good[s]
+                for s in ("s1", "s2")
+                for n in ("deflection", "force")
+            )
+
+        wait_until(drained, 30, "every good frame's deflection and force")
+        for (sensor, _name), frames in received.items():
+            assert all(f.sensor == sensor and f.period_ns == 40_000 for f in frames)
+
+        # The model in use, and the control protocol.
+        [(kind, model_json)] = get_json(session, keys.model_key("s2"))
+        assert kind == "ok"
+        assert model_from_json(json.dumps(model_json)).name == "haddab2009"
+        # A tare waits for the next samples: ask, then feed them.
+        pending = session.get(
+            keys.control_key("s1", "estimate"),
+            payload=json.dumps({"command": "tare", "samples": 600}),
+            timeout=10.0,
+        )
+        for _ in range(3):
+            pubs["s1"].put(encode_frame(fronts["s1"].next_frames()[0]))
+        replies = [json.loads(r.ok.payload.to_bytes()) for r in pending if r.ok is not None]
+        assert len(replies) == 1 and replies[0]["ok"] is True, replies
+        assert replies[0]["samples"] == 600 and np.isfinite(replies[0]["offset_n"])
+        [(kind, reply)] = get_json(session, keys.control_key("s1", "estimate"), {"command": "x"})
+        assert kind == "err" and reply["ok"] is False and "tare" in reply["error"]
+        [(kind, reply)] = get_json(
+            session, keys.control_key("s2", "estimate"), {"command": "reset"}
+        )
+        assert (kind, reply["ok"]) == ("ok", True)
+
+        def final_status() -> dict[str, dict[str, Any]] | None:
+            seen: dict[str, dict[str, Any]] = {}
+            sample = status_sub.try_recv()
+            while sample is not None:
+                message = decode_status(sample.payload.to_bytes())
+                seen[message["sensor"]] = message
+                sample = status_sub.try_recv()
+            final.update(seen)
+            ok = all(
+                final.get(s, {}).get("streams", {}).get("adc", {}).get("last_seq") == last
+                for s, last in (("s1", 32), ("s2", 29))
+            )
+            return final if ok else None
+
+        final: dict[str, dict[str, Any]] = {}
+        wait_until(final_status, 10, "status with the last seq")
+    for sensor in ("s1", "s2"):
+        adc = final[sensor]["streams"]["adc"]
+        assert adc["rejected_reasons"] == {
+            "malformed": 1,
+            "non_finite": 1,
+            "clipped": 1,
+            "period": 1,
+            "channels": 1,
+        }, adc
+        assert adc["rejected"] == 5
+        extra = 3 if sensor == "s1" else 0  # the tare's frames
+        assert final[sensor]["streams"]["force"]["frames"] == len(good[sensor]) + extra
+    assert final["s2"]["streams"]["adc"]["gaps"] >= 1
+    assert final["s2"]["info"]["resets"] >= 5
+    assert proc.stop() == 0, proc.stderr()
