@@ -1,0 +1,34 @@
+"""The report's numbers without the simulation's truth, as on real hardware."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from acquire.profiles import parse_profile
+from bus.errors import ConfigError
+from bus.model import paper_model
+from estimate.sysid import read_session
+from tests.unit.test_identify import write_recording
+from visualize.report import FIGURES, compute, render, write_html
+
+pytestmark = pytest.mark.unit
+
+
+def test_without_truth_the_noise_is_judged_against_its_own_mean(tmp_path: Path) -> None:
+    recording = write_recording(
+        tmp_path / "s.mcap", 0.6, voltage=parse_profile("step:15@0.05"), seed=71
+    )
+    session = read_session(recording)
+    data = compute(paper_model(), session.v_in_v, session.v_out_v)
+    assert data.truth is None and data.tradeoff == []
+    assert data.step == round(0.05 / 4e-5)
+    assert data.noise_reduction >= 40
+    assert data.kalman.worst_force_error_n <= 50e-6
+    paths = render(data, tmp_path)
+    assert [p.name for p in paths] == list(FIGURES)
+    assert all(p.stat().st_size > 1000 for p in paths)
+    assert "truth" not in write_html(data, tmp_path, paths).read_text()
+    with pytest.raises(ConfigError, match="static window"):
+        compute(paper_model(), session.v_in_v, session.v_out_v, static_window_s=(0.5, 0.501))
