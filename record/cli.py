@@ -5,17 +5,22 @@ every microforce key), drained in the main loop (never in a Zenoh callback; a fu
 pushes back on the BLOCK publishers instead of dropping). The main loop alone writes, so
 rotation (SIGHUP, --rotate-size, --rotate-secs) happens between two messages and loses none.
 
-Waiting: when every FIFO is empty the loop sleeps at most ``IDLE_WAIT_SECS`` (a stop signal
-cuts the sleep short), then looks again. The flush (about once a second), rotation by age and
-the model queries therefore happen on time even when no data arrives, for well under 1 % of a
-core, and no sample can be lost to a signal arriving as a blocking ``recv()`` returns (which
-would raise between the return and the assignment, dropping the sample it returned).
+Receiving: one `Receiver` thread per subscription blocks in ``recv()``, stamps each
+sample's receive time (log_time) and hands batches to the main loop through a bounded queue;
+it never decodes or writes. Receive times so stay precise even while the main loop
+compresses a chunk (zstd releases the GIL). The main loop waits on that queue at most
+``WAKE_SECS``, so the flush (about once a second), rotation by age, model queries and a
+stop request are handled on time even when no data arrives, without a busy spin. No blocking
+wait sits inside ``stopper.waiting()``: a signal raised just as ``recv()`` returned would
+drop the sample it returned; the signal sets the stop flag, the main loop wakes the
+receivers (an empty session-local put, never recorded), and they hand over what is queued.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import queue
 import signal
 import sys
 import threading
@@ -30,7 +35,7 @@ import zenoh
 from bus import keys
 from bus.cli import parser_for
 from bus.errors import ConfigError
-from bus.process import Stopper, host_name, liveliness_token, run_main
+from bus.process import Deadline, Stopper, host_name, liveliness_token, run_main
 from bus.session import ZenohOptions, add_zenoh_arguments, open_session, zenoh_options_from_args
 from bus.status import StatusBoard, StatusPublisher
 from record.recorder import Recorder, Rotation, SegmentedWriter, parse_size
@@ -38,6 +43,8 @@ from record.recorder import Recorder, Rotation, SegmentedWriter, parse_size
 log = logging.getLogger("microforce")
 PROCESS = "record"
 IDLE_WAIT_SECS = 0.002
+WAKE_SECS = 0.1
+DRAIN_SECS = 10.0
 BATCH = 512  # messages drained from one FIFO before the loop looks at the clock again
 MODEL_QUERY_SECS = 1.0
 
@@ -50,7 +57,9 @@ class RecordConfig:
     flush_secs: float = 1.0
     rotation: Rotation = field(default_factory=Rotation)
     queue_depth: int = 16384
-    chunk_size: int = 1 << 20
+    # Small chunks: compressing one (at a flush or when full) stalls the receive loop, and
+    # its receive times, for well under a millisecond; zstd gains little from larger ones.
+    chunk_size: int = 256 << 10
     argv: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
@@ -242,16 +251,27 @@ def run(config: RecordConfig) -> int:
                     models.ask("*")
                     board.state = "running"
                     log.info("recording %s to %s", ", ".join(config.key_exprs), config.output)
+                    stop_receiving = threading.Event()
+                    inbox: queue.Queue[list[Received]] = queue.Queue(
+                        maxsize=max(4, config.queue_depth // BATCH)
+                    )
+                    receivers = [
+                        Receiver(sub, expr, inbox, stop_receiving)
+                        for sub, expr in zip(subs, config.key_exprs, strict=True)
+                    ]
+                    for receiver in receivers:
+                        receiver.start()
                     loop(
                         config,
                         stopper=stopper,
-                        subs=subs,
+                        inbox=inbox,
+                        receivers=receivers,
+                        stop_receiving=stop_receiving,
+                        session=session,
                         recorder=recorder,
                         models=models,
                         rotate_requested=rotate_requested,
                     )
-                    drained = drain(subs, recorder)
-                    log.info("drained %d queued messages", drained)
                     failed = False
                     board.state = "stopped"
                     refresh()
@@ -272,26 +292,130 @@ def run(config: RecordConfig) -> int:
     return 0
 
 
+WAKE_ATTACHMENT = b"microforce-record-wake"
+Received = tuple[str, bytes, int]  # key, payload, receive time (ns since the epoch)
+
+
+def wake_key(expr: str) -> str | None:
+    """A concrete key inside `expr`, for the local wake-up puts (None if none is found)."""
+    chunks = []
+    for chunk in expr.split("/"):
+        concrete = "_wake" if chunk in ("*", "**") else chunk.replace("$*", "")
+        chunks.append(concrete or "_wake")
+    key = "/".join(chunks)
+    try:
+        if zenoh.KeyExpr(expr).intersects(zenoh.KeyExpr(key)):
+            return key
+    except zenoh.ZError:
+        pass
+    return None
+
+
+def is_wake(sample: Any) -> bool:
+    attachment = sample.attachment
+    return (
+        attachment is not None
+        and len(sample.payload) == 0
+        and attachment.to_bytes() == WAKE_ATTACHMENT
+    )
+
+
+class Receiver(threading.Thread):
+    """Takes samples off one subscription's FIFO, stamps their receive time, and hands them
+    to the main loop in batches. It does nothing else with them (no decoding, no writing).
+
+    Blocks in ``recv()``; `wake()` ends that wait with an empty session-local put (never
+    recorded) on a key of the subscription. A full inbox blocks it, which fills the FIFO,
+    which slows the BLOCK publishers: nothing is dropped."""
+
+    def __init__(
+        self,
+        sub: Any,
+        expr: str,
+        inbox: queue.Queue[list[Received]],
+        stop: threading.Event,
+    ) -> None:
+        super().__init__(name=f"receive {expr}", daemon=True)
+        self.sub = sub
+        self.wake_key = wake_key(expr)
+        self.inbox = inbox
+        self.stop = stop
+        self.error: BaseException | None = None
+
+    def wake(self, session: zenoh.Session) -> None:
+        if self.wake_key is not None:
+            session.put(
+                self.wake_key,
+                b"",
+                attachment=WAKE_ATTACHMENT,
+                allowed_destination=zenoh.Locality.SESSION_LOCAL,
+                congestion_control=zenoh.CongestionControl.DROP,
+            )
+
+    def run(self) -> None:
+        try:
+            while not self.stop.is_set():
+                if self.wake_key is not None:
+                    first = self.sub.recv()
+                else:  # no key to wake it with: poll
+                    first = self.sub.try_recv()
+                    if first is None:
+                        self.stop.wait(IDLE_WAIT_SECS)
+                        continue
+                self._take(first)
+            # Stopping: hand over what is queued already, then end.
+            self._take(None)
+        except zenoh.ZError as error:  # the session went away under us
+            self.error = error
+
+    def _take(self, first: Any) -> None:
+        """Batch `first` and whatever else is queued (all of it, when `first` is None)."""
+        sub = self.sub
+        while True:
+            batch: list[Received] = []
+            sample = first if first is not None else sub.try_recv()
+            first = None
+            while sample is not None:
+                if not is_wake(sample):
+                    batch.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+                if len(batch) >= BATCH:
+                    break
+                sample = sub.try_recv()
+            if batch:
+                self.inbox.put(batch)
+            if sample is None:
+                return
+
+
 def loop(
     config: RecordConfig,
     *,
     stopper: Stopper,
-    subs: list[Any],
+    inbox: queue.Queue[list[Received]],
+    receivers: list[Receiver],
+    stop_receiving: threading.Event,
+    session: zenoh.Session,
     recorder: Recorder,
     models: ModelQueries,
     rotate_requested: threading.Event,
 ) -> None:
+    """Store what the receivers hand over until stopped, then until they have handed over
+    everything queued. Waits at most WAKE_SECS at a time, so the flush (about once a
+    second), rotation, model queries and a stop request are handled on time without data."""
     writer = recorder.writer
     next_flush = time.monotonic() + config.flush_secs
-    while not stopper.requested:
-        received = 0
-        for sub in subs:
-            for _ in range(BATCH):
-                sample = sub.try_recv()
-                if sample is None:
-                    break
-                recorder.handle(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
-                received += 1
+    drain_deadline: Deadline | None = None
+    drained = 0
+    while True:
+        try:
+            batch: list[Received] | None = inbox.get(timeout=WAKE_SECS)
+        except queue.Empty:
+            batch = None
+        if batch is not None:
+            for key, payload, log_time_ns in batch:
+                recorder.handle(key, payload, log_time_ns)
+            if drain_deadline is not None:
+                drained += len(batch)
         now = time.monotonic()
         if now >= next_flush:
             writer.current.flush(sync=True)
@@ -307,21 +431,18 @@ def loop(
             recorder.new_sensors.clear()
         if models.pending:
             models.poll()
-        if not received:
-            stopper.sleep(IDLE_WAIT_SECS)
-
-
-def drain(subs: list[Any], recorder: Recorder, *, max_messages: int = 1_000_000) -> int:
-    """After a stop: store what is already queued (bounded), so nothing received is lost."""
-    count = 0
-    for sub in subs:
-        while count < max_messages:
-            sample = sub.try_recv()
-            if sample is None:
-                break
-            recorder.handle(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
-            count += 1
-    return count
+        if stopper.requested and drain_deadline is None:
+            drain_deadline = Deadline(DRAIN_SECS)
+            stop_receiving.set()
+            for receiver in receivers:
+                receiver.wake(session)
+        if drain_deadline is not None:
+            if not any(r.is_alive() for r in receivers) and inbox.empty():
+                log.info("stored %d messages queued at the stop", drained)
+                return
+            if drain_deadline.expired():
+                log.error("receivers still busy %.0f s after the stop; finishing", DRAIN_SECS)
+                return
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import os
 import struct
+import threading
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -65,6 +66,10 @@ class _SafeFile:
     def __init__(self, path: Path) -> None:
         self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         self.position = 0
+        self._sync_wanted = threading.Event()
+        self._closing = False
+        self._syncer: threading.Thread | None = None
+        self.sync_error: OSError | None = None
 
     def write(self, data: bytes | bytearray | memoryview) -> int:
         view = memoryview(data).cast("B")
@@ -84,6 +89,28 @@ class _SafeFile:
     def sync(self) -> None:
         os.fsync(self.fd)
 
+    def sync_soon(self) -> None:
+        """fsync on a helper thread: a slow disk must not stall the writer (fsync takes what
+        was written when it runs; the writer goes on appending meanwhile)."""
+        if self.sync_error is not None:
+            error, self.sync_error = self.sync_error, None
+            raise error
+        if self._syncer is None:
+            self._syncer = threading.Thread(target=self._sync_loop, name="fsync", daemon=True)
+            self._syncer.start()
+        self._sync_wanted.set()
+
+    def _sync_loop(self) -> None:
+        while True:
+            self._sync_wanted.wait()
+            self._sync_wanted.clear()
+            if self._closing:
+                return
+            try:
+                os.fsync(self.fd)
+            except OSError as error:  # reported to the writer at its next flush
+                self.sync_error = error
+
     def cut(self, offset: int, tail: bytes) -> None:
         os.ftruncate(self.fd, offset)
         os.lseek(self.fd, offset, os.SEEK_SET)
@@ -91,6 +118,10 @@ class _SafeFile:
         self.write(tail)
 
     def close(self) -> None:
+        if self._syncer is not None:
+            self._closing = True
+            self._sync_wanted.set()
+            self._syncer.join(timeout=30)
         os.close(self.fd)
 
 
@@ -252,11 +283,12 @@ class SessionWriter:
 
     def flush(self, *, sync: bool = False) -> None:
         """Close the open chunk and hand it to the OS (bounds what a crash can lose);
-        with `sync`, also fsync it (bounds what a power cut can lose)."""
+        with `sync`, also have it fsynced, on a helper thread (bounds what a power cut can
+        lose without stalling the caller)."""
         with self._guard():
             self._writer.flush()
             if sync and self._safe is not None:
-                self._safe.sync()
+                self._safe.sync_soon()
         self._good_offset = self._file.tell()
         self.messages_flushed = self.messages_written
 
@@ -399,8 +431,18 @@ def read_messages(
             raise _unreadable(path, error) from error
 
 
-def read_summary(path: str | Path) -> dict[str, int]:
-    """Message count per key of a finished recording (from its summary, or by reading it)."""
+@dataclass(frozen=True)
+class RecordingInfo:
+    """A finished recording's channels (key -> message encoding), message counts per key
+    and log-time span, from its summary (or, without one, by reading it)."""
+
+    encodings: dict[str, str]
+    counts: dict[str, int]
+    start_log_ns: int | None
+    end_log_ns: int | None
+
+
+def read_info(path: str | Path) -> RecordingInfo:
     with _open(path) as handle:
         try:
             if not _has_footer(handle):
@@ -413,16 +455,36 @@ def read_summary(path: str | Path) -> dict[str, int]:
         except (McapError, EOFError, ValueError, OSError, struct.error) as error:
             raise _unreadable(path, error) from error
     if summary is not None and summary.statistics is not None:
+        encodings: dict[str, str] = {}
         counts: dict[str, int] = {}
-        for channel_id, count in summary.statistics.channel_message_counts.items():
-            channel = summary.channels[channel_id]
+        for channel in summary.channels.values():
             _check_encoding(path, channel.topic, channel.message_encoding)
-            counts[channel.topic] = counts.get(channel.topic, 0) + count
-        return counts
-    counts = {}
+            encodings[channel.topic] = channel.message_encoding
+        for channel_id, count in summary.statistics.channel_message_counts.items():
+            topic = summary.channels[channel_id].topic
+            counts[topic] = counts.get(topic, 0) + count
+        stats = summary.statistics
+        empty = stats.message_count == 0
+        return RecordingInfo(
+            encodings,
+            counts,
+            None if empty else stats.message_start_time,
+            None if empty else stats.message_end_time,
+        )
+    encodings, counts = {}, {}
+    start: int | None = None
+    end: int | None = None
     for message in read_messages(path):
+        encodings.setdefault(message.key, message.encoding)
         counts[message.key] = counts.get(message.key, 0) + 1
-    return counts
+        start = message.log_time_ns if start is None else min(start, message.log_time_ns)
+        end = message.log_time_ns if end is None else max(end, message.log_time_ns)
+    return RecordingInfo(encodings, counts, start, end)
+
+
+def read_summary(path: str | Path) -> dict[str, int]:
+    """Message count per key of a finished recording (from its summary, or by reading it)."""
+    return read_info(path).counts
 
 
 def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
