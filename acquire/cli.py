@@ -254,6 +254,9 @@ def run(config: AcquireConfig) -> int:
                 session, board, interval_secs=config.status_interval_secs, on_tick=refresh_info
             ) as status:
                 start = time.monotonic()
+                # One origin for the sensor clock and the pacing: frame k's last sample is
+                # then due exactly when it is published (else t0 ran ms ahead of it).
+                front.start_ns = time.time_ns()
                 total = config.n_frames
                 while total is None or front.seq < total:
                     if stopper.requested:
