@@ -1,0 +1,5 @@
+import sys
+
+from visualize.cli import main
+
+sys.exit(main())

@@ -1,0 +1,155 @@
+"""Sessions for the visualiser's tests and benchmark, made from the real simulator.
+
+adc and truth frames come from `acquire.frontend.FrontEnd` (the simulated sensor). The
+deflection and force frames are a *stand-in* estimate (truth plus seeded white noise of a
+stated σ, with that σ as the reported uncertainty), so the visualiser can be exercised
+without the estimator; they carry the seq and times of the adc frame they belong to, as the
+estimator's do. Nothing here is a filter.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from acquire.frontend import FrontEnd, FrontEndConfig
+from acquire.profiles import parse_profile
+from bus import keys
+from bus.frame import Frame, encode_frame
+from bus.status import SCHEMA
+
+STANDIN_SIGMA_M = 1e-8
+STANDIN_SIGMA_N = 3e-5
+
+
+@dataclass(frozen=True)
+class FrameSet:
+    """The four frames of one sensor for one block of samples."""
+
+    adc: Frame
+    truth: Frame
+    deflection: Frame
+    force: Frame
+
+    def items(self) -> list[tuple[str, Frame]]:
+        return [
+            ("adc", self.adc),
+            ("truth", self.truth),
+            ("deflection", self.deflection),
+            ("force", self.force),
+        ]
+
+
+class StandInSession:
+    """Yields FrameSets of one simulated sensor; everything seeded."""
+
+    def __init__(
+        self,
+        sensor: str = "s1",
+        *,
+        seed: int = 1,
+        start_ns: int = 1_700_000_000_000_000_000,
+        voltage: str = "step:15@0.05",
+        force: str = "zero",
+        frame_samples: int = 250,
+    ) -> None:
+        self.front = FrontEnd(
+            FrontEndConfig(
+                sensor=sensor,
+                voltage=parse_profile(voltage),
+                force=parse_profile(force),
+                frame_samples=frame_samples,
+                seed=seed,
+            ),
+            start_ns=start_ns,
+        )
+        self.rng = np.random.default_rng(seed + 1000)
+
+    def next(self) -> FrameSet:
+        adc, truth = self.front.next_frames()
+        n = truth.n_samples
+        deflection = Frame(
+            sensor=adc.sensor,
+            seq=adc.seq,
+            t0_ns=adc.t0_ns,
+            period_ns=adc.period_ns,
+            channels={
+                "deflection_m": truth.channels["deflection_m"]
+                + STANDIN_SIGMA_M * self.rng.standard_normal(n),
+                "sigma_m": np.full(n, STANDIN_SIGMA_M),
+            },
+        )
+        force = Frame(
+            sensor=adc.sensor,
+            seq=adc.seq,
+            t0_ns=adc.t0_ns,
+            period_ns=adc.period_ns,
+            channels={
+                "force_n": truth.channels["force_n"]
+                + STANDIN_SIGMA_N * self.rng.standard_normal(n),
+                "sigma_n": np.full(n, STANDIN_SIGMA_N),
+            },
+        )
+        return FrameSet(adc, truth, deflection, force)
+
+
+def write_session(
+    path: Path,
+    *,
+    duration_secs: float,
+    sensors: tuple[str, ...] = ("s1",),
+    seed: int = 1,
+    voltage: str = "step:15@0.05",
+    force: str = "zero",
+) -> list[FrameSet]:
+    """A finished MCAP of `duration_secs` per sensor (4 streams + 1 Hz acquire status).
+
+    Returns every FrameSet written (tests compare against them).
+    """
+    from record.mcapio import SessionWriter
+
+    sessions = [
+        StandInSession(s, seed=seed + i, voltage=voltage, force=force)
+        for i, s in enumerate(sensors)
+    ]
+    n_frames = round(duration_secs / 0.01)
+    written: list[FrameSet] = []
+    with SessionWriter(path) as writer:
+        for k in range(n_frames):
+            for session in sessions:
+                frames = session.next()
+                written.append(frames)
+                received_ns = frames.adc.t0_ns + frames.adc.duration_ns
+                for stream, frame in frames.items():
+                    writer.write_frame(
+                        keys.stream_key(frame.sensor, stream),
+                        encode_frame(frame),
+                        log_time_ns=received_ns,
+                        frame=frame,
+                    )
+                if k % 100 == 99:
+                    status = {
+                        "schema": SCHEMA,
+                        "process": "acquire",
+                        "sensor": frames.adc.sensor,
+                        "state": "running",
+                        "streams": {
+                            "adc": {
+                                "direction": "out",
+                                "frames": k + 1,
+                                "rate_hz": 25000.0,
+                                "gaps": 0,
+                                "lost_frames": 0,
+                                "rejected": 0,
+                            }
+                        },
+                    }
+                    writer.write_json(
+                        keys.status_key(frames.adc.sensor, "acquire"),
+                        json.dumps(status).encode(),
+                        log_time_ns=received_ns,
+                    )
+    return written
