@@ -1,0 +1,247 @@
+"""Recording files without Zenoh: the writer, the recorder core, rotation, recovery, export."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.writer import Writer
+
+import record
+from bus.errors import RecordingError
+from bus.frame import Frame, encode_frame
+from bus.status import StatusBoard
+from record.export import csv_path, write_csv, write_npz
+from record.mcapio import (
+    SessionWriter,
+    read_messages,
+    read_metadata,
+    read_summary,
+)
+from record.recorder import Recorder, Rotation, SegmentedWriter, parse_size, segment_path
+from record.recover import recover
+from record.replay import Timeline, apply_command, by_publish_time
+
+pytestmark = pytest.mark.unit
+PERIOD_NS = 40_000
+T0_NS = 1_700_000_000_000_000_000
+
+
+def frame(seq: int, *, sensor: str = "s1", n: int = 250, seed: int = 0) -> Frame:
+    rng = np.random.default_rng(seed * 100_003 + seq)
+    return Frame(
+        sensor=sensor,
+        seq=seq,
+        t0_ns=T0_NS + seq * n * PERIOD_NS,
+        period_ns=PERIOD_NS,
+        channels={"v_in_v": rng.standard_normal(n), "v_out_v": rng.standard_normal(n)},
+    )
+
+
+def write_frames(writer: SessionWriter, seqs: range, key: str = "microforce/s1/adc") -> None:
+    for seq in seqs:
+        f = frame(seq)
+        writer.write_frame(key, encode_frame(f), log_time_ns=f.t0_ns + 10_000_000, frame=f)
+
+
+def test_frames_round_trip_unchanged_with_their_times(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    with SessionWriter(path) as writer:
+        write_frames(writer, range(20))
+        writer.write_json("microforce/s1/status/acquire", b'{"x": 1}', log_time_ns=T0_NS + 5)
+        writer.write_model("s1", '{"schema": "m"}')
+    messages = list(read_messages(path, frames_only=True))
+    assert [m.payload for m in messages] == [encode_frame(frame(s)) for s in range(20)]
+    assert [m.sequence for m in messages] == list(range(20))
+    assert [m.publish_time_ns for m in messages] == [frame(s).t0_ns for s in range(20)]
+    assert all(m.log_time_ns == m.publish_time_ns + 10_000_000 for m in messages)
+    assert read_summary(path) == {"microforce/s1/adc": 20, "microforce/s1/status/acquire": 1}
+    assert read_metadata(path)["microforce.model.s1"] == {"json": '{"schema": "m"}'}
+
+
+def test_a_dead_writer_loses_only_what_it_had_not_flushed(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    writer = SessionWriter(path, chunk_size=1 << 30)
+    write_frames(writer, range(50))
+    writer.flush()
+    write_frames(writer, range(50, 80))  # still in the open chunk when the writer "dies"
+    shutil.copy(path, tmp_path / "dead.mcap")  # the file as SIGKILL would leave it
+    writer.finish()
+    with pytest.raises(RecordingError, match="truncated"):
+        list(read_messages(tmp_path / "dead.mcap"))
+    report = recover(tmp_path / "dead.mcap", tmp_path / "fixed.mcap")
+    assert not report.complete
+    assert report.last_seq == {"microforce/s1/adc": 49}
+    assert report.frame_gaps == {}
+    assert [m.sequence for m in read_messages(tmp_path / "fixed.mcap")] == list(range(50))
+
+
+def test_recover_keeps_the_complete_messages_of_a_cut_last_chunk(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    with SessionWriter(path, chunk_size=1 << 30) as writer:
+        write_frames(writer, range(200))  # one chunk of several 128 KiB zstd blocks
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    report = recover(cut, tmp_path / "fixed.mcap")
+    salvaged = [m.sequence for m in read_messages(tmp_path / "fixed.mcap")]
+    assert report.messages_from_cut_chunk == len(salvaged) > 0
+    assert salvaged == list(range(len(salvaged)))
+    assert report.cut_record == "chunk"
+    assert "lost:" in report.lost_text()
+
+
+def test_recover_of_a_finished_file_loses_nothing(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    with SessionWriter(path) as writer:
+        write_frames(writer, range(10))
+        writer.write_metadata("microforce.run", {"host": "h"})
+    report = recover(path, tmp_path / "fixed.mcap")
+    assert report.complete and report.bytes_lost == 0
+    assert read_metadata(tmp_path / "fixed.mcap")["microforce.run"] == {"host": "h"}
+    assert "recovered" in " ".join(read_metadata(tmp_path / "fixed.mcap"))
+
+
+def test_bad_files_raise_one_recording_error(tmp_path: Path) -> None:
+    text = tmp_path / "text.mcap"
+    text.write_text("hello\n")
+    with pytest.raises(RecordingError, match="not an MCAP file"):
+        list(read_messages(text))
+    with pytest.raises(RecordingError, match="not an MCAP file"):
+        recover(text, tmp_path / "out.mcap")
+    foreign = tmp_path / "foreign.mcap"
+    with open(foreign, "wb") as handle:
+        writer = Writer(handle)
+        writer.start()
+        schema = writer.register_schema("x", "protobuf", b"")
+        channel = writer.register_channel("/camera", "protobuf", schema)
+        writer.add_message(channel, log_time=1, data=b"\x00", publish_time=1)
+        writer.finish()
+    with pytest.raises(RecordingError, match="unknown encoding 'protobuf'"):
+        list(read_messages(foreign))
+
+
+def test_the_recorder_stores_frames_and_status_and_rejects_the_rest(tmp_path: Path) -> None:
+    board = StatusBoard("record")
+    writer = SegmentedWriter(tmp_path / "r.mcap", run_metadata={"host": "h"})
+    recorder = Recorder(writer, board)
+    good = encode_frame(frame(0))
+    assert recorder.handle("microforce/s1/adc", good, T0_NS)
+    assert recorder.handle("microforce/s1/status/acquire", b'{"a": 1}', T0_NS)
+    assert not recorder.handle("microforce/s1/adc", good[:-8], T0_NS)  # truncated frame
+    assert not recorder.handle("microforce/s2/adc", encode_frame(frame(1)), T0_NS)  # says s1
+    assert not recorder.handle("elsewhere/key", b"x", T0_NS)
+    assert not recorder.handle("microforce/s1/status/acquire", b"{not json", T0_NS)
+    assert recorder.handle("microforce/s1/adc", encode_frame(frame(3)), T0_NS)  # a gap of 2
+    writer.finish()
+    stats = board.sensor("s1").streams["adc"]
+    assert (stats.frames, stats.rejected, stats.lost_frames, stats.last_seq) == (2, 1, 2, 3)
+    assert board.sensor("s2").streams["adc"].rejected == 1
+    assert recorder.rejected_keys == 2
+    assert recorder.new_sensors == ["s1", "s2"]
+    assert read_summary(tmp_path / "r.mcap") == {
+        "microforce/s1/adc": 2,
+        "microforce/s1/status/acquire": 1,
+    }
+    meta = read_metadata(tmp_path / "r.mcap")
+    assert json.loads(meta["microforce.stats"]["streams"])["s1/adc"]["lost_frames"] == 2
+
+
+def test_rotation_starts_a_new_complete_file_without_losing_a_frame(tmp_path: Path) -> None:
+    base = tmp_path / "r.mcap"
+    writer = SegmentedWriter(base, run_metadata={"host": "h"}, rotation=Rotation())
+    recorder = Recorder(writer, StatusBoard("record"))
+    writer.write_model("s1", '{"m": 1}')
+    for seq in range(30):
+        recorder.handle("microforce/s1/adc", encode_frame(frame(seq)), T0_NS + seq)
+        if seq in (9, 19):
+            writer.rotate()
+    writer.finish()
+    assert writer.paths == [base, segment_path(base, 1), segment_path(base, 2)]
+    assert segment_path(base, 2).name == "r-002.mcap"
+    seqs = [m.sequence for p in writer.paths for m in read_messages(p)]
+    assert seqs == list(range(30))
+    for index, path in enumerate(writer.paths):
+        meta = read_metadata(path)
+        assert meta["microforce.model.s1"] == {"json": '{"m": 1}'}
+        assert json.loads(meta["microforce.run"]["segment"]) == index
+
+
+def test_rotation_by_size_is_due_once_the_file_is_that_big(tmp_path: Path) -> None:
+    writer = SegmentedWriter(
+        tmp_path / "r.mcap",
+        run_metadata={},
+        rotation=Rotation(max_bytes=parse_size("64K")),
+        chunk_size=16 << 10,
+    )
+    assert not writer.due()
+    write_frames(writer.current, range(40))
+    assert writer.due()
+    writer.finish()
+    assert parse_size("2G") == 2 << 30
+
+
+def test_load_and_export_follow_the_interface_layout(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    with SessionWriter(path) as writer:
+        write_frames(writer, range(8))
+        writer.write_json("microforce/s1/status/acquire", b'{"a": 1}', log_time_ns=T0_NS)
+    rec = record.load(path)
+    adc = rec.stream("s1", "adc")
+    assert adc.t_ns.dtype == np.int64 and adc.t_ns.shape == (2000,)
+    np.testing.assert_array_equal(np.diff(adc.t_ns), PERIOD_NS)
+    assert adc.frame_seq.dtype == np.uint64 and list(adc.frame_seq) == list(range(8))
+    expected = np.concatenate([frame(s).channels["v_out_v"] for s in range(8)])
+    np.testing.assert_array_equal(adc.channels["v_out_v"], expected)
+    assert rec.status["microforce/s1/status/acquire"] == [{"a": 1}]
+    assert rec.model("s1") is None
+
+    write_npz(rec, tmp_path / "out.npz")
+    with np.load(tmp_path / "out.npz") as npz:
+        assert sorted(npz.files) == sorted(
+            f"microforce/s1/adc/{name}" for name in ("t_ns", "v_in_v", "v_out_v", "frame_seq")
+        )
+        np.testing.assert_array_equal(npz["microforce/s1/adc/t_ns"], adc.t_ns)
+        assert npz["microforce/s1/adc/frame_seq"].dtype == np.uint64
+
+    csv = csv_path(tmp_path / "out.csv", "microforce/s1/adc")
+    write_csv(adc, csv)
+    assert csv.name == "out.microforce.s1.adc.csv"
+    table = np.genfromtxt(csv, delimiter=",", names=True, dtype=None)
+    assert table.dtype.names == ("t_ns", "v_in_v", "v_out_v", "frame_seq")
+    np.testing.assert_array_equal(table["t_ns"], adc.t_ns)
+    np.testing.assert_array_equal(table["v_out_v"], adc.channels["v_out_v"])  # bit for bit
+    np.testing.assert_array_equal(table["frame_seq"], np.repeat(np.arange(8), 250))
+
+
+def test_replay_order_is_by_acquisition_time_and_keeps_each_stream_in_order() -> None:
+    from record.mcapio import RecordedMessage
+
+    def message(key: str, publish_ms: int, index: int) -> RecordedMessage:
+        return RecordedMessage(key, "x", bytes([index]), 0, publish_ms * 1_000_000, index)
+
+    # File order is receive order: the status (stamped on receipt) stands before frames
+    # acquired before it.
+    file_order = [
+        message("a", 0, 0),
+        message("status", 25, 1),
+        message("a", 10, 2),
+        message("b", 10, 3),
+        message("a", 20, 4),
+        message("a", 30, 5),
+    ]
+    ordered = list(by_publish_time(iter(file_order), horizon_ns=1_000_000_000))
+    assert [m.sequence for m in ordered] == [0, 2, 3, 4, 1, 5]
+
+
+def test_control_commands_change_the_timeline() -> None:
+    timeline = Timeline(origin_ns=0, origin_log_ns=0, duration_ns=10**10, speed=1.0)
+    assert apply_command(timeline, "pause", "") is None and timeline.paused
+    assert apply_command(timeline, "speed", "4") is None and timeline.speed == 4.0
+    assert apply_command(timeline, "seek", "2.5") is None and timeline.seek_to_ns == 2_500_000_000
+    assert apply_command(timeline, "resume", "") is None and not timeline.paused
+    assert "not a number" in (apply_command(timeline, "speed", "fast") or "")
+    assert "unknown command" in (apply_command(timeline, "rewind", "") or "")
