@@ -97,6 +97,11 @@ def control_key(sensor: str, process: str) -> str:
     return f"{ROOT}/{_selector(sensor)}/control/{process}"
 
 
+def sensor_keys(sensor: str) -> str:
+    """``microforce/<sensor>/**``: every key of one sensor (what `record --sensor` records)."""
+    return f"{ROOT}/{_selector(sensor)}/**"
+
+
 def liveliness_key(process: str, host: str, pid: int) -> str:
     """The liveliness token a running process holds."""
     return f"{ROOT}/{PROCESS_SCOPE}/{process}/{_token(host)}/{pid}"

@@ -171,7 +171,8 @@ def pipeline(config: UpConfig) -> list[Child]:
         children.append(
             Child(
                 "record",
-                ("record", "-o", str(config.output)),
+                # --sensor: record's status names the sensor before data flows (the wait below)
+                ("record", "-o", str(config.output), "--sensor", config.sensor),
                 inputs=("adc", "truth", "deflection", "force")
                 if _available("estimate.cli")
                 else ("adc", "truth"),

@@ -53,6 +53,7 @@ MODEL_QUERY_SECS = 1.0
 class RecordConfig:
     output: Path
     key_exprs: tuple[str, ...] = (keys.ALL_KEYS,)
+    sensors: tuple[str, ...] = ()  # reported in status from the start
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
     flush_secs: float = 1.0
     rotation: Rotation = field(default_factory=Rotation)
@@ -83,6 +84,14 @@ def parse_args(argv: list[str] | None) -> RecordConfig:
         default=[],
         metavar="KEYEXPR",
         help=f"key expression to record, repeatable (default: {keys.ALL_KEYS})",
+    )
+    parser.add_argument(
+        "--sensor",
+        action="append",
+        default=[],
+        metavar="ID",
+        help="record every key of this sensor (microforce/ID/**), repeatable; its status is "
+        "published from the start, before any data arrives",
     )
     parser.add_argument(
         "--flush-secs",
@@ -118,7 +127,9 @@ def parse_args(argv: list[str] | None) -> RecordConfig:
         raise ConfigError(f"-o {output}: is a directory")
     if not output.parent.is_dir():
         raise ConfigError(f"-o {output}: directory {output.parent} does not exist")
-    key_exprs = tuple(args.key) or (keys.ALL_KEYS,)
+    sensors = tuple(keys.check_sensor(sensor) for sensor in args.sensor)
+    key_exprs = tuple(keys.sensor_keys(sensor) for sensor in sensors) + tuple(args.key)
+    key_exprs = key_exprs or (keys.ALL_KEYS,)
     for expr in key_exprs:
         try:
             zenoh.KeyExpr(expr)
@@ -131,6 +142,7 @@ def parse_args(argv: list[str] | None) -> RecordConfig:
     return RecordConfig(
         output=output,
         key_exprs=key_exprs,
+        sensors=sensors,
         zenoh=zenoh_options_from_args(args),
         flush_secs=args.flush_secs,
         rotation=rotation,
@@ -210,6 +222,8 @@ def run(config: RecordConfig) -> int:
 
     previous_hup = signal.signal(signal.SIGHUP, on_hup)
     board = StatusBoard(PROCESS)
+    for sensor in config.sensors:
+        board.sensor(sensor)
     try:
         with open_session(config.zenoh) as session, liveliness_token(session, PROCESS):
             run_metadata: dict[str, Any] = {

@@ -128,6 +128,7 @@ class Recorder:
         self.board = board
         self.rejected_keys = 0
         self.new_sensors: list[str] = []  # sensors seen for the first time, for the shell
+        self._seen_sensors: set[str] = set()
         self._routes: dict[str, tuple[str, StreamStats | None]] = {}
         writer.stats_provider = self.stats
 
@@ -141,7 +142,8 @@ class Recorder:
             route = ("reject", None)
         else:
             if info.kind in keys.STREAMS:
-                if info.sensor not in self.board.sensors:
+                if info.sensor not in self._seen_sensors:
+                    self._seen_sensors.add(info.sensor)
                     self.new_sensors.append(info.sensor)
                 name = info.prefix + info.kind
                 route = ("frame", self.board.sensor(info.sensor).stream(name, "in"))
