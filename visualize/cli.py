@@ -38,6 +38,7 @@ from visualize.viewer import RerunOutput, Sinks
 log = logging.getLogger("microforce")
 NAME = "visualize"
 DEFAULT_DECIMATE = 25
+DEFAULT_WINDOW_SECS = 10.0
 
 
 @dataclass(frozen=True)
@@ -48,7 +49,7 @@ class VisualizeConfig:
     input: Path | None = None
     sinks: Sinks = field(default_factory=Sinks)
     view: ViewConfig = field(default_factory=ViewConfig)
-    window_secs: float = 10.0
+    window_secs: float | None = 10.0
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
     model_path: Path | None = None
     ring_frames: int = 512
@@ -60,7 +61,9 @@ class VisualizeConfig:
     screenshot_size: tuple[int, int] = (1600, 1000)
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.window_secs) and self.window_secs > 0):
+        if self.window_secs is not None and not (
+            math.isfinite(self.window_secs) and self.window_secs > 0
+        ):
             raise ConfigError("--window-secs must be a positive number of seconds")
         if not 4 <= self.ring_frames <= 1_000_000:
             raise ConfigError("--ring-frames must be 4..1000000")
@@ -133,8 +136,9 @@ def parse_args(argv: list[str] | None) -> VisualizeConfig:
     view.add_argument(
         "--window-secs",
         type=float,
-        default=10.0,
-        help="live: the scrolling time window (default 10 s); a recording is shown whole",
+        default=None,
+        help="the scrolling time window before the cursor (live default 10 s; a recording "
+        "is shown whole unless this is given)",
     )
     view.add_argument(
         "--decimate",
@@ -218,7 +222,9 @@ def parse_args(argv: list[str] | None) -> VisualizeConfig:
             memory_limit=args.memory_limit,
         ),
         view=view_config,
-        window_secs=args.window_secs,
+        window_secs=args.window_secs
+        if args.window_secs is not None or args.input is not None
+        else DEFAULT_WINDOW_SECS,
         zenoh=zenoh_options_from_args(args),
         model_path=args.model,
         ring_frames=args.ring_frames,
@@ -336,9 +342,10 @@ class Visualiser:
         decimation = self.config.view.decimation_note(period_ns)
         rate_hz = 1e9 / period_ns
         window_ms = self.config.view.noise_window_samples * period_ns / 1e6
+        window = self.config.window_secs
         scroll = (
-            f"the last {self.config.window_secs:g} s (noise: a tenth of it)"
-            if self.live
+            f"the last {window:g} s before the cursor (noise: a tenth of it)"
+            if window is not None
             else "the whole recording"
         )
         return (
@@ -539,9 +546,8 @@ def run(config: VisualizeConfig) -> int:
         os.close(handle)
         temp_rrd = Path(name)
         sinks = Sinks(**{**sinks.__dict__, "save": temp_rrd})
-    window = config.window_secs if config.input is None else None
     try:
-        output = RerunOutput(sinks, window_secs=window)
+        output = RerunOutput(sinks, window_secs=config.window_secs)
         if output.serve_uri:
             log.info("serving the recording at %s", output.serve_uri)
         try:
