@@ -6,8 +6,9 @@ generator's noise (on V): mean, variance, normality, whiteness and spectrum, wit
 ``--update MODEL.toml`` writes noise.measurement_var_m2 and noise.input_var_v2 into a model
 file: the estimator's R and Q (Q = B Bᵀ σ²_V). ``--live`` asks the running estimator to
 re-characterise from its next ``--samples`` samples instead (a query on
-``microforce/<s>/control/estimate``, payload ``{"command": "characterize", "samples": N}``).
-See docs/calibration.md.
+``microforce/<s>/control/estimate``, payload ``{"command": "characterize", "samples": N}``),
+and with ``--every SECS`` keeps asking, periodically, until stopped (or ``--count`` times):
+the paper's periodic re-characterisation. See docs/calibration.md.
 """
 
 from __future__ import annotations
@@ -21,11 +22,11 @@ from typing import Any
 from bus.cli import parser_for
 from bus.errors import ConfigError
 from bus.model import Model, load_model
-from bus.process import run_main
-from bus.session import ZenohOptions, add_zenoh_arguments, zenoh_options_from_args
+from bus.process import Stopper, run_main
+from bus.session import ZenohOptions, add_zenoh_arguments, open_session, zenoh_options_from_args
 from estimate.noise import NoiseReport, characterize_arrays
 from estimate.sysid import read_session
-from estimate.tare import ControlError, control_query
+from estimate.tare import ControlError, send_command
 
 DEFAULT_LIVE_SAMPLES = 25_000
 
@@ -43,6 +44,8 @@ class CharacterizeConfig:
     lags: int = 25
     samples: int = DEFAULT_LIVE_SAMPLES
     timeout_secs: float | None = None
+    every_secs: float | None = None
+    count: int | None = None
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
     as_json: bool = False
 
@@ -63,6 +66,14 @@ class CharacterizeConfig:
             raise ConfigError("--duration must be a positive number of seconds")
         if not 1000 <= self.samples <= 100_000_000:
             raise ConfigError("--samples must be 1000..1e8")
+        if (self.every_secs is not None or self.count is not None) and not self.live:
+            raise ConfigError("--every and --count need --live")
+        if self.every_secs is not None and not (
+            math.isfinite(self.every_secs) and self.every_secs > 0
+        ):
+            raise ConfigError("--every must be a positive number of seconds")
+        if self.count is not None and self.count < 1:
+            raise ConfigError("--count must be at least 1")
 
 
 def parse_args(argv: list[str] | None) -> CharacterizeConfig:
@@ -99,6 +110,19 @@ def parse_args(argv: list[str] | None) -> CharacterizeConfig:
         help=f"--live: samples to characterise from (default {DEFAULT_LIVE_SAMPLES})",
     )
     parser.add_argument("--timeout", type=float, default=None, metavar="SECS", help="--live wait")
+    parser.add_argument(
+        "--every",
+        type=float,
+        default=None,
+        metavar="SECS",
+        help="--live: re-characterise every SECS seconds until stopped (one line each)",
+    )
+    parser.add_argument(
+        "--count",
+        type=int,
+        default=None,
+        help="--live: stop after this many (default 1, or until stopped with --every)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
@@ -114,6 +138,8 @@ def parse_args(argv: list[str] | None) -> CharacterizeConfig:
         lags=args.lags,
         samples=args.samples,
         timeout_secs=args.timeout,
+        every_secs=args.every,
+        count=args.count,
         zenoh=zenoh_options_from_args(args),
         as_json=args.json,
     )
@@ -166,36 +192,55 @@ def _line(name: str, noise: dict[str, Any], unit: str) -> list[str]:
     ]
 
 
+def live_result(config: CharacterizeConfig, sensor: str, reply: dict[str, Any]) -> dict[str, Any]:
+    """Check one live reply, store it if asked, and return what to print."""
+    if not isinstance(reply.get("measurement_noise_var_m2"), int | float):
+        raise ControlError(f"the estimator's reply has no measurement_noise_var_m2: {reply}")
+    result: dict[str, Any] = {"source": "live", "sensor": sensor, **reply}
+    if config.update is not None:
+        current = load_model(config.update)
+        update_model(
+            config.update,
+            float(reply["measurement_noise_var_m2"]),
+            float(reply.get("input_noise_var_v2", current.input_var_v2)),
+        )
+        result["model_file"] = str(config.update)
+    return result
+
+
+def run_live(config: CharacterizeConfig) -> int:
+    """Ask the estimator once, or every --every seconds until stopped or --count replies."""
+    sensor = config.sensor or "s1"
+    timeout = config.timeout_secs or 10.0 + config.samples * 4e-5 * 2
+    count = config.count if config.count is not None else (None if config.every_secs else 1)
+    command = {"command": "characterize", "samples": config.samples}
+    stopper = Stopper().install()
+    done = 0
+    try:
+        with open_session(config.zenoh) as session:
+            while count is None or done < count:
+                reply = send_command(session, stopper, sensor, command, timeout_secs=timeout)
+                result = live_result(config, sensor, reply)
+                done += 1
+                if config.as_json:
+                    print(json.dumps(result, allow_nan=False), flush=True)
+                else:
+                    print(
+                        f"sensor {sensor} (live): measurement noise variance "
+                        f"{result['measurement_noise_var_m2']:.4g} m²"
+                        + (f", stored in {config.update}" if config.update else ""),
+                        flush=True,
+                    )
+                if (count is None or done < count) and not stopper.sleep(config.every_secs or 0):
+                    break
+    finally:
+        stopper.restore()
+    return 0
+
+
 def run(config: CharacterizeConfig) -> int:
     if config.live:
-        sensor = config.sensor or "s1"
-        timeout = config.timeout_secs or 10.0 + config.samples * 4e-5 * 2
-        reply = control_query(
-            config.zenoh,
-            sensor,
-            {"command": "characterize", "samples": config.samples},
-            timeout_secs=timeout,
-        )
-        if not isinstance(reply.get("measurement_noise_var_m2"), int | float):
-            raise ControlError(f"the estimator's reply has no measurement_noise_var_m2: {reply}")
-        result: dict[str, Any] = {"source": "live", "sensor": sensor, **reply}
-        if config.update is not None:
-            current = load_model(config.update)
-            update_model(
-                config.update,
-                float(reply["measurement_noise_var_m2"]),
-                float(reply.get("input_noise_var_v2", current.input_var_v2)),
-            )
-            result["model_file"] = str(config.update)
-        if config.as_json:
-            print(json.dumps(result, allow_nan=False))
-        else:
-            print(
-                f"sensor {sensor} (live): measurement noise variance "
-                f"{result['measurement_noise_var_m2']:.4g} m²"
-                + (f", stored in {config.update}" if config.update else "")
-            )
-        return 0
+        return run_live(config)
     report, sensor = characterize_recording(config)
     data = report.to_dict()
     result = {"source": str(config.recording), "sensor": sensor, **data}

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zenoh
 
 from bus import keys
 from bus.cli import parser_for
@@ -45,6 +46,30 @@ class ControlError(MicroforceError, RuntimeError):
     """A control query got no reply, or the process refused the command."""
 
 
+def send_command(
+    session: zenoh.Session,
+    stopper: Stopper,
+    sensor: str,
+    command: dict[str, Any],
+    *,
+    timeout_secs: float,
+    process: str = CONTROL_PROCESS,
+) -> dict[str, Any]:
+    """Send one command to a process's control queryable on an open session; its reply."""
+    key = keys.control_key(sensor, process)
+    with stopper.waiting():
+        replies = session.get(key, payload=json.dumps(command), timeout=timeout_secs)
+        for reply in replies:
+            if reply.ok is None:
+                text = reply.err.payload.to_string() if reply.err is not None else "?"
+                raise ControlError(f"{key}: the {process} replied with an error: {text}")
+            return _parse_reply(key, reply.ok.payload.to_bytes())
+    raise ControlError(
+        f"no reply on {key} within {timeout_secs:g} s: is `microforce {process}` running "
+        f"for sensor {sensor}, and reachable?"
+    )
+
+
 def control_query(
     options: ZenohOptions,
     sensor: str,
@@ -53,23 +78,15 @@ def control_query(
     timeout_secs: float,
     process: str = CONTROL_PROCESS,
 ) -> dict[str, Any]:
-    """Send one command to a process's control queryable and return its JSON reply."""
-    key = keys.control_key(sensor, process)
+    """Open a session, send one command (`send_command`) and return the reply."""
     stopper = Stopper().install()
     try:
-        with open_session(options) as session, stopper.waiting():
-            replies = session.get(key, payload=json.dumps(command), timeout=timeout_secs)
-            for reply in replies:
-                if reply.ok is None:
-                    text = reply.err.payload.to_string() if reply.err is not None else "?"
-                    raise ControlError(f"{key}: the {process} replied with an error: {text}")
-                return _parse_reply(key, reply.ok.payload.to_bytes())
+        with open_session(options) as session:
+            return send_command(
+                session, stopper, sensor, command, timeout_secs=timeout_secs, process=process
+            )
     finally:
         stopper.restore()
-    raise ControlError(
-        f"no reply on {key} within {timeout_secs:g} s: is `microforce {process}` running "
-        f"for sensor {sensor}, and reachable?"
-    )
 
 
 def _parse_reply(key: str, payload: bytes) -> dict[str, Any]:

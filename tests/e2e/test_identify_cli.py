@@ -107,6 +107,20 @@ def test_characterize_cli_prints_json_and_updates_a_model(
     assert text.returncode == 0 and "gaussian" in text.stdout and "white" in text.stdout
 
 
+@pytest.fixture(scope="module")
+def bad_inputs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    where = tmp_path_factory.mktemp("bad")
+    return {
+        "quiet": write_recording(where / "q.mcap", 0.2, seed=33),
+        "step": write_recording(
+            where / "s.mcap", 0.2, seed=34, voltage=parse_profile("step:15@0.1")
+        ),
+        "clipped": write_recording(
+            where / "c.mcap", 0.2, seed=35, voltage=parse_profile("step:25@0.1")
+        ),
+    }
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -118,21 +132,14 @@ def test_characterize_cli_prints_json_and_updates_a_model(
         (["characterize", "{step}"], "no input"),
         (["characterize"], "--live"),
         (["tare", "{quiet}"], "--model"),
+        (["characterize", "{quiet}", "--every", "1"], "--live"),
+        (["report", "{quiet}", "-o", "{quiet}.d", "--static", "1:2"], "static window"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(
-    launcher: Launcher, tmp_path: Path, args: list[str], message: str
+    launcher: Launcher, bad_inputs: dict[str, Path], args: list[str], message: str
 ) -> None:
-    files = {
-        "quiet": write_recording(tmp_path / "q.mcap", 0.2, seed=33),
-        "step": write_recording(
-            tmp_path / "s.mcap", 0.2, seed=34, voltage=parse_profile("step:15@0.1")
-        ),
-        "clipped": write_recording(
-            tmp_path / "c.mcap", 0.2, seed=35, voltage=parse_profile("step:25@0.1")
-        ),
-    }
-    argv = [a.format(**{k: str(v) for k, v in files.items()}) for a in args]
+    argv = [a.format(**{k: str(v) for k, v in bad_inputs.items()}) for a in args]
     result = launcher.run(*argv, timeout_secs=60)
     assert result.returncode == 2, result.stderr
     lines = result.stderr.strip().splitlines()

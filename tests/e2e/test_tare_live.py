@@ -61,14 +61,17 @@ def test_tare_and_characterize_live_through_the_running_estimator(
             10,
             "the offset in the estimator's status",
         )
+        # Periodic re-characterisation: twice, 0.2 s apart, each reply on its own line.
         characterize = launcher.run(
-            "characterize", "--live", "--samples", "25000", "--update", str(model_file),
-            "--json", *net,
+            "characterize", "--live", "--samples", "25000", "--every", "0.2", "--count", "2",
+            "--update", str(model_file), "--json", *net,
         )  # fmt: skip
         assert characterize.returncode == 0, characterize.stderr
-        found = json.loads(characterize.stdout)
-        assert_allclose(found["measurement_noise_var_m2"], 9.02e-14, rtol=0.1)
-        assert load_model(model_file).measurement_var_m2 == found["measurement_noise_var_m2"]
+        replies = [json.loads(line) for line in characterize.stdout.splitlines()]
+        assert len(replies) == 2
+        for found in replies:
+            assert_allclose(found["measurement_noise_var_m2"], 9.02e-14, rtol=0.1)
+        assert load_model(model_file).measurement_var_m2 == replies[-1]["measurement_noise_var_m2"]
         assert recorder.stop() == 0, recorder.stderr()
     recorded = [json.loads(m.payload) for m in read_messages(recording, keys=[status_key])]
     assert any(s.get("info", {}).get("offset_n") == reply["offset_n"] for s in recorded)
