@@ -147,6 +147,13 @@ def run(argv: list[str]) -> dict[str, Any]:
     parser.add_argument("--frame-ms", type=float, default=1.0, help="adc frame length (ms)")
     parser.add_argument("--warmup-secs", type=float, default=1.0)
     parser.add_argument("--where", choices=("auto", "netns", "loopback"), default="auto")
+    parser.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        metavar="FILE.json5",
+        help="a Zenoh config for every process (e.g. to try transport settings)",
+    )
     args = parser.parse_args(argv)
     if not (0 < args.warmup_secs < args.secs <= 600):
         raise ConfigError("--secs must be in (--warmup-secs, 600]")
@@ -156,13 +163,16 @@ def run(argv: list[str]) -> dict[str, Any]:
     hosts = Hosts(netns=netns)
     port = 7447 if netns else _free_port()
     router_ep = f"tcp/{hosts.address['router']}:{port}"
-    connect = ["--connect", router_ep]
+    extra = ["--zenoh-config", str(args.zenoh_config.resolve())] if args.zenoh_config else []
+    connect = ["--connect", router_ep, *extra]
     mf = [PYTHON, "-m", "bus.cli"]
     me = [PYTHON, "-m", "deploy.bench"]
     frame_len_ns = round(args.frame_ms * 1e6)
     try:
         hosts.setup()
-        router = hosts.start("router", [*mf, "router", "--listen", router_ep], "router")
+        router = hosts.start(
+            "router", [*mf, "router", "--mode", "router", "--listen", router_ep, *extra], "router"
+        )
         probe = [*me, "open", *connect]
         deadline = time.monotonic() + 20
         while subprocess.run(
@@ -283,7 +293,7 @@ def _helper(argv: list[str]) -> int:
     import zenoh
 
     from bus.frame import decode_frame
-    from bus.process import Stopper
+    from bus.process import Stopper, StopRequested
     from bus.session import add_zenoh_arguments, open_session, zenoh_options_from_args
 
     parser = argparse.ArgumentParser(prog="deploy.bench")
@@ -319,15 +329,17 @@ def _helper(argv: list[str]) -> int:
         sub = session.declare_subscriber(args.key, zenoh.handlers.FifoChannel(65536))
         print("ready", flush=True)
         values: list[int] = []
-        end = time.monotonic() + args.secs
+        # A blocking receive (not a polling loop, which would take the CPU the pipeline
+        # needs); SIGTERM, or the alarm at --secs, ends it.
+        signal.setitimer(signal.ITIMER_REAL, args.secs)
+        signal.signal(signal.SIGALRM, lambda *_: stopper.request("--secs elapsed"))
         try:
-            while time.monotonic() < end and not stopper.requested:
-                if args.count and len(values) >= args.count:
+            while not (args.count and len(values) >= args.count):
+                try:
+                    with stopper.waiting():
+                        sample = sub.recv()
+                except StopRequested:
                     break
-                sample = sub.try_recv()
-                if sample is None:
-                    time.sleep(0.0002)
-                    continue
                 now = time.time_ns()
                 payload = sample.payload.to_bytes()
                 if args.raw:
