@@ -223,16 +223,28 @@ class NoiseReport:
         }
 
 
-def input_moves(v_in_v: FloatArray, *, robust_sigmas: float = 10.0) -> bool:
-    """True if the actuator voltage moves beyond its noise (a step, a PRBS, a ramp is on).
+INPUT_AUTOCORRELATION = 0.8
 
-    The noise σ is estimated from the first differences, robustly (1.4826 × their median
-    absolute value / √2), which a step or a PRBS's few jumps do not move; more than 0.1 % of
-    the samples farther than `robust_sigmas` of it from the median counts as an input.
+
+def input_moves(v_in_v: FloatArray, *, robust_sigmas: float = 10.0) -> bool:
+    """True if the actuator voltage carries an input (a step, a PRBS, a sine, a chirp).
+
+    Either of two signs: more than 0.1 % of the samples farther than `robust_sigmas` noise σ
+    from the median, σ estimated robustly from the first differences (1.4826 × their median
+    absolute value / √2, which the few jumps of a step or a PRBS do not move); or a lag-1
+    autocorrelation above 0.8, which a smooth input has and white generator noise has not
+    (a fast chirp moves the differences' median, but not that).
     """
-    sigma = noise_sigma(v_in_v)
-    far = np.abs(v_in_v - np.median(v_in_v)) > robust_sigmas * max(sigma, 1e-12)
-    return bool(np.mean(far) > 1e-3)
+    v = np.asarray(v_in_v, dtype=np.float64)
+    sigma = noise_sigma(v)
+    far = np.abs(v - np.median(v)) > robust_sigmas * max(sigma, 1e-12)
+    return bool(np.mean(far) > 1e-3) or lag1_autocorrelation(v) > INPUT_AUTOCORRELATION
+
+
+def lag1_autocorrelation(x: FloatArray) -> float:
+    d = np.asarray(x, dtype=np.float64) - np.mean(x)
+    energy = float(d @ d)
+    return float(d[1:] @ d[:-1]) / energy if energy > 0 else 0.0
 
 
 def noise_sigma(x: FloatArray) -> float:
@@ -241,11 +253,12 @@ def noise_sigma(x: FloatArray) -> float:
 
 
 def check_no_input(v_in_v: FloatArray) -> None:
-    """Raise ConfigError if the actuator voltage moves beyond its noise (see `input_moves`)."""
+    """Raise ConfigError if the actuator voltage carries an input (see `input_moves`)."""
     if input_moves(v_in_v):
         raise ConfigError(
             f"the actuator voltage moves over {float(np.ptp(v_in_v)):.4g} V (noise σ about "
-            f"{noise_sigma(v_in_v):.3g} V): characterize needs a recording (or a "
+            f"{noise_sigma(v_in_v):.3g} V, lag-1 autocorrelation "
+            f"{lag1_autocorrelation(v_in_v):.2f}): characterize needs a recording (or a "
             "--start/--duration window) with no input"
         )
 

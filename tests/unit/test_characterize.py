@@ -95,6 +95,10 @@ def test_a_recording_with_an_input_is_refused_but_its_quiet_window_is_used(
         characterize(path)
     found = characterize(path, duration_s=0.07)  # the 1750 samples before the step
     assert_allclose(found["measurement_noise_var_m2"], PAPER.measurement_var_m2, rtol=0.15)
+    for profile in ("chirp:5:100:2000", "prbs:1", "sine:0.01:50"):
+        moving = write_recording(tmp_path / "m.mcap", 0.1, voltage=parse_profile(profile), seed=28)
+        with pytest.raises(ConfigError, match="no input"):
+            characterize(moving)
 
 
 def test_the_pure_core_sees_what_the_noise_is() -> None:

@@ -199,3 +199,14 @@ def test_the_model_file_keeps_the_fit_in_a_well_conditioned_realisation(
     assert "low-pass" in model.description
     assert model.extra["identified_method"] == "armax"
     assert_allclose(model.offset_v, result.fit.offset * model.volts_per_m)
+
+
+@pytest.mark.parametrize("profile", ["prbs:5", "chirp:5:100:2000"])
+def test_a_prbs_or_a_chirp_identifies_the_cantilever_too(tmp_path: Path, profile: str) -> None:
+    recording = write_recording(tmp_path / "x.mcap", 0.6, voltage=parse_profile(profile), seed=13)
+    result = run_identification(IdentifyConfig(recording=recording))
+    truth = paper_model()
+    resonance = result.fit.resonance()
+    assert resonance is not None
+    assert_allclose(resonance.frequency_hz, truth.resonance().frequency_hz, rtol=0.01)
+    assert_allclose(result.fit.static_gain, truth.static_gain_m_per_v, rtol=0.02)
