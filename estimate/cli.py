@@ -57,7 +57,7 @@ class EstimateConfig:
     smoother: bool = False
     input_path: Path | None = None
     output_path: Path | None = None
-    block: int = 32
+    block: int = 50
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
     status_interval_secs: float = 1.0
 
@@ -124,7 +124,7 @@ def parse_args(argv: list[str] | None) -> EstimateConfig:
         help="offline: fixed-interval (RTS) smoothing instead of the causal filter",
     )
     parser.add_argument(
-        "--block", type=int, default=32, help="steady-state sub-block length, samples"
+        "--block", type=int, default=50, help="steady-state sub-block length, samples"
     )
     add_zenoh_arguments(parser)
     args = parser.parse_args(_estimator_mode_synonym(argv))

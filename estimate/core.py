@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from types import MappingProxyType
 
 import numpy as np
 import numpy.typing as npt
@@ -81,17 +82,21 @@ class SensorEstimator:
 
     sensor: str
     design: Design
-    block: int = 32
+    block: int = 50
     resets: int = 0
     frames: int = 0
     runner: KalmanRunner = field(init=False)
     offset_n: float = field(init=False)
+    _period_ns: float = field(default=0.0, init=False)
+    _period_tol_ns: float = field(default=0.0, init=False)
     _last_seq: int | None = field(default=None, init=False)
     _next_t0_ns: int | None = field(default=None, init=False)
     _pending: list[Accumulator] = field(default_factory=list, init=False)
 
     def __post_init__(self) -> None:
         keys.check_sensor(self.sensor)
+        self._period_ns = self.design.model.period_s * 1e9
+        self._period_tol_ns = max(PERIOD_TOL_NS, 1e-6 * self._period_ns)
         self.runner = KalmanRunner(self.design, block=self.block)
         self.offset_n = self.design.model.offset_n
 
@@ -106,8 +111,9 @@ class SensorEstimator:
     # --- the data path ---------------------------------------------------------------------
     def check(self, frame: Frame) -> Rejection | None:
         """Why `frame` cannot be filtered, or None if it can."""
-        missing = [c for c in ("v_in_v", "v_out_v") if c not in frame.channels]
-        if missing:
+        channels = frame.channels
+        if "v_in_v" not in channels or "v_out_v" not in channels:
+            missing = [c for c in ("v_in_v", "v_out_v") if c not in channels]
             return Rejection(
                 "channels",
                 f"seq {frame.seq}: no {' or '.join(missing)} channel "
@@ -118,20 +124,22 @@ class SensorEstimator:
                 "clipped",
                 f"seq {frame.seq}: FLAG_CLIPPED: an ADC input sat on a rail; not filtered",
             )
-        expected_ns = self.design.model.period_s * 1e9
-        if abs(frame.period_ns - expected_ns) > max(PERIOD_TOL_NS, 1e-6 * expected_ns):
+        expected_ns = self._period_ns
+        if abs(frame.period_ns - expected_ns) > self._period_tol_ns:
             return Rejection(
                 "period",
                 f"seq {frame.seq}: sample period {frame.period_ns} ns does not match the "
                 f"model's {expected_ns:g} ns ({self.design.model.name})",
             )
-        for name in ("v_in_v", "v_out_v"):
-            values = frame.channels[name]
-            if not np.all(np.isfinite(values)):
+        v_in, v_out = channels["v_in_v"], channels["v_out_v"]
+        # A sum is finite when every sample is (or it overflowed: then look closer).
+        if not math.isfinite(float(v_in.sum()) + float(v_out.sum())):
+            for name, values in (("v_in_v", v_in), ("v_out_v", v_out)):
                 bad = int(np.count_nonzero(~np.isfinite(values)))
-                return Rejection(
-                    "non_finite", f"seq {frame.seq}: {bad} NaN/inf sample(s) in {name}"
-                )
+                if bad:
+                    return Rejection(
+                        "non_finite", f"seq {frame.seq}: {bad} NaN/inf sample(s) in {name}"
+                    )
         return None
 
     def invalidate(self) -> None:
@@ -248,14 +256,23 @@ class SensorEstimator:
 
 
 def derived_frame(adc: Frame, channels: dict[str, FloatArray]) -> Frame:
-    """A derived frame carrying the seq and times of the adc frame it comes from."""
-    return Frame(
-        sensor=adc.sensor,
-        seq=adc.seq,
-        t0_ns=adc.t0_ns,
-        period_ns=adc.period_ns,
-        channels=channels,
-    )
+    """A derived frame carrying the seq and times of the adc frame it comes from.
+
+    Every field but the channels comes from `adc`, already validated, and the channels are
+    the filter's float64 outputs of adc's length under fixed names; so the frame is built
+    without running `Frame`'s validation again (a third of the frame path's per-frame cost).
+    tests/unit/test_estimator_core.py checks it equals a validated Frame.
+    """
+    frame = object.__new__(Frame)
+    put = object.__setattr__
+    put(frame, "sensor", adc.sensor)
+    put(frame, "seq", adc.seq)
+    put(frame, "t0_ns", adc.t0_ns)
+    put(frame, "period_ns", adc.period_ns)
+    put(frame, "channels", MappingProxyType(channels))
+    put(frame, "flags", 0)
+    put(frame, "n_samples", adc.n_samples)
+    return frame
 
 
 def new_estimator(
@@ -264,7 +281,7 @@ def new_estimator(
     mode: str,
     *,
     random_walk_n2_per_sample: float | None = None,
-    block: int = 32,
+    block: int = 50,
 ) -> SensorEstimator:
     """A sensor's estimator for `model` in `mode` (the design is shared between sensors)."""
     d = design(model, mode, random_walk_n2_per_sample=random_walk_n2_per_sample)

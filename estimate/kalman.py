@@ -40,6 +40,8 @@ SWITCH_TOL = 1e-12
 """Relative distance ‖K(k) - K∞‖/‖K∞‖ below which the time-varying gain counts as converged."""
 MAX_SCHEDULE = 200_000
 POLISH_STEPS = 20_000
+MAX_SUB_BLOCKS = 64
+"""Sub-blocks per step of the block recursion (longer inputs are cut into such chunks)."""
 PRIOR_INPUT_V = 10.0
 """Prior on the state at start-up: the spread a white actuator voltage of this RMS would give."""
 PRIOR_FORCE_N = 0.1
@@ -105,9 +107,10 @@ class Design:
 
     def measurement_m(self, v_out_v: FloatArray) -> FloatArray:
         """z = (v_out_v - offset_v) / volts_per_m: the measured deflection in metres."""
-        return (np.asarray(v_out_v, dtype=np.float64) - self.model.offset_v) / (
-            self.model.volts_per_m
-        )
+        volts = np.asarray(v_out_v, dtype=np.float64)
+        if self.model.offset_v:
+            volts = volts - self.model.offset_v
+        return volts * (1.0 / self.model.volts_per_m)
 
     def initial_state(self, u0: float) -> FloatArray:
         """The equilibrium of the plant under a constant input u0 (no force): X0 = (I-A)⁻¹ B u0.
@@ -358,11 +361,12 @@ def _coordinates(
 class BlockLti:
     """Runs p(k+1) = Ā p(k) + Ḡ w(k), y(k) = C̄ p(k) + D̄ w(k) over whole blocks, exactly.
 
-    A frame is cut into sub-blocks of L samples. Within a sub-block the response is a
+    The input is cut into sub-blocks of L samples. Within a sub-block the response is a
     lower block-triangular Toeplitz matrix of Markov parameters (C̄ Ā^(i-j-1) Ḡ, D̄ on the
     diagonal) applied to the inputs, plus the free response of its initial state
-    (C̄ Ā^i p0); all the sub-blocks of a frame go through one matrix product, and only the
-    carried state steps from one sub-block to the next. No per-sample Python.
+    (C̄ Ā^i p0). All the sub-blocks go through one matrix product; their initial states
+    follow from one more (the states carried between sub-blocks form a block-triangular
+    system of the same kind). No per-sample Python, a dozen numpy calls per block.
     """
 
     def __init__(
@@ -372,7 +376,7 @@ class BlockLti:
         Cbar: FloatArray,
         Dbar: FloatArray,
         *,
-        block: int = 32,
+        block: int = 50,
     ) -> None:
         self.Abar, self.Gbar, self.Cbar, self.Dbar = Abar, Gbar, Cbar, Dbar
         self.n, self.m = Gbar.shape
@@ -388,41 +392,80 @@ class BlockLti:
         h[0] = Dbar
         for d in range(1, L):
             h[d] = Cbar @ powers[d - 1] @ Gbar
-        T = np.zeros((L, q, L, m))
+        # Inputs are laid out channel-major within a sub-block: column c L + j.
+        T = np.zeros((L, q, m, L))
         for d in range(L):
             for j in range(L - d):
-                T[j + d, :, j, :] = h[d]
-        self._Tt = np.ascontiguousarray(T.reshape(L * q, L * m).T)  # (L m, L q)
+                T[j + d, :, :, j] = h[d]
+        Tt = T.reshape(L * q, m * L).T  # (m L, L q)
         # End state of a sub-block from its inputs: Σ_j Ā^(L-1-j) Ḡ w_j.
-        S = np.concatenate([powers[L - 1 - j] @ Gbar for j in range(L)], axis=1)  # (n, L m)
+        S = np.stack([powers[L - 1 - j] @ Gbar for j in range(L)], axis=2)  # (n, m, L)
         self._S = S
-        self._St = np.ascontiguousarray(S.T)
+        # One product gives both: [zero-state outputs | zero-state end states].
+        self._TSt = np.ascontiguousarray(np.hstack([Tt, S.reshape(n, m * L).T]))
         free = np.concatenate([Cbar @ powers[i] for i in range(L)], axis=0)  # (L q, n)
         self._Ot = np.ascontiguousarray(free.T)
         self._AL = powers[L]
+        self._two_level: dict[int, tuple[FloatArray, FloatArray]] = {}
 
-    def run(self, p0: FloatArray, W: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Outputs (N, q) and the state after the last sample, for inputs W (N, m) from p0."""
-        N = W.shape[0]
-        L, m, q = self.L, self.m, self.q
+    def _between_blocks(self, nb: int) -> tuple[FloatArray, FloatArray]:
+        """(Φ, Ψ): the start states of sub-blocks 0..nb (nb + 1 of them, the last being the
+        end state) = Φ p0 + Ψ E, E the zero-state end states; Φ = [Ā^(Lb)], Ψ lower
+        block-triangular with Ā^(L(b-1-c)). Cached per nb."""
+        found = self._two_level.get(nb)
+        if found is None:
+            n = self.n
+            powers = [np.eye(n)]
+            for _ in range(nb):
+                powers.append(self._AL @ powers[-1])
+            Phi = np.concatenate(powers, axis=0)  # ((nb + 1) n, n)
+            Psi = np.zeros(((nb + 1) * n, nb * n))
+            for b in range(1, nb + 1):
+                for c in range(b):
+                    Psi[b * n : (b + 1) * n, c * n : (c + 1) * n] = powers[b - 1 - c]
+            found = (np.ascontiguousarray(Phi), np.ascontiguousarray(Psi))
+            if len(self._two_level) < MAX_SUB_BLOCKS:
+                self._two_level[nb] = found
+        return found
+
+    def run(self, p0: FloatArray, inputs: tuple[FloatArray, ...]) -> tuple[FloatArray, FloatArray]:
+        """Outputs (N, q) and the state after the last sample, for the m input channels (each
+        a 1-D array of N samples) from the state p0."""
+        count = inputs[0].shape[0]
+        chunk = MAX_SUB_BLOCKS * self.L
+        if count <= chunk:
+            return self._run(p0, inputs, count)
+        parts = []
+        p = np.asarray(p0, dtype=np.float64)
+        for start in range(0, count, chunk):
+            part = tuple(x[start : start + chunk] for x in inputs)
+            Y, p = self._run(p, part, part[0].shape[0])
+            parts.append(Y)
+        return np.concatenate(parts), p
+
+    def _run(
+        self, p0: FloatArray, inputs: tuple[FloatArray, ...], N: int
+    ) -> tuple[FloatArray, FloatArray]:
+        L, q, n = self.L, self.q, self.n
         nb = -(-N // L)
         pad = nb * L - N
-        Wp = np.concatenate([W, np.zeros((pad, m))]) if pad else W
-        Wb = Wp.reshape(nb, L * m)
-        Y = Wb @ self._Tt  # zero-state responses, (nb, L q)
-        E = Wb @ self._St  # zero-state end states, (nb, n)
-        starts = np.empty((nb, self.n))
-        p = np.asarray(p0, dtype=np.float64)
-        AL = self._AL
-        for b in range(nb - 1):
-            starts[b] = p
-            p = AL @ p + E[b]
-        starts[nb - 1] = p
-        Y += starts @ self._Ot
-        r = L - pad
-        # Final state after the r real samples of the last sub-block.
-        last = Wb[nb - 1, : r * m]
-        p_end = self._powers[r] @ p + self._S[:, (L - r) * m :] @ last
+        if pad:
+            inputs = tuple(np.concatenate([x, np.zeros(pad)]) for x in inputs)
+        Wb = np.concatenate([x.reshape(nb, L) for x in inputs], axis=1)  # (nb, m L)
+        YE = Wb @ self._TSt  # zero-state outputs and end states, (nb, L q + n)
+        Phi, Psi = self._between_blocks(nb)
+        starts = Phi @ p0 + Psi @ YE[:, L * q :].reshape(-1)  # ((nb + 1) n,)
+        Y = YE[:, : L * q] + starts[: nb * n].reshape(nb, n) @ self._Ot
+        if pad:
+            # The end state after the r real samples of the last sub-block.
+            r = L - pad
+            last = np.stack([x[(nb - 1) * L : (nb - 1) * L + r] for x in inputs])  # (m, r)
+            tail = self._S[:, :, L - r :]  # (n, m, r)
+            p_end = self._powers[r] @ starts[(nb - 1) * n : nb * n] + np.einsum(
+                "imj,mj->i", tail, last
+            )
+        else:
+            p_end = starts[nb * n :]
         return Y.reshape(nb * L, q)[:N], p_end
 
 
@@ -442,7 +485,7 @@ class KalmanRunner:
     straddle the switch. The state carried between calls is the prior X⁻ (after predict).
     """
 
-    def __init__(self, d: Design, *, rows: FloatArray | None = None, block: int = 32) -> None:
+    def __init__(self, d: Design, *, rows: FloatArray | None = None, block: int = 50) -> None:
         self.design = d
         n = d.n
         I_KH = np.eye(n) - np.outer(d.K, d.H[0])
@@ -474,19 +517,20 @@ class KalmanRunner:
         d = self.design
         N = u.shape[0]
         q = self.rows.shape[0]
-        values = np.empty((N, q))
-        sigmas = np.empty((N, q))
-        innovation = np.empty(N)
         if self.x_prior is None:
             self.x_prior = d.initial_state(float(u[0]))
         M = len(d.schedule.K)
-        i = 0
-        if self.k < M:
-            i = min(N, M - self.k)
-            self.x_prior = self._time_varying(u[:i], z[:i], values, sigmas, innovation)
+        if self.k >= M:  # converged: the whole block in one go, no copies
+            Y, self.x_prior = self._engine.run(self.x_prior, (z, u))
+            self.k += N
+            return FilterOutput(Y[:, :q], np.broadcast_to(self._steady_sigmas, (N, q)), Y[:, q])
+        values = np.empty((N, q))
+        sigmas = np.empty((N, q))
+        innovation = np.empty(N)
+        i = min(N, M - self.k)
+        self.x_prior = self._time_varying(u[:i], z[:i], values, sigmas, innovation)
         if i < N:
-            W = np.column_stack([z[i:], u[i:]])
-            Y, self.x_prior = self._engine.run(self.x_prior, W)
+            Y, self.x_prior = self._engine.run(self.x_prior, (z[i:], u[i:]))
             values[i:] = Y[:, :q]
             innovation[i:] = Y[:, q]
             sigmas[i:] = self._steady_sigmas

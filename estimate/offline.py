@@ -126,8 +126,9 @@ def smooth(d: Design, X: FloatArray, u: FloatArray) -> tuple[FloatArray, FloatAr
         # Steady stretch M..N-2: J constant, Xs(k) = J Xs(k+1) + (I - J A) X(k) - J B u(k).
         J = linalg.solve(d.P_prior.T, A @ d.P_post.T).T  # J = P Aᵀ (P⁻)⁻¹
         D = X[M : N - 1] @ (np.eye(n) - J @ A).T - np.outer(u[M : N - 1], J @ B)
-        engine = BlockLti(J, np.eye(n), J, np.eye(n), block=32)
-        Y, _ = engine.run(Xs[-1], np.ascontiguousarray(D[::-1]))
+        engine = BlockLti(J, np.eye(n), J, np.eye(n), block=50)
+        reversed_inputs = tuple(np.ascontiguousarray(D[::-1, i]) for i in range(n))
+        Y, _ = engine.run(Xs[-1], reversed_inputs)
         Xs[M : N - 1] = Y[::-1]
         # Covariance: the same recursion until it has converged, then constant.
         while k >= M:

@@ -102,17 +102,17 @@ def test_frame_path_equals_a_filterpy_loop_to_1e_12_through_the_switch(mode: str
             assert_allclose(jump, np.diff(reference[M - 2 : M + 2, c]), atol=1e-12 * scale)
 
 
-@pytest.mark.parametrize("length", [1, 7, 31, 32, 33, 250, 1000])
+@pytest.mark.parametrize("length", [1, 7, 49, 50, 51, 250, 1000, 3201, 3250 * 2 + 17])
 def test_block_recursion_equals_the_sample_recursion(length: int) -> None:
     rng = np.random.default_rng(3)
     d = design(paper_model(), "force")
     I_KH = np.eye(d.n) - np.outer(d.K, d.H[0])
     Abar, Gbar = d.A @ I_KH, np.column_stack([d.A @ d.K, d.B[:, 0]])
     Cbar, Dbar = d.rows @ I_KH, np.column_stack([d.rows @ d.K, np.zeros(2)])
-    engine = BlockLti(Abar, Gbar, Cbar, Dbar, block=32)
+    engine = BlockLti(Abar, Gbar, Cbar, Dbar, block=50)
     p0 = rng.standard_normal(d.n)
     W = rng.standard_normal((length, 2)) * [1e-6, 1.0]
-    Y, p_end = engine.run(p0, W)
+    Y, p_end = engine.run(p0, (W[:, 0].copy(), W[:, 1].copy()))
     p = p0.copy()
     expected = np.empty_like(Y)
     for k in range(length):

@@ -9,7 +9,7 @@ from numpy.testing import assert_allclose
 
 from acquire.frontend import FrontEnd, FrontEndConfig
 from acquire.profiles import parse_profile
-from bus.frame import FLAG_CLIPPED, Frame
+from bus.frame import FLAG_CLIPPED, Frame, decode_frame, encode_frame
 from bus.model import paper_model
 from estimate.core import Estimates, Rejection, new_estimator
 
@@ -128,3 +128,27 @@ def test_characterize_re_estimates_the_measurement_noise_and_applies_it() -> Non
     assert_allclose(reply["measurement_noise_var_m2"], 1.44 * 9.02e-14, rtol=0.05)
     assert_allclose(est.design.R, reply["measurement_noise_var_m2"])
     assert est.model().measurement_var_m2 == est.design.R
+
+
+def test_derived_frames_equal_validated_frames() -> None:
+    est = new_estimator("s1", paper_model(), "force")
+    for frame in frames(8):
+        result = est.process(frame)
+        assert isinstance(result, Estimates) and result.force is not None
+        for derived in (result.deflection, result.force):
+            again = decode_frame(encode_frame(derived))
+            checked = Frame(
+                sensor=derived.sensor,
+                seq=derived.seq,
+                t0_ns=derived.t0_ns,
+                period_ns=derived.period_ns,
+                channels=dict(derived.channels),
+            )
+            assert repr(checked) == repr(derived) == repr(again)
+            assert (derived.seq, derived.t0_ns, derived.n_samples) == (
+                frame.seq,
+                frame.t0_ns,
+                frame.n_samples,
+            )
+            for name, values in derived.channels.items():
+                assert_allclose(again.channels[name], values, rtol=0, atol=0)

@@ -1,0 +1,315 @@
+"""`microforce bench estimator`: how fast the estimator runs, how many sensors it sustains.
+
+Figures (units in the names; baselines measured in the same run, these machines are shared):
+
+- ``samples_per_s``: the frame path (`SensorEstimator.process` on 250-sample adc frames,
+  steady state: validation, filter, derived frames), against ``baseline_samples_per_s``, a
+  per-sample filterpy predict/update loop on the same data; ``ratio`` (goal >= 200).
+- ``startup_samples_per_s``: the time-varying start-up phase (per sample, precomputed gains).
+- ``sensors_sustained``: the largest N of 25 kHz sensors for which one estimator process,
+  fed in real time through a router by one publisher process emitting N sensors' adc frames,
+  handled every frame with its data lag bounded (goal >= 50); a bounded search over N.
+- ``latency_p50_ms`` / ``latency_p99_ms``: adc frame receipt to force frame publication,
+  inside the estimator, with one sensor and at the largest sustained N.
+
+Options: ``--quick`` (a shorter run), ``--seconds S`` per trial, ``--max-sensors N``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from bus.cli import parser_for
+
+FRAME = 250
+LAG_LIMIT_MS = 200.0
+
+
+def _frames(seconds: float, *, sensor: str = "s1", seed: int = 1) -> list[Any]:
+    from acquire.frontend import FrontEnd, FrontEndConfig
+    from acquire.profiles import parse_profile
+
+    front = FrontEnd(
+        FrontEndConfig(
+            sensor=sensor,
+            voltage=parse_profile("step:15@0.05"),
+            force=parse_profile("step:1e-3@0.1"),
+            seed=seed,
+        )
+    )
+    return [front.next_frames()[0] for _ in range(round(seconds / (FRAME * 4e-5)))]
+
+
+def frame_path(seconds: float, baseline_samples: int) -> dict[str, float]:
+    """The frame path's rate against filterpy's per-sample loop, same data, same design."""
+    from filterpy.kalman import KalmanFilter
+
+    from bus.model import paper_model
+    from estimate.core import new_estimator
+
+    frames = _frames(seconds)
+    est = new_estimator("s1", paper_model(), "force")
+    startup = len(est.design.schedule.K)
+    warm = -(-startup // FRAME) + 1
+    t = time.perf_counter()
+    for frame in frames[:warm]:
+        est.process(frame)
+    startup_s = time.perf_counter() - t
+    t = time.perf_counter()
+    for frame in frames[warm:]:
+        est.process(frame)
+    steady_s = time.perf_counter() - t
+    steady_samples = FRAME * (len(frames) - warm)
+
+    d = est.design
+    u = np.concatenate([f.channels["v_in_v"] for f in frames])[:baseline_samples]
+    z = d.measurement_m(np.concatenate([f.channels["v_out_v"] for f in frames]))
+    kf = KalmanFilter(dim_x=d.n, dim_z=1, dim_u=1)
+    kf.F, kf.B, kf.H, kf.Q, kf.R = d.A, d.B, d.H, d.Q, np.array([[d.R]])
+    kf.P = d.P0.copy()
+    rows = d.rows
+    out = np.empty((u.size, rows.shape[0]))
+    t = time.perf_counter()
+    for k in range(u.size):
+        kf.update(z[k])
+        out[k] = rows @ kf.x[:, 0]
+        kf.predict(u=u[k])
+    baseline_s = time.perf_counter() - t
+    rate = steady_samples / steady_s
+    baseline = u.size / baseline_s
+    return {
+        "samples_per_s": round(rate),
+        "baseline_samples_per_s": round(baseline),
+        "ratio": round(rate / baseline, 1),
+        "us_per_sample": round(1e6 / rate, 4),
+        "baseline_us_per_sample": round(1e6 / baseline, 2),
+        "startup_samples_per_s": round(warm * FRAME / startup_s),
+        "startup_samples": startup,
+    }
+
+
+# --- through Zenoh ---------------------------------------------------------------------------
+def publish_main(argv: list[str]) -> int:
+    """A publisher process: N sensors' adc frames in real time (10 ms frames), then a summary
+    JSON line on stdout."""
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--connect", required=True)
+    parser.add_argument("--sensors", type=int, required=True)
+    parser.add_argument("--seconds", type=float, required=True)
+    args = parser.parse_args(argv)
+    from bus import keys
+    from bus.frame import Frame, encode_frame
+    from bus.session import ZenohOptions, flush, open_session
+
+    pool = _frames(1.0)  # one second of frames, re-labelled per sensor and cycled
+    sensors = [f"b{i:03d}" for i in range(args.sensors)]
+    n_frames = round(args.seconds / (FRAME * 4e-5))
+    late = 0
+    worst_late_ms = 0.0
+    with open_session(ZenohOptions(mode="client", connect=(args.connect,))) as session:
+        pubs = [keys.declare_stream_publisher(session, s, keys.ADC) for s in sensors]
+        deadline = time.monotonic() + 10
+        # matching_status is an object whose `.matching` is the boolean (the stubs say bool).
+        while not all(getattr(p.matching_status, "matching", False) for p in pubs):
+            if time.monotonic() > deadline:
+                print(json.dumps({"error": "no subscriber matched"}))
+                return 1
+            time.sleep(0.01)
+        start_ns = time.time_ns()
+        start = time.monotonic()
+        for seq in range(n_frames):
+            due = start + (seq + 1) * FRAME * 4e-5
+            pause = due - time.monotonic()
+            if pause > 0:
+                time.sleep(pause)
+            else:
+                late += 1
+                worst_late_ms = max(worst_late_ms, -pause * 1e3)
+            base = pool[seq % len(pool)]
+            t0 = start_ns + seq * FRAME * 40_000
+            for sensor, pub in zip(sensors, pubs, strict=True):
+                frame = Frame(
+                    sensor=sensor,
+                    seq=seq,
+                    t0_ns=t0,
+                    period_ns=40_000,
+                    channels=base.channels,
+                )
+                pub.put(encode_frame(frame))
+        flush(session)
+    print(json.dumps({"frames": n_frames, "late_frames": late, "worst_late_ms": worst_late_ms}))
+    return 0
+
+
+def _status_collector(session: Any) -> tuple[Any, dict[str, dict[str, Any]]]:
+    import zenoh
+
+    from bus import keys
+
+    sub = session.declare_subscriber(
+        keys.status_key("*", "estimate"), zenoh.handlers.FifoChannel(100_000)
+    )
+    return sub, {}
+
+
+def _drain_status(sub: Any, latest: dict[str, dict[str, Any]]) -> None:
+    from bus.status import decode_status
+
+    sample = sub.try_recv()
+    while sample is not None:
+        message = decode_status(sample.payload.to_bytes())
+        latest[message["sensor"]] = message
+        sample = sub.try_recv()
+
+
+def trial(endpoint: str, sensors: int, seconds: float) -> dict[str, Any]:
+    """Run one estimator and one N-sensor publisher for `seconds`; did it keep up?"""
+    from bus.session import ZenohOptions, open_session
+
+    python = sys.executable
+    est = subprocess.Popen(
+        [python, "-m", "bus.cli", "estimate", "--sensor", "*", "--connect", endpoint],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        with open_session(ZenohOptions(mode="client", connect=(endpoint,))) as session:
+            sub, latest = _status_collector(session)
+            time.sleep(1.5)  # the estimator imports and subscribes (the publisher also waits)
+            pub = subprocess.run(
+                [
+                    python,
+                    "-m",
+                    "estimate.bench",
+                    "publish",
+                    "--connect",
+                    endpoint,
+                    "--sensors",
+                    str(sensors),
+                    "--seconds",
+                    str(seconds),
+                ],
+                capture_output=True,
+                text=True,
+                timeout=seconds + 60,
+                check=False,
+            )
+            published = json.loads(pub.stdout.strip().splitlines()[-1]) if pub.stdout else {}
+            final_seq = int(published.get("frames", 0)) - 1
+            deadline = time.monotonic() + 5.0
+            done = False
+            while time.monotonic() < deadline:
+                _drain_status(sub, latest)
+                seen = [
+                    latest.get(f"b{i:03d}", {}).get("streams", {}).get("adc", {}).get("last_seq")
+                    for i in range(sensors)
+                ]
+                if all(s == final_seq for s in seen):
+                    done = True
+                    break
+                time.sleep(0.1)
+            drain_s = round(5.0 - (deadline - time.monotonic()), 2)
+            time.sleep(1.1)  # one more status period: the percentiles of the whole run
+            _drain_status(sub, latest)
+    finally:
+        est.send_signal(signal.SIGTERM)
+        try:
+            est.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            est.kill()
+            est.wait()
+    info = next(iter(latest.values()), {}).get("info", {}) if latest else {}
+    lag_p99 = info.get("lag_p99_ms")
+    kept_up = bool(
+        done
+        and published.get("late_frames", 1) <= max(1, published.get("frames", 0) // 100)
+        and lag_p99 is not None
+        and lag_p99 < LAG_LIMIT_MS
+    )
+    return {
+        "sensors": sensors,
+        "kept_up": kept_up,
+        "all_frames_handled": done,
+        "drain_s": drain_s,
+        "publisher_late_frames": published.get("late_frames"),
+        "lag_p50_ms": info.get("lag_p50_ms"),
+        "lag_p99_ms": lag_p99,
+        "latency_p50_ms": info.get("latency_p50_ms"),
+        "latency_p99_ms": info.get("latency_p99_ms"),
+    }
+
+
+def through_zenoh(seconds: float, max_sensors: int) -> dict[str, Any]:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = int(sock.getsockname()[1])
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = subprocess.Popen(
+        [sys.executable, "-m", "bus.cli", "router", "--listen", endpoint],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    trials: list[dict[str, Any]] = []
+    try:
+        time.sleep(1.0)
+        single = trial(endpoint, 1, seconds)
+        trials.append(single)
+        best = 1 if single["kept_up"] else 0
+        best_trial = single
+        for n in (25, 50, 75, 100, 150, 200, 300):
+            if n > max_sensors:
+                break
+            result = trial(endpoint, n, seconds)
+            trials.append(result)
+            if not result["kept_up"]:
+                break
+            best, best_trial = n, result
+    finally:
+        os.kill(router.pid, signal.SIGTERM)
+        router.wait(timeout=10)
+    return {
+        "sensors_sustained": best,
+        "sensors_goal": 50,
+        "lag_limit_ms": LAG_LIMIT_MS,
+        "trial_seconds": seconds,
+        "latency_p50_ms": single["latency_p50_ms"],
+        "latency_p99_ms": single["latency_p99_ms"],
+        "latency_at_max_p50_ms": best_trial["latency_p50_ms"],
+        "latency_at_max_p99_ms": best_trial["latency_p99_ms"],
+        "trials": trials,
+    }
+
+
+def run(argv: list[str]) -> dict[str, Any]:
+    parser = parser_for("bench estimator", "estimator throughput and real-time capacity")
+    parser.add_argument("--quick", action="store_true", help="shorter runs")
+    parser.add_argument("--seconds", type=float, default=None, help="seconds per Zenoh trial")
+    parser.add_argument("--max-sensors", type=int, default=300)
+    parser.add_argument("--in-process-only", action="store_true", help="skip the Zenoh trials")
+    args = parser.parse_args(argv)
+    seconds = args.seconds or (2.0 if args.quick else 4.0)
+    result: dict[str, Any] = frame_path(
+        4.0 if args.quick else 10.0, 10_000 if args.quick else 25_000
+    )
+    if not args.in_process_only:
+        result.update(through_zenoh(seconds, args.max_sensors))
+    return result
+
+
+if __name__ == "__main__":
+    if sys.argv[1:2] == ["publish"]:
+        sys.exit(publish_main(sys.argv[2:]))
+    print(json.dumps(run(sys.argv[1:])))
