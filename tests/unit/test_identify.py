@@ -210,3 +210,21 @@ def test_a_prbs_or_a_chirp_identifies_the_cantilever_too(tmp_path: Path, profile
     assert resonance is not None
     assert_allclose(resonance.frequency_hz, truth.resonance().frequency_hz, rtol=0.01)
     assert_allclose(result.fit.static_gain, truth.static_gain_m_per_v, rtol=0.02)
+
+
+def test_under_mismatch_only_the_identified_model_keeps_the_force_error_within_50_un(
+    mismatched_step: Path,
+) -> None:
+    from visualize.report import compute
+
+    session = read_session(mismatched_step)
+    identified = run_identification(IdentifyConfig(recording=mismatched_step)).model
+    worst = {}
+    for name, model in (("nominal", paper_model()), ("identified", identified)):
+        data = compute(
+            model, session.v_in_v, session.v_out_v, truth_deflection_m=session.truth_deflection_m
+        )
+        assert data.noise_reduction >= 40
+        worst[name] = data.kalman.worst_force_error_n
+    assert worst["identified"] <= 50e-6
+    assert worst["nominal"] > 500e-6  # a 10 % gain error on 15 V: ~1.1 µm of bias, ~1 mN
