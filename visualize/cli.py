@@ -59,6 +59,7 @@ class VisualizeConfig:
     status_interval_secs: float = 1.0
     screenshot: Path | None = None
     screenshot_size: tuple[int, int] = (1600, 1000)
+    screenshot_settle_secs: float = 12.0
 
     def __post_init__(self) -> None:
         if self.window_secs is not None and not (
@@ -132,6 +133,12 @@ def parse_args(argv: list[str] | None) -> VisualizeConfig:
         help="afterwards, render the recording headless and save a screenshot",
     )
     out.add_argument("--screenshot-size", default="1600x1000", metavar="WxH")
+    out.add_argument(
+        "--screenshot-settle-secs",
+        type=float,
+        default=12.0,
+        help="wait before the screenshot, for the viewer's start-up notices to fade (12)",
+    )
     view = parser.add_argument_group("view")
     view.add_argument(
         "--window-secs",
@@ -193,6 +200,8 @@ def parse_args(argv: list[str] | None) -> VisualizeConfig:
     screenshot_size = _size(args.screenshot_size)
     if args.screenshot is not None and args.screenshot.suffix != ".png":
         raise ConfigError(f"--screenshot {args.screenshot}: the file must end in .png")
+    if not (math.isfinite(args.screenshot_settle_secs) and 0 <= args.screenshot_settle_secs <= 120):
+        raise ConfigError("--screenshot-settle-secs must be 0..120")
     elsewhere = args.connect_viewer is not None or args.serve
     spawn = has_display() and not elsewhere and args.screenshot is None
     if not (spawn or elsewhere or args.save or args.screenshot):
@@ -231,6 +240,7 @@ def parse_args(argv: list[str] | None) -> VisualizeConfig:
         duration_secs=args.duration,
         screenshot=args.screenshot,
         screenshot_size=screenshot_size,
+        screenshot_settle_secs=args.screenshot_settle_secs,
     )
 
 
@@ -574,7 +584,12 @@ def run(config: VisualizeConfig) -> int:
             from visualize.screenshot import screenshot
 
             assert sinks.save is not None
-            screenshot(sinks.save, config.screenshot, size=config.screenshot_size)
+            screenshot(
+                sinks.save,
+                config.screenshot,
+                size=config.screenshot_size,
+                settle_secs=config.screenshot_settle_secs,
+            )
             log.info("screenshot saved to %s", config.screenshot)
     finally:
         if temp_rrd is not None:

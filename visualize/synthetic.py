@@ -1,4 +1,5 @@
-"""Sessions for the visualiser's tests and benchmark, made from the real simulator.
+"""Sessions for the visualiser's tests and benchmark, made from the real simulator, and
+`read_rrd`, which reads a saved recording back.
 
 adc and truth frames come from `acquire.frontend.FrontEnd` (the simulated sensor). The
 deflection and force frames are a *stand-in* estimate (truth plus seeded white noise of a
@@ -153,3 +154,46 @@ def write_session(
                         log_time_ns=received_ns,
                     )
     return written
+
+
+@dataclass
+class RrdContents:
+    """What an .rrd holds, per entity: scalar samples, bar charts, texts (read back)."""
+
+    scalars: dict[str, tuple[np.ndarray, np.ndarray]]  # entity -> (t_ns int64, values)
+    bars: dict[str, int]  # entity -> number of bar charts logged on the timeline
+    texts: dict[str, list[str]]  # entity -> every text document, in file order
+
+
+def read_rrd(path: Path) -> RrdContents:
+    """Read a saved recording back with `rerun.chunk.RrdReader` (entity paths without '/')."""
+    from rerun.chunk import RrdReader
+
+    times: dict[str, list[np.ndarray]] = {}
+    values: dict[str, list[np.ndarray]] = {}
+    bars: dict[str, int] = {}
+    texts: dict[str, list[str]] = {}
+    for chunk in RrdReader(path).stream():
+        entity = chunk.entity_path.lstrip("/")
+        batch = chunk.to_record_batch()
+        names = batch.schema.names
+        if "Scalars:scalars" in names and "acquisition_time" in names:
+            times.setdefault(entity, []).append(
+                np.asarray(batch.column("acquisition_time").cast("int64"))
+            )
+            values.setdefault(entity, []).append(
+                batch.column("Scalars:scalars").flatten().to_numpy()
+            )
+        if "BarChart:values" in names and not chunk.is_static:
+            bars[entity] = bars.get(entity, 0) + batch.num_rows
+        if "TextDocument:text" in names:
+            texts.setdefault(entity, []).extend(
+                str(t) for t in batch.column("TextDocument:text").flatten().to_pylist()
+            )
+    scalars = {}
+    for entity, parts in times.items():
+        t = np.concatenate(parts)
+        v = np.concatenate(values[entity])
+        order = np.argsort(t, kind="stable")
+        scalars[entity] = (t[order], v[order])
+    return RrdContents(scalars, bars, texts)
