@@ -18,6 +18,7 @@ receivers (an empty session-local put, never recorded), and they hand over what 
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import queue
@@ -259,20 +260,20 @@ def run(config: RecordConfig) -> int:
                     rejected_messages=recorder.rejected_keys,
                 )
 
+            stop_receiving = threading.Event()
+            inbox: queue.Queue[list[Received]] = queue.Queue(
+                maxsize=max(4, config.queue_depth // BATCH)
+            )
+            receivers = [
+                Receiver(sub, expr, inbox, stop_receiving)
+                for sub, expr in zip(subs, config.key_exprs, strict=True)
+            ]
             failed = True
             try:
                 with StatusPublisher(session, board, on_tick=refresh) as status:
                     models.ask("*")
                     board.state = "running"
                     log.info("recording %s to %s", ", ".join(config.key_exprs), config.output)
-                    stop_receiving = threading.Event()
-                    inbox: queue.Queue[list[Received]] = queue.Queue(
-                        maxsize=max(4, config.queue_depth // BATCH)
-                    )
-                    receivers = [
-                        Receiver(sub, expr, inbox, stop_receiving)
-                        for sub, expr in zip(subs, config.key_exprs, strict=True)
-                    ]
                     for receiver in receivers:
                         receiver.start()
                     loop(
@@ -291,8 +292,9 @@ def run(config: RecordConfig) -> int:
                     refresh()
                     status.close()
             finally:
-                for sub in subs:
-                    sub.undeclare()
+                if stop_receivers(session, receivers, inbox, stop_receiving):
+                    for sub in subs:
+                        sub.undeclare()
                 if not failed:
                     writer.finish()
             log.info(
@@ -399,6 +401,30 @@ class Receiver(threading.Thread):
                 self.inbox.put(batch)
             if sample is None:
                 return
+
+
+def stop_receivers(
+    session: zenoh.Session,
+    receivers: list[Receiver],
+    inbox: queue.Queue[list[Received]],
+    stop: threading.Event,
+) -> bool:
+    """Stop the receiver threads (after the main loop has stored what it wanted: anything
+    still handed over now is discarded, which only happens on a write failure). True once
+    they have all ended, so that the subscriptions can be undeclared (undeclaring one a
+    thread is blocked on fails)."""
+    stop.set()
+    deadline = Deadline(5.0)
+    for receiver in receivers:
+        if receiver.is_alive():
+            try:
+                receiver.wake(session)
+            except zenoh.ZError as error:
+                log.warning("could not wake a receiver: %s", error)
+    while any(r.is_alive() for r in receivers) and not deadline.expired():
+        with contextlib.suppress(queue.Empty):  # discarded: see the docstring
+            inbox.get(timeout=0.05)
+    return not any(r.is_alive() for r in receivers)
 
 
 def loop(

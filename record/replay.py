@@ -357,6 +357,7 @@ class Prefetcher:
     def __init__(self, messages: Iterator[RecordedMessage], depth: int = 4096) -> None:
         self._queue: queue.Queue[Any] = queue.Queue(maxsize=depth)
         self._stop = threading.Event()
+        self._ready = threading.Event()  # the queue was full once, or the reading is done
         self._messages = messages
         self._thread = threading.Thread(target=self._run, name="replay-read", daemon=True)
         self._thread.start()
@@ -369,6 +370,7 @@ class Prefetcher:
                         self._queue.put(message, timeout=0.1)
                         break
                     except queue.Full:
+                        self._ready.set()
                         continue
                 if self._stop.is_set():
                     return
@@ -377,12 +379,18 @@ class Prefetcher:
             self._put_end(error)
 
     def _put_end(self, item: Any) -> None:
+        self._ready.set()
         while not self._stop.is_set():
             try:
                 self._queue.put(item, timeout=0.1)
                 return
             except queue.Full:
                 continue
+
+    def wait_ready(self, timeout_secs: float) -> None:
+        """Wait (bounded) until the read-ahead is full, so that the first seconds of a timed
+        replay do not compete with a reader racing to fill it."""
+        self._ready.wait(timeout_secs)
 
     def __iter__(self) -> Iterator[RecordedMessage]:
         while True:
@@ -504,6 +512,8 @@ class Replayer:
             timeline.reanchor()
             interrupted = False
             prefetcher = Prefetcher(by_publish_time(self.messages_from(position)))
+            if timeline.speed > 0:
+                prefetcher.wait_ready(5.0)
             try:
                 interrupted = self._play(prefetcher, last_poll)
             finally:
