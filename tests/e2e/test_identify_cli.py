@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 from numpy.testing import assert_allclose
@@ -14,8 +15,10 @@ from bus import keys
 from bus.model import load_model, paper_model
 from bus.session import ZenohOptions, open_session
 from bus.status import decode_status
+from estimate.sysid import read_session
+from record.mcapio import read_messages
 from tests.conftest import Launcher, Router, wait_until
-from tests.unit.test_identify import write_recording
+from tests.unit.test_identify import first_peak_and_frequency, write_recording
 
 pytestmark = pytest.mark.e2e
 FRAMES = 60  # 0.6 s of 250-sample frames
@@ -87,6 +90,30 @@ def test_identify_a_recorded_15v_step_and_write_a_model(
     model = load_model(model_file)
     assert_allclose(model.resonance().frequency_hz, found["resonance_hz"], rtol=1e-9)
     assert model.lowpass_hz == 0
+
+    # The estimator loads it (its own offline command) and meets the paper's figures.
+    estimated = tmp_path / "estimated.mcap"
+    result = launcher.run(
+        "estimate", "--input", str(recording), "--output", str(estimated),
+        "--model", str(model_file), "--estimator-mode", "deflection",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    frames = [m.frame() for m in read_messages(estimated, keys=["microforce/s1/deflection"])]
+    estimate_m = np.concatenate([f.channels["deflection_m"] for f in frames])
+    session = read_session(recording)
+    truth_m = session.truth_deflection_m
+    assert truth_m is not None and estimate_m.size == truth_m.size
+    raw_m = session.v_out_v / model.volts_per_m
+    static = slice(round(0.3 / session.period_s), None)
+    assert (
+        np.std(raw_m[static] - truth_m[static]) / np.std(estimate_m[static] - truth_m[static]) >= 40
+    )
+    assert np.max(np.abs(estimate_m[static] - truth_m[static])) / model.k1_m_per_n <= 50e-6
+    step, rate = round(0.05 / session.period_s), 1 / session.period_s
+    est_peak, est_hz = first_peak_and_frequency(estimate_m, step, rate)
+    true_peak, true_hz = first_peak_and_frequency(truth_m, step, rate)
+    assert_allclose(est_peak, true_peak, rtol=0.02)
+    assert_allclose(est_hz, true_hz, rtol=0.02)
 
 
 def test_characterize_cli_prints_json_and_updates_a_model(
