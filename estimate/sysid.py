@@ -24,7 +24,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -146,7 +146,6 @@ class Fit:
     iterations: int
     converged: bool
     n_samples: int
-    extra: dict[str, float] = field(default_factory=dict)
 
     # --- the transfer function ---------------------------------------------------------
     def transfer_function(self) -> tuple[FloatArray, FloatArray]:
@@ -478,7 +477,7 @@ def to_model(fit: Fit, base: Model, *, lowpass_hz: float, description: str) -> M
         C=C,
         period_s=fit.period_s,
         lowpass_hz=lowpass_hz,
-        offset_v=fit.offset * base.volts_per_m + 0.0,
+        offset_v=fit.offset * base.volts_per_m,
         name=f"{base.name}+identified",
         description=description,
         source="<identified>",
