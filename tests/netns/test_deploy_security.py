@@ -120,24 +120,42 @@ def _user_config(lab: Lab, tmp: Path, user: str, password: str) -> Path:
     )
 
 
+def _cert_config(lab: Lab, tmp: Path, certs: Path, role: str) -> Path:
+    return deploy_config(
+        "client-mtls.json5",
+        tmp,
+        router_address=lab.hosts["router"].address,
+        certs=certs,
+        replace={"acquisition.pem": f"{role}.pem", "acquisition.key": f"{role}.key"},
+        out_name=f"client-{role}.json5",
+    )
+
+
 @pytest.mark.parametrize("router_kind", ROUTERS)
+@pytest.mark.parametrize("subject", ["username", "certificate-cn"])
 def test_acl_drops_data_from_the_wrong_host_and_a_wrong_password_is_refused(
-    lab: Lab, router_kind: str, tmp_path: Path
+    lab: Lab, router_kind: str, subject: str, tmp_path: Path
 ) -> None:
     for name in ("router", "daq", "compute", "storage"):
         lab.add_host(name)
-    users = tmp_path / "users.txt"
-    users.write_text("".join(f"{u}:{p}\n" for u, p in USERS.items()))
-    users.chmod(0o600)
-    config = deploy_config("router-acl.json5", tmp_path, router_address="", users=users)
-    start_router(lab, router_kind, config)
-    acq = _user_config(lab, tmp_path, "acquisition", USERS["acquisition"])
-    est = _user_config(lab, tmp_path, "estimator", USERS["estimator"])
-    rec = _user_config(lab, tmp_path, "recorder", USERS["recorder"])
-
-    wrong = probe_open(lab, "daq", _user_config(lab, tmp_path, "acquisition", "not-it"))
-    assert wrong.returncode == 2, wrong.stdout
-    assert "password" in wrong.stderr
+    if subject == "username":
+        users = tmp_path / "users.txt"
+        users.write_text("".join(f"{u}:{p}\n" for u, p in USERS.items()))
+        users.chmod(0o600)
+        config = deploy_config("router-acl.json5", tmp_path, router_address="", users=users)
+        start_router(lab, router_kind, config)
+        acq = _user_config(lab, tmp_path, "acquisition", USERS["acquisition"])
+        est = _user_config(lab, tmp_path, "estimator", USERS["estimator"])
+        rec = _user_config(lab, tmp_path, "recorder", USERS["recorder"])
+        wrong = probe_open(lab, "daq", _user_config(lab, tmp_path, "acquisition", "not-it"))
+        assert wrong.returncode == 2, wrong.stdout
+        assert "password" in wrong.stderr
+    else:
+        certs = make_certs(tmp_path / "certs", lab.hosts["router"].address)
+        config = deploy_config("router-acl-mtls.json5", tmp_path, router_address="", certs=certs)
+        start_router(lab, router_kind, config)
+        acq, est, rec = (_cert_config(lab, tmp_path, certs, role)
+                         for role in ("acquisition", "estimator", "recorder"))  # fmt: skip
 
     received = tmp_path / "received.txt"
     sub = lab.start_argv(
