@@ -49,8 +49,12 @@ def _frames(seconds: float, *, sensor: str = "s1", seed: int = 1) -> list[Any]:
     return [front.next_frames()[0] for _ in range(round(seconds / (FRAME * 4e-5)))]
 
 
-def frame_path(seconds: float, baseline_samples: int) -> dict[str, float]:
-    """The frame path's rate against filterpy's per-sample loop, same data, same design."""
+def frame_path(seconds: float, baseline_samples: int, rounds: int = 5) -> dict[str, float]:
+    """The frame path's rate against filterpy's per-sample loop, same data, same design.
+
+    Both are timed in `rounds` alternating rounds and the best round of each is kept: on a
+    shared machine the minimum is the figure least disturbed by other processes.
+    """
     from filterpy.kalman import KalmanFilter
 
     from bus.model import paper_model
@@ -64,11 +68,7 @@ def frame_path(seconds: float, baseline_samples: int) -> dict[str, float]:
     for frame in frames[:warm]:
         est.process(frame)
     startup_s = time.perf_counter() - t
-    t = time.perf_counter()
-    for frame in frames[warm:]:
-        est.process(frame)
-    steady_s = time.perf_counter() - t
-    steady_samples = FRAME * (len(frames) - warm)
+    steady = frames[warm:]
 
     d = est.design
     u = np.concatenate([f.channels["v_in_v"] for f in frames])[:baseline_samples]
@@ -78,20 +78,29 @@ def frame_path(seconds: float, baseline_samples: int) -> dict[str, float]:
     kf.P = d.P0.copy()
     rows = d.rows
     out = np.empty((u.size, rows.shape[0]))
-    t = time.perf_counter()
-    for k in range(u.size):
-        kf.update(z[k])
-        out[k] = rows @ kf.x[:, 0]
-        kf.predict(u=u[k])
-    baseline_s = time.perf_counter() - t
-    rate = steady_samples / steady_s
-    baseline = u.size / baseline_s
+    per_frame = max(1, len(steady) // rounds)
+    per_loop = max(1, u.size // rounds)
+    ours_s, theirs_s = [], []
+    for r in range(rounds):
+        t = time.perf_counter()
+        for frame in steady[r * per_frame : (r + 1) * per_frame]:
+            est.process(frame)
+        ours_s.append((time.perf_counter() - t) / (per_frame * FRAME))
+        t = time.perf_counter()
+        for k in range(r * per_loop, (r + 1) * per_loop):
+            kf.update(z[k])
+            out[k] = rows @ kf.x[:, 0]
+            kf.predict(u=u[k])
+        theirs_s.append((time.perf_counter() - t) / per_loop)
+    rate, baseline = 1.0 / min(ours_s), 1.0 / min(theirs_s)
     return {
         "samples_per_s": round(rate),
         "baseline_samples_per_s": round(baseline),
         "ratio": round(rate / baseline, 1),
         "us_per_sample": round(1e6 / rate, 4),
         "baseline_us_per_sample": round(1e6 / baseline, 2),
+        "median_ratio": round(float(np.median(theirs_s) / np.median(ours_s)), 1),
+        "frame_samples": FRAME,
         "startup_samples_per_s": round(warm * FRAME / startup_s),
         "startup_samples": startup,
     }

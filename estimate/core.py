@@ -35,6 +35,7 @@ from estimate.kalman import Design, KalmanRunner, design
 
 FloatArray = npt.NDArray[np.float64]
 PERIOD_TOL_NS = 0.5
+_add = np.add.reduce
 
 
 @dataclass(frozen=True)
@@ -133,7 +134,7 @@ class SensorEstimator:
             )
         v_in, v_out = channels["v_in_v"], channels["v_out_v"]
         # A sum is finite when every sample is (or it overflowed: then look closer).
-        if not math.isfinite(float(v_in.sum()) + float(v_out.sum())):
+        if not math.isfinite(float(_add(v_in)) + float(_add(v_out))):
             for name, values in (("v_in_v", v_in), ("v_out_v", v_out)):
                 bad = int(np.count_nonzero(~np.isfinite(values)))
                 if bad:
@@ -177,12 +178,11 @@ class SensorEstimator:
             for acc in self._pending:
                 if acc.command == "tare":
                     acc.add(raw_force)
-            force = derived_frame(
-                frame, {"force_n": raw_force - self.offset_n, "sigma_n": out.sigmas[:, 1]}
-            )
+            tared = raw_force - self.offset_n if self.offset_n else raw_force
+            force = derived_frame(frame, {"force_n": tared, "sigma_n": out.sigmas[:, 1]})
         for acc in self._pending:
             if acc.command == "characterize":
-                acc.add(out.innovation_m**2)
+                acc.add(np.asarray(out.innovation_m) ** 2)
         return Estimates(deflection, force, reset)
 
     # --- commands --------------------------------------------------------------------------

@@ -401,29 +401,30 @@ class BlockLti:
         # End state of a sub-block from its inputs: Σ_j Ā^(L-1-j) Ḡ w_j.
         S = np.stack([powers[L - 1 - j] @ Gbar for j in range(L)], axis=2)  # (n, m, L)
         self._S = S
-        # One product gives both: [zero-state outputs | zero-state end states].
-        self._TSt = np.ascontiguousarray(np.hstack([Tt, S.reshape(n, m * L).T]))
+        self._Tt = np.ascontiguousarray(Tt)
         free = np.concatenate([Cbar @ powers[i] for i in range(L)], axis=0)  # (L q, n)
         self._Ot = np.ascontiguousarray(free.T)
         self._AL = powers[L]
         self._two_level: dict[int, tuple[FloatArray, FloatArray]] = {}
 
     def _between_blocks(self, nb: int) -> tuple[FloatArray, FloatArray]:
-        """(Φ, Ψ): the start states of sub-blocks 0..nb (nb + 1 of them, the last being the
-        end state) = Φ p0 + Ψ E, E the zero-state end states; Φ = [Ā^(Lb)], Ψ lower
-        block-triangular with Ā^(L(b-1-c)). Cached per nb."""
+        """(Φ, Ψ'): the start states of sub-blocks 0..nb (nb + 1 of them, the last being the
+        end state) = Φ p0 + Ψ' w, w all the inputs of the nb sub-blocks (flattened as laid
+        out). Φ = [Ā^(Lb)]; Ψ' = Ψ·blockdiag(S), Ψ lower block-triangular with Ā^(L(b-1-c))
+        and S a sub-block's end state from its inputs. Cached per nb."""
         found = self._two_level.get(nb)
         if found is None:
-            n = self.n
+            n, mL = self.n, self.m * self.L
+            S = self._S.reshape(n, mL)
             powers = [np.eye(n)]
             for _ in range(nb):
                 powers.append(self._AL @ powers[-1])
             Phi = np.concatenate(powers, axis=0)  # ((nb + 1) n, n)
-            Psi = np.zeros(((nb + 1) * n, nb * n))
+            PsiS = np.zeros(((nb + 1) * n, nb * mL))
             for b in range(1, nb + 1):
                 for c in range(b):
-                    Psi[b * n : (b + 1) * n, c * n : (c + 1) * n] = powers[b - 1 - c]
-            found = (np.ascontiguousarray(Phi), np.ascontiguousarray(Psi))
+                    PsiS[b * n : (b + 1) * n, c * mL : (c + 1) * mL] = powers[b - 1 - c] @ S
+            found = (np.ascontiguousarray(Phi), np.ascontiguousarray(PsiS))
             if len(self._two_level) < MAX_SUB_BLOCKS:
                 self._two_level[nb] = found
         return found
@@ -452,10 +453,10 @@ class BlockLti:
         if pad:
             inputs = tuple(np.concatenate([x, np.zeros(pad)]) for x in inputs)
         Wb = np.concatenate([x.reshape(nb, L) for x in inputs], axis=1)  # (nb, m L)
-        YE = Wb @ self._TSt  # zero-state outputs and end states, (nb, L q + n)
-        Phi, Psi = self._between_blocks(nb)
-        starts = Phi @ p0 + Psi @ YE[:, L * q :].reshape(-1)  # ((nb + 1) n,)
-        Y = YE[:, : L * q] + starts[: nb * n].reshape(nb, n) @ self._Ot
+        Phi, PsiS = self._between_blocks(nb)
+        starts = Phi @ p0 + PsiS @ Wb.reshape(-1)  # ((nb + 1) n,)
+        Y = Wb @ self._Tt  # zero-state responses, (nb, L q)
+        Y += starts[: nb * n].reshape(nb, n) @ self._Ot
         if pad:
             # The end state after the r real samples of the last sub-block.
             r = L - pad
@@ -469,7 +470,7 @@ class BlockLti:
         return Y.reshape(nb * L, q)[:N], p_end
 
 
-@dataclass
+@dataclass(slots=True)
 class FilterOutput:
     """One block of estimates: posterior outputs (N, q) with their σ, and the innovations."""
 
@@ -501,8 +502,21 @@ class KalmanRunner:
         self._engine = BlockLti(Abar, Gbar, Cbar, Dbar, block=block)
         self._steady_sigmas = _row_sigmas(rows, d.P_post)
         self._tv_sigmas = _row_sigmas(rows, d.schedule.P_post)
+        self._sigma_blocks: dict[int, FloatArray] = {}
+        self._q = rows.shape[0]
+        self._M = len(d.schedule.K)
         self.k = 0  # samples since the last (re)start
         self.x_prior: FloatArray | None = None
+
+    def _steady_block(self, N: int) -> FloatArray:
+        """The steady-state σ of every output for N samples: one shared read-only array."""
+        found = self._sigma_blocks.get(N)
+        if found is None:
+            found = np.tile(self._steady_sigmas, (N, 1))
+            found.flags.writeable = False
+            if len(self._sigma_blocks) < 16:
+                self._sigma_blocks[N] = found
+        return found
 
     @property
     def converged(self) -> bool:
@@ -514,16 +528,17 @@ class KalmanRunner:
         self.x_prior = None
 
     def process(self, u: FloatArray, z: FloatArray) -> FilterOutput:
-        d = self.design
         N = u.shape[0]
-        q = self.rows.shape[0]
-        if self.x_prior is None:
-            self.x_prior = d.initial_state(float(u[0]))
-        M = len(d.schedule.K)
-        if self.k >= M:  # converged: the whole block in one go, no copies
+        q = self._q
+        if self.k >= self._M and self.x_prior is not None:
+            # Converged: the whole block in one go, no copies.
             Y, self.x_prior = self._engine.run(self.x_prior, (z, u))
             self.k += N
-            return FilterOutput(Y[:, :q], np.broadcast_to(self._steady_sigmas, (N, q)), Y[:, q])
+            return FilterOutput(Y[:, :q], self._steady_block(N), Y[:, q])
+        d = self.design
+        if self.x_prior is None:
+            self.x_prior = d.initial_state(float(u[0]))
+        M = self._M
         values = np.empty((N, q))
         sigmas = np.empty((N, q))
         innovation = np.empty(N)
