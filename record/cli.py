@@ -32,6 +32,7 @@ from types import FrameType
 from typing import Any
 
 import zenoh
+from mcap.writer import CompressionType
 
 from bus import keys
 from bus.cli import parser_for
@@ -43,6 +44,11 @@ from record.recorder import Recorder, Rotation, SegmentedWriter, parse_size
 
 log = logging.getLogger("microforce")
 PROCESS = "record"
+COMPRESSIONS = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+}
 IDLE_WAIT_SECS = 0.002
 WAKE_SECS = 0.1
 DRAIN_SECS = 10.0
@@ -62,6 +68,7 @@ class RecordConfig:
     # Small chunks: compressing one (at a flush or when full) stalls the receive loop, and
     # its receive times, for well under a millisecond; zstd gains little from larger ones.
     chunk_size: int = 256 << 10
+    compression: str = "zstd"
     argv: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
@@ -114,6 +121,12 @@ def parse_args(argv: list[str] | None) -> RecordConfig:
         help="start a new file this often (SIGHUP also starts one)",
     )
     parser.add_argument(
+        "--compression",
+        choices=sorted(COMPRESSIONS),
+        default="zstd",
+        help="chunk compression (default zstd; none writes faster, about 4x bigger)",
+    )
+    parser.add_argument(
         "--queue-depth",
         type=int,
         default=16384,
@@ -148,6 +161,7 @@ def parse_args(argv: list[str] | None) -> RecordConfig:
         flush_secs=args.flush_secs,
         rotation=rotation,
         queue_depth=args.queue_depth,
+        compression=args.compression,
         argv=tuple(sys.argv[1:] if argv is None else argv),
     )
 
@@ -235,6 +249,7 @@ def run(config: RecordConfig) -> int:
                 "flush_secs": config.flush_secs,
                 "rotate_size_bytes": config.rotation.max_bytes,
                 "rotate_secs": config.rotation.max_secs,
+                "compression": config.compression,
                 "versions": versions(),
                 "zenoh": {"mode": config.zenoh.mode, "connect": list(config.zenoh.connect)},
             }
@@ -243,6 +258,7 @@ def run(config: RecordConfig) -> int:
                 run_metadata=run_metadata,
                 rotation=config.rotation,
                 chunk_size=config.chunk_size,
+                compression=COMPRESSIONS[config.compression],
             )
             recorder = Recorder(writer, board)
             board.info["file"] = str(writer.path)

@@ -33,6 +33,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+import mcap.writer
+import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
@@ -42,6 +44,34 @@ from mcap.writer import CompressionType, Writer
 from bus import frame as wire
 from bus.errors import FrameError, RecordingError
 from bus.frame import Frame, decode_frame
+
+ZSTD_LEVEL = 1
+
+
+class _ZstdLevel:
+    """What `mcap.writer` calls as ``zstandard.compress``, at `ZSTD_LEVEL`.
+
+    mcap's Writer compresses each chunk with ``zstandard.compress(data)``, that is level 3,
+    and has no option for it. On sensor frames (float64 samples of noisy 16/24-bit ADC
+    readings) level 3 ran at ~60 MB/s on these machines and level 1 at ~150 MB/s with a
+    slightly better ratio (3.6 vs 3.1): the difference between keeping up with 400 sensor
+    streams or not. The output is ordinary zstd; every reader is unaffected.
+    """
+
+    def __init__(self) -> None:
+        self._local = threading.local()  # a ZstdCompressor is not thread-safe
+
+    def compress(self, data: bytes) -> bytes:
+        compressor = getattr(self._local, "compressor", None)
+        if compressor is None:
+            compressor = self._local.compressor = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
+        return bytes(compressor.compress(data))
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(zstandard, name)
+
+
+mcap.writer.zstandard = _ZstdLevel()  # type: ignore[attr-defined,assignment]  # see _ZstdLevel
 
 FRAME_ENCODING = wire.ENCODING
 STATUS_ENCODING = "json"

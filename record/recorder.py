@@ -22,6 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mcap.writer import CompressionType
+
 from bus import keys
 from bus.errors import ConfigError, FrameError
 from bus.frame import decode_frame
@@ -56,8 +58,10 @@ class SegmentedWriter:
         run_metadata: dict[str, Any],
         rotation: Rotation = Rotation(),
         chunk_size: int = 1 << 20,
+        compression: CompressionType = CompressionType.ZSTD,
     ) -> None:
         self.base = base
+        self.compression = compression
         self.rotation = rotation
         self.chunk_size = chunk_size
         self.run_metadata = run_metadata
@@ -69,7 +73,7 @@ class SegmentedWriter:
 
     def _open(self, index: int) -> SessionWriter:
         path = segment_path(self.base, index)
-        writer = SessionWriter(path, chunk_size=self.chunk_size)
+        writer = SessionWriter(path, chunk_size=self.chunk_size, compression=self.compression)
         self.paths.append(path)
         self._opened = time.monotonic()
         previous = str(self.paths[-2].name) if len(self.paths) > 1 else ""

@@ -258,7 +258,7 @@ class Publishers:
             publisher.undeclare()
 
 
-def _matched(publisher: zenoh.Publisher) -> bool:
+def matched(publisher: zenoh.Publisher) -> bool:
     # zenoh's stubs type matching_status as bool; it is a MatchingStatus object, always
     # truthy, whose `.matching` is the answer.
     status: Any = publisher.matching_status
@@ -449,7 +449,7 @@ class Replayer:
         wait = Deadline(self.config.match_wait_secs)
         frame_pubs = self.publishers.frame_publishers
         while frame_pubs and not wait.expired() and not self.stopper.requested:
-            if all(_matched(p) for p in frame_pubs):
+            if all(matched(p) for p in frame_pubs):
                 break
             self.poll_control()
             self.stopper.sleep(0.01)

@@ -1,0 +1,222 @@
+"""`microforce bench recorder`: sustained recording throughput with zero loss, and size.
+
+A real `microforce record` process records ``--streams`` adc streams (one per sensor,
+``b000``...; realistic frames from the simulated front end: a 10 V 50 Hz sine drive, the
+paper's noise, 16- and 24-bit ADCs) that this process publishes through a local router as
+fast as the recorder takes them (BLOCK: the publisher slows to the recorder, nothing is
+dropped), for ``--secs`` seconds. Then the file is read back: every stream must hold every
+frame published, seq consecutive (``lost_frames`` must be 0).
+
+Figures:
+- ``samples_per_s``: stream-samples (one time point of one stream, two channel values)
+  written per second, from the file's first to last receive time; ``goal_samples_per_s``:
+  400 streams at 25 kHz; ``streams_at_25khz``: how many 25 kHz streams that sustains.
+- ``bytes_per_sample``: file size / stream-samples (zstd, ``compression_ratio`` against the
+  frame bytes).
+- ``baseline_samples_per_s``: the raw Python mcap Writer (same chunk size and compression)
+  writing the same payloads in this process, no Zenoh, no validation; ``ratio`` = the
+  recorder over it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from io import BytesIO
+from pathlib import Path
+from typing import Any
+
+import zenoh
+from mcap.writer import CompressionType, Writer
+
+from bus import keys
+from bus.cli import parser_for
+from bus.frame import FIXED_HEADER, encode_frame
+from bus.localrouter import local_router
+from bus.process import host_name
+from bus.session import ZenohOptions, flush, open_session
+from bus.status import decode_status
+from record.mcapio import read_messages
+from record.replay import matched
+
+RATE_HZ = 25_000
+GOAL_STREAMS = 400
+SEQ_T0 = struct.Struct("<Qq")  # seq and t0_ns, at offset 8 of a frame
+POOL = 64  # distinct frames per stream: more than a chunk holds, so zstd sees no repeats
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    parser = parser_for("bench recorder", "sustained recording throughput and size")
+    parser.add_argument("--streams", type=int, default=GOAL_STREAMS)
+    parser.add_argument("--frame-samples", type=int, default=2500, help="samples per frame")
+    parser.add_argument("--secs", type=float, default=10.0, help="publishing time")
+    parser.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
+    return parser.parse_args(argv)
+
+
+def frame_pool(frame_samples: int) -> list[bytes]:
+    from acquire.frontend import FrontEnd, FrontEndConfig
+    from acquire.profiles import parse_profile
+
+    front = FrontEnd(
+        FrontEndConfig(
+            sensor="b000",
+            voltage=parse_profile("sine:10:50"),
+            frame_samples=frame_samples,
+            seed=1,
+        ),
+        start_ns=time.time_ns(),
+    )
+    return [encode_frame(front.next_frames()[0]) for _ in range(POOL)]
+
+
+def for_sensor(template: bytes, sensor: str) -> bytearray:
+    """The template frame, renamed to `sensor` (same length: the ids are 4 characters)."""
+    out = bytearray(template)
+    start = FIXED_HEADER.size
+    out[start : start + len(sensor)] = sensor.encode("ascii")
+    return out
+
+
+def baseline(payloads: list[bytes], frame_samples: int, secs: float, compression: str) -> float:
+    """Raw mcap Writer throughput on the same payloads, samples/s."""
+    kind = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}.get(
+        compression, CompressionType.NONE
+    )
+    writer = Writer(BytesIO(), chunk_size=256 << 10, compression=kind)
+    writer.start()
+    schema = writer.register_schema("x", "x", b"")
+    channels = [writer.register_channel(f"c{i}", "x", schema) for i in range(GOAL_STREAMS)]
+    count = 0
+    start = time.perf_counter()
+    while time.perf_counter() - start < secs:
+        for i, payload in enumerate(payloads):
+            writer.add_message(channels[i % len(channels)], log_time=count, data=payload,
+                               publish_time=count)  # fmt: skip
+            count += 1
+    elapsed = time.perf_counter() - start
+    writer.finish()
+    return count * frame_samples / elapsed
+
+
+def run(argv: list[str]) -> dict[str, Any]:
+    args = parse(argv)
+    n = args.frame_samples
+    pool = frame_pool(n)
+    sensors = [f"b{i:03d}" for i in range(args.streams)]
+    workdir = Path(tempfile.mkdtemp(prefix="microforce-bench-recorder-"))
+    output = workdir / "bench.mcap"
+    published: dict[str, int] = {}
+    with local_router() as endpoint:
+        recorder = subprocess.Popen(
+            [sys.executable, "-m", "bus.cli", "record", "-o", str(output), "--connect",
+             endpoint, "--key", f"{keys.ROOT}/*/adc", "--compression", args.compression],
+            stdin=subprocess.DEVNULL,
+            stderr=open(workdir / "record.err", "wb"),  # noqa: SIM115 - closed with the process
+        )  # fmt: skip
+        try:
+            with open_session(ZenohOptions(mode="client", connect=(endpoint,))) as session:
+                status = session.declare_subscriber(
+                    keys.status_key("*", "record"), zenoh.handlers.FifoChannel(1 << 16)
+                )
+                token = keys.liveliness_key("record", host_name(), recorder.pid)
+                _wait(lambda: any(r.ok for r in session.liveliness().get(token, timeout=1)), 20)
+                pubs = [keys.declare_stream_publisher(session, s, keys.ADC) for s in sensors]
+                _wait(lambda: all(matched(p) for p in pubs), 20)
+                frames = {s: [for_sensor(p, s) for p in pool] for s in sensors}
+                period = n * 40_000
+                t0 = time.time_ns()
+                seq = 0
+                start = time.monotonic()
+                while time.monotonic() - start < args.secs:
+                    for index, sensor in enumerate(sensors):
+                        # Neighbours in a chunk carry different data, as real sensors do.
+                        payload = frames[sensor][(seq + 7 * index) % POOL]
+                        SEQ_T0.pack_into(payload, 8, seq, t0 + seq * period)
+                        pubs[index].put(bytes(payload))
+                    seq += 1
+                for sensor in sensors:
+                    published[sensor] = seq
+                flush(session)
+                last = _final_seqs(status, sensors, seq - 1, timeout_secs=60)
+                for pub in pubs:
+                    pub.undeclare()
+        finally:
+            recorder.send_signal(signal.SIGTERM)
+            recorder.wait(timeout=60)
+    lost, counted = 0, 0
+    first_log, last_log = None, None
+    expected = dict.fromkeys(sensors, 0)
+    out_of_order = 0
+    for message in read_messages(output):
+        if not message.is_frame:
+            continue
+        sensor = message.key.split("/")[1]
+        if message.sequence != expected[sensor]:
+            out_of_order += 1
+        expected[sensor] = message.sequence + 1
+        counted += 1
+        first_log = message.log_time_ns if first_log is None else first_log
+        last_log = message.log_time_ns
+    lost = sum(published.values()) - counted
+    size = output.stat().st_size
+    samples = counted * n
+    span_s = ((last_log or 0) - (first_log or 0)) / 1e9 or float("nan")
+    rate = samples / span_s
+    base = baseline(pool, n, secs=3.0, compression=args.compression)
+    frame_bytes = len(pool[0])
+    result = {
+        "streams": args.streams,
+        "compression": args.compression,
+        "frame_samples": n,
+        "frames_published": sum(published.values()),
+        "frames_recorded": counted,
+        "lost_frames": lost + out_of_order,
+        "recorder_last_seq_seen": last,
+        "samples_per_s": round(rate),
+        "goal_samples_per_s": GOAL_STREAMS * RATE_HZ,
+        "streams_at_25khz": round(rate / RATE_HZ, 1),
+        "messages_per_s": round(counted / span_s),
+        "bytes_per_sample": round(size / samples, 3),
+        "compression_ratio": round(counted * frame_bytes / size, 3),
+        "file_bytes": size,
+        "baseline_samples_per_s": round(base),
+        "ratio": round(rate / base, 3),
+    }
+    output.unlink()
+    return result
+
+
+def _wait(predicate: Any, timeout_secs: float) -> None:
+    deadline = time.monotonic() + timeout_secs
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise RuntimeError("bench recorder: timed out waiting for the recorder")
+        time.sleep(0.05)
+
+
+def _final_seqs(status: Any, sensors: list[str], final: int, *, timeout_secs: float) -> int:
+    """Wait until the recorder's status shows `final` for every stream; the lowest seen."""
+    seen = dict.fromkeys(sensors, -1)
+    deadline = time.monotonic() + timeout_secs
+    while min(seen.values()) < final and time.monotonic() < deadline:
+        sample = status.try_recv()
+        if sample is None:
+            time.sleep(0.05)
+            continue
+        message = decode_status(sample.payload.to_bytes())
+        value = message.get("streams", {}).get("adc", {}).get("last_seq")
+        if isinstance(value, int) and message["sensor"] in seen:
+            seen[message["sensor"]] = value
+    return min(seen.values())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    os.environ.setdefault("PYTHONUNBUFFERED", "1")
+    print(run(sys.argv[1:]))
