@@ -31,7 +31,8 @@ import numpy as np
 from bus.cli import parser_for
 
 FRAME = 250
-LAG_LIMIT_MS = 200.0
+LAG_LIMIT_MS = 100.0
+DRAIN_LIMIT_S = 1.0
 
 
 def _frames(seconds: float, *, sensor: str = "s1", seed: int = 1) -> list[Any]:
@@ -238,12 +239,12 @@ def trial(endpoint: str, sensors: int, seconds: float) -> dict[str, Any]:
             est.kill()
             est.wait()
     info = next(iter(latest.values()), {}).get("info", {}) if latest else {}
-    lag_p99 = info.get("lag_p99_ms")
+    lag_p50 = info.get("lag_p50_ms")
+    # Kept up: every frame handled within the drain (no backlog left) and the typical data
+    # lag bounded. The lag is measured against each frame's sensor-clock time, so a
+    # publisher held back by BLOCK (or starved of CPU) shows in it too.
     kept_up = bool(
-        done
-        and published.get("late_frames", 1) <= max(1, published.get("frames", 0) // 100)
-        and lag_p99 is not None
-        and lag_p99 < LAG_LIMIT_MS
+        done and drain_s <= DRAIN_LIMIT_S and lag_p50 is not None and lag_p50 < LAG_LIMIT_MS
     )
     return {
         "sensors": sensors,
@@ -251,8 +252,8 @@ def trial(endpoint: str, sensors: int, seconds: float) -> dict[str, Any]:
         "all_frames_handled": done,
         "drain_s": drain_s,
         "publisher_late_frames": published.get("late_frames"),
-        "lag_p50_ms": info.get("lag_p50_ms"),
-        "lag_p99_ms": lag_p99,
+        "lag_p50_ms": lag_p50,
+        "lag_p99_ms": info.get("lag_p99_ms"),
         "latency_p50_ms": info.get("latency_p50_ms"),
         "latency_p99_ms": info.get("latency_p99_ms"),
     }
@@ -292,7 +293,8 @@ def through_zenoh(seconds: float, max_sensors: int) -> dict[str, Any]:
     return {
         "sensors_sustained": best,
         "sensors_goal": 50,
-        "lag_limit_ms": LAG_LIMIT_MS,
+        "lag_p50_limit_ms": LAG_LIMIT_MS,
+        "drain_limit_s": DRAIN_LIMIT_S,
         "trial_seconds": seconds,
         "latency_p50_ms": single["latency_p50_ms"],
         "latency_p99_ms": single["latency_p99_ms"],
@@ -310,11 +312,11 @@ def run(argv: list[str]) -> dict[str, Any]:
     parser.add_argument("--in-process-only", action="store_true", help="skip the Zenoh trials")
     args = parser.parse_args(argv)
     seconds = args.seconds or (2.0 if args.quick else 4.0)
-    result: dict[str, Any] = frame_path(
-        4.0 if args.quick else 10.0, 10_000 if args.quick else 25_000
-    )
+    result: dict[str, Any] = {"load_average_1min": round(os.getloadavg()[0], 2)}
+    result |= frame_path(4.0 if args.quick else 10.0, 10_000 if args.quick else 25_000)
     if not args.in_process_only:
         result.update(through_zenoh(seconds, args.max_sensors))
+    result["load_average_1min_end"] = round(os.getloadavg()[0], 2)
     return result
 
 

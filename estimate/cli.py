@@ -215,6 +215,7 @@ class LiveEstimator:
         self.latency = LatencyWindow()
         self.lag = LatencyWindow()
         self.rejected_unknown = 0
+        self._sensor_by_key: dict[str, str] = {}
 
     # --- sensors ---------------------------------------------------------------------------
     def estimator(self, sensor: str) -> SensorEstimator:
@@ -266,11 +267,18 @@ class LiveEstimator:
             self.board.sensor(sensor).info.update(est.info())
 
     # --- adc -------------------------------------------------------------------------------
+    def _sensor_of(self, key: str) -> str:
+        sensor = self._sensor_by_key.get(key)
+        if sensor is None:
+            sensor = keys.check_sensor(keys.parse_key(key).sensor)
+            if len(self._sensor_by_key) < 100_000:
+                self._sensor_by_key[key] = sensor
+        return sensor
+
     def on_adc(self, sample: zenoh.Sample, received_ns: int) -> None:
         key = str(sample.key_expr)
         try:
-            info = keys.parse_key(key)
-            sensor = keys.check_sensor(info.sensor)
+            sensor = self._sensor_of(key)
         except ConfigError as error:
             self.rejected_unknown += 1
             log.error("rejected a sample on %s: %s", key, error)
@@ -288,6 +296,7 @@ class LiveEstimator:
             stats.reject("sensor", f"seq {frame.seq}: frame of sensor {frame.sensor!r} on {key}")
             est.invalidate()
             return
+        steady = est.runner.converged  # latency figures leave out the start-up phase
         result = est.process(frame)
         if not isinstance(result, Estimates):
             stats.reject(result.reason, result.detail)
@@ -297,9 +306,9 @@ class LiveEstimator:
                 "%s: filter reset at seq %d (gap or rejected frame before)", sensor, frame.seq
             )
         self.publish(sensor, result)
-        done_ns = time.perf_counter_ns()
-        self.latency.add((done_ns - received_ns) * 1e-9)
-        self.lag.add((time.time_ns() - frame.t0_ns - frame.duration_ns) * 1e-9)
+        if steady:
+            self.latency.add((time.perf_counter_ns() - received_ns) * 1e-9)
+            self.lag.add((time.time_ns() - frame.t0_ns - frame.duration_ns) * 1e-9)
         self.finish_commands(est)
 
     def publish(self, sensor: str, result: Estimates) -> None:

@@ -85,6 +85,7 @@ class Design:
     P_prior: FloatArray = field(init=False)  # steady-state prior covariance
     P_post: FloatArray = field(init=False)  # steady-state posterior covariance
     schedule: Schedule = field(init=False)
+    _engines: dict[tuple[bytes, int], EngineParts] = field(init=False, default_factory=dict)
 
     def __post_init__(self) -> None:
         P_prior = steady_state_prior(self.A, self.H, self.Q, self.R)
@@ -479,6 +480,35 @@ class FilterOutput:
     innovation_m: FloatArray  # (N,): z(k) - H X⁻(k)
 
 
+EngineParts = tuple["BlockLti", FloatArray, FloatArray, dict[int, FloatArray]]
+
+
+def _engine_for(d: Design, rows: FloatArray, block: int) -> EngineParts:
+    """The steady-state engine of `d` for these output rows, and their σ: built once per
+    design, shared by every sensor (an engine holds matrices only, no state)."""
+    key = (rows.tobytes(), block)
+    found = d._engines.get(key)
+    if found is None:
+        I_KH = np.eye(d.n) - np.outer(d.K, d.H[0])
+        # Outputs: posterior rows, then the innovation z - H X⁻.
+        Cbar = np.vstack([rows @ I_KH, -d.H])
+        Dbar = np.zeros((rows.shape[0] + 1, 2))
+        Dbar[:-1, 0] = rows @ d.K
+        Dbar[-1, 0] = 1.0
+        Abar = d.A @ I_KH
+        Gbar = np.column_stack([d.A @ d.K, d.B[:, 0]])
+        engine = BlockLti(Abar, Gbar, Cbar, Dbar, block=block)
+        sigma_blocks: dict[int, FloatArray] = {}
+        found = (
+            engine,
+            _row_sigmas(rows, d.P_post),
+            _row_sigmas(rows, d.schedule.P_post),
+            sigma_blocks,
+        )
+        d._engines[key] = found
+    return found
+
+
 class KalmanRunner:
     """The state of one filter over a stream: time-varying from (re)start, then steady-state.
 
@@ -488,22 +518,10 @@ class KalmanRunner:
 
     def __init__(self, d: Design, *, rows: FloatArray | None = None, block: int = 50) -> None:
         self.design = d
-        n = d.n
-        I_KH = np.eye(n) - np.outer(d.K, d.H[0])
-        rows = d.rows if rows is None else np.asarray(rows, dtype=np.float64)
-        self.rows = rows
-        # Outputs: posterior rows, then the innovation z - H X⁻.
-        Cbar = np.vstack([rows @ I_KH, -d.H])
-        Dbar = np.zeros((rows.shape[0] + 1, 2))
-        Dbar[:-1, 0] = rows @ d.K
-        Dbar[-1, 0] = 1.0
-        Abar = d.A @ I_KH
-        Gbar = np.column_stack([d.A @ d.K, d.B[:, 0]])
-        self._engine = BlockLti(Abar, Gbar, Cbar, Dbar, block=block)
-        self._steady_sigmas = _row_sigmas(rows, d.P_post)
-        self._tv_sigmas = _row_sigmas(rows, d.schedule.P_post)
-        self._sigma_blocks: dict[int, FloatArray] = {}
-        self._q = rows.shape[0]
+        self.rows = d.rows if rows is None else np.asarray(rows, dtype=np.float64)
+        parts = _engine_for(d, self.rows, block)
+        self._engine, self._steady_sigmas, self._tv_sigmas, self._sigma_blocks = parts
+        self._q = self.rows.shape[0]
         self._M = len(d.schedule.K)
         self.k = 0  # samples since the last (re)start
         self.x_prior: FloatArray | None = None
