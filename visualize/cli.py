@@ -563,6 +563,11 @@ def run(config: VisualizeConfig) -> int:
         try:
             if config.input is not None:
                 vis = run_recording(config, output, stopper)
+                if output.serve_uri:
+                    # A served recording is for viewers that connect later: keep serving.
+                    log.info("recording sent; serving %s until stopped", output.serve_uri)
+                    while stopper.sleep(0.5):
+                        pass
             else:
                 vis = run_live(config, output, stopper)
         finally:

@@ -20,7 +20,8 @@ log = logging.getLogger("microforce")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-def _free_port() -> int:
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 right now."""
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
@@ -46,7 +47,7 @@ def screenshot(
     """
     from rerun.experimental import ViewerClient
 
-    port = _free_port()
+    port = free_port()
     argv = [
         rerun_executable(),
         "--headless",

@@ -204,3 +204,30 @@ def test_no_display_and_nowhere_to_show_is_a_one_line_error(tmp_path: Path) -> N
     )
     assert result.returncode == 2
     assert "no display" in result.stderr
+
+
+def _listening_addresses(port: int) -> set[str]:
+    """Local IPv4 addresses with a TCP socket listening on `port` (from /proc/net/tcp)."""
+    found = set()
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        local, state = line.split()[1], line.split()[3]
+        address, port_hex = local.split(":")
+        if int(port_hex, 16) == port and state == "0A":  # 0A = LISTEN
+            octets = [str(int(address[i : i + 2], 16)) for i in (6, 4, 2, 0)]
+            found.add(".".join(octets))
+    return found
+
+
+def test_serve_binds_loopback_by_default_and_stops_on_sigterm(
+    launcher: Launcher, tmp_path: Path
+) -> None:
+    from tests.conftest import free_port, port_open, wait_until
+
+    mcap = tmp_path / "serve.mcap"
+    write_session(mcap, duration_secs=0.2, seed=10)
+    port = free_port()
+    proc = launcher.start("visualize", "--input", str(mcap), "--serve", "--serve-port", str(port))
+    wait_until(lambda: "until stopped" in proc.stderr(), 60, "the recording served")
+    assert port_open(port)
+    assert _listening_addresses(port) == {"127.0.0.1"}
+    assert proc.stop() == 0, proc.stderr()
