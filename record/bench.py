@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import signal
 import struct
 import subprocess
@@ -189,7 +190,7 @@ def run(argv: list[str]) -> dict[str, Any]:
         "baseline_samples_per_s": round(base),
         "ratio": round(rate / base, 3),
     }
-    output.unlink()
+    shutil.rmtree(workdir, ignore_errors=True)
     return result
 
 

@@ -1,0 +1,188 @@
+"""`microforce bench replay`: how faithfully and how fast `microforce replay` republishes.
+
+A recording of ``--secs`` seconds of sensor s1 (adc and truth frames of 10 ms from the
+simulated front end, receive times 10.3 ms after acquisition, and a status message a second
+stamped with its receive time, as `microforce record` writes them) is replayed through a
+local router by a real `microforce replay` process, under a key prefix, and received here
+by a thread that only stamps each sample on the monotonic clock.
+
+Figures:
+- ``timing_error_p50_ms`` / ``timing_error_p99_ms`` / ``timing_error_max_ms`` (speed 1):
+  |replayed inter-frame interval - recorded interval (acquisition times)|, per stream, all
+  frames. Goal: p99 <= 2 ms. ``baseline_sleep_error_p99_ms``: the same figure for a thread
+  of this process that just sleeps 10 ms at a time on the monotonic clock, measured in the
+  same run (how noisy the machine is); ``timing_ratio_p99`` = replay over baseline.
+- ``identical``: every frame's payload byte for byte, each stream in its recorded order,
+  at both speeds.
+- ``speed0_real_time_factor``: recorded span / time to replay it all at ``--speed 0``
+  (goal >= 50), and ``speed0_messages_per_s``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from bus import keys
+from bus.cli import parser_for
+from bus.localrouter import local_router
+from bus.session import ZenohOptions, open_session
+from record.mcapio import SessionWriter, read_messages
+
+
+def make_recording(path: Path, secs: float) -> int:
+    """A realistic recording of `secs` seconds; returns the frames per stream."""
+    from acquire.frontend import FrontEnd, FrontEndConfig
+    from acquire.profiles import parse_profile
+
+    front = FrontEnd(
+        FrontEndConfig(voltage=parse_profile("step:15@0.05"), seed=1), start_ns=time.time_ns()
+    )
+    from bus.frame import encode_frame
+
+    count = round(secs * 100)
+    next_status = None
+    with SessionWriter(path) as writer:
+        for _ in range(count):
+            adc, truth = front.next_frames()
+            received = adc.t0_ns + adc.duration_ns + 300_000
+            for name, frame in (("adc", adc), ("truth", truth)):
+                writer.write_frame(
+                    keys.stream_key("s1", name),
+                    encode_frame(frame),
+                    log_time_ns=received,
+                    frame=frame,
+                )
+            if next_status is None or received >= next_status:
+                next_status = received + 1_000_000_000
+                status = {"schema": "microforce.status.v1", "process": "acquire"}
+                writer.write_json(
+                    keys.status_key("s1", "acquire"),
+                    json.dumps(status).encode(),
+                    log_time_ns=received + 200_000,
+                )
+    return count
+
+
+class Receiver(threading.Thread):
+    """Stamps every sample of one subscription on the monotonic clock, nothing else."""
+
+    def __init__(self, sub: Any, expected: int) -> None:
+        super().__init__(name="bench-receive", daemon=True)
+        self.sub = sub
+        self.expected = expected
+        self.samples: list[tuple[int, str, bytes]] = []
+
+    def run(self) -> None:
+        frames = 0
+        while frames < self.expected:
+            sample = self.sub.recv()
+            stamp = time.monotonic_ns()
+            key = str(sample.key_expr)
+            self.samples.append((stamp, key, sample.payload.to_bytes()))
+            frames += "/status/" not in key
+
+
+def sleep_baseline(secs: float) -> float:
+    """p99 error (ms) of 10 ms sleeps on the monotonic clock, in this process."""
+    event = threading.Event()
+    stamps = [time.monotonic_ns()]
+    start = time.monotonic()
+    while time.monotonic() - start < secs:
+        due = start + len(stamps) * 0.01
+        event.wait(max(0.0, due - time.monotonic()))
+        stamps.append(time.monotonic_ns())
+    errors = np.abs(np.diff(stamps) - 10_000_000) / 1e6
+    return float(np.percentile(errors, 99))
+
+
+def replay_once(
+    endpoint: str, session: zenoh.Session, path: Path, *, prefix: str, speed: float, frames: int
+) -> tuple[list[tuple[int, str, bytes]], float]:
+    sub = session.declare_subscriber(
+        f"{prefix}/{keys.ROOT}/s1/**", zenoh.handlers.FifoChannel(1 << 16)
+    )
+    receiver = Receiver(sub, expected=2 * frames)
+    receiver.start()
+    started = time.monotonic()
+    proc = subprocess.run(
+        [sys.executable, "-m", "bus.cli", "replay", str(path), "--key-prefix", prefix,
+         "--speed", str(speed), "--no-progress", "--connect", endpoint],
+        stdin=subprocess.DEVNULL, capture_output=True, timeout=600, check=False,
+    )  # fmt: skip
+    if proc.returncode != 0:
+        raise RuntimeError(f"replay failed: {proc.stderr.decode(errors='replace')}")
+    receiver.join(timeout=30)
+    elapsed = time.monotonic() - started
+    if not receiver.is_alive():  # else it is blocked in recv(): leave it to the session
+        sub.undeclare()
+    return receiver.samples, elapsed
+
+
+def run(argv: list[str]) -> dict[str, Any]:
+    parser = parser_for("bench replay", "replay timing fidelity and speed")
+    parser.add_argument("--secs", type=float, default=10.0, help="length of the recording")
+    args = parser.parse_args(argv)
+    workdir = Path(tempfile.mkdtemp(prefix="microforce-bench-replay-"))
+    try:
+        path = workdir / "bench.mcap"
+        frames = make_recording(path, args.secs)
+        recorded = {
+            key: [m for m in read_messages(path, keys=[key])]
+            for key in (keys.stream_key("s1", "adc"), keys.stream_key("s1", "truth"))
+        }
+        with local_router() as endpoint:
+            options = ZenohOptions(mode="client", connect=(endpoint,))
+            with open_session(options) as session:
+                baseline = sleep_baseline(3.0)
+                timed, _ = replay_once(
+                    endpoint, session, path, prefix="rp", speed=1.0, frames=frames
+                )
+                fast, _ = replay_once(
+                    endpoint, session, path, prefix="fast", speed=0.0, frames=frames
+                )
+    finally:
+        shutil.rmtree(workdir, ignore_errors=True)
+
+    errors: list[float] = []
+    identical = True
+    for key, messages in recorded.items():
+        for prefix, samples in (("rp", timed), ("fast", fast)):
+            mine = [s for s in samples if s[1] == f"{prefix}/{key}"]
+            identical &= [s[2] for s in mine] == [m.payload for m in messages]
+        mine = [s for s in timed if s[1] == f"rp/{key}"]
+        got = np.diff([s[0] for s in mine])
+        wanted = np.diff([m.publish_time_ns for m in messages])
+        if len(got) == len(wanted):
+            errors.extend((np.abs(got - wanted) / 1e6).tolist())
+    frames_fast = [s for s in fast if "/status/" not in s[1]]
+    span_s = args.secs
+    fast_s = (frames_fast[-1][0] - frames_fast[0][0]) / 1e9 if len(frames_fast) > 1 else 0.0
+    p99 = float(np.percentile(errors, 99)) if errors else float("nan")
+    return {
+        "recording_secs": span_s,
+        "frames_per_stream": frames,
+        "identical": identical and len(errors) == 2 * (frames - 1),
+        "speed1_frames_received": sum("/status/" not in s[1] for s in timed),
+        "speed0_frames_received": len(frames_fast),
+        "timing_error_p50_ms": round(float(np.percentile(errors, 50)), 3) if errors else None,
+        "timing_error_p99_ms": round(p99, 3),
+        "timing_error_max_ms": round(max(errors), 3) if errors else None,
+        "timing_goal_p99_ms": 2.0,
+        "baseline_sleep_error_p99_ms": round(baseline, 3),
+        "timing_ratio_p99": round(p99 / baseline, 3) if baseline else None,
+        "speed0_secs": round(fast_s, 3),
+        "speed0_real_time_factor": round(span_s / fast_s, 1) if fast_s else None,
+        "speed0_goal_real_time_factor": 50,
+        "speed0_messages_per_s": round(len(fast) / fast_s) if fast_s else None,
+    }
