@@ -215,7 +215,9 @@ def test_force_mode_beats_every_butterworth_and_the_smoother_beats_both() -> Non
     beats_both = (lowpass[:, 0] <= kalman_static) & (lowpass[:, 1] <= kalman_rms)
     assert not beats_both.any(), cutoffs[beats_both]
     # At the cut-off where the low-pass is as quiet as the filter, it is slower.
-    fc_same = float(np.interp(kalman_static, lowpass[::-1, 0], cutoffs[::-1]))
+    assert np.all(np.diff(lowpass[:, 0]) > 0)  # the static noise grows with the cut-off
+    assert lowpass[0, 0] < kalman_static < lowpass[-1, 0]
+    fc_same = float(np.interp(kalman_static, lowpass[:, 0], cutoffs))
     _, rms_same = butterworth_errors(raw, truth, fc_same, static, after)
     assert rms_same > kalman_rms, (fc_same, rms_same, kalman_rms)
     # Offline the smoother is clearly better than both.
