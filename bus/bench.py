@@ -22,6 +22,7 @@ BENCHMARKS: dict[str, str] = {
     "replay": "record.bench_replay",
     "visualize": "visualize.bench",
     "latency": "deploy.bench",
+    "reconnect": "deploy.bench_reconnect",
 }
 
 
