@@ -13,8 +13,9 @@ Reconnection (measured with eclipse-zenoh 1.10.2, see deploy/README.md): a clien
 router dies keeps its subscribers, publishers and liveliness tokens and re-declares them when
 it reconnects; its puts meanwhile return at once (nothing routes them: those frames are lost,
 and consumers count the seq gap). How soon it reconnects is set by ``connect/retry``: Zenoh's
-default backs off to 4 s between attempts (3.0 s measured after a 6 s outage); ours caps it at
-1 s (0.3 s measured), so a pipeline resumes within about a second of its router's return.
+default backs off to 4 s between attempts (up to 4 s of waiting; 2.7-3.0 s measured); ours
+caps it at 1 s (0.16-0.47 s measured, `microforce bench reconnect`), so a pipeline resumes
+within about a second of its router's return.
 These defaults also apply under a ``--zenoh-config`` file wherever the file is silent.
 """
 
