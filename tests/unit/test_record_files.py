@@ -245,3 +245,16 @@ def test_control_commands_change_the_timeline() -> None:
     assert apply_command(timeline, "resume", "") is None and not timeline.paused
     assert "not a number" in (apply_command(timeline, "speed", "fast") or "")
     assert "unknown command" in (apply_command(timeline, "rewind", "") or "")
+
+
+def test_the_readme_example_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    section = readme[readme.index("## Recordings") :]
+    code = section[section.index("```python") + len("```python") : section.index("```\n", 10)]
+    with SessionWriter(tmp_path / "session.mcap") as writer:
+        for seq in range(3):
+            f = Frame("s1", seq, T0_NS + seq * 10_000_000, PERIOD_NS,
+                      {"force_n": np.zeros(250), "sigma_n": np.ones(250)})  # fmt: skip
+            writer.write_frame("microforce/s1/force", encode_frame(f), log_time_ns=T0_NS, frame=f)
+    monkeypatch.chdir(tmp_path)
+    exec(compile(code, "README.md", "exec"), {})  # noqa: S102 - the README's own example
