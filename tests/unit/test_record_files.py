@@ -257,4 +257,4 @@ def test_the_readme_example_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
                       {"force_n": np.zeros(250), "sigma_n": np.ones(250)})  # fmt: skip
             writer.write_frame("microforce/s1/force", encode_frame(f), log_time_ns=T0_NS, frame=f)
     monkeypatch.chdir(tmp_path)
-    exec(compile(code, "README.md", "exec"), {})  # noqa: S102 - the README's own example
+    exec(compile(code, "README.md", "exec"), {})  # the README example, as written
