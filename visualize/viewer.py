@@ -19,14 +19,18 @@ from __future__ import annotations
 
 import shutil
 import sys
+import time
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import rerun as rr
 import rerun.blueprint as rrb
 
+from bus.errors import ConfigError
 from visualize.core import BarUpdate, Column
 
 TIMELINE = "acquisition_time"
@@ -149,20 +153,27 @@ def layout(sensors: list[str], *, window_secs: float | None, decimation: str = "
 
 
 class RerunOutput:
-    """One Rerun recording with its sinks; every call is on the main thread."""
+    """One Rerun recording, sent to a viewer stream and/or a file stream; main thread only.
+
+    Viewers (spawned, --connect-viewer, --serve) get every batch as it comes (about every
+    50 ms live). The file gets the same data in batches of `file_batch_secs` (wall time):
+    Rerun's file sink keeps an index entry per chunk in memory until the footer is written
+    (about 0.75 KB each), so fewer, larger chunks keep a long --save run's memory small.
+    Both streams share one recording id: a saved file and a live view are the same recording.
+    """
 
     def __init__(
-        self, sinks: Sinks, *, window_secs: float | None, recording_id: str | None = None
+        self,
+        sinks: Sinks,
+        *,
+        window_secs: float | None,
+        recording_id: str | None = None,
+        file_batch_secs: float = 5.0,
     ) -> None:
         self.window_secs = window_secs
-        self.rec = rr.RecordingStream(
-            APPLICATION_ID, recording_id=recording_id, send_properties=False
-        )
-        self.rec.set_log_time_enabled(False)
-        self.rec.set_log_tick_enabled(False)
+        self.file_batch_secs = file_batch_secs
+        recording_id = recording_id or str(uuid.uuid4())
         targets: list[Any] = []
-        if sinks.save is not None:
-            targets.append(rr.FileSink(str(sinks.save)))
         if sinks.spawn:
             rr.spawn(
                 port=sinks.spawn_port,
@@ -173,75 +184,127 @@ class RerunOutput:
             targets.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{sinks.spawn_port}/proxy"))
         if sinks.connect_url is not None:
             targets.append(rr.GrpcSink(sinks.connect_url))
+        self.serve_uri: str | None = None
         if sinks.serve_bind is not None:
             server = rr.GrpcServerSink(
                 sinks.serve_bind,
                 sinks.serve_port,
                 server_memory_limit=sinks.server_memory_limit,
             )
-            self.serve_uri: str | None = server.uri
+            self.serve_uri = server.uri
             targets.append(server)
-        else:
-            self.serve_uri = None
-        self.rec.set_sinks(*targets)
+        self.live: rr.RecordingStream | None = None
+        self.file: rr.RecordingStream | None = None
+        if targets:
+            self.live = _stream(recording_id)
+            self.live.set_sinks(*targets)
+        if sinks.save is not None:
+            self.file = _stream(recording_id, rr.ChunkBatcherConfig(flush_tick=file_batch_secs))
+            self.file.set_sinks(rr.FileSink(str(sinks.save)))
+        if self.live is None and self.file is None:
+            raise ConfigError("nowhere to show: no viewer, server or file")
+        self.streams = [r for r in (self.live, self.file) if r is not None]
+        self._file_pending: dict[str, list[tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]]]
+        self._file_pending = {}
+        self._file_flushed = time.monotonic()
         self.sensors: list[str] = []
         self.decimation = ""
         self.send_layout()
 
     def send_layout(self) -> None:
-        self.rec.send_blueprint(
-            layout(self.sensors, window_secs=self.window_secs, decimation=self.decimation)
-        )
+        blueprint = layout(self.sensors, window_secs=self.window_secs, decimation=self.decimation)
+        for rec in self.streams:
+            rec.send_blueprint(blueprint)
 
     def add_sensor(self, sensor: str, *, about: str, decimation: str) -> None:
         """Styles for a new sensor's series (static), its notes, and the layout again."""
         for suffix, (name, colour, width) in SERIES.items():
-            self.rec.log(
-                f"{sensor}/{suffix}",
-                rr.SeriesLines(colors=[colour], widths=[width], names=[name]),
-                static=True,
-            )
+            for rec in self.streams:
+                rec.log(
+                    f"{sensor}/{suffix}",
+                    rr.SeriesLines(colors=[colour], widths=[width], names=[name]),
+                    static=True,
+                )
         self.decimation = decimation
         self.text(f"{sensor}/about", about, t_ns=None)
         self.sensors.append(sensor)
         self.send_layout()
 
     def send(self, columns: list[Column]) -> int:
-        """One send_columns call per entity; returns the number of points sent."""
+        """One send_columns call per entity (to the viewers now, to the file in batches);
+        returns the number of points."""
         points = 0
         for column in columns:
-            order = np.argsort(column.t_ns, kind="stable")
-            t_ns = column.t_ns[order]
-            self.rec.send_columns(
-                column.entity,
-                indexes=[rr.TimeColumn(TIMELINE, timestamp=t_ns.astype("datetime64[ns]"))],
-                columns=rr.Scalars.columns(scalars=column.values[order]),
-            )
+            if self.live is not None:
+                _send_column(self.live, column.entity, column.t_ns, column.values)
+            if self.file is not None:
+                self._file_pending.setdefault(column.entity, []).append(
+                    (column.t_ns, column.values)
+                )
             points += column.values.shape[0]
+        if self.file is not None and time.monotonic() - self._file_flushed >= self.file_batch_secs:
+            self.flush_file()
         return points
+
+    def flush_file(self) -> None:
+        """Send the file's pending columns: one send_columns call per entity."""
+        self._file_flushed = time.monotonic()
+        if self.file is None:
+            return
+        for entity, parts in self._file_pending.items():
+            t_ns = np.concatenate([p[0] for p in parts])
+            values = np.concatenate([p[1] for p in parts])
+            _send_column(self.file, entity, t_ns, values)
+        self._file_pending.clear()
 
     def send_bars(self, bars: list[BarUpdate]) -> None:
         for bar in bars:
-            self.rec.set_time(TIMELINE, timestamp=np.datetime64(bar.t_ns, "ns"))
-            self.rec.log(
-                bar.entity,
-                rr.BarChart(
-                    bar.values,
-                    abscissa=bar.abscissa,
-                    widths=np.full(bar.values.shape[0], bar.width, dtype=np.float32),
-                    color=BAR_COLOUR,
-                ),
+            chart = rr.BarChart(
+                bar.values,
+                abscissa=bar.abscissa,
+                widths=np.full(bar.values.shape[0], bar.width, dtype=np.float32),
+                color=BAR_COLOUR,
             )
+            for rec in self.streams:
+                rec.set_time(TIMELINE, timestamp=np.datetime64(bar.t_ns, "ns"))
+                rec.log(bar.entity, chart)
 
     def text(self, entity: str, markdown: str, *, t_ns: int | None) -> None:
         """A text document, on the timeline at `t_ns` (or static when None)."""
-        if t_ns is None:
-            self.rec.log(entity, rr.TextDocument(markdown, media_type="text/markdown"), static=True)
-            return
-        self.rec.set_time(TIMELINE, timestamp=np.datetime64(t_ns, "ns"))
-        self.rec.log(entity, rr.TextDocument(markdown, media_type="text/markdown"))
+        document = rr.TextDocument(markdown, media_type="text/markdown")
+        for rec in self.streams:
+            if t_ns is None:
+                rec.log(entity, document, static=True)
+            else:
+                rec.set_time(TIMELINE, timestamp=np.datetime64(t_ns, "ns"))
+                rec.log(entity, document)
 
     def close(self) -> None:
-        """Flush everything to every sink (bounded) and end the recording cleanly."""
-        self.rec.flush(timeout_sec=10.0)
-        self.rec.disconnect()
+        """Send what is pending, flush every sink (bounded) and end the recording cleanly."""
+        self.flush_file()
+        for rec in self.streams:
+            rec.flush(timeout_sec=10.0)
+            rec.disconnect()
+
+
+def _stream(recording_id: str, batcher: rr.ChunkBatcherConfig | None = None) -> rr.RecordingStream:
+    rec = rr.RecordingStream(
+        APPLICATION_ID, recording_id=recording_id, send_properties=False, batcher_config=batcher
+    )
+    rec.set_log_time_enabled(False)  # nothing on receive time: acquisition time only
+    rec.set_log_tick_enabled(False)
+    return rec
+
+
+def _send_column(
+    rec: rr.RecordingStream,
+    entity: str,
+    t_ns: npt.NDArray[np.int64],
+    values: npt.NDArray[np.float64],
+) -> None:
+    order = np.argsort(t_ns, kind="stable")
+    rec.send_columns(
+        entity,
+        indexes=[rr.TimeColumn(TIMELINE, timestamp=t_ns[order].astype("datetime64[ns]"))],
+        columns=rr.Scalars.columns(scalars=values[order]),
+    )
