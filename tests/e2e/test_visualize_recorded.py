@@ -231,3 +231,40 @@ def test_serve_binds_loopback_by_default_and_stops_on_sigterm(
     assert port_open(port)
     assert _listening_addresses(port) == {"127.0.0.1"}
     assert proc.stop() == 0, proc.stderr()
+
+
+def test_connect_viewer_streams_a_recording_into_a_viewer_on_another_port(
+    launcher: Launcher, tmp_path: Path
+) -> None:
+    from rerun.experimental import ViewerClient
+
+    from tests.conftest import free_port, port_open, wait_until
+
+    if not any(icd.is_file() for icd in MESA_ICDS):
+        if os.environ.get("CI") == "true":
+            pytest.fail("Mesa's Vulkan driver is missing in CI; .ci/run must install it")
+        pytest.skip("mesa-vulkan-drivers not installed (headless Rerun viewer)")
+    mcap = tmp_path / "c.mcap"
+    write_session(mcap, duration_secs=0.3, seed=13)
+    port = free_port()
+    viewer = subprocess.Popen(
+        [rerun_executable(), "--headless", "--bind", "127.0.0.1", "--port", str(port)],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        wait_until(lambda: port_open(port), 30, "the headless viewer's port")
+        url = f"rerun+http://127.0.0.1:{port}/proxy"
+        result = launcher.run("visualize", "--input", str(mcap), "--connect-viewer", url)
+        assert result.returncode == 0, result.stderr
+        client = ViewerClient.connect(url)
+
+        def entities() -> str:
+            return repr(client.get_recording_schema(paths_only=True))
+
+        wait_until(lambda: "s1/noise/residual" in entities(), 30, "the entities in the viewer")
+        assert "s1/deflection/measured" in entities()
+    finally:
+        viewer.terminate()
+        viewer.wait(timeout=10)
