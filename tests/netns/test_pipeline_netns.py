@@ -102,8 +102,7 @@ def start_pipeline(
     if router_in_launch:
         procs["router"] = lab.start("router", "launch", str(deployment), "--host", "router")
     else:  # a bare router, to be killed outright (launch would restart it)
-        config = str(ROOT / "deploy" / "router-lab.json5")
-        procs["router"] = lab.start("router", "router", "--zenoh-config", config)
+        procs["router"] = bare_router(lab, router_command)
     lab.wait_port("router", lab.hosts["router"].address, 7447, procs["router"])
     for host in ("storage", "compute"):
         procs[host] = lab.start(host, "launch", str(deployment), "--host", host)
@@ -117,6 +116,14 @@ def start_pipeline(
     wait_until(consumers_ready, 40, "estimate and record alive in status")
     procs["daq"] = lab.start("daq", "launch", str(deployment), "--host", "daq")
     return procs
+
+
+def bare_router(lab: Lab, command: str) -> Proc:
+    config = str(ROOT / "deploy" / "router-lab.json5")
+    if command == "zenohd":
+        zenohd = require_tool("zenohd", "the official router, built by .ci/run")
+        return lab.start_argv("router", [zenohd, "-c", config], label="zenohd")
+    return lab.start("router", "router", "--zenoh-config", config)
 
 
 def recorded_seqs(path: Path) -> dict[str, list[int]]:
@@ -147,10 +154,11 @@ def test_four_hosts_record_a_complete_run_with_no_gap(lab: Lab, tmp_path: Path) 
         assert seqs.get(stream) == list(range(n_frames)), (stream, len(seqs.get(stream, [])))
 
 
+@pytest.mark.parametrize("router_command", ["router", "zenohd"])
 def test_router_restart_mid_run_resumes_within_5_s_and_the_loss_is_counted(
-    lab: Lab, tmp_path: Path
+    lab: Lab, tmp_path: Path, router_command: str
 ) -> None:
-    procs = start_pipeline(lab, tmp_path, "router", [], router_in_launch=False)
+    procs = start_pipeline(lab, tmp_path, router_command, [], router_in_launch=False)
     router = lab.hosts["router"]
     received = tmp_path / "force-times.txt"
     watcher = lab.start_argv(
@@ -170,9 +178,7 @@ def test_router_restart_mid_run_resumes_within_5_s_and_the_loss_is_counted(
     procs["router"].stop(signal.SIGKILL)
     wait_until(lambda: not lab.port_open("daq", router.address, 7447), 10, "router gone")
     seen_before = len(force_lines())
-    restarted = lab.start(
-        "router", "router", "--zenoh-config", str(ROOT / "deploy" / "router-lab.json5")
-    )
+    restarted = bare_router(lab, router_command)
     lab.wait_port("router", router.address, 7447, restarted)
     up_ns = time.time_ns()
     wait_until(lambda: len(force_lines()) > seen_before + 20, 20, "force frames again")
