@@ -9,6 +9,7 @@ mode force) frames carrying the adc frame's seq and times, serves the model in u
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -28,7 +29,7 @@ from bus.cli import parser_for
 from bus.errors import ConfigError, FrameError
 from bus.frame import decode_frame, encode_frame
 from bus.model import Model, load_model
-from bus.process import Stopper, liveliness_token, run_main
+from bus.process import Stopper, StopRequested, liveliness_token, run_main
 from bus.session import (
     ZenohOptions,
     add_zenoh_arguments,
@@ -44,6 +45,8 @@ log = logging.getLogger("microforce")
 PROCESS = "estimate"
 MAX_COMMAND_SAMPLES = 100_000_000
 LATENCY_WINDOW = 10_000
+WAKE_INTERVAL_SECS = 0.2
+WAKE_SENSOR = "estimate-wakeup"  # '*' mode: a sensor id for the local wake-up key
 
 
 @dataclass(frozen=True)
@@ -179,27 +182,53 @@ class LatencyWindow:
         return round(float(np.percentile(self._values[:n], q)) * 1e3, 4) if n else None
 
 
-class _Forwarder(threading.Thread):
-    """Moves items from a Zenoh FifoChannel to the main loop's inbox, doing nothing else.
+class _Waker:
+    """Wakes the main loop out of its blocking adc ``recv()`` without touching its state.
 
-    The main loop then waits on one queue with a bounded timeout (queue.get), so it answers
-    control queries while no adc arrives without spinning, and every piece of state stays
-    on the main thread. The inbox is bounded: when the main loop falls behind, this thread
-    blocks, the FifoChannel fills and Zenoh pushes back on the publisher (BLOCK).
-    The thread ends when the session closes (recv raises).
+    The main loop blocks on the adc FifoChannel (the fastest consumer, no thread hop on the
+    data path). A wake-up is an empty sample put on the subscribed key with
+    ``allowed_destination=SESSION_LOCAL``: it never leaves this session, and an empty payload
+    is never a frame. It is sent by a timer every `interval_secs` (so the wait is bounded: the
+    status info is refreshed and queries are answered while no adc arrives, without spinning)
+    and right after each query arrives (threads that only queue the query).
     """
 
-    def __init__(self, kind: str, handler: Any, inbox: queue.Queue[tuple[str, Any, int]]) -> None:
-        super().__init__(name=f"forward-{kind}", daemon=True)
-        self.kind, self.handler, self.inbox = kind, handler, inbox
+    def __init__(self, session: zenoh.Session, key: str, *, interval_secs: float) -> None:
+        self._session, self._key, self._interval = session, key, interval_secs
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self.queries: queue.SimpleQueue[tuple[str, zenoh.Query]] = queue.SimpleQueue()
 
-    def run(self) -> None:
+    def wake(self) -> None:
+        # A put fails only while the session closes: then there is nobody left to wake.
+        with contextlib.suppress(zenoh.ZError):
+            self._session.put(self._key, b"", allowed_destination=zenoh.Locality.SESSION_LOCAL)
+
+    def start(self, handlers: dict[str, Any]) -> None:
+        self._spawn("tick", self._tick)
+        for kind, handler in handlers.items():
+            self._spawn(kind, lambda k=kind, h=handler: self._forward(k, h))
+
+    def _spawn(self, name: str, target: Any) -> None:
+        thread = threading.Thread(target=target, name=f"estimate-{name}", daemon=True)
+        thread.start()
+        self._threads.append(thread)
+
+    def _tick(self) -> None:
+        while not self._stop.wait(self._interval):
+            self.wake()
+
+    def _forward(self, kind: str, handler: Any) -> None:
         try:
             while True:
-                item = self.handler.recv()
-                self.inbox.put((self.kind, item, time.perf_counter_ns()))
+                query = handler.recv()
+                self.queries.put((kind, query))
+                self.wake()
         except zenoh.ZError:
             return  # the session closed: nothing more will come
+
+    def stop(self) -> None:
+        self._stop.set()
 
 
 class LiveEstimator:
@@ -216,6 +245,9 @@ class LiveEstimator:
         self.lag = LatencyWindow()
         self.rejected_unknown = 0
         self._sensor_by_key: dict[str, str] = {}
+        self.busy_secs = 0.0  # main-thread CPU spent on adc frames
+        self.published_frames = 0
+        self._busy_mark = (time.monotonic(), 0.0)
 
     # --- sensors ---------------------------------------------------------------------------
     def estimator(self, sensor: str) -> SensorEstimator:
@@ -255,6 +287,13 @@ class LiveEstimator:
         return status
 
     def refresh_info(self) -> None:
+        now = time.monotonic()
+        since, busy_then = self._busy_mark
+        if now - since >= 0.5:
+            self.board.info["main_thread_busy"] = round(
+                (self.busy_secs - busy_then) / (now - since), 3
+            )
+            self._busy_mark = (now, self.busy_secs)
         self.board.info.update(
             mode=self.config.mode,
             sensors=len(self.estimators),
@@ -275,7 +314,7 @@ class LiveEstimator:
                 self._sensor_by_key[key] = sensor
         return sensor
 
-    def on_adc(self, sample: zenoh.Sample, received_ns: int) -> None:
+    def on_adc(self, sample: zenoh.Sample, payload: bytes, received_ns: int) -> None:
         key = str(sample.key_expr)
         try:
             sensor = self._sensor_of(key)
@@ -286,7 +325,7 @@ class LiveEstimator:
         est = self.estimator(sensor)
         stats = self.board.sensor(sensor).streams["adc"]
         try:
-            frame = decode_frame(sample.payload.to_bytes())
+            frame = decode_frame(payload)
         except FrameError as error:
             stats.reject("malformed", str(error))
             est.invalidate()
@@ -319,6 +358,7 @@ class LiveEstimator:
             force_pub.put(encode_frame(result.force))
             streams["force"].observe(result.force.seq, result.force.n_samples)
         defl_pub.put(encode_frame(result.deflection))
+        self.published_frames += 1
         streams["deflection"].observe(result.deflection.seq, result.deflection.n_samples)
 
     # --- queries ---------------------------------------------------------------------------
@@ -443,7 +483,6 @@ def _reply_error(token: object, message: str) -> None:
 def run_live(config: EstimateConfig) -> int:
     stopper = Stopper().install()
     board = StatusBoard(PROCESS)
-    inbox: queue.Queue[tuple[str, Any, int]] = queue.Queue(maxsize=64)
     try:
         with open_session(config.zenoh) as session, liveliness_token(session, PROCESS):
             live = LiveEstimator(config, session, board)
@@ -458,8 +497,12 @@ def run_live(config: EstimateConfig) -> int:
             controls = session.declare_queryable(
                 keys.control_key(config.sensor, PROCESS), zenoh.handlers.FifoChannel(64)
             )
-            for kind, handler in (("adc", adc), ("model", models), ("control", controls)):
-                _Forwarder(kind, handler, inbox).start()
+            # Any key the adc subscription matches will do for the (local, empty) wake-ups.
+            wake_key = keys.stream_key(
+                config.sensor if config.sensor != "*" else WAKE_SENSOR, keys.ADC
+            )
+            waker = _Waker(session, wake_key, interval_secs=WAKE_INTERVAL_SECS)
+            waker.start({"model": models, "control": controls})
             board.state = "running"
             log.info(
                 "estimating %s in %s mode (model %s)",
@@ -472,26 +515,33 @@ def run_live(config: EstimateConfig) -> int:
             ) as status:
                 live.refresh_info()
                 next_info = time.monotonic()
-                while not stopper.requested:
-                    try:
+                try:
+                    while not stopper.requested:
                         with stopper.waiting():
-                            kind, item, received_ns = inbox.get(timeout=0.2)
-                    except queue.Empty:
-                        item = None
-                    if item is not None:
-                        if kind == "adc":
-                            live.on_adc(item, received_ns)
-                        elif kind == "model":
-                            live.on_model_query(item)
-                        else:
-                            live.on_control_query(item)
-                    if time.monotonic() >= next_info:  # status info, on the main thread
-                        live.refresh_info()
-                        next_info = time.monotonic() + 0.5
+                            sample = adc.recv()
+                        received_ns = time.perf_counter_ns()
+                        busy_from = time.thread_time()
+                        payload = sample.payload.to_bytes()
+                        if payload:  # empty: a wake-up
+                            live.on_adc(sample, payload, received_ns)
+                        live.busy_secs += time.thread_time() - busy_from
+                        while not waker.queries.empty():
+                            kind, query = waker.queries.get_nowait()
+                            if kind == "model":
+                                live.on_model_query(query)
+                            else:
+                                live.on_control_query(query)
+                        if time.monotonic() >= next_info:  # status info, on the main thread
+                            live.refresh_info()
+                            next_info = time.monotonic() + 0.5
+                except StopRequested:
+                    pass
+                waker.stop()
                 board.state = "stopped"
                 live.cancel_all()
                 live.refresh_info()
-                flush(session)
+                if live.published_frames:
+                    flush(session)
                 status.close()
     finally:
         stopper.restore()
