@@ -15,7 +15,8 @@ Figures:
   frame bytes).
 - ``baseline_samples_per_s``: the raw Python mcap Writer (same chunk size and compression)
   writing the same payloads in this process, no Zenoh, no validation; ``ratio`` = the
-  recorder over it.
+  recorder over it. ``core_samples_per_s`` / ``core_ratio``: the recorder's own code
+  (`Recorder.handle`: decode, validate, count, write to a file) in this process, no Zenoh.
 """
 
 from __future__ import annotations
@@ -106,6 +107,29 @@ def baseline(payloads: list[bytes], frame_samples: int, secs: float, compression
     return count * frame_samples / elapsed
 
 
+def core_rate(payloads: list[bytes], frame_samples: int, secs: float, workdir: Path) -> float:
+    """The recorder's own code (validate, count, write) on the same payloads, in-process,
+    to a file: samples/s without Zenoh, the router or the publisher sharing the CPU."""
+    from bus.status import StatusBoard
+    from record.recorder import Recorder, SegmentedWriter
+
+    writer = SegmentedWriter(workdir / "core.mcap", run_metadata={}, chunk_size=256 << 10)
+    recorder = Recorder(writer, StatusBoard("record"))
+    streams = [(f"{keys.ROOT}/b{i:03d}/adc", f"b{i:03d}") for i in range(GOAL_STREAMS)]
+    count = 0
+    start = time.perf_counter()
+    while time.perf_counter() - start < secs:
+        seq = count // GOAL_STREAMS
+        index = count % GOAL_STREAMS
+        payload = for_sensor(payloads[(seq + 7 * index) % len(payloads)], streams[index][1])
+        SEQ_T0.pack_into(payload, 8, seq, seq)
+        recorder.handle(streams[index][0], bytes(payload), time.time_ns())
+        count += 1
+    elapsed = time.perf_counter() - start
+    writer.finish()
+    return count * frame_samples / elapsed
+
+
 def run(argv: list[str]) -> dict[str, Any]:
     args = parse(argv)
     n = args.frame_samples
@@ -171,6 +195,7 @@ def run(argv: list[str]) -> dict[str, Any]:
     span_s = ((last_log or 0) - (first_log or 0)) / 1e9 or float("nan")
     rate = samples / span_s
     base = baseline(pool, n, secs=3.0, compression=args.compression)
+    core = core_rate(pool, n, 3.0, workdir)
     frame_bytes = len(pool[0])
     result = {
         "streams": args.streams,
@@ -189,6 +214,8 @@ def run(argv: list[str]) -> dict[str, Any]:
         "file_bytes": size,
         "baseline_samples_per_s": round(base),
         "ratio": round(rate / base, 3),
+        "core_samples_per_s": round(core),
+        "core_ratio": round(core / base, 3),
     }
     shutil.rmtree(workdir, ignore_errors=True)
     return result
