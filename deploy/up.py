@@ -174,6 +174,8 @@ def pipeline(config: UpConfig) -> list[Child]:
                 # --sensor: record's status names the sensor before data flows (the wait below)
                 ("record", "-o", str(config.output), "--sensor", config.sensor),
                 inputs=("adc", "truth", "deflection", "force")
+                if _available("estimate.cli") and config.estimator_argv != ("--mode", "deflection")
+                else ("adc", "truth", "deflection")  # deflection mode publishes no force
                 if _available("estimate.cli")
                 else ("adc", "truth"),
             )
