@@ -5,10 +5,12 @@ Figures (one JSON object):
   and logs with ``send_columns`` per second, at the default decimation, to a file sink;
 - ``full_rate_samples_per_s``: the same with decimation off (every sample logged);
 - ``baseline_samples_per_s``: per-sample ``rr.log`` of one scalar series, measured in the
-  same run; ``ratio`` = full_rate / baseline (both log every sample);
+  same run; ``ratio`` = full_rate / baseline (both log every sample), ``ratio_default`` =
+  samples_per_s / baseline;
 - live (``--live-secs``, default 30): a router, the real ``acquire`` at 25 kHz real time,
   the real ``estimate`` and ``visualize --save``, each its own process: the frames the
-  visualiser dropped, the frames it saw, its resident memory (start, max, end, MiB) and CPU.
+  visualiser dropped, the frames it saw, its resident memory (start, max, end, growth over
+  the second half, a trace every 5 s; MiB) and CPU.
 """
 
 from __future__ import annotations
@@ -230,6 +232,7 @@ def run(argv: list[str]) -> dict[str, Any]:
             "full_rate_samples_per_s": round(full["samples_per_s"]),
             "baseline_samples_per_s": round(baseline),
             "ratio": round(full["samples_per_s"] / baseline, 1),
+            "ratio_default": round(decimated["samples_per_s"] / baseline, 1),
             "decimate": 25,
             "real_time_samples_per_s_needed": 4 * 25_000,
         }
