@@ -27,6 +27,7 @@ stderr when it is a terminal, else one log line every 5 s.
 
 from __future__ import annotations
 
+import argparse
 import heapq
 import json
 import logging
@@ -121,7 +122,10 @@ def parse_args(argv: list[str] | None) -> ReplayConfig:
         help="publish on P/<recorded key>, so the replay cannot be mistaken for live data",
     )
     parser.add_argument(
-        "--no-progress", dest="progress", action="store_false", help="no progress output"
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="a progress bar on a terminal, else a log line every 5 s (default: on)",
     )
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
