@@ -148,6 +148,12 @@ def run(argv: list[str]) -> dict[str, Any]:
     parser.add_argument("--warmup-secs", type=float, default=1.0)
     parser.add_argument("--where", choices=("auto", "netns", "loopback"), default="auto")
     parser.add_argument(
+        "--router",
+        choices=("microforce", "zenohd"),
+        default="microforce",
+        help="which router to run (zenohd must be on PATH)",
+    )
+    parser.add_argument(
         "--zenoh-config",
         type=Path,
         default=None,
@@ -170,9 +176,15 @@ def run(argv: list[str]) -> dict[str, Any]:
     frame_len_ns = round(args.frame_ms * 1e6)
     try:
         hosts.setup()
-        router = hosts.start(
-            "router", [*mf, "router", "--mode", "router", "--listen", router_ep, *extra], "router"
-        )
+        if args.router == "zenohd":
+            zenohd = shutil.which("zenohd")
+            if zenohd is None:
+                raise ConfigError("--router zenohd: zenohd is not on PATH")
+            zenohd_config = ["-c", str(args.zenoh_config.resolve())] if args.zenoh_config else []
+            router_argv = [zenohd, "-l", router_ep, "--no-multicast-scouting", *zenohd_config]
+        else:
+            router_argv = [*mf, "router", "--mode", "router", "--listen", router_ep, *extra]
+        router = hosts.start("router", router_argv, "router")
         probe = [*me, "open", *connect]
         deadline = time.monotonic() + 20
         while subprocess.run(
@@ -246,6 +258,7 @@ def run(argv: list[str]) -> dict[str, Any]:
         hosts.teardown()
     return {
         "where": "netns" if netns else "loopback",
+        "router": args.router,
         "frame_ms": args.frame_ms,
         "frames_expected": n_frames,
         "frames_received": len(values),
