@@ -65,6 +65,7 @@ SLICE_SECS = 0.05  # longest sleep between looks at the control queryable
 SEEK_MARGIN_NS = 5_000_000_000  # log time may trail acquisition time by this much
 MATCH_WAIT_SECS = 2.0
 REORDER_HORIZON_NS = 2_000_000_000
+FLUSH_SECS = 10.0
 
 
 @dataclass(frozen=True)
@@ -622,7 +623,9 @@ def run(config: ReplayConfig) -> int:
                 )
                 replayer.run()
                 board.state = "stopped" if stopper.requested else "finished"
-                flush(session)
+                # The tail may still be queued behind a slow subscriber (BLOCK): give it
+                # time to reach the router before the session closes (close drops it).
+                flush(session, timeout_secs=FLUSH_SECS)
                 refresh()
                 status.close()
             replayer.publishers.undeclare()
