@@ -122,6 +122,9 @@ def replay_once(
     )  # fmt: skip
     if proc.returncode != 0:
         raise RuntimeError(f"replay failed: {proc.stderr.decode(errors='replace')}")
+    for line in proc.stderr.decode(errors="replace").splitlines():
+        if "WARNING" in line or "ERROR" in line:
+            print(f"bench replay: {line}", file=sys.stderr)
     receiver.join(timeout=30)
     elapsed = time.monotonic() - started
     if not receiver.is_alive():  # else it is blocked in recv(): leave it to the session
