@@ -49,8 +49,9 @@ STAMP = struct.Struct("<q")
 class Hosts:
     """Namespaces (or, without root, this host) and the processes started in them."""
 
-    def __init__(self, *, netns: bool) -> None:
+    def __init__(self, *, netns: bool, rt_priority: int = 0) -> None:
         self.netns = netns
+        self.rt_priority = rt_priority
         self.prefix = f"mfb{os.getpid() % 100000:05d}"
         self.address = {h: f"{SUBNET}.{10 + i}" if netns else "127.0.0.1" for i, h in
                         enumerate(HOSTS, start=1)}  # fmt: skip
@@ -83,6 +84,8 @@ class Hosts:
             self._ip("-n", ns, "link", "set", "lo", "up")
 
     def start(self, host: str, argv: list[str], name: str) -> subprocess.Popen[bytes]:
+        if self.rt_priority:  # SCHED_FIFO, as a lab host would run its data path
+            argv = ["chrt", "-f", str(self.rt_priority), *argv]
         if self.netns:
             argv = ["ip", "netns", "exec", f"{self.prefix}-{host}", *argv]
         with (
@@ -148,6 +151,13 @@ def run(argv: list[str]) -> dict[str, Any]:
     parser.add_argument("--warmup-secs", type=float, default=1.0)
     parser.add_argument("--where", choices=("auto", "netns", "loopback"), default="auto")
     parser.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run every process under SCHED_FIFO priority N (chrt; root), 0 = normal",
+    )
+    parser.add_argument(
         "--router",
         choices=("microforce", "zenohd"),
         default="microforce",
@@ -166,7 +176,9 @@ def run(argv: list[str]) -> dict[str, Any]:
     netns = args.where == "netns" or (args.where == "auto" and os.geteuid() == 0)
     if netns and (os.geteuid() != 0 or shutil.which("ip") is None):
         raise ConfigError("--where netns needs root and iproute2")
-    hosts = Hosts(netns=netns)
+    if not (0 <= args.rt_priority <= 99) or (args.rt_priority and shutil.which("chrt") is None):
+        raise ConfigError("--rt-priority must be 0..99 (and needs chrt)")
+    hosts = Hosts(netns=netns, rt_priority=args.rt_priority)
     port = 7447 if netns else _free_port()
     router_ep = f"tcp/{hosts.address['router']}:{port}"
     extra = ["--zenoh-config", str(args.zenoh_config.resolve())] if args.zenoh_config else []
@@ -259,6 +271,7 @@ def run(argv: list[str]) -> dict[str, Any]:
     return {
         "where": "netns" if netns else "loopback",
         "router": args.router,
+        "rt_priority": args.rt_priority,
         "frame_ms": args.frame_ms,
         "frames_expected": n_frames,
         "frames_received": len(values),
