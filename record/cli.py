@@ -36,7 +36,7 @@ from mcap.writer import CompressionType
 
 from bus import keys
 from bus.cli import parser_for
-from bus.errors import ConfigError
+from bus.errors import ConfigError, RecordingError
 from bus.process import Deadline, Stopper, host_name, liveliness_token, run_main
 from bus.session import ZenohOptions, add_zenoh_arguments, open_session, zenoh_options_from_args
 from bus.status import StatusBoard, StatusPublisher
@@ -311,8 +311,12 @@ def run(config: RecordConfig) -> int:
                 if stop_receivers(session, receivers, inbox, stop_receiving):
                     for sub in subs:
                         sub.undeclare()
-                if not failed:
-                    writer.finish()
+                try:
+                    writer.finish()  # also after an unexpected error: keep the file readable
+                except RecordingError:
+                    if not failed:
+                        raise
+                    # else the write failure already on its way out says what became of it
             log.info(
                 "recorded %d messages to %s",
                 writer.messages_total,
