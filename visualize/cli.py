@@ -571,7 +571,9 @@ def run(config: VisualizeConfig) -> int:
             else:
                 vis = run_live(config, output, stopper)
         finally:
-            output.close()
+            problems = output.close()
+        if problems:
+            raise ConfigError(f"not everything reached Rerun: {'; '.join(problems)}")
         info = vis.info()
         log.info(
             "logged %d samples as %d points in %d send_columns calls; %d frame(s) dropped; "

@@ -68,6 +68,26 @@ def rerun_executable() -> str:
     return str(beside) if beside.is_file() else shutil.which("rerun") or "rerun"
 
 
+def check_reachable(url: str, *, timeout_secs: float = 3.0) -> None:
+    """Refuse a viewer URL nothing listens at: Rerun would buffer for it without bound."""
+    import socket
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(url.replace("rerun+http", "http", 1).replace("rerun://", "http://", 1))
+    host, port = parts.hostname, parts.port or 9876
+    if host is None:
+        raise ConfigError(f"--connect-viewer {url!r}: no host in it")
+    try:
+        with socket.create_connection((host, port), timeout=timeout_secs):
+            pass
+    except OSError as error:
+        reason = error.strerror or type(error).__name__
+        raise ConfigError(
+            f"--connect-viewer {url}: no viewer answers at {host}:{port} ({reason}); "
+            "start it first (`rerun`, or `rerun --serve-grpc` on that host)"
+        ) from error
+
+
 @dataclass(frozen=True)
 class Sinks:
     """Where the recording goes; any combination."""
@@ -183,6 +203,7 @@ class RerunOutput:
             )
             targets.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{sinks.spawn_port}/proxy"))
         if sinks.connect_url is not None:
+            check_reachable(sinks.connect_url)
             targets.append(rr.GrpcSink(sinks.connect_url))
         self.serve_uri: str | None = None
         if sinks.serve_bind is not None:
@@ -279,12 +300,18 @@ class RerunOutput:
                 rec.set_time(TIMELINE, timestamp=np.datetime64(t_ns, "ns"))
                 rec.log(entity, document)
 
-    def close(self) -> None:
-        """Send what is pending, flush every sink (bounded) and end the recording cleanly."""
+    def close(self) -> list[str]:
+        """Send what is pending, flush every sink (bounded), end the recording; return what
+        could not be delivered (one line each), for the caller to report as an error."""
         self.flush_file()
+        problems = []
         for rec in self.streams:
-            rec.flush(timeout_sec=10.0)
+            try:
+                rec.flush(timeout_sec=10.0)
+            except RuntimeError as error:  # rerun: a viewer that never answered, a full disk
+                problems.append(" ".join(str(error).split()))
             rec.disconnect()
+        return problems
 
 
 def _stream(recording_id: str, batcher: rr.ChunkBatcherConfig | None = None) -> rr.RecordingStream:

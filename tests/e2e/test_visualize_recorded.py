@@ -178,6 +178,7 @@ def test_up_without_a_display_saves_the_viewers_rrd(launcher: Launcher, tmp_path
         (["--decimate", "0", "--save", "x.rrd"], "--decimate"),
         (["--window-secs", "-1", "--save", "x.rrd"], "--window-secs"),
         (["--screenshot", "x.jpg"], "must end in .png"),
+        (["--connect-viewer", "rerun+http://127.0.0.1:1/proxy"], "no viewer answers"),
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(
