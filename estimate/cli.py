@@ -245,7 +245,7 @@ class LiveEstimator:
         self.lag = LatencyWindow()
         self.rejected_unknown = 0
         self._sensor_by_key: dict[str, str] = {}
-        self.busy_secs = 0.0  # main-thread CPU spent on adc frames
+        self.busy_secs = 0.0  # main-thread time spent on adc frames
         self.published_frames = 0
         self._busy_mark = (time.monotonic(), 0.0)
 
@@ -348,7 +348,8 @@ class LiveEstimator:
         if steady:
             self.latency.add((time.perf_counter_ns() - received_ns) * 1e-9)
             self.lag.add((time.time_ns() - frame.t0_ns - frame.duration_ns) * 1e-9)
-        self.finish_commands(est)
+        if est.has_pending:
+            self.finish_commands(est)
 
     def publish(self, sensor: str, result: Estimates) -> None:
         defl_pub, force_pub = self.publishers[sensor]
@@ -520,11 +521,10 @@ def run_live(config: EstimateConfig) -> int:
                         with stopper.waiting():
                             sample = adc.recv()
                         received_ns = time.perf_counter_ns()
-                        busy_from = time.thread_time()
                         payload = sample.payload.to_bytes()
                         if payload:  # empty: a wake-up
                             live.on_adc(sample, payload, received_ns)
-                        live.busy_secs += time.thread_time() - busy_from
+                            live.busy_secs += (time.perf_counter_ns() - received_ns) * 1e-9
                         while not waker.queries.empty():
                             kind, query = waker.queries.get_nowait()
                             if kind == "model":
@@ -537,6 +537,9 @@ def run_live(config: EstimateConfig) -> int:
                 except StopRequested:
                     pass
                 waker.stop()
+                # Stop taking adc first: with a backlog, a full FifoChannel would hold
+                # session.close() back (the receiving task blocks on it).
+                adc.undeclare()
                 board.state = "stopped"
                 live.cancel_all()
                 live.refresh_info()

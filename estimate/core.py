@@ -192,6 +192,10 @@ class SensorEstimator:
         self._pending.append(acc)
         return acc
 
+    @property
+    def has_pending(self) -> bool:
+        return bool(self._pending)
+
     def finished(self) -> list[tuple[Accumulator, dict[str, object]]]:
         """Complete every finished command; return each with its reply."""
         done = [acc for acc in self._pending if acc.done]
