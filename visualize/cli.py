@@ -27,7 +27,7 @@ from typing import Any
 from bus import keys
 from bus.cli import parser_for
 from bus.errors import ConfigError, FrameError, MicroforceError
-from bus.frame import Frame, decode_frame
+from bus.frame import FLAG_CLIPPED, Frame, decode_frame
 from bus.model import Model, load_model, model_from_json
 from bus.process import Deadline, Stopper, liveliness_token, run_main
 from bus.session import ZenohOptions, add_zenoh_arguments, open_session, zenoh_options_from_args
@@ -272,6 +272,7 @@ class Visualiser:
         self.view = SessionView(config.view, models=models)
         self.live = live
         self.statuses: dict[tuple[str, str], dict[str, Any]] = {}
+        self.clipped: dict[str, int] = {}  # frames with a sample on an ADC rail, per sensor
         self.points_sent = 0
         self.send_calls = 0
         self.last_flush = time.monotonic()
@@ -302,6 +303,8 @@ class Visualiser:
         self._add(stream, frame, stats)
 
     def _add(self, stream: str, frame: Frame, stats: Any) -> None:
+        if frame.flags & FLAG_CLIPPED:
+            self.clipped[frame.sensor] = self.clipped.get(frame.sensor, 0) + 1
         new = frame.sensor not in self.view.sensors
         try:
             self.view.add_frame(stream, frame)
@@ -385,6 +388,8 @@ class Visualiser:
             )
         else:
             lines.append(f"recording: {dropped} frame(s) missing (seq gaps)")
+        for sensor, count in sorted(self.clipped.items()):
+            lines.append(f"- **{sensor}: {count} adc frame(s) clipped** (a sample on an ADC rail)")
         for sensor, view in sorted(self.view.sensors.items()):
             if view.summary is not None:
                 n = view.summary

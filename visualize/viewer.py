@@ -196,6 +196,7 @@ class RerunOutput:
         targets: list[Any] = []
         if sinks.spawn:
             rr.spawn(
+                executable_path=rerun_executable(),
                 port=sinks.spawn_port,
                 connect=False,
                 memory_limit=sinks.memory_limit,

@@ -107,13 +107,19 @@ def test_every_sample_of_two_sensors_with_decimation_off(
     launcher: Launcher, tmp_path: Path
 ) -> None:
     mcap, rrd = tmp_path / "two.mcap", tmp_path / "two.rrd"
-    frames = write_session(mcap, duration_secs=1, sensors=("s1", "s2"), seed=8)
+    # 30 V from 0.5 s on: beyond the V channel's ±20 V, so those adc frames are clipped.
+    frames = write_session(
+        mcap, duration_secs=1, sensors=("s1", "s2"), seed=8, voltage="step:30@0.5"
+    )
     result = launcher.run("visualize", "--input", str(mcap), "--save", str(rrd), "--decimate", "1")
     assert result.returncode == 0, result.stderr
     _verify(rrd)
     _compare(rrd, frames, bucket=1)
     contents = read_rrd(rrd)
     assert contents.scalars["s2/deflection/measured"][1].shape == (25_000,)
+    clipped = sum(1 for fs in frames if fs.adc.sensor == "s1" and fs.adc.flags)
+    assert clipped == 50
+    assert f"s1: {clipped} adc frame(s) clipped" in contents.texts["status"][-1]
     only = tmp_path / "s2.rrd"
     result = launcher.run("visualize", "--input", str(mcap), "--save", str(only), "--sensor", "s2")
     assert result.returncode == 0, result.stderr
