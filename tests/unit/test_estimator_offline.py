@@ -1,0 +1,78 @@
+"""Offline re-estimation cuts a recording at gaps and rejected frames, estimates each run from a
+reset, and writes no derived frame for a rejected adc frame."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from acquire.frontend import FrontEnd, FrontEndConfig
+from acquire.profiles import parse_profile
+from bus import keys
+from bus.errors import RecordingError
+from bus.frame import FLAG_CLIPPED, Frame, encode_frame
+from bus.model import paper_model
+from estimate.offline import estimate_arrays
+from estimate.recording import reestimate
+from record.mcapio import SessionWriter, read_messages, read_metadata
+
+pytestmark = pytest.mark.unit
+
+
+def clipped(frame: Frame) -> Frame:
+    return Frame(
+        sensor=frame.sensor,
+        seq=frame.seq,
+        t0_ns=frame.t0_ns,
+        period_ns=frame.period_ns,
+        channels=dict(frame.channels),
+        flags=FLAG_CLIPPED,
+    )
+
+
+def test_runs_are_cut_at_gaps_and_rejections_and_estimated_from_a_reset(tmp_path: Path) -> None:
+    front = FrontEnd(FrontEndConfig(voltage=parse_profile("step:10@0.02"), seed=8))
+    adc = [front.next_frames()[0] for _ in range(30)]
+    stored = [f for f in adc if f.seq != 10]  # seq 10 lost
+    stored = [clipped(f) if f.seq == 20 else f for f in stored]  # seq 20 clipped
+    source, target = tmp_path / "in.mcap", tmp_path / "out.mcap"
+    with SessionWriter(source) as writer:
+        for frame in stored:
+            writer.write_frame(
+                keys.stream_key("s1", "adc"),
+                encode_frame(frame),
+                log_time_ns=frame.t0_ns,
+                frame=frame,
+            )
+    summary = reestimate(source, target, mode="force", smoother=True)
+    assert summary.sensors["s1"]["runs"] == 3
+    assert summary.sensors["s1"]["rejected"] == {"clipped": 1}
+    out = [m.frame() for m in read_messages(target) if m.key.endswith("/deflection")]
+    assert [f.seq for f in out] == [f.seq for f in stored if f.seq != 20]
+    model = paper_model()
+    for run in ([f for f in adc if f.seq < 10], [f for f in adc if 10 < f.seq < 20]):
+        u = np.concatenate([f.channels["v_in_v"] for f in run])
+        v = np.concatenate([f.channels["v_out_v"] for f in run])
+        expected = estimate_arrays(model, u, v, mode="force", smoother=True)
+        got = np.concatenate(
+            [f.channels["deflection_m"] for f in out if f.seq in {r.seq for r in run}]
+        )
+        assert_allclose(got, expected["deflection_m"], rtol=1e-12, atol=1e-22)
+    assert "microforce.estimate" in read_metadata(target)
+
+
+def test_a_recording_whose_every_adc_frame_is_rejected_is_an_error(tmp_path: Path) -> None:
+    front = FrontEnd(FrontEndConfig(seed=1))
+    source = tmp_path / "in.mcap"
+    with SessionWriter(source) as writer:
+        for _ in range(3):
+            frame = clipped(front.next_frames()[0])
+            writer.write_frame(
+                keys.stream_key("s1", "adc"), encode_frame(frame), log_time_ns=1, frame=frame
+            )
+    with pytest.raises(RecordingError, match="every adc frame was rejected"):
+        reestimate(source, tmp_path / "out.mcap")
+    assert not (tmp_path / "out.mcap").exists()
