@@ -36,6 +36,7 @@ import queue
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -433,7 +434,8 @@ class Replayer:
         self.publishers = Publishers(session, config.key_prefix)
         self.progress = Progress(config.progress)
         self._stats: dict[str, StreamStats | None] = {}
-        self.lateness_s: list[float] = []  # how late each timed message went out
+        # how late each timed message went out (the latest 10 000, for the status)
+        self.lateness_s: deque[float] = deque(maxlen=10_000)
         self.start_ns = int(config.start_secs * 1e9)
         self.end_ns = None if config.end_secs is None else int(config.end_secs * 1e9)
 
@@ -605,8 +607,14 @@ def run(config: ReplayConfig) -> int:
             )
 
             def refresh() -> None:
+                late = sorted(replayer.lateness_s)
                 board.info.update(
-                    file=str(config.source), key_prefix=config.key_prefix, **timeline.state()
+                    file=str(config.source),
+                    key_prefix=config.key_prefix,
+                    lateness_p99_ms=round(late[int(0.99 * (len(late) - 1))] * 1e3, 3)
+                    if late
+                    else None,
+                    **timeline.state(),
                 )
 
             refresh()
