@@ -170,6 +170,7 @@ def test_acl_drops_data_from_the_wrong_host_and_a_wrong_password_is_refused(
         argv = [*PROBE, "put", key, "--count", "20", "--tag", str(tag), "--zenoh-config"]
         result = lab.run(host, [*argv, str(config)], timeout_secs=30)
         assert result.returncode == 0, result.stderr
+        assert "no router answered" not in result.stderr  # the ACL lets flush ask the router
 
     # The forbidden puts go first (each flushed to the router), then the allowed ones: had
     # the router passed the first, they would be in the file before the second.
