@@ -392,12 +392,23 @@ def _unreadable(path: str | Path, error: BaseException) -> RecordingError:
     )
 
 
-def _check_encoding(path: str | Path, topic: str, encoding: str) -> None:
+def _check_encoding(path: str | Path, topic: str, encoding: str, schema: str | None = None) -> None:
+    """A channel must carry frames (with the frame schema) or JSON status."""
     if encoding not in KNOWN_ENCODINGS:
         raise RecordingError(
             f"{path}: channel {topic!r} has unknown encoding {encoding!r} "
             "(not a microforce recording?)"
         )
+    if encoding == FRAME_ENCODING and schema is not None and schema != FRAME_SCHEMA_NAME:
+        raise RecordingError(
+            f"{path}: channel {topic!r} has unknown schema {schema!r} "
+            f"(this reader knows {FRAME_SCHEMA_NAME})"
+        )
+
+
+def _schema_of(summary: Any, channel: Any) -> str | None:
+    schema = summary.schemas.get(channel.schema_id)
+    return None if schema is None else str(schema.name)
 
 
 def _has_footer(handle: IO[bytes]) -> bool:
@@ -438,13 +449,16 @@ def read_messages(
             summary = reader.get_summary()
             if summary is not None:
                 for channel in summary.channels.values():
-                    _check_encoding(path, channel.topic, channel.message_encoding)
-            for _schema, channel, message in reader.iter_messages(
+                    _check_encoding(
+                        path, channel.topic, channel.message_encoding, _schema_of(summary, channel)
+                    )
+            for schema, channel, message in reader.iter_messages(
                 topics=wanted, start_time=start_time_ns, end_time=end_time_ns
             ):
                 encoding = channel.message_encoding
                 if summary is None:
-                    _check_encoding(path, channel.topic, encoding)
+                    name = None if schema is None else str(schema.name)
+                    _check_encoding(path, channel.topic, encoding, name)
                 if frames_only and encoding != FRAME_ENCODING:
                     continue
                 yield RecordedMessage(
@@ -488,7 +502,9 @@ def read_info(path: str | Path) -> RecordingInfo:
         encodings: dict[str, str] = {}
         counts: dict[str, int] = {}
         for channel in summary.channels.values():
-            _check_encoding(path, channel.topic, channel.message_encoding)
+            _check_encoding(
+                path, channel.topic, channel.message_encoding, _schema_of(summary, channel)
+            )
             encodings[channel.topic] = channel.message_encoding
         for channel_id, count in summary.statistics.channel_message_counts.items():
             topic = summary.channels[channel_id].topic

@@ -272,14 +272,14 @@ def test_a_full_disk_fails_clearly_and_leaves_a_readable_file(
         subprocess.run(["umount", str(mount)], check=False)
 
 
-def write_foreign(path: Path) -> None:
+def write_foreign(path: Path, *, schema: str = "pose", encoding: str = "cdr") -> None:
     from mcap.writer import Writer
 
     with open(path, "wb") as handle:
         writer = Writer(handle)
         writer.start()
-        schema = writer.register_schema("pose", "ros2msg", b"")
-        channel = writer.register_channel("/pose", "cdr", schema)
+        schema_id = writer.register_schema(schema, "x", b"")
+        channel = writer.register_channel("/pose", encoding, schema_id)
         writer.add_message(channel, log_time=1, data=b"\x00", publish_time=1)
         writer.finish()
 
@@ -316,10 +316,13 @@ def test_bad_recordings_get_a_one_line_error_and_exit_2(launcher: Launcher, tmp_
     truncated.write_bytes(good.read_bytes()[:-200])
     foreign = tmp_path / "foreign.mcap"
     write_foreign(foreign)
+    future = tmp_path / "future.mcap"
+    write_foreign(future, schema="microforce.frame.v9", encoding="microforce.frame.v1")
     cases = [
         (text, "not an MCAP file"),
         (truncated, "truncated"),
         (foreign, "unknown encoding 'cdr'"),
+        (future, "unknown schema 'microforce.frame.v9'"),
     ]
     for path, message in cases:
         for command in (
