@@ -340,7 +340,11 @@ class Visualiser:
         if force or now - self.last_status_text >= self.config.status_interval_secs:
             self.last_status_text = now
             self.rss_max_mib = max(self.rss_max_mib, rss_mib())
-            self.output.text("status", self.status_markdown(), t_ns=self.latest_t_ns())
+            # On the acquisition timeline, so before the first frame there is nowhere to put
+            # it; never static: static data would hide every later status.
+            t_ns = self.latest_t_ns()
+            if t_ns is not None:
+                self.output.text("status", self.status_markdown(), t_ns=t_ns)
 
     def latest_t_ns(self) -> int | None:
         times = [v.last_t_ns for v in self.view.sensors.values() if v.last_t_ns is not None]

@@ -162,7 +162,7 @@ class RrdContents:
 
     scalars: dict[str, tuple[np.ndarray, np.ndarray]]  # entity -> (t_ns int64, values)
     bars: dict[str, int]  # entity -> number of bar charts logged on the timeline
-    texts: dict[str, list[str]]  # entity -> every text document, in file order
+    texts: dict[str, list[str]]  # entity -> every text document, static first, then by time
 
 
 def read_rrd(path: Path) -> RrdContents:
@@ -172,7 +172,7 @@ def read_rrd(path: Path) -> RrdContents:
     times: dict[str, list[np.ndarray]] = {}
     values: dict[str, list[np.ndarray]] = {}
     bars: dict[str, int] = {}
-    texts: dict[str, list[str]] = {}
+    timed_texts: dict[str, list[tuple[int, str]]] = {}
     for chunk in RrdReader(path).stream():
         entity = chunk.entity_path.lstrip("/")
         batch = chunk.to_record_batch()
@@ -187,13 +187,22 @@ def read_rrd(path: Path) -> RrdContents:
         if "BarChart:values" in names and not chunk.is_static:
             bars[entity] = bars.get(entity, 0) + batch.num_rows
         if "TextDocument:text" in names:
-            texts.setdefault(entity, []).extend(
-                str(t) for t in batch.column("TextDocument:text").flatten().to_pylist()
-            )
+            documents = [str(t) for t in batch.column("TextDocument:text").flatten().to_pylist()]
+            if "acquisition_time" in names:
+                stamps = [
+                    int(t) for t in np.asarray(batch.column("acquisition_time").cast("int64"))
+                ]
+            else:  # static
+                stamps = [-(1 << 63)] * len(documents)
+            timed_texts.setdefault(entity, []).extend(zip(stamps, documents, strict=True))
     scalars = {}
     for entity, parts in times.items():
         t = np.concatenate(parts)
         v = np.concatenate(values[entity])
         order = np.argsort(t, kind="stable")
         scalars[entity] = (t[order], v[order])
+    texts = {
+        entity: [text for _t, text in sorted(items, key=lambda item: item[0])]
+        for entity, items in timed_texts.items()
+    }
     return RrdContents(scalars, bars, texts)
