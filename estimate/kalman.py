@@ -86,6 +86,9 @@ class Design:
     P_post: FloatArray = field(init=False)  # steady-state posterior covariance
     schedule: Schedule = field(init=False)
     _engines: dict[tuple[bytes, int], EngineParts] = field(init=False, default_factory=dict)
+    _smoother_gains: list[tuple[FloatArray, FloatArray]] = field(
+        init=False, default_factory=list
+    )  # (J(k), P⁻(k+1)) over the start-up stretch, built by estimate.offline on first use
 
     def __post_init__(self) -> None:
         P_prior = steady_state_prior(self.A, self.H, self.Q, self.R)

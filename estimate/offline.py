@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
-from scipy import linalg
 
 from bus.errors import ConfigError
 from bus.model import Model
@@ -102,6 +101,18 @@ def estimate_arrays(
     return result
 
 
+def _startup_gains(d: Design) -> tuple[FloatArray, FloatArray]:
+    """J(k) and P⁻(k+1) over the filter's start-up stretch (they do not depend on the data,
+    so they are computed once per design and kept on it)."""
+    if not d._smoother_gains:
+        P = d.schedule.P_post
+        priors = d.A @ P @ d.A.T + d.Q  # P⁻(k+1) = A P(k) Aᵀ + Q, (M, n, n)
+        # J = P Aᵀ (P⁻)⁻¹  ⇔  P⁻ᵀ Jᵀ = (P Aᵀ)ᵀ = A Pᵀ
+        gains_t = np.linalg.solve(np.swapaxes(priors, 1, 2), d.A @ np.swapaxes(P, 1, 2))
+        d._smoother_gains.append((np.swapaxes(gains_t, 1, 2), priors))
+    return d._smoother_gains[0]
+
+
 def smooth(d: Design, X: FloatArray, u: FloatArray) -> tuple[FloatArray, FloatArray]:
     """RTS-smooth the posterior states X (N, n) of the filter of `d` driven by u.
 
@@ -109,7 +120,7 @@ def smooth(d: Design, X: FloatArray, u: FloatArray) -> tuple[FloatArray, FloatAr
     design (N, q) from the smoothed covariance.
     """
     N, n = X.shape
-    A, B, Q = d.A, d.B[:, 0], d.Q
+    A, B = d.A, d.B[:, 0]
     M = min(N, len(d.schedule.K))
     rows = d.rows
 
@@ -124,7 +135,9 @@ def smooth(d: Design, X: FloatArray, u: FloatArray) -> tuple[FloatArray, FloatAr
     k = N - 2
     if k >= M:
         # Steady stretch M..N-2: J constant, Xs(k) = J Xs(k+1) + (I - J A) X(k) - J B u(k).
-        J = linalg.solve(d.P_prior.T, A @ d.P_post.T).T  # J = P Aᵀ (P⁻)⁻¹
+        J = np.asarray(
+            np.linalg.solve(d.P_prior.T, A @ d.P_post.T).T, dtype=np.float64
+        )  # P Aᵀ (P⁻)⁻¹
         D = X[M : N - 1] @ (np.eye(n) - J @ A).T - np.outer(u[M : N - 1], J @ B)
         engine = BlockLti(J, np.eye(n), J, np.eye(n), block=50)
         reversed_inputs = tuple(np.ascontiguousarray(D[::-1, i]) for i in range(n))
@@ -140,11 +153,11 @@ def smooth(d: Design, X: FloatArray, u: FloatArray) -> tuple[FloatArray, FloatAr
             if converged:
                 sig[M : k + 1] = sig[k + 1]
                 k = M - 1
-    # Start-up stretch: time-varying gains, sample by sample.
+    # Start-up stretch: time-varying gains (data-independent, cached), sample by sample.
+    gains, priors = _startup_gains(d)
     for k in range(min(N - 2, M - 1), -1, -1):
         P_k = post(k)
-        P_prior_next = A @ P_k @ A.T + Q
-        J = linalg.solve(P_prior_next.T, A @ P_k.T).T
+        J, P_prior_next = gains[k], priors[k]
         x_prior_next = A @ X[k] + B * u[k]
         Xs[k] = X[k] + J @ (Xs[k + 1] - x_prior_next)
         P_s = P_k + J @ (P_s - P_prior_next) @ J.T
