@@ -275,8 +275,9 @@ def run(config: AcquireConfig) -> int:
                 refresh_info()
                 flush(session)
                 status.close()
-                adc_pub.undeclare()
-                truth_pub.undeclare()
+                # No publisher.undeclare() here: the undeclaration travels at control priority,
+                # overtakes frames still queued for a slow subscriber, and the router then drops
+                # them (measured: 1475 of 3000 delivered). Closing the session loses nothing.
             log.info(
                 "published %d frames (%d samples per stream), %d late",
                 adc_stats.frames,

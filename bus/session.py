@@ -36,6 +36,9 @@ from bus.errors import ConfigError
 log = logging.getLogger("microforce")
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+BLOCK_WAIT_KEY = "transport/link/tx/queue/congestion_control/block/wait_before_close"
+ZENOH_BLOCK_WAIT_US = 5_000_000  # Zenoh's default
+BLOCK_WAIT_US = 60_000_000
 MODES = ("peer", "client", "router")
 RECONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 """``connect/retry``: how often a lost router (or peer) endpoint is tried again."""
@@ -178,6 +181,11 @@ def zenoh_config(options: ZenohOptions) -> zenoh.Config:
             insert("connect/exit_on_failure", {"client": True})
     if silent("connect/retry"):
         insert("connect/retry", RECONNECT_RETRY)
+    if config.get_json(BLOCK_WAIT_KEY) == str(ZENOH_BLOCK_WAIT_US):
+        # Zenoh closes a whole transport when one BLOCK message waits 5 s for queue room:
+        # a consumer slower than its publisher for 5 s then lost everything after, silently
+        # (measured: 2987 of 20000 frames). A frozen peer is still dropped by its lease.
+        insert(BLOCK_WAIT_KEY, BLOCK_WAIT_US)
     return config
 
 
