@@ -214,6 +214,7 @@ def test_a_recorder_killed_mid_run_loses_at_most_about_a_second(
     # plus the 0.1 s the recorder may lag behind this subscriber is lost.
     assert seqs[-1] >= received - 110, (seqs[-1], received, report)
     assert report["last_seq_per_key"]["microforce/s1/adc"] == seqs[-1]
+    assert read_with_mcap_core(fixed)["indexed"] == read_summary(fixed)  # a sound file
     human = launcher.run("recover", str(broken), "-o", str(tmp_path / "again.mcap"))
     assert "lost:" in human.stderr and "salvaged" in human.stderr
 
