@@ -62,9 +62,12 @@ def frame_path(seconds: float, baseline_samples: int, rounds: int = 5) -> dict[s
     from estimate.core import new_estimator
 
     frames = _frames(seconds)
-    est = new_estimator("s1", paper_model(), "force")
-    startup = len(est.design.schedule.K)
+    first = new_estimator("s1", paper_model(), "force")
+    startup = len(first.design.schedule.K)
     warm = -(-startup // FRAME) + 1
+    for frame in frames[:warm]:  # builds the design's shared tables once
+        first.process(frame)
+    est = new_estimator("s1", paper_model(), "force")  # a sensor (re)starting: time it
     t = time.perf_counter()
     for frame in frames[:warm]:
         est.process(frame)

@@ -86,6 +86,7 @@ class Design:
     P_post: FloatArray = field(init=False)  # steady-state posterior covariance
     schedule: Schedule = field(init=False)
     _engines: dict[tuple[bytes, int], EngineParts] = field(init=False, default_factory=dict)
+    _tv_steps: dict[tuple[bytes, int], FloatArray] = field(init=False, default_factory=dict)
     _smoother_gains: list[tuple[FloatArray, FloatArray]] = field(
         init=False, default_factory=list
     )  # (J(k), P⁻(k+1)) over the start-up stretch, built by estimate.offline on first use
@@ -581,20 +582,49 @@ class KalmanRunner:
         sigmas: FloatArray,
         innovation: FloatArray,
     ) -> FloatArray:
-        """filterpy's update/predict, sample by sample, with the precomputed gains."""
-        d = self.design
-        A, b, rows = d.A, d.B[:, 0], self.rows
-        H = d.H[0]
-        gains = d.schedule.K
+        """filterpy's update/predict, sample by sample, with the precomputed gains.
+
+        Per sample k, with K = K(k) (all data-independent, so precomputed per design):
+            y = z - H x⁻;  x = x⁻ + K y;  out = rows x;  x⁻ = A x + B u
+        folded into one matrix M(k) applied to [x⁻; z; u], giving [out; y; next x⁻].
+        """
+        steps = self._tv_steps()
+        n, q = self.design.n, self._q
         assert self.x_prior is not None
-        x = self.x_prior
+        v = np.empty(n + 2)
+        v[:n] = self.x_prior
         k0 = self.k
-        for i in range(u.shape[0]):
-            y = z[i] - H @ x  # y = z - H x
-            x = x + gains[k0 + i] * y  # x = x + K y
-            values[i] = rows @ x
-            innovation[i] = y
-            x = A @ x + b * u[i]  # x = F x + B u
-        sigmas[: u.shape[0]] = self._tv_sigmas[k0 : k0 + u.shape[0]]
-        self.k += u.shape[0]
-        return np.asarray(x, dtype=np.float64)
+        count = u.shape[0]
+        for i in range(count):
+            v[n] = z[i]
+            v[n + 1] = u[i]
+            r = steps[k0 + i] @ v
+            values[i] = r[:q]
+            innovation[i] = r[q]
+            v[:n] = r[q + 1 :]
+        sigmas[:count] = self._tv_sigmas[k0 : k0 + count]
+        self.k += count
+        return v[:n].copy()
+
+    def _tv_steps(self) -> FloatArray:
+        """M(k) for every start-up sample, (M, q + 1 + n, n + 2), built once per design."""
+        cache = self.design._tv_steps
+        key = (self.rows.tobytes(), 0)
+        found = cache.get(key)
+        if found is None:
+            d = self.design
+            n, rows, q = d.n, self.rows, self._q
+            K = d.schedule.K  # (M, n)
+            M = K.shape[0]
+            H = d.H[0]
+            I_KH = np.eye(n)[None] - K[:, :, None] * H[None, None, :]  # (M, n, n)
+            steps = np.zeros((M, q + 1 + n, n + 2))
+            steps[:, :q, :n] = rows @ I_KH  # out = rows (I - K H) x⁻ + rows K z
+            steps[:, :q, n] = K @ rows.T
+            steps[:, q, :n] = -H  # y = z - H x⁻
+            steps[:, q, n] = 1.0
+            steps[:, q + 1 :, :n] = d.A @ I_KH  # x⁻' = A (I - K H) x⁻ + A K z + B u
+            steps[:, q + 1 :, n] = K @ d.A.T
+            steps[:, q + 1 :, n + 1] = d.B[:, 0]
+            found = cache[key] = steps
+        return found
