@@ -8,7 +8,10 @@ Figures (units in the names; baselines measured in the same run, these machines 
 - ``startup_samples_per_s``: the time-varying start-up phase (per sample, precomputed gains).
 - ``sensors_sustained``: the largest N of 25 kHz sensors for which one estimator process,
   fed in real time through a router by one publisher process emitting N sensors' adc frames,
-  handled every frame with its data lag bounded (goal >= 50); a bounded search over N.
+  handled every frame (the last seq of every sensor in its status within DRAIN_LIMIT_S of the
+  publisher's end) with a median data lag (publication minus acquisition of the frame's last
+  sample, on the sensor clock) under LAG_LIMIT_MS (goal >= 50); N in 1, 25, 50, 75, 100,
+  150, 200, 300, stopping at the first failure.
 - ``latency_p50_ms`` / ``latency_p99_ms``: adc frame receipt to force frame publication,
   inside the estimator, with one sensor and at the largest sustained N.
 
@@ -32,7 +35,7 @@ from bus.cli import parser_for
 
 FRAME = 250
 LAG_LIMIT_MS = 100.0
-DRAIN_LIMIT_S = 1.0
+DRAIN_LIMIT_S = 2.0  # one status period (1 s) for the last seq to show, plus 1 s of backlog
 
 
 def _frames(seconds: float, *, sensor: str = "s1", seed: int = 1) -> list[Any]:
