@@ -6,6 +6,12 @@ dropped, counted from the seq gaps and said in the status and in the view), hand
 core, and sends the core's columns to Rerun with one ``send_columns`` call per entity per
 batch (about every 50 ms live). It publishes its own status and shows everyone's.
 
+The main loop drains the five ring channels (four streams and everyone's status) with
+``try_recv()``, a bounded number per pass, and sleeps 5 ms on the stopper when a pass found
+nothing: a blocking ``recv()`` on one channel would starve the others, and the short sleep
+keeps an idle visualiser off the CPU while SIGINT/SIGTERM still end it at once. Work happens
+here, never in a Zenoh callback.
+
 Where it shows (any combination): a local viewer (spawned when a display exists and neither
 --connect-viewer nor --serve is given), --connect-viewer URL, --serve (a gRPC server on
 --serve-bind, 127.0.0.1 by default), --save FILE.rrd. --screenshot FILE.png renders the saved
