@@ -25,10 +25,10 @@ from typing import Any
 from mcap.writer import CompressionType
 
 from bus import keys
-from bus.errors import ConfigError, FrameError
+from bus.errors import ConfigError, FrameError, RecordingError
 from bus.frame import decode_frame
 from bus.status import StatusBoard, StreamStats
-from record.mcapio import RUN_METADATA, STATS_METADATA, SessionWriter
+from record.mcapio import MCAP_MAGIC, RUN_METADATA, STATS_METADATA, SessionWriter
 
 log = logging.getLogger("microforce")
 
@@ -73,6 +73,7 @@ class SegmentedWriter:
 
     def _open(self, index: int) -> SessionWriter:
         path = segment_path(self.base, index)
+        keep_unfinished(path)
         writer = SessionWriter(path, chunk_size=self.chunk_size, compression=self.compression)
         self.paths.append(path)
         self._opened = time.monotonic()
@@ -122,6 +123,29 @@ class SegmentedWriter:
 
     def finish(self) -> None:
         self._finish_current()
+
+
+def keep_unfinished(path: Path) -> Path | None:
+    """A finished recording at `path` is overwritten, as ``-o`` does; an unfinished one (its
+    writer died: a restarted service would otherwise truncate the only copy before anyone
+    ran `microforce recover`) is renamed to ``<stem>.unfinished-<time><suffix>`` first."""
+    try:
+        with open(path, "rb") as handle:
+            handle.seek(0, 2)
+            size = handle.tell()
+            handle.seek(max(0, size - len(MCAP_MAGIC)))
+            finished = size >= 2 * len(MCAP_MAGIC) and handle.read() == MCAP_MAGIC
+    except FileNotFoundError:
+        return None
+    except OSError as error:
+        raise RecordingError(f"cannot read the existing {path}: {error.strerror}") from error
+    if finished or size == 0:
+        return None
+    stamp = time.strftime("%Y%m%dT%H%M%S")
+    kept = path.with_name(f"{path.stem}.unfinished-{stamp}{path.suffix}")
+    path.rename(kept)
+    log.warning("%s was an unfinished recording: kept as %s (microforce recover)", path, kept)
+    return kept
 
 
 class Recorder:

@@ -258,3 +258,19 @@ def test_the_readme_example_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
             writer.write_frame("microforce/s1/force", encode_frame(f), log_time_ns=T0_NS, frame=f)
     monkeypatch.chdir(tmp_path)
     exec(compile(code, "README.md", "exec"), {})  # the README example, as written
+
+
+def test_an_unfinished_recording_is_kept_not_overwritten(tmp_path: Path) -> None:
+    base = tmp_path / "r.mcap"
+    writer = SessionWriter(base, chunk_size=1 << 30)
+    write_frames(writer, range(5))
+    writer.flush()
+    shutil.copy(base, tmp_path / "dead")  # what a killed recorder leaves behind
+    writer.finish()
+    shutil.move(tmp_path / "dead", base)
+    SegmentedWriter(base, run_metadata={}).finish()  # a restarted recorder
+    kept = list(tmp_path.glob("r.unfinished-*.mcap"))
+    assert len(kept) == 1
+    assert recover(kept[0], tmp_path / "fixed.mcap").last_seq == {"microforce/s1/adc": 4}
+    SegmentedWriter(base, run_metadata={}).finish()  # a finished one is simply overwritten
+    assert len(list(tmp_path.glob("r.unfinished-*.mcap"))) == 1
