@@ -17,9 +17,10 @@ measured in metres, driven by the actuator voltage as the known input::
 Both run as filterpy's `KalmanFilter` does (update with z(k), then predict with u(k)). The
 gain sequence of a linear time-invariant filter does not depend on the data, so it is
 computed once per design (`Design.schedule`, filterpy's own Joseph-form covariance recursion)
-from P0 until it has converged to the steady state to `SWITCH_TOL`; a filter replays it
-sample by sample after start-up and after every reset (`TimeVarying`), then switches to the
-steady-state filter, a fixed linear recursion run a whole frame at a time (`BlockLti`).
+from P0 until it has converged to the steady state to `SWITCH_TOL`; a filter
+(`KalmanRunner`) replays it sample by sample after start-up and after every reset, then
+switches to the steady-state filter, a fixed linear recursion run a whole frame at a time
+(`BlockLti`). Designs work in modal, power-of-two-scaled coordinates (`_coordinates`).
 """
 
 from __future__ import annotations
@@ -64,8 +65,9 @@ class Schedule:
 class Design:
     """One filter: the model's plant in a mode, its noise, its prior and its steady state.
 
-    ``rows`` are the outputs read from the posterior state: deflection (m), and in force mode
-    the force (N, before the model's offset) then nothing else.
+    ``rows`` are the outputs read from the posterior state: the deflection (m) and, in force
+    mode, the force (N, before the model's offset). Matrices are in the filter's coordinates;
+    ``T`` maps the plant's (`Model.measured_plant()`, then F) to them.
     """
 
     model: Model
