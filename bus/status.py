@@ -147,7 +147,8 @@ class StatusBoard:
         return status
 
     def messages(self) -> list[tuple[str, dict[str, Any]]]:
-        """(key, message) for every sensor; a process with none reports under sensor '_'."""
+        """(key, message) for every sensor seen so far (none before the first; liveliness shows
+        the process meanwhile)."""
         with self._lock:
             sensors = list(self.sensors.values())
         now_ns = time.time_ns()
