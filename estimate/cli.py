@@ -47,6 +47,7 @@ MAX_COMMAND_SAMPLES = 100_000_000
 LATENCY_WINDOW = 10_000
 WAKE_INTERVAL_SECS = 0.2
 WAKE_SENSOR = "estimate-wakeup"  # '*' mode: a sensor id for the local wake-up key
+WAKE_MARK = b"microforce-estimate-wakeup"  # the attachment of a wake-up (empty payload)
 
 
 @dataclass(frozen=True)
@@ -186,11 +187,12 @@ class _Waker:
     """Wakes the main loop out of its blocking adc ``recv()`` without touching its state.
 
     The main loop blocks on the adc FifoChannel (the fastest consumer, no thread hop on the
-    data path). A wake-up is an empty sample put on the subscribed key with
-    ``allowed_destination=SESSION_LOCAL``: it never leaves this session, and an empty payload
-    is never a frame. It is sent by a timer every `interval_secs` (so the wait is bounded: the
-    status info is refreshed and queries are answered while no adc arrives, without spinning)
-    and right after each query arrives (threads that only queue the query).
+    data path). A wake-up is an empty sample marked by its attachment, put on the subscribed
+    key with ``allowed_destination=SESSION_LOCAL``: it never leaves this session, and an empty
+    payload is never a frame (an unmarked one is counted as malformed). It is sent by a timer
+    every `interval_secs` (so the wait is bounded: the status info is refreshed and queries
+    are answered while no adc arrives, without spinning) and right after each query arrives
+    (threads that only queue the query).
     """
 
     def __init__(self, session: zenoh.Session, key: str, *, interval_secs: float) -> None:
@@ -202,7 +204,12 @@ class _Waker:
     def wake(self) -> None:
         # A put fails only while the session closes: then there is nobody left to wake.
         with contextlib.suppress(zenoh.ZError):
-            self._session.put(self._key, b"", allowed_destination=zenoh.Locality.SESSION_LOCAL)
+            self._session.put(
+                self._key,
+                b"",
+                attachment=WAKE_MARK,
+                allowed_destination=zenoh.Locality.SESSION_LOCAL,
+            )
 
     def start(self, handlers: dict[str, Any]) -> None:
         self._spawn("tick", self._tick)
@@ -481,6 +488,12 @@ def _reply_error(token: object, message: str) -> None:
         token.query.drop()
 
 
+def _is_wakeup(sample: zenoh.Sample) -> bool:
+    """An empty sample with our mark: one of `_Waker`'s (anything else empty is malformed)."""
+    attachment = sample.attachment
+    return attachment is not None and attachment.to_bytes() == WAKE_MARK
+
+
 def run_live(config: EstimateConfig) -> int:
     stopper = Stopper().install()
     board = StatusBoard(PROCESS)
@@ -522,7 +535,7 @@ def run_live(config: EstimateConfig) -> int:
                             sample = adc.recv()
                         received_ns = time.perf_counter_ns()
                         payload = sample.payload.to_bytes()
-                        if payload:  # empty: a wake-up
+                        if payload or not _is_wakeup(sample):
                             live.on_adc(sample, payload, received_ns)
                             live.busy_secs += (time.perf_counter_ns() - received_ns) * 1e-9
                         while not waker.queries.empty():

@@ -91,6 +91,7 @@ def test_two_sensors_bad_frames_rejected_counted_good_ones_flow_and_queries_answ
                     continue  # lost on the way: a gap
                 if seq == 5:
                     pubs[sensor].put(b"MFRM garbage")  # malformed
+                    pubs[sensor].put(b"")  # empty (not the estimator's own wake-up)
                 if seq == 8:
                     frame = with_nan(frame)
                 elif seq == 10:
@@ -162,13 +163,13 @@ def test_two_sensors_bad_frames_rejected_counted_good_ones_flow_and_queries_answ
     for sensor in ("s1", "s2"):
         adc = final[sensor]["streams"]["adc"]
         assert adc["rejected_reasons"] == {
-            "malformed": 1,
+            "malformed": 2,
             "non_finite": 1,
             "clipped": 1,
             "period": 1,
             "channels": 1,
         }, adc
-        assert adc["rejected"] == 5
+        assert adc["rejected"] == 6
         extra = 3 if sensor == "s1" else 0  # the tare's frames
         assert final[sensor]["streams"]["force"]["frames"] == len(good[sensor]) + extra
     assert final["s2"]["streams"]["adc"]["gaps"] >= 1
