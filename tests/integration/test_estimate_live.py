@@ -137,6 +137,21 @@ def test_two_sensors_bad_frames_rejected_counted_good_ones_flow_and_queries_answ
         replies = [json.loads(r.ok.payload.to_bytes()) for r in pending if r.ok is not None]
         assert len(replies) == 1 and replies[0]["ok"] is True, replies
         assert replies[0]["samples"] == 600 and np.isfinite(replies[0]["offset_n"])
+        tared_offset_n = replies[0]["offset_n"]
+        pending = session.get(
+            keys.control_key("s1", "estimate"),
+            payload=json.dumps({"command": "characterize", "samples": 1000}),
+            timeout=10.0,
+        )
+        for _ in range(4):
+            pubs["s1"].put(encode_frame(fronts["s1"].next_frames()[0]))
+        replies = [json.loads(r.ok.payload.to_bytes()) for r in pending if r.ok is not None]
+        assert len(replies) == 1 and replies[0]["ok"] is True, replies
+        r_new = replies[0]["measurement_noise_var_m2"]
+        assert 0.5 * 9.02e-14 < r_new < 2 * 9.02e-14
+        [(kind, served)] = get_json(session, keys.model_key("s1"))
+        assert served["noise"]["measurement_var_m2"] == r_new  # the model in use
+        assert served["force"]["offset_n"] == tared_offset_n
         [(kind, reply)] = get_json(session, keys.control_key("s1", "estimate"), {"command": "x"})
         assert kind == "err" and reply["ok"] is False and "tare" in reply["error"]
         [(kind, reply)] = get_json(
@@ -154,7 +169,7 @@ def test_two_sensors_bad_frames_rejected_counted_good_ones_flow_and_queries_answ
             final.update(seen)
             ok = all(
                 final.get(s, {}).get("streams", {}).get("adc", {}).get("last_seq") == last
-                for s, last in (("s1", 32), ("s2", 29))
+                for s, last in (("s1", 36), ("s2", 29))
             )
             return final if ok else None
 
@@ -170,7 +185,7 @@ def test_two_sensors_bad_frames_rejected_counted_good_ones_flow_and_queries_answ
             "channels": 1,
         }, adc
         assert adc["rejected"] == 6
-        extra = 3 if sensor == "s1" else 0  # the tare's frames
+        extra = 7 if sensor == "s1" else 0  # the tare's and characterize's frames
         assert final[sensor]["streams"]["force"]["frames"] == len(good[sensor]) + extra
     assert final["s2"]["streams"]["adc"]["gaps"] >= 1
     assert final["s2"]["info"]["resets"] >= 5
