@@ -9,9 +9,9 @@ by a thread that only stamps each sample on the monotonic clock.
 Figures:
 - ``timing_error_p50_ms`` / ``timing_error_p99_ms`` / ``timing_error_max_ms`` (speed 1):
   |replayed inter-frame interval - recorded interval (acquisition times)|, per stream, all
-  frames. Goal: p99 <= 2 ms. ``baseline_sleep_error_p99_ms``: the same figure for a thread
-  of this process that just sleeps 10 ms at a time on the monotonic clock, measured in the
-  same run (how noisy the machine is); ``timing_ratio_p99`` = replay over baseline.
+  frames. Goal: p99 <= 2 ms. ``baseline_sleep_error_p99_ms``: the same figure for a process
+  that just sleeps 10 ms at a time on the monotonic clock, running alongside the replay
+  (how noisy the machine is meanwhile); ``timing_ratio_p99`` = replay over baseline.
 - ``identical``: every frame's payload byte for byte, each stream in its recorded order,
   at both speeds.
 - ``speed0_real_time_factor``: recorded span / time to replay it all at ``--speed 0``
@@ -147,10 +147,17 @@ def run(argv: list[str]) -> dict[str, Any]:
         with local_router() as endpoint:
             options = ZenohOptions(mode="client", connect=(endpoint,))
             with open_session(options) as session:
-                baseline = sleep_baseline(3.0)
+                # The baseline sleeps in its own process while the replay runs: it meets
+                # the same contention for the 2 cores as the replay, router and receiver.
+                sleeper = subprocess.Popen(
+                    [sys.executable, "-c", "import sys; from record.bench_replay import "
+                     f"sleep_baseline; print(sleep_baseline({args.secs}))"],
+                    stdout=subprocess.PIPE, stdin=subprocess.DEVNULL,
+                )  # fmt: skip
                 timed, _ = replay_once(
                     endpoint, session, path, prefix="rp", speed=1.0, frames=frames
                 )
+                baseline = float(sleeper.communicate(timeout=120)[0])
                 fast, _ = replay_once(
                     endpoint, session, path, prefix="fast", speed=0.0, frames=frames
                 )
