@@ -320,7 +320,7 @@ def _helper(argv: list[str]) -> int:
 
     from bus.frame import decode_frame
     from bus.process import Stopper, StopRequested
-    from bus.session import add_zenoh_arguments, open_session, zenoh_options_from_args
+    from bus.session import add_zenoh_arguments, flush, open_session, zenoh_options_from_args
 
     parser = argparse.ArgumentParser(prog="deploy.bench")
     parser.add_argument("role", choices=("send", "receive", "open"))
@@ -350,7 +350,7 @@ def _helper(argv: list[str]) -> int:
                 if not stopper.sleep(start + i * args.interval_ms / 1e3 - time.monotonic()):
                     break
                 pub.put(STAMP.pack(time.time_ns()) + padding)
-            pub.undeclare()
+            flush(session)  # no undeclare: it would overtake the tail (see acquire/cli.py)
             return 0
         sub = session.declare_subscriber(args.key, zenoh.handlers.FifoChannel(65536))
         print("ready", flush=True)

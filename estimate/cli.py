@@ -29,7 +29,7 @@ from bus.cli import parser_for
 from bus.errors import ConfigError, FrameError
 from bus.frame import decode_frame, encode_frame
 from bus.model import Model, load_model
-from bus.process import Stopper, StopRequested, liveliness_token, run_main
+from bus.process import Stopper, liveliness_token, run_main
 from bus.session import (
     ZenohOptions,
     add_zenoh_arguments,
@@ -529,26 +529,24 @@ def run_live(config: EstimateConfig) -> int:
             ) as status:
                 live.refresh_info()
                 next_info = time.monotonic()
-                try:
-                    while not stopper.requested:
-                        with stopper.waiting():
-                            sample = adc.recv()
-                        received_ns = time.perf_counter_ns()
-                        payload = sample.payload.to_bytes()
-                        if payload or not _is_wakeup(sample):
-                            live.on_adc(sample, payload, received_ns)
-                            live.busy_secs += (time.perf_counter_ns() - received_ns) * 1e-9
-                        while not waker.queries.empty():
-                            kind, query = waker.queries.get_nowait()
-                            if kind == "model":
-                                live.on_model_query(query)
-                            else:
-                                live.on_control_query(query)
-                        if time.monotonic() >= next_info:  # status info, on the main thread
-                            live.refresh_info()
-                            next_info = time.monotonic() + 0.5
-                except StopRequested:
-                    pass
+                while not stopper.requested:
+                    # Not inside stopper.waiting(): a stop raised just as recv() returns
+                    # would drop that frame. The waker's tick bounds the wait instead.
+                    sample = adc.recv()
+                    received_ns = time.perf_counter_ns()
+                    payload = sample.payload.to_bytes()
+                    if payload or not _is_wakeup(sample):
+                        live.on_adc(sample, payload, received_ns)
+                        live.busy_secs += (time.perf_counter_ns() - received_ns) * 1e-9
+                    while not waker.queries.empty():
+                        kind, query = waker.queries.get_nowait()
+                        if kind == "model":
+                            live.on_model_query(query)
+                        else:
+                            live.on_control_query(query)
+                    if time.monotonic() >= next_info:  # status info, on the main thread
+                        live.refresh_info()
+                        next_info = time.monotonic() + 0.5
                 waker.stop()
                 # Stop taking adc first: with a backlog, a full FifoChannel would hold
                 # session.close() back (the receiving task blocks on it).

@@ -259,10 +259,6 @@ class Publishers:
             congestion_control=zenoh.CongestionControl.DROP,
         )
 
-    def undeclare(self) -> None:
-        for publisher in self.by_key.values():
-            publisher.undeclare()
-
 
 def matched(publisher: zenoh.Publisher) -> bool:
     # zenoh's stubs type matching_status as bool; it is a MatchingStatus object, always
@@ -636,7 +632,8 @@ def run(config: ReplayConfig) -> int:
                 flush(session, timeout_secs=FLUSH_SECS)
                 refresh()
                 status.close()
-            replayer.publishers.undeclare()
+            # Publishers are not undeclared: the undeclaration overtakes frames still queued
+            # for a slow subscriber and the router drops them; closing the session does not.
             for queryable in queryables:
                 queryable.undeclare()
             log.info("published %d messages", timeline.published)
