@@ -4,6 +4,7 @@ and counted while good frames keep flowing, the model served, control queries an
 from __future__ import annotations
 
 import json
+import time
 from typing import Any
 
 import numpy as np
@@ -126,26 +127,31 @@ def test_two_sensors_bad_frames_rejected_counted_good_ones_flow_and_queries_answ
         [(kind, model_json)] = get_json(session, keys.model_key("s2"))
         assert kind == "ok"
         assert model_from_json(json.dumps(model_json)).name == "haddab2009"
-        # A tare waits for the next samples: ask, then feed them.
-        pending = session.get(
-            keys.control_key("s1", "estimate"),
-            payload=json.dumps({"command": "tare", "samples": 600}),
-            timeout=10.0,
-        )
-        for _ in range(3):
-            pubs["s1"].put(encode_frame(fronts["s1"].next_frames()[0]))
-        replies = [json.loads(r.ok.payload.to_bytes()) for r in pending if r.ok is not None]
+
+        # A tare waits for the next samples: ask, then feed frames until it answers (the
+        # query and the frames travel on different channels, so their order is not fixed).
+        def ask(command: dict[str, object]) -> list[dict[str, object]]:
+            pending = session.get(
+                keys.control_key("s1", "estimate"), payload=json.dumps(command), timeout=10.0
+            )
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:
+                pubs["s1"].put(encode_frame(fronts["s1"].next_frames()[0]))
+                try:
+                    reply = pending.try_recv()
+                except zenoh.ZError:  # closed: the query ended without a reply
+                    return []
+                if reply is not None:
+                    assert reply.ok is not None, reply.err.payload.to_string()
+                    return [json.loads(reply.ok.payload.to_bytes())]
+                time.sleep(0.01)  # one 10 ms frame's worth between feeds
+            return []
+
+        replies = ask({"command": "tare", "samples": 600})
         assert len(replies) == 1 and replies[0]["ok"] is True, replies
         assert replies[0]["samples"] == 600 and np.isfinite(replies[0]["offset_n"])
         tared_offset_n = replies[0]["offset_n"]
-        pending = session.get(
-            keys.control_key("s1", "estimate"),
-            payload=json.dumps({"command": "characterize", "samples": 1000}),
-            timeout=10.0,
-        )
-        for _ in range(4):
-            pubs["s1"].put(encode_frame(fronts["s1"].next_frames()[0]))
-        replies = [json.loads(r.ok.payload.to_bytes()) for r in pending if r.ok is not None]
+        replies = ask({"command": "characterize", "samples": 1000})
         assert len(replies) == 1 and replies[0]["ok"] is True, replies
         r_new = replies[0]["measurement_noise_var_m2"]
         assert 0.5 * 9.02e-14 < r_new < 2 * 9.02e-14
@@ -169,7 +175,7 @@ def test_two_sensors_bad_frames_rejected_counted_good_ones_flow_and_queries_answ
             final.update(seen)
             ok = all(
                 final.get(s, {}).get("streams", {}).get("adc", {}).get("last_seq") == last
-                for s, last in (("s1", 36), ("s2", 29))
+                for s, last in (("s1", fronts["s1"].seq - 1), ("s2", 29))
             )
             return final if ok else None
 
@@ -185,7 +191,8 @@ def test_two_sensors_bad_frames_rejected_counted_good_ones_flow_and_queries_answ
             "channels": 1,
         }, adc
         assert adc["rejected"] == 6
-        extra = 7 if sensor == "s1" else 0  # the tare's and characterize's frames
+        # the frames fed to the tare and the characterisation (30 frames per sensor before)
+        extra = fronts["s1"].seq - 30 if sensor == "s1" else 0
         assert final[sensor]["streams"]["force"]["frames"] == len(good[sensor]) + extra
     assert final["s2"]["streams"]["adc"]["gaps"] >= 1
     assert final["s2"]["info"]["resets"] >= 5
