@@ -1,7 +1,9 @@
 """`microforce bench acquire`: how fast the simulated front end runs, and how well it paces.
 
 Figures:
-- ``core_samples_per_s``: FrontEnd + frame encoding, frames of 250 samples, in-process;
+- ``core_samples_per_s``: FrontEnd + frame encoding, frames of 250 samples, in-process, one
+  frame per pass as in real time; ``core_max_pace_samples_per_s``: the same, simulating
+  0.1 s of frames per pass as ``--pace max`` does;
   ``baseline_samples_per_s``: the same plant, noise and ADC as a per-sample Python loop,
   measured in the same run; ``ratio`` = core / baseline; ``realtime_factor`` = core / 25 kHz.
 - ``zenoh_max_samples_per_s``: `microforce acquire --pace max` through a local router, as
@@ -23,6 +25,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from acquire.cli import MAX_PACE_SAMPLES
 from acquire.frontend import FrontEnd, FrontEndConfig
 from acquire.profiles import parse_profile
 from bus import keys
@@ -34,15 +37,16 @@ from bus.status import decode_status
 RATE_HZ = 25_000
 
 
-def core_rate(seconds: float) -> float:
+def core_rate(seconds: float, frames_per_pass: int = 1) -> float:
+    """FrontEnd + encoding of both frames, `frames_per_pass` frames simulated at a time."""
     front = FrontEnd(FrontEndConfig(voltage=parse_profile("step:15@0.05"), seed=1))
     samples = 0
     start = time.perf_counter()
     while time.perf_counter() - start < seconds:
-        adc, truth = front.next_frames()
-        encode_frame(adc)
-        encode_frame(truth)
-        samples += adc.n_samples
+        for adc, truth in front.next_block(frames_per_pass):
+            encode_frame(adc)
+            encode_frame(truth)
+            samples += adc.n_samples
     return samples / (time.perf_counter() - start)
 
 
@@ -167,6 +171,7 @@ def run(argv: list[str]) -> dict[str, Any]:
     args = parser.parse_args(argv)
     baseline = baseline_rate(20_000)
     core = core_rate(args.core_secs)
+    core_block = core_rate(args.core_secs, frames_per_pass=MAX_PACE_SAMPLES // 250)
     with local_router() as endpoint:
         zenoh_rate, lost = zenoh_max_rate(endpoint, args.max_secs)
         pacing = realtime_lateness(endpoint, args.realtime_secs)
@@ -175,6 +180,8 @@ def run(argv: list[str]) -> dict[str, Any]:
         "baseline_samples_per_s": round(baseline),
         "ratio": round(core / baseline, 1),
         "realtime_factor": round(core / RATE_HZ, 1),
+        "core_max_pace_samples_per_s": round(core_block),
+        "core_max_pace_realtime_factor": round(core_block / RATE_HZ, 1),
         "zenoh_max_samples_per_s": round(zenoh_rate),
         "zenoh_realtime_factor": round(zenoh_rate / RATE_HZ, 1),
         "zenoh_lost_frames": lost,

@@ -35,6 +35,7 @@ from bus.status import StatusBoard, StatusPublisher
 
 log = logging.getLogger("microforce")
 PACES = ("realtime", "max")
+MAX_PACE_SAMPLES = 2500
 
 
 @dataclass(frozen=True)
@@ -258,19 +259,27 @@ def run(config: AcquireConfig) -> int:
                 # then due exactly when it is published (else t0 ran ms ahead of it).
                 front.start_ns = time.time_ns()
                 total = config.n_frames
-                while total is None or front.seq < total:
-                    if stopper.requested:
-                        break
-                    adc, truth = front.next_frames()
-                    if config.pace == "realtime":
-                        deadline = start + (adc.seq + 1) * config.frame_secs
-                        if not stopper.sleep(deadline - time.monotonic()):
+                # At --pace max, simulate ~0.1 s of samples per pass (the same samples, less
+                # per-call overhead); in real time, one frame per deadline.
+                per_pass = (
+                    1
+                    if config.pace == "realtime"
+                    else max(1, MAX_PACE_SAMPLES // fe_config.frame_samples)
+                )
+                while (total is None or front.seq < total) and not stopper.requested:
+                    count = per_pass if total is None else min(per_pass, total - front.seq)
+                    for adc, truth in front.next_block(count):
+                        if config.pace == "realtime":
+                            deadline = start + (adc.seq + 1) * config.frame_secs
+                            if not stopper.sleep(deadline - time.monotonic()):
+                                break
+                            lateness.add(time.monotonic() - deadline)
+                        elif stopper.requested:
                             break
-                        lateness.add(time.monotonic() - deadline)
-                    adc_pub.put(encode_frame(adc))
-                    truth_pub.put(encode_frame(truth))
-                    adc_stats.observe(adc.seq, adc.n_samples)
-                    truth_stats.observe(truth.seq, truth.n_samples)
+                        adc_pub.put(encode_frame(adc))
+                        truth_pub.put(encode_frame(truth))
+                        adc_stats.observe(adc.seq, adc.n_samples)
+                        truth_stats.observe(truth.seq, truth.n_samples)
                 board.state = "finished" if not stopper.requested else "stopped"
                 refresh_info()
                 flush(session)

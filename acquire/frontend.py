@@ -50,13 +50,17 @@ class Adc:
     def step_v(self) -> float:
         return float(2 * self.range_v / 2**self.bits)
 
-    def convert(self, volts: FloatArray) -> tuple[FloatArray, int]:
-        """Quantise and clip; return (volts as read, number of samples on a rail)."""
+    def convert(
+        self, volts: FloatArray, frame_samples: int | None = None
+    ) -> tuple[FloatArray, npt.NDArray[np.int64]]:
+        """Quantise and clip; return (volts as read, samples on a rail per frame of
+        `frame_samples`, or in all when it is None)."""
         low, high = -(2 ** (self.bits - 1)), 2 ** (self.bits - 1) - 1
         codes = np.rint(volts / self.step_v)
-        clipped = int(np.count_nonzero((codes <= low) | (codes >= high)))
+        on_rail = (codes <= low) | (codes >= high)
+        per_frame = on_rail.reshape(-1, frame_samples or on_rail.size).sum(axis=1)
         np.clip(codes, low, high, out=codes)
-        return codes * self.step_v, clipped
+        return codes * self.step_v, per_frame
 
 
 @dataclass(frozen=True)
@@ -158,7 +162,17 @@ class FrontEnd:
 
     def next_frames(self) -> tuple[Frame, Frame]:
         """The next (adc, truth) frames."""
-        n = self.config.frame_samples
+        return self.next_block(1)[0]
+
+    def next_block(self, n_frames: int) -> list[tuple[Frame, Frame]]:
+        """The next `n_frames` (adc, truth) pairs, simulated in one vectorised pass.
+
+        Bit-identical to as many `next_frames()` calls: the filters carry their state and the
+        generators draw the same stream whatever the block size; only the per-call overhead
+        is shared (what `--pace max` needs).
+        """
+        frame_n = self.config.frame_samples
+        n = n_frames * frame_n
         k0 = self.sample_index
         t_s = (k0 + np.arange(n, dtype=np.float64)) * self._period_s
         voltage_v = self.config.voltage(t_s)
@@ -171,26 +185,30 @@ class FrontEnd:
             seen_m = deflection_m
         v_out = self._volts_per_m * (seen_m + self._measurement_noise(n)) + self._offset_v
         v_in = voltage_v + self._sigma_in_v * self._rng_input.standard_normal(n)
-        v_out_v, clipped_out = self.config.vout_adc.convert(v_out)
-        v_in_v, clipped_in = self.config.vin_adc.convert(v_in)
-        flags = FLAG_CLIPPED if clipped_out or clipped_in else 0
-        if flags:
-            self.clipped_frames += 1
-        t0_ns = self.start_ns + k0 * self.period_ns
-        adc = Frame(
-            sensor=self.config.sensor,
-            seq=self.seq,
-            t0_ns=t0_ns,
-            period_ns=self.period_ns,
-            channels={"v_in_v": v_in_v, "v_out_v": v_out_v},
-            flags=flags,
-        )
-        truth = Frame(
-            sensor=self.config.sensor,
-            seq=self.seq,
-            t0_ns=t0_ns,
-            period_ns=self.period_ns,
-            channels={"deflection_m": deflection_m, "force_n": force_n},
-        )
-        self.seq += 1
-        return adc, truth
+        v_out_v, clipped_out = self.config.vout_adc.convert(v_out, frame_n)
+        v_in_v, clipped_in = self.config.vin_adc.convert(v_in, frame_n)
+        pairs = []
+        for i in range(n_frames):
+            part = slice(i * frame_n, (i + 1) * frame_n)
+            flags = FLAG_CLIPPED if clipped_out[i] or clipped_in[i] else 0
+            if flags:
+                self.clipped_frames += 1
+            t0_ns = self.start_ns + (k0 + i * frame_n) * self.period_ns
+            adc = Frame(
+                sensor=self.config.sensor,
+                seq=self.seq,
+                t0_ns=t0_ns,
+                period_ns=self.period_ns,
+                channels={"v_in_v": v_in_v[part], "v_out_v": v_out_v[part]},
+                flags=flags,
+            )
+            truth = Frame(
+                sensor=self.config.sensor,
+                seq=self.seq,
+                t0_ns=t0_ns,
+                period_ns=self.period_ns,
+                channels={"deflection_m": deflection_m[part], "force_n": force_n[part]},
+            )
+            pairs.append((adc, truth))
+            self.seq += 1
+        return pairs

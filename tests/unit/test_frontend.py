@@ -119,7 +119,7 @@ def test_adc_quantises_to_its_step_and_clips_at_its_rails() -> None:
     assert_allclose(values / step, np.rint(values / step), atol=1e-9)
     assert values[1] == 0.0 and values[2] == pytest.approx(step)
     assert values[4] == pytest.approx(10 - step) and values[5] == pytest.approx(-10)
-    assert clipped == 2
+    assert list(clipped) == [2]
 
 
 def test_a_clipping_voltage_channel_flags_its_frames() -> None:
@@ -144,3 +144,21 @@ def test_mismatch_moves_the_simulated_plant() -> None:
     assert_allclose(mismatched[-2500:].mean() / nominal[-2500:].mean(), 1.1, rtol=0.005)
     peaks, _ = find_peaks(mismatched[125:2500])
     assert_allclose(RATE_HZ / np.mean(np.diff(peaks)), 713.8 * 1.05, rtol=0.01)
+
+
+def test_blocks_are_bit_identical_to_frame_by_frame() -> None:
+    config = FrontEndConfig(
+        voltage=parse_profile("prbs:5"),
+        force=parse_profile("sine:1e-3:50"),
+        seed=9,
+        measurement_noise_corner_hz=800.0,
+        frame_samples=100,
+    )
+    one, block = FrontEnd(config, start_ns=7), FrontEnd(config, start_ns=7)
+    singles = [one.next_frames() for _ in range(12)]
+    blocks = block.next_block(5) + block.next_block(7)
+    for (a1, t1), (a2, t2) in zip(singles, blocks, strict=True):
+        assert (a1.seq, a1.t0_ns, a1.flags) == (a2.seq, a2.t0_ns, a2.flags)
+        for f1, f2 in ((a1, a2), (t1, t2)):
+            for name in f1.channels:
+                assert np.array_equal(f1.channels[name], f2.channels[name])
