@@ -53,6 +53,8 @@ def simulate(
     )
     front = FrontEnd(config)
     pairs = [front.next_frames() for _ in range(round(seconds / 0.1))]
+    if front.clipped_frames:  # a scenario must not measure the ADC's rails
+        raise ValueError(f"{front.clipped_frames} frames clipped: the scenario is out of range")
     return {
         "v_in_v": np.concatenate([a.channels["v_in_v"] for a, _ in pairs]),
         "v_out_v": np.concatenate([a.channels["v_out_v"] for a, _ in pairs]),

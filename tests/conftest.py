@@ -124,15 +124,20 @@ class Launcher:
         )
 
     def stop_all(self) -> None:
-        for proc in reversed(self.procs):
-            if proc.popen.poll() is None:
-                os.kill(proc.pid, signal.SIGTERM)
-        for proc in reversed(self.procs):
-            try:
-                proc.popen.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                os.kill(proc.pid, signal.SIGKILL)
-                proc.popen.wait(timeout=5)
+        stop_procs(self.procs)
+
+
+def stop_procs(procs: list[Proc]) -> None:
+    """SIGTERM every process still running, newest first; SIGKILL any that outlives 10 s."""
+    for proc in reversed(procs):
+        if proc.popen.poll() is None:
+            os.kill(proc.pid, signal.SIGTERM)
+    for proc in reversed(procs):
+        try:
+            proc.popen.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.popen.wait(timeout=5)
 
 
 @pytest.fixture

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -23,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import ROOT, Proc, wait_until
+from tests.conftest import ROOT, Proc, stop_procs, wait_until
 
 SUBNET = "10.213.0"
 PYTHON = sys.executable
@@ -137,15 +136,7 @@ class Lab:
         assert proc.popen.poll() is None, f"{proc.args[0]} exited:\n{proc.stderr()}"
 
     def stop_all(self) -> None:
-        for proc in reversed(self.procs):
-            if proc.popen.poll() is None:
-                os.kill(proc.pid, signal.SIGTERM)
-        for proc in reversed(self.procs):
-            try:
-                proc.popen.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                os.kill(proc.pid, signal.SIGKILL)
-                proc.popen.wait(timeout=5)
+        stop_procs(self.procs)
 
     def teardown(self) -> None:
         try:

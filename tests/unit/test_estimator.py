@@ -10,42 +10,15 @@ from filterpy.kalman import KalmanFilter
 from numpy.testing import assert_allclose
 from scipy import signal
 
-from acquire.frontend import FrontEnd, FrontEndConfig
-from acquire.profiles import Profile, parse_profile
-from bus.model import Model, paper_model
+from acquire.profiles import Profile
+from bus.model import paper_model
+from estimate.figures import simulate
 from estimate.kalman import BlockLti, Design, KalmanRunner, design
 from estimate.offline import estimate_arrays
 
 pytestmark = pytest.mark.unit
 FloatArray = npt.NDArray[np.float64]
 TS = 4e-5
-
-
-def simulate(
-    seconds: float,
-    *,
-    voltage: str | Profile = "zero",
-    force: str | Profile = "zero",
-    seed: int = 1,
-    model: Model | None = None,
-) -> dict[str, FloatArray]:
-    """Run the simulator (the matched model unless told otherwise) into flat arrays."""
-    config = FrontEndConfig(
-        model=model or paper_model(),
-        voltage=parse_profile(voltage) if isinstance(voltage, str) else voltage,
-        force=parse_profile(force) if isinstance(force, str) else force,
-        frame_samples=2500,
-        seed=seed,
-    )
-    front = FrontEnd(config)
-    adc, truth = zip(*(front.next_frames() for _ in range(round(seconds / 0.1))), strict=True)
-    assert front.clipped_frames == 0
-    return {
-        "v_in_v": np.concatenate([f.channels["v_in_v"] for f in adc]),
-        "v_out_v": np.concatenate([f.channels["v_out_v"] for f in adc]),
-        "deflection_m": np.concatenate([f.channels["deflection_m"] for f in truth]),
-        "force_n": np.concatenate([f.channels["force_n"] for f in truth]),
-    }
 
 
 def filterpy_loop(d: Design, u: FloatArray, z: FloatArray) -> tuple[FloatArray, FloatArray]:
