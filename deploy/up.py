@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
-import importlib.util
 import logging
 import os
 import signal
@@ -79,10 +78,6 @@ class UpConfig:
     children: tuple[Child, ...] = field(default_factory=tuple)
 
 
-def _available(module: str) -> bool:
-    return importlib.util.find_spec(module) is not None
-
-
 def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
@@ -144,7 +139,7 @@ def parse_args(argv: list[str] | None) -> UpConfig:
     rrd = args.save_rrd
     if rrd is None and not has_display():
         rrd = args.output.with_suffix(".rrd") if args.output else Path("microforce-up.rrd")
-    estimator = ("--mode", args.estimator_mode) if args.estimator_mode else ()
+    estimator = ("--estimator-mode", args.estimator_mode) if args.estimator_mode else ()
     return UpConfig(
         sensor=args.sensor,
         scenario_argv=scenario_argv(args),
@@ -158,29 +153,26 @@ def parse_args(argv: list[str] | None) -> UpConfig:
 
 def pipeline(config: UpConfig) -> list[Child]:
     """The children to start, in pipeline order (router excluded)."""
-    children = [Child("acquire", ("acquire", *config.scenario_argv))]
-    if _available("estimate.cli"):
-        children.append(
-            Child(
-                "estimate",
-                ("estimate", "--sensor", config.sensor, *config.estimator_argv),
-                inputs=("adc",),
-            )
-        )
-    if config.output is not None and _available("record.cli"):
+    deflection_only = config.estimator_argv == ("--estimator-mode", "deflection")
+    children = [
+        Child("acquire", ("acquire", *config.scenario_argv)),
+        Child(
+            "estimate",
+            ("estimate", "--sensor", config.sensor, *config.estimator_argv),
+            inputs=("adc",),
+        ),
+    ]
+    if config.output is not None:
+        streams = ("adc", "truth", "deflection") + (() if deflection_only else ("force",))
         children.append(
             Child(
                 "record",
                 # --sensor: record's status names the sensor before data flows (the wait below)
                 ("record", "-o", str(config.output), "--sensor", config.sensor),
-                inputs=("adc", "truth", "deflection", "force")
-                if _available("estimate.cli") and config.estimator_argv != ("--mode", "deflection")
-                else ("adc", "truth", "deflection")  # deflection mode publishes no force
-                if _available("estimate.cli")
-                else ("adc", "truth"),
+                inputs=streams,  # deflection mode publishes no force
             )
         )
-    if config.viewer and _available("visualize.cli"):
+    if config.viewer:
         save = ("--save", str(config.rrd_path)) if config.rrd_path else ()
         children.append(Child("visualize", ("visualize", "--sensor", config.sensor, *save)))
     return children
