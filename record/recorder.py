@@ -106,7 +106,13 @@ class SegmentedWriter:
         rotation = self.rotation
         if rotation.max_secs is not None and time.monotonic() - self._opened >= rotation.max_secs:
             return True
-        return rotation.max_bytes is not None and self._writer.bytes_on_disk >= rotation.max_bytes
+        if rotation.max_bytes is None:
+            return False
+        writer = self._writer
+        if writer.bytes_on_disk + writer.bytes_in_flight < rotation.max_bytes:
+            return False
+        writer.settle()  # only near the size: chunks are compressed and written on helpers
+        return writer.bytes_on_disk >= rotation.max_bytes
 
     def rotate(self) -> None:
         """Finish this segment and open the next one."""
