@@ -23,6 +23,7 @@ Reading::
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import os
@@ -103,6 +104,9 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 STATS_METADATA = "microforce.stats"
 
 
+PAGE = 4096
+
+
 class _SafeFile:
     """An unbuffered output file that knows how much of it is really on disk.
 
@@ -149,15 +153,27 @@ class _SafeFile:
         self._sync_wanted.set()
 
     def _sync_loop(self) -> None:
+        dropped = 0
         while True:
             self._sync_wanted.wait()
             self._sync_wanted.clear()
             if self._closing:
                 return
+            synced = self.position
             try:
                 os.fsync(self.fd)
             except OSError as error:  # reported to the writer at its next flush
                 self.sync_error = error
+                continue
+            # What is on disk need not stay in the page cache: a recording is written once
+            # and read later. Handing those pages back lets the next writes reuse them
+            # instead of filling fresh memory (perf, bench recorder: about half of the write
+            # thread was the kernel copying into new page-cache pages; without it 10.9-11.7 M
+            # samples/s, with it 13.2-14.6 M).
+            start = dropped & ~(PAGE - 1)
+            with contextlib.suppress(OSError):
+                os.posix_fadvise(self.fd, start, synced - start, os.POSIX_FADV_DONTNEED)
+            dropped = synced
 
     def cut(self, offset: int, tail: bytes) -> None:
         os.ftruncate(self.fd, offset)
