@@ -7,10 +7,12 @@ rotation (SIGHUP, --rotate-size, --rotate-secs) happens between two messages and
 
 Receiving: one `Receiver` thread per subscription blocks in ``recv()``, stamps each
 sample's receive time (log_time) and hands batches to the main loop through a bounded queue;
-it never decodes or writes. Receive times so stay precise even while the main loop
-compresses a chunk (zstd releases the GIL). The main loop waits on that queue at most
-``WAKE_SECS``, so the flush (about once a second), rotation by age, model queries and a
-stop request are handled on time even when no data arrives, without a busy spin. No blocking
+it never decodes or writes. The main loop validates and appends to the open chunk; chunks
+are compressed and written on `record.mcapio`'s helper threads (zstd, crc32 and write
+release the GIL), so receive times stay precise and the loop is not stalled by them. The
+main loop waits on that queue at most ``WAKE_SECS``, so the flush (about once a second),
+rotation by age, model queries and a stop request are handled on time even when no data
+arrives, without a busy spin. No blocking
 wait sits inside ``stopper.waiting()``: a signal raised just as ``recv()`` returned would
 drop the sample it returned; the signal sets the stop flag, the main loop wakes the
 receivers (an empty session-local put, never recorded), and they hand over what is queued.
@@ -65,8 +67,8 @@ class RecordConfig:
     flush_secs: float = 1.0
     rotation: Rotation = field(default_factory=Rotation)
     queue_depth: int = 16384
-    # Small chunks: compressing one (at a flush or when full) stalls the receive loop, and
-    # its receive times, for well under a millisecond; zstd gains little from larger ones.
+    # Chunks are compressed on a helper thread; at 256 KiB zstd level 1 costs the least CPU
+    # on sensor frames (measured 380 MB/s per core, 325 at 1 and 4 MiB; ratio 3.68 vs 3.76).
     chunk_size: int = 256 << 10
     compression: str = "zstd"
     argv: tuple[str, ...] = ()
