@@ -21,6 +21,7 @@ Figures:
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -35,6 +36,7 @@ import zenoh
 
 from bus import keys
 from bus.cli import parser_for
+from bus.errors import ConfigError
 from bus.localrouter import local_router
 from bus.session import ZenohOptions, open_session
 from record.mcapio import SessionWriter, read_messages
@@ -135,7 +137,23 @@ def replay_once(
 def run(argv: list[str]) -> dict[str, Any]:
     parser = parser_for("bench replay", "replay timing fidelity and speed")
     parser.add_argument("--secs", type=float, default=10.0, help="length of the recording")
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run the bench and every process it starts (router, replay, the sleeping "
+        "baseline) under SCHED_FIFO priority N, as a lab host runs its data path (root); "
+        "0 = normal scheduling",
+    )
     args = parser.parse_args(argv)
+    if not 0 <= args.rt_priority <= 99:
+        raise ConfigError("--rt-priority must be 0..99")
+    if args.rt_priority:
+        try:  # children inherit the policy: router, replay and baseline alike
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
+        except PermissionError as error:
+            raise ConfigError(f"--rt-priority needs root (SCHED_FIFO): {error}") from error
     workdir = Path(tempfile.mkdtemp(prefix="microforce-bench-replay-"))
     try:
         path = workdir / "bench.mcap"
@@ -180,6 +198,7 @@ def run(argv: list[str]) -> dict[str, Any]:
     fast_s = (frames_fast[-1][0] - frames_fast[0][0]) / 1e9 if len(frames_fast) > 1 else 0.0
     p99 = float(np.percentile(errors, 99)) if errors else float("nan")
     return {
+        "rt_priority": args.rt_priority,
         "recording_secs": span_s,
         "frames_per_stream": frames,
         "identical": identical and len(errors) == 2 * (frames - 1),
