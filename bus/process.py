@@ -121,6 +121,11 @@ def host_name() -> str:
     return socket.gethostname()
 
 
+def has_display() -> bool:
+    """Whether a local viewer window could open (X11 or Wayland)."""
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
 @contextmanager
 def liveliness_token(session: zenoh.Session, process: str) -> Iterator[str]:
     """Hold this process's liveliness token (``microforce/_proc/<process>/<host>/<pid>``)."""

@@ -13,7 +13,6 @@ import argparse
 import contextlib
 import ctypes
 import logging
-import os
 import signal
 import subprocess
 import sys
@@ -29,7 +28,7 @@ from bus import keys
 from bus.cli import parser_for
 from bus.errors import ConfigError
 from bus.localrouter import free_port
-from bus.process import Deadline, Stopper, run_main
+from bus.process import Deadline, Stopper, has_display, run_main
 from bus.session import ZenohOptions, open_session
 from bus.status import decode_status
 
@@ -76,10 +75,6 @@ class UpConfig:
     listen: tuple[str, ...] = ()
     estimator_argv: tuple[str, ...] = ()
     children: tuple[Child, ...] = field(default_factory=tuple)
-
-
-def has_display() -> bool:
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 def scenario_argv(args: argparse.Namespace) -> tuple[str, ...]:

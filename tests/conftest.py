@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -19,15 +18,12 @@ from typing import Any
 
 import pytest
 
+from bus.localrouter import free_port, port_open
+
+__all__ = ["free_port", "port_open"]  # re-exported: tests import them from here
+
 ROOT = Path(__file__).resolve().parent.parent
 PYTHON = sys.executable
-
-
-def free_port() -> int:
-    """A TCP port free on 127.0.0.1 right now."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def wait_until(predicate: Callable[[], Any], timeout_secs: float, what: str) -> Any:
@@ -40,12 +36,6 @@ def wait_until(predicate: Callable[[], Any], timeout_secs: float, what: str) -> 
         if time.monotonic() >= deadline:
             pytest.fail(f"timed out after {timeout_secs} s waiting for {what}")
         time.sleep(0.02)
-
-
-def port_open(port: int, host: str = "127.0.0.1") -> bool:
-    with socket.socket() as sock:
-        sock.settimeout(0.2)
-        return sock.connect_ex((host, port)) == 0
 
 
 @dataclass

@@ -126,9 +126,9 @@ def live(seconds: float, directory: Path) -> dict[str, Any]:
     import zenoh
 
     from bus import keys
+    from bus.localrouter import free_port
     from bus.session import ZenohOptions, open_session
     from bus.status import decode_status
-    from visualize.screenshot import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     procs: list[subprocess.Popen[bytes]] = []

@@ -35,7 +35,7 @@ from bus.cli import parser_for
 from bus.errors import ConfigError, FrameError, MicroforceError
 from bus.frame import FLAG_CLIPPED, Frame, decode_frame
 from bus.model import Model, load_model, model_from_json
-from bus.process import Deadline, Stopper, liveliness_token, run_main
+from bus.process import Deadline, Stopper, has_display, liveliness_token, run_main
 from bus.session import ZenohOptions, add_zenoh_arguments, open_session, zenoh_options_from_args
 from bus.status import StatusBoard, StatusPublisher, decode_status
 from visualize.core import STREAM_CHANNELS, SessionView, ViewConfig
@@ -78,10 +78,6 @@ class VisualizeConfig:
             math.isfinite(self.duration_secs) and self.duration_secs > 0
         ):
             raise ConfigError("--duration must be a positive number of seconds")
-
-
-def has_display() -> bool:
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 def _size(text: str) -> tuple[int, int]:

@@ -8,29 +8,16 @@ on a free port, driven through ``rerun.experimental.ViewerClient`` and stopped b
 from __future__ import annotations
 
 import logging
-import socket
 import subprocess
 import time
 from pathlib import Path
 
 from bus.errors import ConfigError
+from bus.localrouter import free_port, port_open
 from visualize.viewer import rerun_executable
 
 log = logging.getLogger("microforce")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-
-
-def free_port() -> int:
-    """A TCP port free on 127.0.0.1 right now."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-def _port_open(port: int) -> bool:
-    with socket.socket() as sock:
-        sock.settimeout(0.2)
-        return sock.connect_ex(("127.0.0.1", port)) == 0
 
 
 def screenshot(
@@ -70,7 +57,7 @@ def screenshot(
     )
     try:
         deadline = time.monotonic() + timeout_secs
-        while not _port_open(port):
+        while not port_open(port):
             if proc.poll() is not None or time.monotonic() > deadline:
                 err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
                 last = err.strip().splitlines()[-1:] or ["no output"]
