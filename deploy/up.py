@@ -77,17 +77,15 @@ class UpConfig:
     children: tuple[Child, ...] = field(default_factory=tuple)
 
 
-def scenario_argv(args: argparse.Namespace) -> tuple[str, ...]:
+def scenario_argv(args: argparse.Namespace, defaults: dict[str, Any]) -> tuple[str, ...]:
+    """The scenario flags that differ from their defaults, to pass on to acquire."""
     out: list[str] = []
     for name in SCENARIO_FLAGS:
         value = getattr(args, name)
-        default = parser_defaults.get(name)
+        default = defaults.get(name)
         if value is not None and value != default:
             out += [f"--{name.replace('_', '-')}", str(value)]
     return tuple(out)
-
-
-parser_defaults: dict[str, Any] = {}
 
 
 def parse_args(argv: list[str] | None) -> UpConfig:
@@ -123,7 +121,7 @@ def parse_args(argv: list[str] | None) -> UpConfig:
         default=None,
         help="the estimator's mode (default: the estimator's default)",
     )
-    parser_defaults.update(vars(parser.parse_args([])))
+    defaults = vars(parser.parse_args([]))
     args = parser.parse_args(argv)
     keys.check_sensor(args.sensor)
     if args.output is not None and args.output.suffix != ".mcap":
@@ -137,7 +135,7 @@ def parse_args(argv: list[str] | None) -> UpConfig:
     estimator = ("--estimator-mode", args.estimator_mode) if args.estimator_mode else ()
     return UpConfig(
         sensor=args.sensor,
-        scenario_argv=scenario_argv(args),
+        scenario_argv=scenario_argv(args, defaults),
         output=args.output,
         viewer=not args.no_viz,
         rrd_path=rrd,
