@@ -17,6 +17,12 @@ default backs off to 4 s between attempts (up to 4 s of waiting; 2.7-3.0 s measu
 caps it at 1 s (0.16-0.47 s measured, `microforce bench reconnect`), so a pipeline resumes
 within about a second of its router's return.
 These defaults also apply under a ``--zenoh-config`` file wherever the file is silent.
+
+Shared memory off (``transport/shared_memory/enabled``), unless a ``--zenoh-config`` file is
+given (then the file decides; Zenoh's own default is on). Our frames are copied bytes, so
+SHM buys nothing, and with it on Zenoh initialises its SHM subsystem lazily inside a put a
+few ms after the first one (5-7 ms on the calling thread, measured: `microforce bench
+replay`) and runs two watchdog threads in every process that wake every 50 ms.
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ BLOCK_WAIT_KEY = "transport/link/tx/queue/congestion_control/block/wait_before_c
 ZENOH_BLOCK_WAIT_US = 5_000_000  # Zenoh's default
 BLOCK_WAIT_US = 60_000_000
 MODES = ("peer", "client", "router")
+SHM_KEY = "transport/shared_memory/enabled"
 RECONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 """``connect/retry``: how often a lost router (or peer) endpoint is tried again."""
 
@@ -158,6 +165,7 @@ def zenoh_config(options: ZenohOptions) -> zenoh.Config:
     insert("mode", options.mode)
     if not from_file:
         insert("scouting/multicast/enabled", False)
+        insert(SHM_KEY, False)
     if options.connect:
         insert("connect/endpoints", list(options.connect))
     elif not from_file and options.mode == "client":

@@ -54,6 +54,7 @@ def test_every_config_is_valid_zenoh_with_explicit_endpoints_and_fast_reconnecti
     mode = json.loads(config.get_json("mode"))
     assert mode == ("router" if path.name.startswith("router-") else "client")
     assert json.loads(config.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(config.get_json("transport/shared_memory/enabled")) is False
     retry = json.loads(config.get_json("connect/retry"))
     assert retry["period_max_ms"] <= 1000
     endpoints = json.loads(config.get_json("listen/endpoints" if mode == "router" else
@@ -85,6 +86,7 @@ def test_session_defaults_reconnect_within_a_second_unless_the_file_says_otherwi
 ) -> None:
     config = zenoh_config(ZenohOptions())
     assert json.loads(config.get_json("connect/retry"))["period_max_ms"] == 1000
+    assert json.loads(config.get_json("transport/shared_memory/enabled")) is False
     silent = tmp_path / "silent.json5"
     silent.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:1"] } }')
     from_file = zenoh_config(ZenohOptions(config_file=silent))
