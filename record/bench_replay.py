@@ -4,7 +4,8 @@ A recording of ``--secs`` seconds of sensor s1 (adc and truth frames of 10 ms fr
 simulated front end, receive times 10.3 ms after acquisition, and a status message a second
 stamped with its receive time, as `microforce record` writes them) is replayed through a
 local router by a real `microforce replay` process, under a key prefix, and received here
-by a thread that only stamps each sample on the monotonic clock.
+by a thread that only stamps each sample on the monotonic clock (this process's cycle collector
+held off meanwhile, so that the instrument adds no stalls of its own).
 
 Figures:
 - ``timing_error_p50_ms`` / ``timing_error_p99_ms`` / ``timing_error_max_ms`` (speed 1):
@@ -20,6 +21,7 @@ Figures:
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import shutil
@@ -115,6 +117,10 @@ def replay_once(
         f"{prefix}/{keys.ROOT}/s1/**", zenoh.handlers.FifoChannel(1 << 16)
     )
     receiver = Receiver(sub, expected=2 * frames)
+    # The instrument must not add its own stalls: this process holds every recorded message,
+    # and an automatic collection here would hold the receiving thread off the GIL.
+    gc.freeze()
+    gc.disable()
     receiver.start()
     started = time.monotonic()
     proc = subprocess.run(
@@ -129,6 +135,8 @@ def replay_once(
             print(f"bench replay: {line}", file=sys.stderr)
     receiver.join(timeout=30)
     elapsed = time.monotonic() - started
+    gc.enable()
+    gc.unfreeze()
     if not receiver.is_alive():  # else it is blocked in recv(): leave it to the session
         sub.undeclare()
     return receiver.samples, elapsed

@@ -28,6 +28,7 @@ stderr when it is a terminal, else one log line every 5 s.
 from __future__ import annotations
 
 import argparse
+import gc
 import heapq
 import json
 import logging
@@ -63,6 +64,7 @@ from record.mcapio import FRAME_ENCODING, RecordedMessage, RecordingInfo, read_i
 log = logging.getLogger("microforce")
 PROCESS = "replay"
 SLICE_SECS = 0.05  # longest sleep between looks at the control queryable
+SPIN_SECS = 0.001  # the last stretch before a message is due is waited out awake
 SEEK_MARGIN_NS = 5_000_000_000  # log time may trail acquisition time by this much
 MATCH_WAIT_SECS = 2.0
 REORDER_HORIZON_NS = 2_000_000_000
@@ -408,6 +410,58 @@ class Prefetcher:
         self._thread.join(timeout=5)
 
 
+class IdleCollector:
+    """Python's cycle collector, run by the replay loop in its idle time only.
+
+    Left automatic, a collection runs whenever some thread's allocations trip it, mostly the
+    read-ahead thread's, and holds the GIL while a message falls due: measured, a 1.4 ms
+    young-generation collection at the same message of every run. Here the objects alive at
+    the start are frozen (never scanned again), and a collection runs only where the next
+    message is due in more than `MIN_SLACK_SECS` plus twice what that generation last cost:
+    the young generation every `interval_secs`, the middle one every tenth time, all of them
+    every `full_every_secs` (or at once, whatever the slack, after ten times that: a replay
+    never waits for slack for ever). Refcounting frees what a replay makes; this is only for
+    cycles.
+    """
+
+    MIN_SLACK_SECS = 0.003
+
+    def __init__(self, interval_secs: float = 0.5, full_every_secs: float = 30.0) -> None:
+        self.interval_secs = interval_secs
+        self.full_every_secs = full_every_secs
+        self.was_enabled = gc.isenabled()
+        self.cost_secs = [0.0, 0.0, 0.0]
+        self.runs = 0
+        gc.disable()
+        gc.freeze()
+        now = time.monotonic()
+        self.next_at = now + interval_secs
+        self.last_full = now
+
+    def idle(self, slack_secs: float) -> None:
+        """There are `slack_secs` free before the next message: collect if it is time."""
+        now = time.monotonic()
+        if now < self.next_at:
+            return
+        since_full = now - self.last_full
+        generation = 2 if since_full >= self.full_every_secs else (1 if self.runs % 10 == 9 else 0)
+        overdue = since_full >= 10 * self.full_every_secs
+        if not overdue and slack_secs < self.MIN_SLACK_SECS + 2 * self.cost_secs[generation]:
+            return
+        started = time.perf_counter()
+        gc.collect(generation)
+        self.cost_secs[generation] = time.perf_counter() - started
+        self.runs += 1
+        self.next_at = now + self.interval_secs
+        if generation == 2:
+            self.last_full = now
+
+    def close(self) -> None:
+        gc.unfreeze()
+        if self.was_enabled:
+            gc.enable()
+
+
 class Replayer:
     """The replay loop: schedule, publish, obey control commands. Single-threaded."""
 
@@ -429,6 +483,7 @@ class Replayer:
         self.queryables = queryables
         self.publishers = Publishers(session, config.key_prefix)
         self.progress = Progress(config.progress)
+        self.collector: IdleCollector | None = None
         self._stats: dict[str, StreamStats | None] = {}
         # how late each timed message went out (the latest 10 000, for the status)
         self.lateness_s: deque[float] = deque(maxlen=10_000)
@@ -499,15 +554,35 @@ class Replayer:
                 return False
             if timeline.paused:
                 self.progress.show(timeline)
+                self._idle(SLICE_SECS)
                 self.stopper.sleep(SLICE_SECS)
                 continue
             delay = timeline.due_in(position_ns)
             if delay <= 0:
                 self.lateness_s.append(-delay)
                 return True
-            self.stopper.sleep(min(delay, SLICE_SECS))
+            if delay > SPIN_SECS:
+                self._idle(delay - SPIN_SECS)
+                self.stopper.sleep(min(timeline.due_in(position_ns) - SPIN_SECS, SLICE_SECS))
+                continue
+            # The last stretch awake: a sleeper's wake-up comes late by up to ~1 ms here.
+            due = time.monotonic() + delay
+            while time.monotonic() < due:
+                pass
+
+    def _idle(self, slack_secs: float) -> None:
+        if self.collector is not None:
+            self.collector.idle(slack_secs)
 
     def run(self) -> None:
+        self.collector = IdleCollector()
+        try:
+            self._run()
+        finally:
+            self.collector.close()
+            self.collector = None
+
+    def _run(self) -> None:
         timeline = self.timeline
         position = self.start_ns
         last_poll = time.monotonic()
@@ -546,6 +621,7 @@ class Replayer:
                 if now - last_poll >= SLICE_SECS:  # at full speed, look only now and then
                     last_poll = now
                     self.poll_control()
+                    self._idle(math.inf)
                 proceed = not self.stopper.requested and timeline.seek_to_ns is None
             else:
                 proceed = self.wait_until_due(pos)
