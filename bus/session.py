@@ -18,11 +18,12 @@ caps it at 1 s (0.16-0.47 s measured, `microforce bench reconnect`), so a pipeli
 within about a second of its router's return.
 These defaults also apply under a ``--zenoh-config`` file wherever the file is silent.
 
-Shared memory off (``transport/shared_memory/enabled``), unless a ``--zenoh-config`` file is
-given (then the file decides; Zenoh's own default is on). Our frames are copied bytes, so
-SHM buys nothing, and with it on Zenoh initialises its SHM subsystem lazily inside a put a
-few ms after the first one (5-7 ms on the calling thread, measured: `microforce bench
-replay`) and runs two watchdog threads in every process that wake every 50 ms.
+Shared memory off (``transport/shared_memory/enabled``), config file or not. With it on
+(Zenoh's default), payloads of 3 KB and more (adc frames are) travel between the processes
+of one host in SHM buffers, and a consumer frozen for 7 s lost 13-46 frames and got others
+thousands of frames early (tests/e2e/test_frozen_consumer.py fails with it on). It buys
+nothing here, where payloads are copied bytes; and its lazy start-up stalled an early put
+5-7 ms and left two watchdog threads waking every 50 ms in every process.
 """
 
 from __future__ import annotations
@@ -165,7 +166,6 @@ def zenoh_config(options: ZenohOptions) -> zenoh.Config:
     insert("mode", options.mode)
     if not from_file:
         insert("scouting/multicast/enabled", False)
-        insert(SHM_KEY, False)
     if options.connect:
         insert("connect/endpoints", list(options.connect))
     elif not from_file and options.mode == "client":
@@ -189,6 +189,7 @@ def zenoh_config(options: ZenohOptions) -> zenoh.Config:
             insert("connect/exit_on_failure", {"client": True})
     if silent("connect/retry"):
         insert("connect/retry", RECONNECT_RETRY)
+    insert(SHM_KEY, False)  # see the module docstring: with it on, frames were lost
     if config.get_json(BLOCK_WAIT_KEY) == str(ZENOH_BLOCK_WAIT_US):
         # Zenoh closes a whole transport when one BLOCK message waits 5 s for queue room:
         # a consumer slower than its publisher for 5 s then lost everything after, silently

@@ -86,7 +86,6 @@ def test_session_defaults_reconnect_within_a_second_unless_the_file_says_otherwi
 ) -> None:
     config = zenoh_config(ZenohOptions())
     assert json.loads(config.get_json("connect/retry"))["period_max_ms"] == 1000
-    assert json.loads(config.get_json("transport/shared_memory/enabled")) is False
     silent = tmp_path / "silent.json5"
     silent.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:1"] } }')
     from_file = zenoh_config(ZenohOptions(config_file=silent))
@@ -103,6 +102,15 @@ def test_session_defaults_reconnect_within_a_second_unless_the_file_says_otherwi
     kept = zenoh_config(ZenohOptions(config_file=own))
     assert json.loads(kept.get_json("connect/retry"))["period_init_ms"] == 3000
     assert json.loads(kept.get_json("connect/timeout_ms")) == 1500
+
+
+def test_shared_memory_is_off_even_where_a_config_file_turns_it_on(tmp_path: Path) -> None:
+    # With it on, a frozen consumer lost frames (tests/e2e/test_frozen_consumer.py).
+    shm = tmp_path / "shm.json5"
+    shm.write_text('{ mode: "client", transport: { shared_memory: { enabled: true } } }')
+    for options in (ZenohOptions(), ZenohOptions(config_file=shm)):
+        config = zenoh_config(options)
+        assert json.loads(config.get_json("transport/shared_memory/enabled")) is False
 
 
 def test_the_example_deployment_gives_every_host_its_processes_with_endpoints() -> None:
