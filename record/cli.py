@@ -145,12 +145,7 @@ def parse_args(argv: list[str] | None) -> RecordConfig:
         raise ConfigError(f"-o {output}: directory {output.parent} does not exist")
     sensors = tuple(keys.check_sensor(sensor) for sensor in args.sensor)
     key_exprs = tuple(keys.sensor_keys(sensor) for sensor in sensors) + tuple(args.key)
-    key_exprs = key_exprs or (keys.ALL_KEYS,)
-    for expr in key_exprs:
-        try:
-            zenoh.KeyExpr(expr)
-        except zenoh.ZError as error:
-            raise ConfigError(f"--key {expr!r}: not a valid key expression ({error})") from None
+    key_exprs = distinct_key_exprs(key_exprs or (keys.ALL_KEYS,))
     rotation = Rotation(
         max_bytes=parse_size(args.rotate_size) if args.rotate_size is not None else None,
         max_secs=args.rotate_secs,
@@ -166,6 +161,45 @@ def parse_args(argv: list[str] | None) -> RecordConfig:
         compression=args.compression,
         argv=tuple(sys.argv[1:] if argv is None else argv),
     )
+
+
+def distinct_key_exprs(exprs: tuple[str, ...]) -> tuple[str, ...]:
+    """The expressions to subscribe to, none of them overlapping another.
+
+    Each is one subscription, so a key matched by two would be recorded twice. One included
+    in another (``--sensor s1 --key microforce/s1/adc``) is dropped, the wider one records it;
+    two that only partly overlap (``microforce/*/adc`` and ``microforce/s1/**``) are refused.
+    """
+    parsed: list[tuple[str, zenoh.KeyExpr]] = []
+    for expr in exprs:
+        try:
+            parsed.append((expr, zenoh.KeyExpr(expr)))
+        except zenoh.ZError as error:
+            raise ConfigError(f"--key {expr!r}: not a valid key expression ({error})") from None
+    kept: list[tuple[str, zenoh.KeyExpr]] = []
+    for index, (expr, key_expr) in enumerate(parsed):
+        wider = next(
+            (
+                other
+                for j, (other, other_expr) in enumerate(parsed)
+                if j != index
+                and other_expr.includes(key_expr)
+                and (not key_expr.includes(other_expr) or j < index)  # equal: keep the first
+            ),
+            None,
+        )
+        if wider is not None:
+            log.info("--key %s: already recorded by %s", expr, wider)
+            continue
+        for other, other_expr in kept:
+            if other_expr.intersects(key_expr):
+                raise ConfigError(
+                    f"--key {expr!r} overlaps {other!r}: the keys both match would be "
+                    "recorded twice; give one expression that covers both, or ones that "
+                    "do not overlap"
+                )
+        kept.append((expr, key_expr))
+    return tuple(expr for expr, _ in kept)
 
 
 def versions() -> dict[str, str]:

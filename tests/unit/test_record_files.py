@@ -11,9 +11,10 @@ import pytest
 from mcap.writer import Writer
 
 import record
-from bus.errors import RecordingError
+from bus.errors import ConfigError, RecordingError
 from bus.frame import Frame, encode_frame
 from bus.status import StatusBoard
+from record.cli import parse_args as parse_record_args
 from record.export import csv_path, write_csv, write_npz
 from record.mcapio import (
     SessionWriter,
@@ -274,3 +275,15 @@ def test_an_unfinished_recording_is_kept_not_overwritten(tmp_path: Path) -> None
     assert recover(kept[0], tmp_path / "fixed.mcap").last_seq == {"microforce/s1/adc": 4}
     SegmentedWriter(base, run_metadata={}).finish()  # a finished one is simply overwritten
     assert len(list(tmp_path.glob("r.unfinished-*.mcap"))) == 1
+
+
+def test_overlapping_key_expressions_record_each_key_once_or_are_refused(tmp_path: Path) -> None:
+    out = ["-o", str(tmp_path / "x.mcap")]
+    narrower = parse_record_args([*out, "--sensor", "s1", "--key", "microforce/s1/adc"])
+    assert narrower.key_exprs == ("microforce/s1/**",)
+    twice = parse_record_args([*out, "--key", "microforce/s1/adc", "--key", "microforce/s1/adc"])
+    assert twice.key_exprs == ("microforce/s1/adc",)
+    apart = parse_record_args([*out, "--key", "microforce/s1/adc", "--key", "microforce/s2/adc"])
+    assert apart.key_exprs == ("microforce/s1/adc", "microforce/s2/adc")
+    with pytest.raises(ConfigError, match="overlaps"):
+        parse_record_args([*out, "--key", "microforce/*/adc", "--sensor", "s1"])
