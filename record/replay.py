@@ -21,6 +21,14 @@ every reply is the replay's state as JSON::
     session.get("microforce/s1/control/replay?seek=12.5;speed=2;resume")
     session.get("microforce/s1/control/replay")          # state only
 
+From a shell, ``microforce replay --control CMD [--control CMD ...] [--sensor ID]`` sends
+one such query and prints each replay's reply as one JSON line (exit 2 if none answered, or
+if a command was refused)::
+
+    microforce replay --control pause
+    microforce replay --control seek=12.5 --control speed=2 --control resume
+    microforce replay --control status --sensor s1
+
 Status: ``microforce/<s>/status/replay`` (streams with direction "out"). Progress: a bar on
 stderr when it is a terminal, else one log line every 5 s.
 """
@@ -108,9 +116,44 @@ def normalise_prefix(prefix: str) -> str:
     return prefix + "/"
 
 
-def parse_args(argv: list[str] | None) -> ReplayConfig:
+CONTROL_COMMANDS = ("pause", "resume", "seek", "speed", "stop", "status")
+CONTROL_TIMEOUT_SECS = 3.0
+
+
+@dataclass(frozen=True)
+class ControlRequest:
+    """``--control``: commands for running replays, not a replay of our own."""
+
+    commands: tuple[str, ...]  # "pause", "seek=12.5", ...
+    sensor: str = "*"
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
+    timeout_secs: float = CONTROL_TIMEOUT_SECS
+
+    def __post_init__(self) -> None:
+        for command in self.commands:
+            name, _, value = command.partition("=")
+            if name not in CONTROL_COMMANDS:
+                raise ConfigError(
+                    f"--control {command!r}: unknown command (pause, resume, seek=SECS, "
+                    "speed=X, stop, status)"
+                )
+            if (name in ("seek", "speed")) != bool(value) or any(c in value for c in ";&?"):
+                raise ConfigError(
+                    f"--control {command!r}: seek and speed take =NUMBER, the others nothing"
+                )
+        if self.sensor != "*":
+            keys.check_sensor(self.sensor)
+
+    @property
+    def selector(self) -> str:
+        key = keys.control_key(self.sensor, PROCESS)
+        wanted = [c for c in self.commands if c != "status"]
+        return key + ("?" + ";".join(wanted) if wanted else "")
+
+
+def parse_args(argv: list[str] | None) -> ReplayConfig | ControlRequest:
     parser = parser_for(PROCESS, "publish a recording back onto Zenoh")
-    parser.add_argument("source", type=Path, metavar="FILE.mcap")
+    parser.add_argument("source", type=Path, metavar="FILE.mcap", nargs="?")
     parser.add_argument(
         "--speed", type=float, default=1.0, help="1 = real time (default), 0 = as fast as possible"
     )
@@ -131,8 +174,32 @@ def parse_args(argv: list[str] | None) -> ReplayConfig:
         default=True,
         help="a progress bar on a terminal, else a log line every 5 s (default: on)",
     )
+    parser.add_argument(
+        "--control",
+        action="append",
+        default=[],
+        metavar="CMD",
+        help="instead of replaying, command the running replays and print their state: "
+        "pause, resume, seek=SECS, speed=X, stop, status (repeatable, applied in order)",
+    )
+    parser.add_argument(
+        "--sensor",
+        default="*",
+        metavar="ID",
+        help="with --control: only the replay of this sensor (default: every replay)",
+    )
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
+    if args.control:
+        if args.source is not None:
+            raise ConfigError("--control commands running replays: give no FILE.mcap with it")
+        return ControlRequest(
+            commands=tuple(args.control), sensor=args.sensor, zenoh=zenoh_options_from_args(args)
+        )
+    if args.source is None:
+        raise ConfigError("give the FILE.mcap to replay (or --control CMD)")
+    if args.sensor != "*":
+        raise ConfigError("--sensor goes with --control; a replay publishes what it recorded")
     if not args.source.is_file():
         raise ConfigError(f"{args.source}: no such file")
     return ReplayConfig(
@@ -539,7 +606,8 @@ class Replayer:
                     else:
                         log.info("control: %s%s", name, f"={value}" if value else "")
                 reply = {**self.timeline.state(), "errors": errors}
-                query.reply(query.key_expr, json.dumps(reply))
+                # On the sensor's own key, so that a query for every replay tells them apart.
+                query.reply(queryable.key_expr, json.dumps(reply))
                 query.drop()
         if self.timeline.stop:
             self.stopper.request("control: stop")
@@ -718,5 +786,38 @@ def run(config: ReplayConfig) -> int:
     return 0
 
 
+def control(request: ControlRequest) -> int:
+    """Send `request` to the running replays; print each one's state as a JSON line."""
+    answered = 0
+    refused: list[str] = []
+    with open_session(request.zenoh) as session:
+        replies = session.get(request.selector, timeout=request.timeout_secs)
+        for reply in replies:
+            if reply.ok is None:
+                error = reply.err
+                refused.append(error.payload.to_string() if error is not None else "no reply")
+                continue
+            try:
+                state = json.loads(reply.ok.payload.to_string())
+            except ValueError as error:
+                refused.append(f"{reply.ok.key_expr}: the reply is not JSON ({error})")
+                continue
+            answered += 1
+            print(json.dumps({"key": str(reply.ok.key_expr), **state}), flush=True)
+            refused.extend(f"{reply.ok.key_expr}: {e}" for e in state.get("errors", []))
+    if refused:
+        raise ConfigError("; ".join(refused))
+    if not answered:
+        raise ConfigError(
+            f"no replay answered on {keys.control_key(request.sensor, PROCESS)} within "
+            f"{request.timeout_secs:g} s (is one running, on this router?)"
+        )
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
-    return run_main(PROCESS, lambda: run(parse_args(argv)))
+    def start() -> int:
+        parsed = parse_args(argv)
+        return control(parsed) if isinstance(parsed, ControlRequest) else run(parsed)
+
+    return run_main(PROCESS, start)

@@ -367,8 +367,12 @@ def test_replay_obeys_pause_seek_speed_and_stop_while_running(
         replay = launcher.start("replay", str(path), "--loop", "--connect", router.endpoint)
         wait_until(lambda: alive(session, "replay", replay.pid), 20, "the replay")
         wait_until(lambda: command(session)["published"] > 20, 20, "the replay under way")
-        paused = command(session, "pause")
+        # From a shell: one JSON line per replay that answered.
+        cli = launcher.run("replay", "--control", "pause", "--connect", router.endpoint)
+        assert cli.returncode == 0, cli.stderr
+        paused = json.loads(cli.stdout.splitlines()[0])
         assert paused["paused"] is True and paused["errors"] == []
+        assert paused["key"] == control
         held = command(session)["published"]
         paused_ns = time.time_ns()
 
@@ -383,8 +387,12 @@ def test_replay_obeys_pause_seek_speed_and_stop_while_running(
         wait_until(lambda: command(session)["loops"] >= 1, 10, "the loop back to the start")
         bad = command(session, "speed=fast")
         assert bad["errors"] and "not a number" in bad["errors"][0]
+        refused = launcher.run("replay", "--control", "speed=fast", "--connect", router.endpoint)
+        assert refused.returncode == 2 and "not a number" in refused.stderr
         command(session, "stop")
         assert replay.wait(10) == 0, replay.stderr()
+        nobody = launcher.run("replay", "--control", "status", "--connect", router.endpoint)
+        assert nobody.returncode == 2 and "no replay answered" in nobody.stderr
 
 
 def test_up_records_the_demo(launcher: Launcher, tmp_path: Path) -> None:
