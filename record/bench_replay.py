@@ -13,6 +13,9 @@ Figures:
   frames. Goal: p99 <= 2 ms. ``baseline_sleep_error_p99_ms``: the same figure for a process
   that just sleeps 10 ms at a time on the monotonic clock, running alongside the replay
   (how noisy the machine is meanwhile); ``timing_ratio_p99`` = replay over baseline.
+- ``replay_late_p99_ms``: how late the replay itself put each message out, by its own clock
+  (its last log line): the replay's share of the timing error, the rest is the router and the
+  receiver waking up.
 - ``identical``: every frame's payload byte for byte, each stream in its recorded order,
   at both speeds.
 - ``speed0_real_time_factor``: recorded span / time to replay it all at ``--speed 0``
@@ -24,6 +27,7 @@ from __future__ import annotations
 import gc
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -112,7 +116,7 @@ def sleep_baseline(secs: float) -> float:
 
 def replay_once(
     endpoint: str, session: zenoh.Session, path: Path, *, prefix: str, speed: float, frames: int
-) -> tuple[list[tuple[int, str, bytes]], float]:
+) -> tuple[list[tuple[int, str, bytes]], float | None]:
     sub = session.declare_subscriber(
         f"{prefix}/{keys.ROOT}/s1/**", zenoh.handlers.FifoChannel(1 << 16)
     )
@@ -122,7 +126,6 @@ def replay_once(
     gc.freeze()
     gc.disable()
     receiver.start()
-    started = time.monotonic()
     proc = subprocess.run(
         [sys.executable, "-m", "bus.cli", "replay", str(path), "--key-prefix", prefix,
          "--speed", str(speed), "--no-progress", "--connect", endpoint],
@@ -130,16 +133,19 @@ def replay_once(
     )  # fmt: skip
     if proc.returncode != 0:
         raise RuntimeError(f"replay failed: {proc.stderr.decode(errors='replace')}")
+    late_p99_ms = None
     for line in proc.stderr.decode(errors="replace").splitlines():
         if "WARNING" in line or "ERROR" in line:
             print(f"bench replay: {line}", file=sys.stderr)
+        found = re.search(r"went out late by .*p99 ([0-9.]+) ms", line)
+        if found:
+            late_p99_ms = float(found.group(1))
     receiver.join(timeout=30)
-    elapsed = time.monotonic() - started
     gc.enable()
     gc.unfreeze()
     if not receiver.is_alive():  # else it is blocked in recv(): leave it to the session
         sub.undeclare()
-    return receiver.samples, elapsed
+    return receiver.samples, late_p99_ms
 
 
 def run(argv: list[str]) -> dict[str, Any]:
@@ -180,7 +186,7 @@ def run(argv: list[str]) -> dict[str, Any]:
                      f"sleep_baseline; print(sleep_baseline({args.secs}))"],
                     stdout=subprocess.PIPE, stdin=subprocess.DEVNULL,
                 )  # fmt: skip
-                timed, _ = replay_once(
+                timed, late_p99_ms = replay_once(
                     endpoint, session, path, prefix="rp", speed=1.0, frames=frames
                 )
                 baseline = float(sleeper.communicate(timeout=120)[0])
@@ -218,6 +224,7 @@ def run(argv: list[str]) -> dict[str, Any]:
         "timing_goal_p99_ms": 2.0,
         "baseline_sleep_error_p99_ms": round(baseline, 3),
         "timing_ratio_p99": round(p99 / baseline, 3) if baseline else None,
+        "replay_late_p99_ms": late_p99_ms,
         "speed0_secs": round(fast_s, 3),
         "speed0_real_time_factor": round(span_s / fast_s, 1) if fast_s else None,
         "speed0_goal_real_time_factor": 50,

@@ -780,7 +780,19 @@ def run(config: ReplayConfig) -> int:
             # for a slow subscriber and the router drops them; closing the session does not.
             for queryable in queryables:
                 queryable.undeclare()
-            log.info("published %d messages", timeline.published)
+            late = sorted(replayer.lateness_s)
+            if late and config.speed > 0:
+                log.info(
+                    "published %d messages; the latest %d went out late by p50 %.3f ms, "
+                    "p99 %.3f ms, max %.3f ms",
+                    timeline.published,
+                    len(late),
+                    late[len(late) // 2] * 1e3,
+                    late[int(0.99 * (len(late) - 1))] * 1e3,
+                    late[-1] * 1e3,
+                )
+            else:
+                log.info("published %d messages", timeline.published)
     finally:
         stopper.restore()
     return 0
