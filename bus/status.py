@@ -86,6 +86,10 @@ class StreamStats:
         self._window_samples += n_samples
         return missing
 
+    def restart(self) -> None:
+        """The next seq starts afresh on purpose (a replay's loop or seek): no gap to count."""
+        self.last_seq = None
+
     def reject(self, reason: str, detail: str) -> None:
         """Count a rejected frame and log why (one line)."""
         self.rejected += 1

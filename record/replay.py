@@ -666,6 +666,10 @@ class Replayer:
                 prefetcher.close()
             if self.stopper.requested:
                 break
+            # A loop or a seek jumps in seq on purpose: not a gap, nor a restarted publisher.
+            for stats in self._stats.values():
+                if stats is not None:
+                    stats.restart()
             if interrupted and timeline.seek_to_ns is not None:
                 position, timeline.seek_to_ns = timeline.seek_to_ns, None
                 timeline.position_ns = position
@@ -806,8 +810,9 @@ def control(request: ControlRequest) -> int:
         replies = session.get(request.selector, timeout=request.timeout_secs)
         for reply in replies:
             if reply.ok is None:
-                error = reply.err
-                refused.append(error.payload.to_string() if error is not None else "no reply")
+                text = reply.err.payload.to_string() if reply.err is not None else "no reply"
+                if text != "Timeout":  # Zenoh's word for a queryable that did not answer
+                    refused.append(text)
                 continue
             try:
                 state = json.loads(reply.ok.payload.to_string())

@@ -385,6 +385,15 @@ def test_replay_obeys_pause_seek_speed_and_stop_while_running(
         moved = command(session, "seek=2.5;speed=4;resume")
         assert moved["speed"] == 4.0 and moved["paused"] is False
         wait_until(lambda: command(session)["loops"] >= 1, 10, "the loop back to the start")
+        looped_ns = time.time_ns()
+
+        def status_since_loop() -> dict[str, Any]:
+            status = statuses.get("replay") or {}
+            return status if status.get("time_ns", 0) > looped_ns else {}
+
+        adc = wait_until(status_since_loop, 5, "a status after the loop")["streams"]["adc"]
+        # The seek forward and the loop back jump in seq on purpose: neither is a loss.
+        assert (adc["gaps"], adc["out_of_order"]) == (0, 0), adc
         bad = command(session, "speed=fast")
         assert bad["errors"] and "not a number" in bad["errors"][0]
         refused = launcher.run("replay", "--control", "speed=fast", "--connect", router.endpoint)
