@@ -11,8 +11,8 @@ Figures:
 - ``timing_error_p50_ms`` / ``timing_error_p99_ms`` / ``timing_error_max_ms`` (speed 1):
   |replayed inter-frame interval - recorded interval (acquisition times)|, per stream, all
   frames. Goal: p99 <= 2 ms. ``baseline_sleep_error_p99_ms``: the same figure for a process
-  that just sleeps 10 ms at a time on the monotonic clock, running alongside the replay
-  (how noisy the machine is meanwhile); ``timing_ratio_p99`` = replay over baseline.
+  that just sleeps 10 ms at a time on the monotonic clock, run for as long right after the
+  replay (how noisy the machine is this minute); ``timing_ratio_p99`` = replay over baseline.
 - ``replay_late_p99_ms``: how late the replay itself put each message out, by its own clock
   (its last log line): the replay's share of the timing error, the rest is the router and the
   receiver waking up.
@@ -179,17 +179,19 @@ def run(argv: list[str]) -> dict[str, Any]:
         with local_router() as endpoint:
             options = ZenohOptions(mode="client", connect=(endpoint,))
             with open_session(options) as session:
-                # The baseline sleeps in its own process while the replay runs: it meets
-                # the same contention for the 2 cores as the replay, router and receiver.
-                sleeper = subprocess.Popen(
-                    [sys.executable, "-c", "import sys; from record.bench_replay import "
-                     f"sleep_baseline; print(sleep_baseline({args.secs}))"],
-                    stdout=subprocess.PIPE, stdin=subprocess.DEVNULL,
-                )  # fmt: skip
                 timed, late_p99_ms = replay_once(
                     endpoint, session, path, prefix="rp", speed=1.0, frames=frames
                 )
-                baseline = float(sleeper.communicate(timeout=120)[0])
+                # The baseline sleeps in its own process right after the replay, not
+                # alongside: its wake-ups every 10 ms, at a phase of their own, competed for
+                # the 2 cores with the replay's (measured: e2e p99 0.8-1.5 ms without it
+                # alongside, 1.0-3.1 ms with it).
+                sleeper = subprocess.run(
+                    [sys.executable, "-c", "import sys; from record.bench_replay import "
+                     f"sleep_baseline; print(sleep_baseline({args.secs}))"],
+                    capture_output=True, stdin=subprocess.DEVNULL, timeout=120, check=True,
+                )  # fmt: skip
+                baseline = float(sleeper.stdout)
                 fast, _ = replay_once(
                     endpoint, session, path, prefix="fast", speed=0.0, frames=frames
                 )
