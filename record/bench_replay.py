@@ -24,6 +24,7 @@ Figures:
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import json
 import os
@@ -43,7 +44,7 @@ import zenoh
 from bus import keys
 from bus.cli import parser_for
 from bus.errors import ConfigError
-from bus.localrouter import local_router
+from bus.localrouter import free_port, local_router
 from bus.session import ZenohOptions, open_session
 from record.mcapio import SessionWriter, read_messages
 
@@ -115,7 +116,13 @@ def sleep_baseline(secs: float) -> float:
 
 
 def replay_once(
-    endpoint: str, session: zenoh.Session, path: Path, *, prefix: str, speed: float, frames: int
+    network: list[str],
+    session: zenoh.Session,
+    path: Path,
+    *,
+    prefix: str,
+    speed: float,
+    frames: int,
 ) -> tuple[list[tuple[int, str, bytes]], float | None]:
     sub = session.declare_subscriber(
         f"{prefix}/{keys.ROOT}/s1/**", zenoh.handlers.FifoChannel(1 << 16)
@@ -128,7 +135,7 @@ def replay_once(
     receiver.start()
     proc = subprocess.run(
         [sys.executable, "-m", "bus.cli", "replay", str(path), "--key-prefix", prefix,
-         "--speed", str(speed), "--no-progress", "--connect", endpoint],
+         "--speed", str(speed), "--no-progress", *network],
         stdin=subprocess.DEVNULL, capture_output=True, timeout=600, check=False,
     )  # fmt: skip
     if proc.returncode != 0:
@@ -160,6 +167,12 @@ def run(argv: list[str]) -> dict[str, Any]:
         "baseline) under SCHED_FIFO priority N, as a lab host runs its data path (root); "
         "0 = normal scheduling",
     )
+    parser.add_argument(
+        "--direct",
+        action="store_true",
+        help="the replay connects to the receiver as a Zenoh peer, no router between: "
+        "what the router's hop adds to the timing error",
+    )
     args = parser.parse_args(argv)
     if not 0 <= args.rt_priority <= 99:
         raise ConfigError("--rt-priority must be 0..99")
@@ -176,25 +189,30 @@ def run(argv: list[str]) -> dict[str, Any]:
             key: [m for m in read_messages(path, keys=[key])]
             for key in (keys.stream_key("s1", "adc"), keys.stream_key("s1", "truth"))
         }
-        with local_router() as endpoint:
-            options = ZenohOptions(mode="client", connect=(endpoint,))
-            with open_session(options) as session:
-                timed, late_p99_ms = replay_once(
-                    endpoint, session, path, prefix="rp", speed=1.0, frames=frames
-                )
-                # The baseline sleeps in its own process right after the replay, not
-                # alongside: its wake-ups every 10 ms, at a phase of their own, competed for
-                # the 2 cores with the replay's (measured: e2e p99 0.8-1.5 ms without it
-                # alongside, 1.0-3.1 ms with it).
-                sleeper = subprocess.run(
-                    [sys.executable, "-c", "import sys; from record.bench_replay import "
-                     f"sleep_baseline; print(sleep_baseline({args.secs}))"],
-                    capture_output=True, stdin=subprocess.DEVNULL, timeout=120, check=True,
-                )  # fmt: skip
-                baseline = float(sleeper.stdout)
-                fast, _ = replay_once(
-                    endpoint, session, path, prefix="fast", speed=0.0, frames=frames
-                )
+        with contextlib.ExitStack() as stack:
+            if args.direct:
+                endpoint = f"tcp/127.0.0.1:{free_port()}"
+                options = ZenohOptions(mode="peer", listen=(endpoint,))
+                network = ["--mode", "peer", "--connect", endpoint]
+            else:
+                endpoint = stack.enter_context(local_router())
+                options = ZenohOptions(mode="client", connect=(endpoint,))
+                network = ["--connect", endpoint]
+            session = stack.enter_context(open_session(options))
+            timed, late_p99_ms = replay_once(
+                network, session, path, prefix="rp", speed=1.0, frames=frames
+            )
+            # The baseline sleeps in its own process right after the replay, not
+            # alongside: its wake-ups every 10 ms, at a phase of their own, competed for
+            # the 2 cores with the replay's (measured: e2e p99 0.9-2.6 ms with it after,
+            # 1.0-3.1 ms with it alongside).
+            sleeper = subprocess.run(
+                [sys.executable, "-c", "import sys; from record.bench_replay import "
+                 f"sleep_baseline; print(sleep_baseline({args.secs}))"],
+                capture_output=True, stdin=subprocess.DEVNULL, timeout=120, check=True,
+            )  # fmt: skip
+            baseline = float(sleeper.stdout)
+            fast, _ = replay_once(network, session, path, prefix="fast", speed=0.0, frames=frames)
     finally:
         shutil.rmtree(workdir, ignore_errors=True)
 
@@ -215,6 +233,7 @@ def run(argv: list[str]) -> dict[str, Any]:
     p99 = float(np.percentile(errors, 99)) if errors else float("nan")
     return {
         "rt_priority": args.rt_priority,
+        "through": "a direct peer link" if args.direct else "a local router",
         "recording_secs": span_s,
         "frames_per_stream": frames,
         "identical": identical and len(errors) == 2 * (frames - 1),
