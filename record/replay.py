@@ -775,11 +775,11 @@ def run(config: ReplayConfig) -> int:
                 )
                 replayer.run()
                 board.state = "stopped" if stopper.requested else "finished"
+                refresh()
+                status.close()  # the last status, put before the flush so that it arrives
                 # The tail may still be queued behind a slow subscriber (BLOCK): give it
                 # time to reach the router before the session closes (close drops it).
                 flush(session, timeout_secs=FLUSH_SECS)
-                refresh()
-                status.close()
             # Publishers are not undeclared: the undeclaration overtakes frames still queued
             # for a slow subscriber and the router drops them; closing the session does not.
             for queryable in queryables:

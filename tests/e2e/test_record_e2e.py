@@ -400,6 +400,14 @@ def test_replay_obeys_pause_seek_speed_and_stop_while_running(
         assert refused.returncode == 2 and "not a number" in refused.stderr
         command(session, "stop")
         assert replay.wait(10) == 0, replay.stderr()
+
+        def last_status() -> dict[str, Any]:
+            status = statuses.get("replay") or {}
+            return status if status.get("state") == "stopped" else {}
+
+        # Put before the replay's final flush, so it arrives before the session closes.
+        last = wait_until(last_status, 5, "the replay's last status")
+        assert last["info"]["published"] > 0
         nobody = launcher.run("replay", "--control", "status", "--connect", router.endpoint)
         assert nobody.returncode == 2 and "no replay answered" in nobody.stderr
 
