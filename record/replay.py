@@ -72,7 +72,6 @@ from record.mcapio import FRAME_ENCODING, RecordedMessage, RecordingInfo, read_i
 log = logging.getLogger("microforce")
 PROCESS = "replay"
 SLICE_SECS = 0.05  # longest sleep between looks at the control queryable
-SPIN_SECS = 0.001  # the last stretch before a message is due is waited out awake
 SEEK_MARGIN_NS = 5_000_000_000  # log time may trail acquisition time by this much
 MATCH_WAIT_SECS = 2.0
 REORDER_HORIZON_NS = 2_000_000_000
@@ -629,14 +628,11 @@ class Replayer:
             if delay <= 0:
                 self.lateness_s.append(-delay)
                 return True
-            if delay > SPIN_SECS:
-                self._idle(delay - SPIN_SECS)
-                self.stopper.sleep(min(timeline.due_in(position_ns) - SPIN_SECS, SLICE_SECS))
-                continue
-            # The last stretch awake: a sleeper's wake-up comes late by up to ~1 ms here.
-            due = time.monotonic() + delay
-            while time.monotonic() < due:
-                pass
+            # Asleep until due, not spinning the last stretch: a spinning thread is the one
+            # the scheduler preempts when the cores are busy (measured under 2 CPU hogs:
+            # p50 timing error 3.0-3.6 ms spinning the last 1 ms, 0.08-0.18 ms asleep).
+            self._idle(delay)
+            self.stopper.sleep(min(timeline.due_in(position_ns), SLICE_SECS))
 
     def _idle(self, slack_secs: float) -> None:
         if self.collector is not None:
