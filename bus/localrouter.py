@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import signal
 import socket
 import subprocess
 import sys
@@ -11,6 +10,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 from bus.errors import ConfigError
+from bus.process import stop_child
 
 
 def free_port() -> int:
@@ -45,9 +45,4 @@ def local_router(*, timeout_secs: float = 15.0) -> Iterator[str]:
             time.sleep(0.02)
         yield endpoint
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
+        stop_child(proc)

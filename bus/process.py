@@ -17,12 +17,14 @@ import logging
 import os
 import signal
 import socket
+import subprocess
 import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from types import FrameType
+from typing import Any
 
 import zenoh
 
@@ -135,6 +137,26 @@ def liveliness_token(session: zenoh.Session, process: str) -> Iterator[str]:
         yield key
     finally:
         token.undeclare()
+
+
+def stop_child(
+    proc: subprocess.Popen[Any], timeout_secs: float = 10.0, *, name: str | None = None
+) -> int:
+    """Stop a child process by its PID: SIGTERM, wait up to `timeout_secs`, then SIGKILL
+    (logged as an error when `name` is given). Returns its exit status; one already gone
+    is only reaped."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=timeout_secs)
+        except subprocess.TimeoutExpired:
+            if name is not None:
+                log.error(
+                    "%s did not stop within %.0f s of SIGTERM; killing it", name, timeout_secs
+                )
+            proc.kill()
+            proc.wait(timeout=5)
+    return int(proc.returncode)
 
 
 class Deadline:

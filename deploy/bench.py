@@ -39,6 +39,7 @@ import numpy as np
 
 from bus.cli import parser_for
 from bus.errors import ConfigError
+from bus.process import stop_child
 
 SUBNET = "10.214.0"  # used only inside the namespaces this benchmark creates
 HOSTS = ("router", "daq", "compute", "ops")
@@ -108,13 +109,7 @@ class Hosts:
             time.sleep(0.02)
 
     def stop(self, proc: subprocess.Popen[bytes]) -> None:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=5)
+        stop_child(proc, 15)
 
     def teardown(self) -> None:
         for proc in reversed(self.procs):

@@ -22,6 +22,7 @@ import zenoh
 
 from bus.cli import parser_for
 from bus.errors import ConfigError
+from bus.process import stop_child
 from bus.session import ZenohOptions, zenoh_config
 
 
@@ -107,9 +108,7 @@ def _one_round(down_secs: float, *, zenoh_defaults: bool) -> dict[str, float]:
             sub.undeclare()
             pub.undeclare()
     finally:
-        if router.poll() is None:
-            router.send_signal(signal.SIGTERM)
-            router.wait(timeout=10)
+        stop_child(router)
     if resumed is None:
         raise ConfigError("bench reconnect: no data within 30 s of the router's return")
     return {"resumed_secs": resumed, "longest_put_secs": longest_put}

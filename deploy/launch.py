@@ -29,7 +29,6 @@ import logging
 import re
 import shlex
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -40,7 +39,7 @@ from typing import Any
 
 from bus.cli import COMMANDS, parser_for
 from bus.errors import ConfigError
-from bus.process import Stopper, run_main
+from bus.process import Stopper, run_main, stop_child
 
 log = logging.getLogger("microforce")
 NOT_LAUNCHABLE = ("launch", "up", "bench")
@@ -222,14 +221,8 @@ def _stop(child: Child, timeout_secs: float) -> None:
     proc = child.popen
     if proc is None or proc.poll() is not None:
         return
-    proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(timeout=timeout_secs)
-    except subprocess.TimeoutExpired:
-        log.error("%s ignored SIGTERM for %.0f s; killing it", child.spec.name, timeout_secs)
-        proc.kill()
-        proc.wait(timeout=5)
-    log.info("%s stopped (status %s)", child.spec.name, proc.returncode)
+    status = stop_child(proc, timeout_secs, name=child.spec.name)
+    log.info("%s stopped (status %s)", child.spec.name, status)
 
 
 def _reap(child: Child, config: LaunchConfig) -> None:

@@ -28,7 +28,7 @@ from bus import keys
 from bus.cli import parser_for
 from bus.errors import ConfigError
 from bus.localrouter import free_port
-from bus.process import Deadline, Stopper, has_display, run_main
+from bus.process import Deadline, Stopper, has_display, run_main, stop_child
 from bus.session import ZenohOptions, open_session
 from bus.status import decode_status
 
@@ -216,16 +216,7 @@ class Supervisor:
         proc = self.procs.get(name)
         if proc is None:
             return None
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=timeout_secs)
-            except subprocess.TimeoutExpired:
-                log.error(
-                    "%s did not stop within %.0f s of SIGTERM; killing it", name, timeout_secs
-                )
-                proc.kill()
-                proc.wait(timeout=5)
+        stop_child(proc, timeout_secs, name=name)
         if proc.returncode != 0:
             log.error("%s exited with status %s", name, proc.returncode)
         return proc.returncode

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from bus.cli import parser_for
+from bus.process import stop_child
 
 FRAME = 250
 LAG_LIMIT_MS = 100.0
@@ -238,12 +239,7 @@ def trial(endpoint: str, sensors: int, seconds: float) -> dict[str, Any]:
             time.sleep(1.1)  # one more status period: the percentiles of the whole run
             _drain_status(sub, latest)
     finally:
-        est.send_signal(signal.SIGTERM)
-        try:
-            est.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            est.kill()
-            est.wait()
+        stop_child(est)
     info = next(iter(latest.values()), {}).get("info", {}) if latest else {}
     lag_p50 = info.get("lag_p50_ms")
     # Kept up: every frame handled within the drain (no backlog left) and the typical data

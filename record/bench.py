@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import signal
 import struct
 import subprocess
 import sys
@@ -41,7 +40,7 @@ from bus import keys
 from bus.cli import parser_for
 from bus.frame import FIXED_HEADER, encode_frame
 from bus.localrouter import local_router
-from bus.process import host_name
+from bus.process import host_name, stop_child
 from bus.session import ZenohOptions, flush, open_session
 from bus.status import decode_status
 from record.mcapio import read_messages
@@ -173,8 +172,7 @@ def run(argv: list[str]) -> dict[str, Any]:
                 for pub in pubs:
                     pub.undeclare()
         finally:
-            recorder.send_signal(signal.SIGTERM)
-            recorder.wait(timeout=60)
+            stop_child(recorder, 60, name="the recorder")
     lost, counted = 0, 0
     first_log, last_log = None, None
     expected = dict.fromkeys(sensors, 0)

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import importlib.util
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -28,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from bus.cli import parser_for
-from bus.process import Deadline
+from bus.process import Deadline, stop_child
 from visualize.core import SessionView, ViewConfig
 from visualize.synthetic import FrameSet, StandInSession
 from visualize.viewer import RerunOutput, Sinks
@@ -111,14 +110,7 @@ def _start(*args: str, log: Path) -> subprocess.Popen[bytes]:
 
 
 def _stop(proc: subprocess.Popen[bytes]) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
-    return int(proc.returncode)
+    return stop_child(proc, 15)
 
 
 def live(seconds: float, directory: Path) -> dict[str, Any]:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from bus.errors import ConfigError
 from bus.localrouter import free_port, port_open
+from bus.process import stop_child
 from visualize.viewer import rerun_executable
 
 log = logging.getLogger("microforce")
@@ -76,11 +77,6 @@ def screenshot(
             raise ConfigError("the headless viewer returned something that is not a PNG")
         png.write_bytes(data)
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
+        stop_child(proc)
         if proc.stderr is not None:
             proc.stderr.close()
