@@ -578,6 +578,17 @@ class Replayer:
             self.poll_control()
             self.stopper.sleep(0.01)
 
+    def lateness_ms(self) -> dict[str, float] | None:
+        """How late the latest timed messages went out: p50, p99 and max, in ms."""
+        late = sorted(self.lateness_s)
+        if not late:
+            return None
+        return {
+            "p50": late[len(late) // 2] * 1e3,
+            "p99": late[int(0.99 * (len(late) - 1))] * 1e3,
+            "max": late[-1] * 1e3,
+        }
+
     def stats_for(self, message: RecordedMessage) -> StreamStats | None:
         if message.key in self._stats:
             return self._stats[message.key]
@@ -747,13 +758,11 @@ def run(config: ReplayConfig) -> int:
             )
 
             def refresh() -> None:
-                late = sorted(replayer.lateness_s)
+                late = replayer.lateness_ms()
                 board.info.update(
                     file=str(config.source),
                     key_prefix=config.key_prefix,
-                    lateness_p99_ms=round(late[int(0.99 * (len(late) - 1))] * 1e3, 3)
-                    if late
-                    else None,
+                    lateness_p99_ms=round(late["p99"], 3) if late else None,
                     **timeline.state(),
                 )
 
@@ -780,16 +789,16 @@ def run(config: ReplayConfig) -> int:
             # for a slow subscriber and the router drops them; closing the session does not.
             for queryable in queryables:
                 queryable.undeclare()
-            late = sorted(replayer.lateness_s)
+            late = replayer.lateness_ms()
             if late and config.speed > 0:
                 log.info(
                     "published %d messages; the latest %d went out late by p50 %.3f ms, "
                     "p99 %.3f ms, max %.3f ms",
                     timeline.published,
-                    len(late),
-                    late[len(late) // 2] * 1e3,
-                    late[int(0.99 * (len(late) - 1))] * 1e3,
-                    late[-1] * 1e3,
+                    len(replayer.lateness_s),
+                    late["p50"],
+                    late["p99"],
+                    late["max"],
                 )
             else:
                 log.info("published %d messages", timeline.published)

@@ -23,6 +23,7 @@ from tests.conftest import Launcher, Router, wait_until
 from tests.e2e.test_record_e2e import Statuses, frames_of, session_for, start_recorder
 
 pytestmark = pytest.mark.e2e
+FREEZE_SECS = 7.0
 FRAMES = 20_000  # 200 s of samples at --pace max: far more than the links can buffer
 
 
@@ -47,9 +48,9 @@ def test_a_recorder_frozen_for_seven_seconds_misses_no_frame(
         )
         wait_until(lambda: statuses.last_seq("record", "adc") >= 100, 30, "frames recorded")
         os.kill(recorder.pid, signal.SIGSTOP)
-        frozen_at = time.monotonic()
         try:
-            wait_until(lambda: time.monotonic() - frozen_at >= 7.0, 10, "7 s frozen")
+            # The stimulus, not a wait for something: the recorder stays frozen this long.
+            time.sleep(FREEZE_SECS)
             # Still running: the freeze reached the publisher (BLOCK), it did not end first.
             assert acquire.popen.poll() is None, "acquire finished before the freeze ended"
         finally:
