@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -23,23 +24,10 @@ from tests.conftest import Launcher, Router, wait_until
 pytestmark = pytest.mark.integration
 
 
-def altered(frame: Frame, **changes: Any) -> Frame:
-    fields: dict[str, Any] = {
-        "sensor": frame.sensor,
-        "seq": frame.seq,
-        "t0_ns": frame.t0_ns,
-        "period_ns": frame.period_ns,
-        "channels": dict(frame.channels),
-        "flags": frame.flags,
-    }
-    fields.update(changes)
-    return Frame(**fields)
-
-
 def with_nan(frame: Frame) -> Frame:
     v = frame.channels["v_out_v"].copy()
     v[7] = np.nan
-    return altered(frame, channels={"v_in_v": frame.channels["v_in_v"], "v_out_v": v})
+    return replace(frame, channels={"v_in_v": frame.channels["v_in_v"], "v_out_v": v})
 
 
 def get_json(session: zenoh.Session, key: str, payload: dict[str, Any] | None = None) -> list:
@@ -96,11 +84,11 @@ def test_two_sensors_bad_frames_rejected_counted_good_ones_flow_and_queries_answ
                 if seq == 8:
                     frame = with_nan(frame)
                 elif seq == 10:
-                    frame = altered(frame, flags=FLAG_CLIPPED)
+                    frame = replace(frame, flags=FLAG_CLIPPED)
                 elif seq == 15:
-                    frame = altered(frame, period_ns=20_000)
+                    frame = replace(frame, period_ns=20_000)
                 elif seq == 18:
-                    frame = altered(frame, channels={"v_in_v": frame.channels["v_in_v"]})
+                    frame = replace(frame, channels={"v_in_v": frame.channels["v_in_v"]})
                 else:
                     good[sensor].append(seq)
                 pubs[sensor].put(encode_frame(frame))

@@ -3,6 +3,8 @@ keeps filtering the good frames; tare and characterize work on the next N sample
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
@@ -22,19 +24,6 @@ def frames(n: int, *, force: str = "zero", seed: int = 1, noise_scale: float = 1
     return [front.next_frames()[0] for _ in range(n)]
 
 
-def altered(frame: Frame, **changes: object) -> Frame:
-    fields = {
-        "sensor": frame.sensor,
-        "seq": frame.seq,
-        "t0_ns": frame.t0_ns,
-        "period_ns": frame.period_ns,
-        "channels": dict(frame.channels),
-        "flags": frame.flags,
-    }
-    fields.update(changes)
-    return Frame(**fields)  # type: ignore[arg-type]
-
-
 def test_every_bad_frame_is_rejected_with_its_reason_and_good_ones_keep_flowing() -> None:
     est = new_estimator("s1", paper_model(), "force")
     good = frames(12)
@@ -47,15 +36,15 @@ def test_every_bad_frame_is_rejected_with_its_reason_and_good_ones_keep_flowing(
     stream = [
         good[0],
         good[1],
-        altered(good[2], channels=nan_channels),
+        replace(good[2], channels=nan_channels),
         good[3],
-        altered(good[4], channels=inf_channels),
+        replace(good[4], channels=inf_channels),
         good[5],
-        altered(good[6], flags=FLAG_CLIPPED),
+        replace(good[6], flags=FLAG_CLIPPED),
         good[7],
-        altered(good[8], period_ns=50_000),
+        replace(good[8], period_ns=50_000),
         good[9],
-        altered(good[10], channels={"v_out_v": good[10].channels["v_out_v"]}),
+        replace(good[10], channels={"v_out_v": good[10].channels["v_out_v"]}),
         good[11],
     ]
     results = [est.process(frame) for frame in stream]
@@ -84,7 +73,7 @@ def test_a_seq_gap_or_time_jump_resets_and_contiguous_frames_do_not() -> None:
     good = frames(6)
     r0, r1 = est.process(good[0]), est.process(good[1])
     r3 = est.process(good[3])  # seq 2 lost
-    r4 = est.process(altered(good[4], t0_ns=good[4].t0_ns + 1))  # the clock jumped
+    r4 = est.process(replace(good[4], t0_ns=good[4].t0_ns + 1))  # the clock jumped
     r5 = est.process(good[5])
     flags = [r.reset for r in (r0, r1, r3, r4, r5) if isinstance(r, Estimates)]
     assert flags == [True, False, True, True, True]
