@@ -229,7 +229,14 @@ def open_session(options: ZenohOptions) -> Iterator[zenoh.Session]:
         session.close()
 
 
-def flush(session: zenoh.Session, *, timeout_secs: float = 2.0) -> bool:
+FLUSH_SECS = 10.0
+"""How long `flush` waits by default. Behind a slow subscriber the tail of a BLOCK stream
+waits in the queues, and the reply comes only once the router has taken it all: 2 s lost
+311 of 3000 frames of tests/integration/test_slow_consumer.py (an ~11 MB backlog, ~7.5 s to
+drain) once shared memory was off. Stop timeouts (`up`, `launch`) are longer than this."""
+
+
+def flush(session: zenoh.Session, *, timeout_secs: float = FLUSH_SECS) -> bool:
     """Wait until what this session has put so far has reached the routers it talks to.
 
     ``session.close()`` does not flush. A query to the routers' admin space travels behind

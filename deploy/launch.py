@@ -65,7 +65,7 @@ class LaunchConfig:
     processes: tuple[ProcessSpec, ...]
     dry_run: bool = False
     max_restarts: int = 5
-    stop_timeout_secs: float = 10.0
+    stop_timeout_secs: float = 15.0  # longer than a child's final flush (bus.session)
 
 
 def _strings(value: object, where: str) -> list[str]:
@@ -170,9 +170,9 @@ def parse_args(argv: list[str] | None) -> LaunchConfig:
     parser.add_argument(
         "--stop-timeout",
         type=float,
-        default=10.0,
+        default=15.0,
         metavar="SECS",
-        help="how long a child may take to stop after SIGTERM (default 10)",
+        help="how long a child may take to stop after SIGTERM (default 15)",
     )
     args = parser.parse_args(argv)
     if args.max_restarts < 0 or args.stop_timeout <= 0:

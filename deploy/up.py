@@ -212,7 +212,8 @@ class Supervisor:
         value = streams.get(stream, {}).get("last_seq")
         return value if isinstance(value, int) else None
 
-    def stop(self, name: str, timeout_secs: float = 10.0) -> int | None:
+    def stop(self, name: str, timeout_secs: float = 15.0) -> int | None:
+        # Longer than a child's final flush (bus.session.FLUSH_SECS), so it is not cut short.
         proc = self.procs.get(name)
         if proc is None:
             return None

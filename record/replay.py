@@ -75,7 +75,6 @@ SLICE_SECS = 0.05  # longest sleep between looks at the control queryable
 SEEK_MARGIN_NS = 5_000_000_000  # log time may trail acquisition time by this much
 MATCH_WAIT_SECS = 2.0
 REORDER_HORIZON_NS = 2_000_000_000
-FLUSH_SECS = 10.0
 
 
 @dataclass(frozen=True)
@@ -784,7 +783,7 @@ def run(config: ReplayConfig) -> int:
                 status.close()  # the last status, put before the flush so that it arrives
                 # The tail may still be queued behind a slow subscriber (BLOCK): give it
                 # time to reach the router before the session closes (close drops it).
-                flush(session, timeout_secs=FLUSH_SECS)
+                flush(session)
             # Publishers are not undeclared: the undeclaration overtakes frames still queued
             # for a slow subscriber and the router drops them; closing the session does not.
             for queryable in queryables:
