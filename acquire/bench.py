@@ -25,14 +25,14 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from acquire.cli import MAX_PACE_SAMPLES
-from acquire.frontend import FrontEnd, FrontEndConfig
-from acquire.profiles import parse_profile
-from bus import keys
-from bus.frame import decode_frame, encode_frame
-from bus.localrouter import local_router
-from bus.session import ZenohOptions, open_session
-from bus.status import decode_status
+from microforce.acquire.cli import MAX_PACE_SAMPLES
+from microforce.acquire.frontend import FrontEnd, FrontEndConfig
+from microforce.acquire.profiles import parse_profile
+from microforce.bus import keys
+from microforce.bus.frame import decode_frame, encode_frame
+from microforce.bus.localrouter import local_router
+from microforce.bus.session import ZenohOptions, open_session
+from microforce.bus.status import decode_status
 
 RATE_HZ = 25_000
 
@@ -82,7 +82,7 @@ def zenoh_max_rate(endpoint: str, duration_secs: float) -> tuple[float, int]:
             [
                 sys.executable,
                 "-m",
-                "bus.cli",
+                "microforce",
                 "acquire",
                 "--pace",
                 "max",
@@ -127,7 +127,7 @@ def realtime_lateness(endpoint: str, seconds: float) -> dict[str, Any]:
             [
                 sys.executable,
                 "-m",
-                "bus.cli",
+                "microforce",
                 "acquire",
                 "--duration",
                 str(seconds),

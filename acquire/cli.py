@@ -16,22 +16,22 @@ from pathlib import Path
 
 import numpy as np
 
-from acquire.frontend import NOISE_SHAPES, Adc, FrontEnd, FrontEndConfig
-from acquire.profiles import parse_profile
-from bus import keys
-from bus.cli import parser_for
-from bus.errors import ConfigError
-from bus.frame import encode_frame
-from bus.model import load_model
-from bus.process import Stopper, liveliness_token, run_main
-from bus.session import (
+from microforce.acquire.frontend import NOISE_SHAPES, Adc, FrontEnd, FrontEndConfig
+from microforce.acquire.profiles import parse_profile
+from microforce.bus import keys
+from microforce.bus.cli import parser_for
+from microforce.bus.errors import ConfigError
+from microforce.bus.frame import encode_frame
+from microforce.bus.model import load_model
+from microforce.bus.process import Stopper, liveliness_token, run_main
+from microforce.bus.session import (
     ZenohOptions,
     add_zenoh_arguments,
     flush,
     open_session,
     zenoh_options_from_args,
 )
-from bus.status import StatusBoard, StatusPublisher
+from microforce.bus.status import StatusBoard, StatusPublisher
 
 log = logging.getLogger("microforce")
 PACES = ("realtime", "max")

@@ -23,11 +23,11 @@ import numpy as np
 import numpy.typing as npt
 from scipy import signal
 
-from acquire.profiles import Profile, parse_profile
-from bus.errors import ConfigError
-from bus.frame import FLAG_CLIPPED, Frame
-from bus.keys import check_sensor
-from bus.model import Model, paper_model
+from microforce.acquire.profiles import Profile, parse_profile
+from microforce.bus.errors import ConfigError
+from microforce.bus.frame import FLAG_CLIPPED, Frame
+from microforce.bus.keys import check_sensor
+from microforce.bus.model import Model, paper_model
 
 FloatArray = npt.NDArray[np.float64]
 NOISE_SHAPES = ("gaussian", "laplace", "uniform")

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from bus.errors import ConfigError
+from microforce.bus.errors import ConfigError
 
 FloatArray = npt.NDArray[np.float64]
 

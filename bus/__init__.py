@@ -3,7 +3,7 @@ sensor model, session and status helpers.
 
 The public Python API for other tools::
 
-    import bus
+    from microforce import bus
     frame = bus.decode_frame(sample.payload.to_bytes())   # -> bus.Frame
     frame.sensor, frame.seq, frame.t0_ns, frame.period_ns, frame.channels["force_n"]
     payload = bus.encode_frame(frame)
@@ -11,8 +11,21 @@ The public Python API for other tools::
 A malformed payload raises `bus.FrameError` (a ValueError) with a message saying what is wrong.
 """
 
-from bus.errors import ConfigError, FrameError, MicroforceError, ModelError, RecordingError
-from bus.frame import ENCODING, FLAG_CLIPPED, FLAG_REPLAYED, Frame, decode_frame, encode_frame
+from microforce.bus.errors import (
+    ConfigError,
+    FrameError,
+    MicroforceError,
+    ModelError,
+    RecordingError,
+)
+from microforce.bus.frame import (
+    ENCODING,
+    FLAG_CLIPPED,
+    FLAG_REPLAYED,
+    Frame,
+    decode_frame,
+    encode_frame,
+)
 
 __all__ = [
     "ENCODING",

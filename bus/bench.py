@@ -12,17 +12,17 @@ import json
 import sys
 from typing import Any
 
-from bus.cli import parser_for
-from bus.process import run_main
+from microforce.bus.cli import parser_for
+from microforce.bus.process import run_main
 
 BENCHMARKS: dict[str, str] = {
-    "acquire": "acquire.bench",
-    "estimator": "estimate.bench",
-    "recorder": "record.bench",
-    "replay": "record.bench_replay",
-    "visualize": "visualize.bench",
-    "latency": "deploy.bench",
-    "reconnect": "deploy.bench_reconnect",
+    "acquire": "microforce.acquire.bench",
+    "estimator": "microforce.estimate.bench",
+    "recorder": "microforce.record.bench",
+    "replay": "microforce.record.bench_replay",
+    "visualize": "microforce.visualize.bench",
+    "latency": "microforce.deploy.bench",
+    "reconnect": "microforce.deploy.bench_reconnect",
 }
 
 

@@ -12,22 +12,25 @@ import sys
 from typing import NoReturn
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "router": ("deploy.router", "a Zenoh router for hosts without zenohd"),
-    "acquire": ("acquire.cli", "the simulated ADC front end of one sensor"),
-    "estimate": ("estimate.cli", "the Kalman estimator (live, or --input/--output offline)"),
-    "record": ("record.cli", "record microforce keys to an MCAP file"),
-    "replay": ("record.replay", "publish a recording back onto Zenoh"),
-    "export": ("record.export", "recorded streams as NPZ or CSV arrays"),
-    "recover": ("record.recover", "salvage a recording whose writer died"),
-    "visualize": ("visualize.cli", "the Rerun visualiser (live, or --input FILE.mcap)"),
-    "up": ("deploy.up", "the whole pipeline on this host (the demo)"),
-    "status": ("deploy.status", "live processes and streams, rates and losses"),
-    "launch": ("deploy.launch", "start one host's share of a deployment file"),
-    "identify": ("estimate.identify", "identify the cantilever model from a recording"),
-    "characterize": ("estimate.characterize", "characterise the noise from a recording"),
-    "tare": ("estimate.tare", "zero the force offset"),
-    "report": ("visualize.report", "the paper's figures and table for a recording"),
-    "bench": ("bus.bench", "run a benchmark and print one JSON object"),
+    "router": ("microforce.deploy.router", "a Zenoh router for hosts without zenohd"),
+    "acquire": ("microforce.acquire.cli", "the simulated ADC front end of one sensor"),
+    "estimate": (
+        "microforce.estimate.cli",
+        "the Kalman estimator (live, or --input/--output offline)",
+    ),
+    "record": ("microforce.record.cli", "record microforce keys to an MCAP file"),
+    "replay": ("microforce.record.replay", "publish a recording back onto Zenoh"),
+    "export": ("microforce.record.export", "recorded streams as NPZ or CSV arrays"),
+    "recover": ("microforce.record.recover", "salvage a recording whose writer died"),
+    "visualize": ("microforce.visualize.cli", "the Rerun visualiser (live, or --input FILE.mcap)"),
+    "up": ("microforce.deploy.up", "the whole pipeline on this host (the demo)"),
+    "status": ("microforce.deploy.status", "live processes and streams, rates and losses"),
+    "launch": ("microforce.deploy.launch", "start one host's share of a deployment file"),
+    "identify": ("microforce.estimate.identify", "identify the cantilever model from a recording"),
+    "characterize": ("microforce.estimate.characterize", "characterise the noise from a recording"),
+    "tare": ("microforce.estimate.tare", "zero the force offset"),
+    "report": ("microforce.visualize.report", "the paper's figures and table for a recording"),
+    "bench": ("microforce.bus.bench", "run a benchmark and print one JSON object"),
 }
 
 

@@ -34,7 +34,7 @@ from types import MappingProxyType
 import numpy as np
 import numpy.typing as npt
 
-from bus.errors import FrameError
+from microforce.bus.errors import FrameError
 
 ENCODING = "microforce.frame.v1"
 """Versioned encoding string: the Zenoh encoding schema and the MCAP message encoding."""

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import zenoh
 
-from bus.errors import ConfigError
-from bus.frame import SENSOR_PATTERN
+from microforce.bus.errors import ConfigError
+from microforce.bus.frame import SENSOR_PATTERN
 
 ROOT = "microforce"
 PROCESS_SCOPE = "_proc"
@@ -150,7 +150,7 @@ def declare_stream_publisher(
     session: zenoh.Session, sensor: str, stream: Stream, *, key_prefix: str = ""
 ) -> zenoh.Publisher:
     """A publisher for one stream of one sensor, with the stream's QoS and encoding."""
-    from bus.frame import ENCODING
+    from microforce.bus.frame import ENCODING
 
     return session.declare_publisher(
         key_prefix + stream_key(sensor, stream),

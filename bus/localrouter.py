@@ -9,8 +9,8 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-from bus.errors import ConfigError
-from bus.process import stop_child
+from microforce.bus.errors import ConfigError
+from microforce.bus.process import stop_child
 
 
 def free_port() -> int:
@@ -33,7 +33,7 @@ def local_router(*, timeout_secs: float = 15.0) -> Iterator[str]:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "bus.cli", "router", "--listen", endpoint],
+        [sys.executable, "-m", "microforce", "router", "--listen", endpoint],
         stdin=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from bus.errors import ModelError
+from microforce.bus.errors import ModelError
 
 SCHEMA = "microforce.model.v1"
 Matrix = npt.NDArray[np.float64]
@@ -391,7 +391,7 @@ def model_from_dict(data: dict[str, Any], source: str = "<dict>") -> Model:
 def load_model(path: str | Path | None = None) -> Model:
     """Load and validate a model file; None loads the paper's sensor (the default)."""
     if path is None:
-        text = resources.files("bus").joinpath("models/paper.toml").read_text("utf-8")
+        text = resources.files("microforce.bus").joinpath("models/paper.toml").read_text("utf-8")
         source = "paper.toml"
     else:
         source = str(path)

@@ -28,8 +28,8 @@ from typing import Any
 
 import zenoh
 
-from bus import keys
-from bus.errors import MicroforceError
+from microforce.bus import keys
+from microforce.bus.errors import MicroforceError
 
 log = logging.getLogger("microforce")
 

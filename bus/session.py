@@ -38,7 +38,7 @@ from pathlib import Path
 
 import zenoh
 
-from bus.errors import ConfigError
+from microforce.bus.errors import ConfigError
 
 log = logging.getLogger("microforce")
 

@@ -28,8 +28,8 @@ from typing import Any
 
 import zenoh
 
-from bus import keys
-from bus.process import host_name
+from microforce.bus import keys
+from microforce.bus.process import host_name
 
 SCHEMA = "microforce.status.v1"
 log = logging.getLogger("microforce")

@@ -37,9 +37,9 @@ from typing import Any
 
 import numpy as np
 
-from bus.cli import parser_for
-from bus.errors import ConfigError
-from bus.process import stop_child
+from microforce.bus.cli import parser_for
+from microforce.bus.errors import ConfigError
+from microforce.bus.process import stop_child
 
 SUBNET = "10.214.0"  # used only inside the namespaces this benchmark creates
 HOSTS = ("router", "daq", "compute", "ops")
@@ -178,8 +178,8 @@ def run(argv: list[str]) -> dict[str, Any]:
     router_ep = f"tcp/{hosts.address['router']}:{port}"
     extra = ["--zenoh-config", str(args.zenoh_config.resolve())] if args.zenoh_config else []
     connect = ["--connect", router_ep, *extra]
-    mf = [PYTHON, "-m", "bus.cli"]
-    me = [PYTHON, "-m", "deploy.bench"]
+    mf = [PYTHON, "-m", "microforce"]
+    me = [PYTHON, "-m", "microforce.deploy.bench"]
     frame_len_ns = round(args.frame_ms * 1e6)
     try:
         hosts.setup()
@@ -288,7 +288,7 @@ def run(argv: list[str]) -> dict[str, Any]:
 
 
 def _force_payload_size(frame_ms: float) -> int:
-    from bus.frame import Frame, encode_frame
+    from microforce.bus.frame import Frame, encode_frame
 
     n = max(1, round(frame_ms * 25))  # the paper's sensor: 25 kHz
     channels = {"force_n": np.zeros(n), "sigma_n": np.zeros(n)}
@@ -296,7 +296,7 @@ def _force_payload_size(frame_ms: float) -> int:
 
 
 def _wait_status(hosts: Hosts, netns: bool, connect: list[str], process: str) -> None:
-    argv = [PYTHON, "-m", "bus.cli", "status", "--json", "--wait-secs", "1.2", *connect]
+    argv = [PYTHON, "-m", "microforce", "status", "--json", "--wait-secs", "1.2", *connect]
     if netns:
         argv = ["ip", "netns", "exec", f"{hosts.prefix}-ops", *argv]
     deadline = time.monotonic() + 30
@@ -307,15 +307,20 @@ def _wait_status(hosts: Hosts, netns: bool, connect: list[str], process: str) ->
     raise ConfigError(f"bench: {process} did not show up in status")
 
 
-# The helper processes: `python -m deploy.bench send|receive|open ...`.
+# The helper processes: `python -m microforce.deploy.bench send|receive|open ...`.
 
 
 def _helper(argv: list[str]) -> int:
     import zenoh
 
-    from bus.frame import decode_frame
-    from bus.process import Stopper, StopRequested
-    from bus.session import add_zenoh_arguments, flush, open_session, zenoh_options_from_args
+    from microforce.bus.frame import decode_frame
+    from microforce.bus.process import Stopper, StopRequested
+    from microforce.bus.session import (
+        add_zenoh_arguments,
+        flush,
+        open_session,
+        zenoh_options_from_args,
+    )
 
     parser = argparse.ArgumentParser(prog="deploy.bench")
     parser.add_argument("role", choices=("send", "receive", "open"))

@@ -20,10 +20,10 @@ from typing import Any
 
 import zenoh
 
-from bus.cli import parser_for
-from bus.errors import ConfigError
-from bus.process import stop_child
-from bus.session import ZenohOptions, zenoh_config
+from microforce.bus.cli import parser_for
+from microforce.bus.errors import ConfigError
+from microforce.bus.process import stop_child
+from microforce.bus.session import ZenohOptions, zenoh_config
 
 
 def _free_port() -> int:
@@ -40,7 +40,7 @@ def _listening(port: int) -> bool:
 
 def _start_router(port: int) -> subprocess.Popen[bytes]:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "bus.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+        [sys.executable, "-m", "microforce", "router", "--listen", f"tcp/127.0.0.1:{port}"],
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,

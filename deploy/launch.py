@@ -37,9 +37,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bus.cli import COMMANDS, parser_for
-from bus.errors import ConfigError
-from bus.process import Stopper, run_main, stop_child
+from microforce.bus.cli import COMMANDS, parser_for
+from microforce.bus.errors import ConfigError
+from microforce.bus.process import Stopper, run_main, stop_child
 
 log = logging.getLogger("microforce")
 NOT_LAUNCHABLE = ("launch", "up", "bench")
@@ -146,7 +146,7 @@ def host_processes(path: Path, data: dict[str, Any], host: str) -> tuple[Process
         if command == "zenohd":
             argv = ("zenohd", *net, *args)
         else:
-            argv = (sys.executable, "-m", "bus.cli", str(command), *args, *net)
+            argv = (sys.executable, "-m", "microforce", str(command), *args, *net)
         specs.append(ProcessSpec(name, argv, bool(entry.get("restart", True))))
     if not specs:
         raise ConfigError(f"{path}: host {host!r} runs no process")
@@ -199,7 +199,7 @@ class Child:
 
 
 def _start(child: Child) -> None:
-    from deploy.up import _die_with_parent
+    from microforce.deploy.up import _die_with_parent
 
     argv = list(child.spec.argv)
     if argv[0] == "zenohd":

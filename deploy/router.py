@@ -9,9 +9,14 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 
-from bus.cli import parser_for
-from bus.process import Stopper, liveliness_token, run_main
-from bus.session import ZenohOptions, add_zenoh_arguments, open_session, zenoh_options_from_args
+from microforce.bus.cli import parser_for
+from microforce.bus.process import Stopper, liveliness_token, run_main
+from microforce.bus.session import (
+    ZenohOptions,
+    add_zenoh_arguments,
+    open_session,
+    zenoh_options_from_args,
+)
 
 log = logging.getLogger("microforce")
 

@@ -26,12 +26,17 @@ from typing import Any, TextIO
 
 import zenoh
 
-from bus import keys
-from bus.cli import parser_for
-from bus.errors import ConfigError
-from bus.process import Deadline, Stopper, run_main
-from bus.session import ZenohOptions, add_zenoh_arguments, open_session, zenoh_options_from_args
-from bus.status import decode_status
+from microforce.bus import keys
+from microforce.bus.cli import parser_for
+from microforce.bus.errors import ConfigError
+from microforce.bus.process import Deadline, Stopper, run_main
+from microforce.bus.session import (
+    ZenohOptions,
+    add_zenoh_arguments,
+    open_session,
+    zenoh_options_from_args,
+)
+from microforce.bus.status import decode_status
 
 log = logging.getLogger("microforce")
 REPORT_SCHEMA = "microforce.status-report.v1"

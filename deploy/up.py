@@ -23,14 +23,14 @@ from typing import Any
 
 import zenoh
 
-from acquire.cli import add_scenario_arguments
-from bus import keys
-from bus.cli import parser_for
-from bus.errors import ConfigError
-from bus.localrouter import free_port
-from bus.process import Deadline, Stopper, has_display, run_main, stop_child
-from bus.session import ZenohOptions, open_session
-from bus.status import decode_status
+from microforce.acquire.cli import add_scenario_arguments
+from microforce.bus import keys
+from microforce.bus.cli import parser_for
+from microforce.bus.errors import ConfigError
+from microforce.bus.localrouter import free_port
+from microforce.bus.process import Deadline, Stopper, has_display, run_main, stop_child
+from microforce.bus.session import ZenohOptions, open_session
+from microforce.bus.status import decode_status
 
 log = logging.getLogger("microforce")
 DRAIN_SECS = 15.0
@@ -126,7 +126,7 @@ def parse_args(argv: list[str] | None) -> UpConfig:
     keys.check_sensor(args.sensor)
     if args.output is not None and args.output.suffix != ".mcap":
         raise ConfigError(f"-o {args.output}: the recording must end in .mcap")
-    from acquire.cli import front_end_from_args
+    from microforce.acquire.cli import front_end_from_args
 
     front_end_from_args(args)  # validate the scenario here: one error, before any child starts
     rrd = args.save_rrd
@@ -188,7 +188,7 @@ class Supervisor:
 
     def spawn(self, name: str, argv: tuple[str, ...]) -> subprocess.Popen[bytes]:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "bus.cli", *argv],
+            [sys.executable, "-m", "microforce", *argv],
             stdin=subprocess.DEVNULL,
             start_new_session=True,  # Ctrl-C reaches `up` only; it stops the children in order
             preexec_fn=_die_with_parent,  # noqa: PLW1509 - only prctl, no threads involved

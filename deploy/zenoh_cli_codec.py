@@ -25,9 +25,9 @@ import json
 
 import numpy as np
 
-from bus import keys
-from bus.errors import ConfigError
-from bus.frame import decode_frame
+from microforce.bus import keys
+from microforce.bus.errors import ConfigError
+from microforce.bus.frame import decode_frame
 
 UNITS = {"_n": "N", "_m": "m", "_v": "V", "_hz": "Hz", "_s": "s"}
 PREFIXES = ((1e-9, "n"), (1e-6, "µ"), (1e-3, "m"), (1.0, ""), (1e3, "k"), (1e6, "M"))

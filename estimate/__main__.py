@@ -1,5 +1,5 @@
 import sys
 
-from estimate.cli import main
+from microforce.estimate.cli import main
 
 sys.exit(main())

@@ -31,8 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from bus.cli import parser_for
-from bus.process import stop_child
+from microforce.bus.cli import parser_for
+from microforce.bus.process import stop_child
 
 FRAME = 250
 LAG_LIMIT_MS = 100.0
@@ -40,8 +40,8 @@ DRAIN_LIMIT_S = 2.0  # one status period (1 s) for the last seq to show, plus 1 
 
 
 def _frames(seconds: float, *, sensor: str = "s1", seed: int = 1) -> list[Any]:
-    from acquire.frontend import FrontEnd, FrontEndConfig
-    from acquire.profiles import parse_profile
+    from microforce.acquire.frontend import FrontEnd, FrontEndConfig
+    from microforce.acquire.profiles import parse_profile
 
     front = FrontEnd(
         FrontEndConfig(
@@ -62,8 +62,8 @@ def frame_path(seconds: float, baseline_samples: int, rounds: int = 5) -> dict[s
     """
     from filterpy.kalman import KalmanFilter
 
-    from bus.model import paper_model
-    from estimate.core import new_estimator
+    from microforce.bus.model import paper_model
+    from microforce.estimate.core import new_estimator
 
     frames = _frames(seconds)
     first = new_estimator("s1", paper_model(), "force")
@@ -123,9 +123,9 @@ def publish_main(argv: list[str]) -> int:
     parser.add_argument("--sensors", type=int, required=True)
     parser.add_argument("--seconds", type=float, required=True)
     args = parser.parse_args(argv)
-    from bus import keys
-    from bus.frame import Frame, encode_frame
-    from bus.session import ZenohOptions, flush, open_session
+    from microforce.bus import keys
+    from microforce.bus.frame import Frame, encode_frame
+    from microforce.bus.session import ZenohOptions, flush, open_session
 
     pool = _frames(1.0)  # one second of frames, re-labelled per sensor and cycled
     sensors = [f"b{i:03d}" for i in range(args.sensors)]
@@ -170,7 +170,7 @@ def publish_main(argv: list[str]) -> int:
 def _status_collector(session: Any) -> tuple[Any, dict[str, dict[str, Any]]]:
     import zenoh
 
-    from bus import keys
+    from microforce.bus import keys
 
     sub = session.declare_subscriber(
         keys.status_key("*", "estimate"), zenoh.handlers.FifoChannel(100_000)
@@ -179,7 +179,7 @@ def _status_collector(session: Any) -> tuple[Any, dict[str, dict[str, Any]]]:
 
 
 def _drain_status(sub: Any, latest: dict[str, dict[str, Any]]) -> None:
-    from bus.status import decode_status
+    from microforce.bus.status import decode_status
 
     sample = sub.try_recv()
     while sample is not None:
@@ -190,11 +190,11 @@ def _drain_status(sub: Any, latest: dict[str, dict[str, Any]]) -> None:
 
 def trial(endpoint: str, sensors: int, seconds: float) -> dict[str, Any]:
     """Run one estimator and one N-sensor publisher for `seconds`; did it keep up?"""
-    from bus.session import ZenohOptions, open_session
+    from microforce.bus.session import ZenohOptions, open_session
 
     python = sys.executable
     est = subprocess.Popen(
-        [python, "-m", "bus.cli", "estimate", "--sensor", "*", "--connect", endpoint],
+        [python, "-m", "microforce", "estimate", "--sensor", "*", "--connect", endpoint],
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
@@ -269,7 +269,7 @@ def through_zenoh(seconds: float, max_sensors: int) -> dict[str, Any]:
         port = int(sock.getsockname()[1])
     endpoint = f"tcp/127.0.0.1:{port}"
     router = subprocess.Popen(
-        [sys.executable, "-m", "bus.cli", "router", "--listen", endpoint],
+        [sys.executable, "-m", "microforce", "router", "--listen", endpoint],
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,

@@ -19,14 +19,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bus.cli import parser_for
-from bus.errors import ConfigError
-from bus.model import Model, load_model
-from bus.process import Stopper, run_main
-from bus.session import ZenohOptions, add_zenoh_arguments, open_session, zenoh_options_from_args
-from estimate.noise import NoiseReport, characterize_arrays
-from estimate.sysid import read_session
-from estimate.tare import ControlError, send_command
+from microforce.bus.cli import parser_for
+from microforce.bus.errors import ConfigError
+from microforce.bus.model import Model, load_model
+from microforce.bus.process import Stopper, run_main
+from microforce.bus.session import (
+    ZenohOptions,
+    add_zenoh_arguments,
+    open_session,
+    zenoh_options_from_args,
+)
+from microforce.estimate.noise import NoiseReport, characterize_arrays
+from microforce.estimate.sysid import read_session
+from microforce.estimate.tare import ControlError, send_command
 
 DEFAULT_LIVE_SAMPLES = 25_000
 
@@ -263,5 +268,5 @@ def main(argv: list[str] | None = None) -> int:
     return run_main("characterize", lambda: run(parse_args(argv)))
 
 
-if __name__ == "__main__":  # pragma: no cover - `python -m estimate.characterize`
+if __name__ == "__main__":  # pragma: no cover - `python -m microforce.estimate.characterize`
     raise SystemExit(main())

@@ -24,22 +24,22 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from bus import keys
-from bus.cli import parser_for
-from bus.errors import ConfigError, FrameError
-from bus.frame import decode_frame, encode_frame
-from bus.model import Model, load_model
-from bus.process import Stopper, liveliness_token, run_main
-from bus.session import (
+from microforce.bus import keys
+from microforce.bus.cli import parser_for
+from microforce.bus.errors import ConfigError, FrameError
+from microforce.bus.frame import decode_frame, encode_frame
+from microforce.bus.model import Model, load_model
+from microforce.bus.process import Stopper, liveliness_token, run_main
+from microforce.bus.session import (
     ZenohOptions,
     add_zenoh_arguments,
     flush,
     open_session,
     zenoh_options_from_args,
 )
-from bus.status import SensorStatus, StatusBoard, StatusPublisher
-from estimate.core import Estimates, SensorEstimator, new_estimator
-from estimate.kalman import MODES
+from microforce.bus.status import SensorStatus, StatusBoard, StatusPublisher
+from microforce.estimate.core import Estimates, SensorEstimator, new_estimator
+from microforce.estimate.kalman import MODES
 
 log = logging.getLogger("microforce")
 PROCESS = "estimate"
@@ -564,7 +564,7 @@ def run_live(config: EstimateConfig) -> int:
 
 def run(config: EstimateConfig) -> int:
     if config.offline:
-        from estimate.recording import reestimate
+        from microforce.estimate.recording import reestimate
 
         assert config.input_path is not None and config.output_path is not None
         model: Model | None = load_model(config.model_path) if config.model_path else None

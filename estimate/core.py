@@ -28,10 +28,10 @@ from types import MappingProxyType
 import numpy as np
 import numpy.typing as npt
 
-from bus import keys
-from bus.frame import FLAG_CLIPPED, Frame
-from bus.model import Model
-from estimate.kalman import Design, KalmanRunner, design
+from microforce.bus import keys
+from microforce.bus.frame import FLAG_CLIPPED, Frame
+from microforce.bus.model import Model
+from microforce.estimate.kalman import Design, KalmanRunner, design
 
 FloatArray = npt.NDArray[np.float64]
 PERIOD_TOL_NS = 0.5

@@ -1,6 +1,6 @@
 """The estimator's accuracy figures on the simulator, as one JSON object.
 
-    python -m estimate.figures
+    python -m microforce.estimate.figures
 
 The same scenarios and seeds as tests/unit/test_estimator.py, which asserts the thresholds;
 this prints the measured values (about 15 s):
@@ -26,11 +26,11 @@ import numpy as np
 import numpy.typing as npt
 from scipy import signal
 
-from acquire.frontend import FrontEnd, FrontEndConfig
-from acquire.profiles import Profile, parse_profile
-from bus.model import Model, paper_model
-from estimate.kalman import design
-from estimate.offline import estimate_arrays
+from microforce.acquire.frontend import FrontEnd, FrontEndConfig
+from microforce.acquire.profiles import Profile, parse_profile
+from microforce.bus.model import Model, paper_model
+from microforce.estimate.kalman import design
+from microforce.estimate.offline import estimate_arrays
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -22,12 +22,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bus.cli import parser_for
-from bus.errors import ConfigError, ModelError, RecordingError
-from bus.model import Model, load_model
-from bus.process import run_main
-from estimate.noise import input_moves
-from estimate.sysid import (
+from microforce.bus.cli import parser_for
+from microforce.bus.errors import ConfigError, ModelError, RecordingError
+from microforce.bus.model import Model, load_model
+from microforce.bus.process import run_main
+from microforce.estimate.noise import input_moves
+from microforce.estimate.sysid import (
     METHODS,
     Fit,
     Orders,
@@ -300,5 +300,5 @@ def main(argv: list[str] | None = None) -> int:
     return run_main("identify", lambda: run(parse_args(argv)))
 
 
-if __name__ == "__main__":  # pragma: no cover - `python -m estimate.identify`
+if __name__ == "__main__":  # pragma: no cover - `python -m microforce.estimate.identify`
     raise SystemExit(main())

@@ -32,8 +32,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy import linalg
 
-from bus.errors import ConfigError, ModelError
-from bus.model import Model
+from microforce.bus.errors import ConfigError, ModelError
+from microforce.bus.model import Model
 
 FloatArray = npt.NDArray[np.float64]
 MODES = ("force", "deflection")

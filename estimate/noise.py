@@ -29,8 +29,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy import signal, stats
 
-from bus.errors import ConfigError
-from estimate.sysid import Whiteness, whiteness_test
+from microforce.bus.errors import ConfigError
+from microforce.estimate.sysid import Whiteness, whiteness_test
 
 FloatArray = npt.NDArray[np.float64]
 SKEWNESS_MATERIAL = 0.1

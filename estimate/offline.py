@@ -22,9 +22,9 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from bus.errors import ConfigError
-from bus.model import Model
-from estimate.kalman import BlockLti, Design, KalmanRunner, design
+from microforce.bus.errors import ConfigError
+from microforce.bus.model import Model
+from microforce.estimate.kalman import BlockLti, Design, KalmanRunner, design
 
 FloatArray = npt.NDArray[np.float64]
 SMOOTHER_COV_TOL = 1e-12

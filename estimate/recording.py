@@ -20,14 +20,14 @@ from typing import Any
 
 import numpy as np
 
-from bus import keys
-from bus.errors import ConfigError, ModelError, RecordingError
-from bus.frame import Frame, decode_frame, encode_frame
-from bus.model import Model, model_from_json, paper_model
-from estimate.core import Rejection, SensorEstimator, derived_frame
-from estimate.kalman import design
-from estimate.offline import estimate_arrays
-from record.mcapio import (
+from microforce.bus import keys
+from microforce.bus.errors import ConfigError, ModelError, RecordingError
+from microforce.bus.frame import Frame, decode_frame, encode_frame
+from microforce.bus.model import Model, model_from_json, paper_model
+from microforce.estimate.core import Rejection, SensorEstimator, derived_frame
+from microforce.estimate.kalman import design
+from microforce.estimate.offline import estimate_arrays
+from microforce.record.mcapio import (
     MODEL_METADATA_PREFIX,
     RecordedMessage,
     SessionWriter,

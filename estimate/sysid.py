@@ -31,10 +31,10 @@ import numpy as np
 import numpy.typing as npt
 from scipy import signal, stats
 
-from bus.errors import ConfigError, RecordingError
-from bus.frame import FLAG_CLIPPED
-from bus.keys import parse_key
-from bus.model import Matrix, Model, Resonance, canonical_state_space, dominant_resonance
+from microforce.bus.errors import ConfigError, RecordingError
+from microforce.bus.frame import FLAG_CLIPPED
+from microforce.bus.keys import parse_key
+from microforce.bus.model import Matrix, Model, Resonance, canonical_state_space, dominant_resonance
 
 FloatArray = npt.NDArray[np.float64]
 METHODS = ("armax", "arx")
@@ -550,7 +550,7 @@ def _concatenate(
 
 def read_session(path: str | Path, sensor: str | None = None) -> SessionArrays:
     """The adc and truth streams of one sensor (default: the only one) as arrays."""
-    from record.mcapio import read_messages
+    from microforce.record.mcapio import read_messages
 
     path = Path(path)
     streams: dict[tuple[str, str], list[tuple[int, int, int, int, dict[str, FloatArray]]]] = {}

@@ -30,12 +30,17 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from bus import keys
-from bus.cli import parser_for
-from bus.errors import ConfigError, MicroforceError
-from bus.model import Model, load_model
-from bus.process import Stopper, run_main
-from bus.session import ZenohOptions, add_zenoh_arguments, open_session, zenoh_options_from_args
+from microforce.bus import keys
+from microforce.bus.cli import parser_for
+from microforce.bus.errors import ConfigError, MicroforceError
+from microforce.bus.model import Model, load_model
+from microforce.bus.process import Stopper, run_main
+from microforce.bus.session import (
+    ZenohOptions,
+    add_zenoh_arguments,
+    open_session,
+    zenoh_options_from_args,
+)
 
 log = logging.getLogger("microforce")
 DEFAULT_SAMPLES = 2500
@@ -188,7 +193,7 @@ def offline_offset(
     model: Model, v_in_v: np.ndarray, v_out_v: np.ndarray, *, first: int, samples: int
 ) -> dict[str, float]:
     """The force offset: the mean estimated force over samples first..first+samples."""
-    from estimate.offline import estimate_arrays
+    from microforce.estimate.offline import estimate_arrays
 
     if first + samples > v_in_v.size:
         raise ConfigError(
@@ -206,7 +211,7 @@ def offline_offset(
 
 def run(config: TareConfig) -> int:
     if config.recording is not None:
-        from estimate.sysid import read_session
+        from microforce.estimate.sysid import read_session
 
         assert config.model is not None  # checked in TareConfig
         model = load_model(config.model)
@@ -258,5 +263,5 @@ def main(argv: list[str] | None = None) -> int:
     return run_main("tare", lambda: run(parse_args(argv)))
 
 
-if __name__ == "__main__":  # pragma: no cover - `python -m estimate.tare`
+if __name__ == "__main__":  # pragma: no cover - `python -m microforce.estimate.tare`
     raise SystemExit(main())

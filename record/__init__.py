@@ -3,12 +3,12 @@
 `record.mcapio` is the small API every other package uses to write and read recordings;
 `record.load` reads one into numpy arrays (see `record.arrays`)::
 
-    import record
+    from microforce import record
     rec = record.load("session.mcap")
     adc = rec.stream("s1", "adc")
     adc.t_ns, adc.channels["v_out_v"], adc.frame_seq
 """
 
-from record.arrays import Recording, StreamArrays, load
+from microforce.record.arrays import Recording, StreamArrays, load
 
 __all__ = ["Recording", "StreamArrays", "load"]

@@ -1,7 +1,7 @@
-"""`python -m record`: the recorder (same as `microforce record`)."""
+"""`python -m microforce.record`: the recorder (same as `microforce record`)."""
 
 import sys
 
-from record.cli import main
+from microforce.record.cli import main
 
 sys.exit(main())

@@ -2,7 +2,7 @@
 
 ::
 
-    import record
+    from microforce import record
     rec = record.load("session.mcap")
     force = rec.stream("s1", "force")       # or rec["microforce/s1/force"]
     force.t_ns                              # int64, acquisition time of every sample
@@ -24,10 +24,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from bus import keys as keyspace
-from bus.errors import ConfigError, RecordingError
-from bus.model import Model, model_from_json
-from record.mcapio import MODEL_METADATA_PREFIX, read_messages, read_metadata
+from microforce.bus import keys as keyspace
+from microforce.bus.errors import ConfigError, RecordingError
+from microforce.bus.model import Model, model_from_json
+from microforce.record.mcapio import MODEL_METADATA_PREFIX, read_messages, read_metadata
 
 
 @dataclass(frozen=True, eq=False)

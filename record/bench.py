@@ -36,15 +36,15 @@ from typing import Any
 import zenoh
 from mcap.writer import CompressionType, Writer
 
-from bus import keys
-from bus.cli import parser_for
-from bus.frame import FIXED_HEADER, encode_frame
-from bus.localrouter import local_router
-from bus.process import host_name, stop_child
-from bus.session import ZenohOptions, flush, open_session
-from bus.status import decode_status
-from record.mcapio import read_messages
-from record.replay import matched
+from microforce.bus import keys
+from microforce.bus.cli import parser_for
+from microforce.bus.frame import FIXED_HEADER, encode_frame
+from microforce.bus.localrouter import local_router
+from microforce.bus.process import host_name, stop_child
+from microforce.bus.session import ZenohOptions, flush, open_session
+from microforce.bus.status import decode_status
+from microforce.record.mcapio import read_messages
+from microforce.record.replay import matched
 
 RATE_HZ = 25_000
 GOAL_STREAMS = 400
@@ -62,8 +62,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
 
 
 def frame_pool(frame_samples: int) -> list[bytes]:
-    from acquire.frontend import FrontEnd, FrontEndConfig
-    from acquire.profiles import parse_profile
+    from microforce.acquire.frontend import FrontEnd, FrontEndConfig
+    from microforce.acquire.profiles import parse_profile
 
     front = FrontEnd(
         FrontEndConfig(
@@ -109,8 +109,8 @@ def baseline(payloads: list[bytes], frame_samples: int, secs: float, compression
 def core_rate(payloads: list[bytes], frame_samples: int, secs: float, workdir: Path) -> float:
     """The recorder's own code (validate, count, write) on the same payloads, in-process,
     to a file: samples/s without Zenoh, the router or the publisher sharing the CPU."""
-    from bus.status import StatusBoard
-    from record.recorder import Recorder, SegmentedWriter
+    from microforce.bus.status import StatusBoard
+    from microforce.record.recorder import Recorder, SegmentedWriter
 
     writer = SegmentedWriter(workdir / "core.mcap", run_metadata={}, chunk_size=256 << 10)
     recorder = Recorder(writer, StatusBoard("record"))
@@ -139,7 +139,7 @@ def run(argv: list[str]) -> dict[str, Any]:
     published: dict[str, int] = {}
     with local_router() as endpoint:
         recorder = subprocess.Popen(
-            [sys.executable, "-m", "bus.cli", "record", "-o", str(output), "--connect",
+            [sys.executable, "-m", "microforce", "record", "-o", str(output), "--connect",
              endpoint, "--key", f"{keys.ROOT}/*/adc", "--compression", args.compression],
             stdin=subprocess.DEVNULL,
             stderr=open(workdir / "record.err", "wb"),  # noqa: SIM115 - closed with the process

@@ -41,23 +41,23 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from bus import keys
-from bus.cli import parser_for
-from bus.errors import ConfigError
-from bus.localrouter import free_port, local_router
-from bus.session import ZenohOptions, open_session
-from record.mcapio import SessionWriter, read_messages
+from microforce.bus import keys
+from microforce.bus.cli import parser_for
+from microforce.bus.errors import ConfigError
+from microforce.bus.localrouter import free_port, local_router
+from microforce.bus.session import ZenohOptions, open_session
+from microforce.record.mcapio import SessionWriter, read_messages
 
 
 def make_recording(path: Path, secs: float) -> int:
     """A realistic recording of `secs` seconds; returns the frames per stream."""
-    from acquire.frontend import FrontEnd, FrontEndConfig
-    from acquire.profiles import parse_profile
+    from microforce.acquire.frontend import FrontEnd, FrontEndConfig
+    from microforce.acquire.profiles import parse_profile
 
     front = FrontEnd(
         FrontEndConfig(voltage=parse_profile("step:15@0.05"), seed=1), start_ns=time.time_ns()
     )
-    from bus.frame import encode_frame
+    from microforce.bus.frame import encode_frame
 
     count = round(secs * 100)
     next_status = None
@@ -134,7 +134,7 @@ def replay_once(
     gc.disable()
     receiver.start()
     proc = subprocess.run(
-        [sys.executable, "-m", "bus.cli", "replay", str(path), "--key-prefix", prefix,
+        [sys.executable, "-m", "microforce", "replay", str(path), "--key-prefix", prefix,
          "--speed", str(speed), "--no-progress", *network],
         stdin=subprocess.DEVNULL, capture_output=True, timeout=600, check=False,
     )  # fmt: skip

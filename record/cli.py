@@ -36,13 +36,18 @@ from typing import Any
 import zenoh
 from mcap.writer import CompressionType
 
-from bus import keys
-from bus.cli import parser_for
-from bus.errors import ConfigError, RecordingError
-from bus.process import Deadline, Stopper, host_name, liveliness_token, run_main
-from bus.session import ZenohOptions, add_zenoh_arguments, open_session, zenoh_options_from_args
-from bus.status import StatusBoard, StatusPublisher
-from record.recorder import Recorder, Rotation, SegmentedWriter, parse_size
+from microforce.bus import keys
+from microforce.bus.cli import parser_for
+from microforce.bus.errors import ConfigError, RecordingError
+from microforce.bus.process import Deadline, Stopper, host_name, liveliness_token, run_main
+from microforce.bus.session import (
+    ZenohOptions,
+    add_zenoh_arguments,
+    open_session,
+    zenoh_options_from_args,
+)
+from microforce.bus.status import StatusBoard, StatusPublisher
+from microforce.record.recorder import Recorder, Rotation, SegmentedWriter, parse_size
 
 log = logging.getLogger("microforce")
 PROCESS = "record"

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from bus.cli import parser_for
-from bus.errors import ConfigError, RecordingError
-from bus.process import run_main
-from record.arrays import Recording, StreamArrays, load
+from microforce.bus.cli import parser_for
+from microforce.bus.errors import ConfigError, RecordingError
+from microforce.bus.process import run_main
+from microforce.record.arrays import Recording, StreamArrays, load
 
 FORMATS = (".npz", ".csv")
 

@@ -16,7 +16,7 @@ summary: every message up to that flush stays readable here and by any MCAP read
 
 Reading::
 
-    from record.mcapio import read_messages, read_metadata
+    from microforce.record.mcapio import read_messages, read_metadata
     for message in read_messages("session.mcap", keys=["microforce/s1/force"]):
         frame = message.frame()          # a bus.Frame
 """
@@ -60,9 +60,9 @@ from mcap.records import (
 )
 from mcap.writer import CompressionType
 
-from bus import frame as wire
-from bus.errors import FrameError, RecordingError
-from bus.frame import Frame, decode_frame
+from microforce.bus import frame as wire
+from microforce.bus.errors import FrameError, RecordingError
+from microforce.bus.frame import Frame, decode_frame
 
 ZSTD_LEVEL = 1
 

@@ -24,11 +24,11 @@ from typing import Any
 
 from mcap.writer import CompressionType
 
-from bus import keys
-from bus.errors import ConfigError, FrameError, RecordingError
-from bus.frame import decode_frame
-from bus.status import StatusBoard, StreamStats
-from record.mcapio import MCAP_MAGIC, RUN_METADATA, STATS_METADATA, SessionWriter
+from microforce.bus import keys
+from microforce.bus.errors import ConfigError, FrameError, RecordingError
+from microforce.bus.frame import decode_frame
+from microforce.bus.status import StatusBoard, StreamStats
+from microforce.record.mcapio import MCAP_MAGIC, RUN_METADATA, STATS_METADATA, SessionWriter
 
 log = logging.getLogger("microforce")
 

@@ -36,11 +36,11 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
-from bus.cli import parser_for
-from bus.errors import ConfigError, FrameError, RecordingError
-from bus.frame import decode_frame
-from bus.process import run_main
-from record.mcapio import FRAME_ENCODING, MCAP_MAGIC
+from microforce.bus.cli import parser_for
+from microforce.bus.errors import ConfigError, FrameError, RecordingError
+from microforce.bus.frame import decode_frame
+from microforce.bus.process import run_main
+from microforce.record.mcapio import FRAME_ENCODING, MCAP_MAGIC
 
 log = logging.getLogger("microforce")
 RECORD_HEAD = struct.Struct("<BQ")

@@ -53,21 +53,27 @@ from typing import Any
 
 import zenoh
 
-from bus import keys
-from bus.cli import parser_for
-from bus.errors import ConfigError, RecordingError
-from bus.frame import FIXED_HEADER, SENSOR_PATTERN
-from bus.process import Deadline, Stopper, liveliness_token, run_main
-from bus.session import (
+from microforce.bus import keys
+from microforce.bus.cli import parser_for
+from microforce.bus.errors import ConfigError, RecordingError
+from microforce.bus.frame import FIXED_HEADER, SENSOR_PATTERN
+from microforce.bus.process import Deadline, Stopper, liveliness_token, run_main
+from microforce.bus.session import (
     ZenohOptions,
     add_zenoh_arguments,
     flush,
     open_session,
     zenoh_options_from_args,
 )
-from bus.status import SCHEMA as STATUS_SCHEMA
-from bus.status import StatusBoard, StatusPublisher, StreamStats
-from record.mcapio import FRAME_ENCODING, RecordedMessage, RecordingInfo, read_info, read_messages
+from microforce.bus.status import SCHEMA as STATUS_SCHEMA
+from microforce.bus.status import StatusBoard, StatusPublisher, StreamStats
+from microforce.record.mcapio import (
+    FRAME_ENCODING,
+    RecordedMessage,
+    RecordingInfo,
+    read_info,
+    read_messages,
+)
 
 log = logging.getLogger("microforce")
 PROCESS = "replay"

@@ -18,7 +18,7 @@ from typing import Any
 
 import pytest
 
-from bus.localrouter import free_port, port_open
+from microforce.bus.localrouter import free_port, port_open
 
 __all__ = ["free_port", "port_open"]  # re-exported: tests import them from here
 
@@ -88,7 +88,7 @@ class Launcher:
         index = len(self.procs)
         name = f"{index}-{args[0] if args else 'cmd'}"
         out, err = self.tmp_path / f"{name}.out", self.tmp_path / f"{name}.err"
-        argv = [PYTHON, "-m", "bus.cli", *args]
+        argv = [PYTHON, "-m", "microforce", *args]
         with open(out, "wb") as out_f, open(err, "wb") as err_f:
             popen = subprocess.Popen(
                 argv,
@@ -105,7 +105,7 @@ class Launcher:
     def run(self, *args: str, timeout_secs: float = 60.0) -> subprocess.CompletedProcess[str]:
         """Run a command to completion (bounded) and return its output."""
         return subprocess.run(
-            [PYTHON, "-m", "bus.cli", *args],
+            [PYTHON, "-m", "microforce", *args],
             capture_output=True,
             text=True,
             timeout=timeout_secs,

@@ -1,5 +1,5 @@
 import sys
 
-from visualize.cli import main
+from microforce.visualize.cli import main
 
 sys.exit(main())

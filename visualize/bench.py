@@ -26,11 +26,11 @@ from typing import Any
 
 import numpy as np
 
-from bus.cli import parser_for
-from bus.process import Deadline, stop_child
-from visualize.core import SessionView, ViewConfig
-from visualize.synthetic import FrameSet, StandInSession
-from visualize.viewer import RerunOutput, Sinks
+from microforce.bus.cli import parser_for
+from microforce.bus.process import Deadline, stop_child
+from microforce.visualize.core import SessionView, ViewConfig
+from microforce.visualize.synthetic import FrameSet, StandInSession
+from microforce.visualize.viewer import RerunOutput, Sinks
 
 
 def _frames(seconds: float) -> list[FrameSet]:
@@ -102,7 +102,7 @@ def _cpu_secs(pid: int) -> float | None:
 def _start(*args: str, log: Path) -> subprocess.Popen[bytes]:
     with open(log, "wb") as err:
         return subprocess.Popen(
-            [sys.executable, "-m", "bus.cli", *args],
+            [sys.executable, "-m", "microforce", *args],
             stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL,
             stderr=err,
@@ -117,10 +117,10 @@ def live(seconds: float, directory: Path) -> dict[str, Any]:
     """The real processes at 25 kHz for `seconds`; the visualiser's drops, memory, CPU."""
     import zenoh
 
-    from bus import keys
-    from bus.localrouter import free_port
-    from bus.session import ZenohOptions, open_session
-    from bus.status import decode_status
+    from microforce.bus import keys
+    from microforce.bus.localrouter import free_port
+    from microforce.bus.session import ZenohOptions, open_session
+    from microforce.bus.status import decode_status
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     procs: list[subprocess.Popen[bytes]] = []
@@ -192,7 +192,7 @@ def live(seconds: float, directory: Path) -> dict[str, Any]:
             _stop(proc)
     return {
         "live_secs": seconds,
-        "live_estimator": "estimate.cli" if estimator else "none (adc and truth only)",
+        "live_estimator": "microforce.estimate.cli" if estimator else "none (adc and truth only)",
         "live_frames_seen": {k: v.get("frames") for k, v in streams.items()},
         "live_dropped_frames": sum(v.get("lost_frames", 0) for v in streams.values()),
         "live_rss_start_mib": round(rss[1] if len(rss) > 1 else float("nan"), 1),

@@ -30,16 +30,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bus import keys
-from bus.cli import parser_for
-from bus.errors import ConfigError, FrameError, MicroforceError
-from bus.frame import FLAG_CLIPPED, Frame, decode_frame
-from bus.model import Model, load_model, model_from_json
-from bus.process import Deadline, Stopper, has_display, liveliness_token, run_main
-from bus.session import ZenohOptions, add_zenoh_arguments, open_session, zenoh_options_from_args
-from bus.status import StatusBoard, StatusPublisher, decode_status
-from visualize.core import STREAM_CHANNELS, SessionView, ViewConfig
-from visualize.viewer import RerunOutput, Sinks
+from microforce.bus import keys
+from microforce.bus.cli import parser_for
+from microforce.bus.errors import ConfigError, FrameError, MicroforceError
+from microforce.bus.frame import FLAG_CLIPPED, Frame, decode_frame
+from microforce.bus.model import Model, load_model, model_from_json
+from microforce.bus.process import Deadline, Stopper, has_display, liveliness_token, run_main
+from microforce.bus.session import (
+    ZenohOptions,
+    add_zenoh_arguments,
+    open_session,
+    zenoh_options_from_args,
+)
+from microforce.bus.status import StatusBoard, StatusPublisher, decode_status
+from microforce.visualize.core import STREAM_CHANNELS, SessionView, ViewConfig
+from microforce.visualize.viewer import RerunOutput, Sinks
 
 log = logging.getLogger("microforce")
 NAME = "visualize"
@@ -440,7 +445,7 @@ class Visualiser:
 
 
 def recorded_models(path: Path) -> dict[str, Model]:
-    from record.mcapio import MODEL_METADATA_PREFIX, read_metadata
+    from microforce.record.mcapio import MODEL_METADATA_PREFIX, read_metadata
 
     models: dict[str, Model] = {}
     for name, record in read_metadata(path).items():
@@ -454,7 +459,7 @@ def recorded_models(path: Path) -> dict[str, Model]:
 
 
 def run_recording(config: VisualizeConfig, output: RerunOutput, stopper: Stopper) -> Visualiser:
-    from record.mcapio import read_messages
+    from microforce.record.mcapio import read_messages
 
     assert config.input is not None
     models = recorded_models(config.input)
@@ -599,7 +604,7 @@ def run(config: VisualizeConfig) -> int:
         if sinks.save is not None and temp_rrd is None:
             log.info("saved %s", sinks.save)
         if config.screenshot is not None:
-            from visualize.screenshot import screenshot
+            from microforce.visualize.screenshot import screenshot
 
             assert sinks.save is not None
             screenshot(

@@ -39,9 +39,9 @@ import numpy as np
 import numpy.typing as npt
 from scipy import signal
 
-from bus.errors import ConfigError
-from bus.frame import Frame
-from bus.model import Model, paper_model
+from microforce.bus.errors import ConfigError
+from microforce.bus.frame import Frame
+from microforce.bus.model import Model, paper_model
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]

@@ -32,10 +32,10 @@ import numpy as np
 import numpy.typing as npt
 from scipy import signal
 
-from bus.cli import parser_for
-from bus.errors import ConfigError, ModelError
-from bus.model import Model, load_model, model_from_json, paper_model
-from bus.process import run_main
+from microforce.bus.cli import parser_for
+from microforce.bus.errors import ConfigError, ModelError
+from microforce.bus.model import Model, load_model, model_from_json, paper_model
+from microforce.bus.process import run_main
 
 FloatArray = npt.NDArray[np.float64]
 DEFAULT_CUTOFFS_HZ = (100.0, 200.0, 300.0, 500.0, 1000.0, 2000.0, 3000.0)
@@ -263,7 +263,7 @@ def _static_window(
 
 
 def _detect_step(v_in_v: FloatArray) -> int | None:
-    from estimate.noise import input_moves
+    from microforce.estimate.noise import input_moves
 
     if not input_moves(v_in_v):
         return None
@@ -296,7 +296,7 @@ def compute(
 
     Noise reduction = static noise of the measurement / static noise of the Kalman estimate.
     """
-    from estimate.offline import estimate_arrays
+    from microforce.estimate.offline import estimate_arrays
 
     rate_hz = 1.0 / model.period_s
     n = int(v_in_v.size)
@@ -648,7 +648,7 @@ docs/calibration.md.</p>
 # --- the command -----------------------------------------------------------------------------
 def recording_model(path: Path, sensor: str) -> Model | None:
     """The model stored in the recording's metadata for `sensor`, if any."""
-    from record.mcapio import MODEL_METADATA_PREFIX, read_metadata
+    from microforce.record.mcapio import MODEL_METADATA_PREFIX, read_metadata
 
     record = read_metadata(path).get(MODEL_METADATA_PREFIX + sensor)
     if record is None or "json" not in record:
@@ -657,7 +657,7 @@ def recording_model(path: Path, sensor: str) -> Model | None:
 
 
 def run(config: ReportConfig) -> int:
-    from estimate.sysid import read_session
+    from microforce.estimate.sysid import read_session
 
     session = read_session(config.recording, config.sensor)
     if session.clipped_frames:
@@ -709,5 +709,5 @@ def main(argv: list[str] | None = None) -> int:
     return run_main("report", lambda: run(parse_args(argv)))
 
 
-if __name__ == "__main__":  # pragma: no cover - `python -m visualize.report`
+if __name__ == "__main__":  # pragma: no cover - `python -m microforce.visualize.report`
     raise SystemExit(main())

@@ -12,10 +12,10 @@ import subprocess
 import time
 from pathlib import Path
 
-from bus.errors import ConfigError
-from bus.localrouter import free_port, port_open
-from bus.process import stop_child
-from visualize.viewer import rerun_executable
+from microforce.bus.errors import ConfigError
+from microforce.bus.localrouter import free_port, port_open
+from microforce.bus.process import stop_child
+from microforce.visualize.viewer import rerun_executable
 
 log = logging.getLogger("microforce")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from acquire.frontend import FrontEnd, FrontEndConfig
-from acquire.profiles import parse_profile
-from bus import keys
-from bus.frame import Frame, encode_frame
-from bus.status import SCHEMA
+from microforce.acquire.frontend import FrontEnd, FrontEndConfig
+from microforce.acquire.profiles import parse_profile
+from microforce.bus import keys
+from microforce.bus.frame import Frame, encode_frame
+from microforce.bus.status import SCHEMA
 
 STANDIN_SIGMA_M = 1e-8
 STANDIN_SIGMA_N = 3e-5
@@ -110,7 +110,7 @@ def write_session(
 
     Returns every FrameSet written (tests compare against them).
     """
-    from record.mcapio import SessionWriter
+    from microforce.record.mcapio import SessionWriter
 
     sessions = [
         StandInSession(s, seed=seed + i, voltage=voltage, force=force)

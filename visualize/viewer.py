@@ -30,8 +30,8 @@ import numpy.typing as npt
 import rerun as rr
 import rerun.blueprint as rrb
 
-from bus.errors import ConfigError
-from visualize.core import BarUpdate, Column
+from microforce.bus.errors import ConfigError
+from microforce.visualize.core import BarUpdate, Column
 
 TIMELINE = "acquisition_time"
 APPLICATION_ID = "microforce"

@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from acquire.frontend import FrontEnd, FrontEndConfig
-from acquire.profiles import parse_profile
-from bus import keys
-from bus.frame import Frame, encode_frame
-from bus.model import model_from_json, paper_model
-from estimate.offline import estimate_arrays
-from record.mcapio import SessionWriter, read_messages, read_metadata
+from microforce.acquire.frontend import FrontEnd, FrontEndConfig
+from microforce.acquire.profiles import parse_profile
+from microforce.bus import keys
+from microforce.bus.frame import Frame, encode_frame
+from microforce.bus.model import model_from_json, paper_model
+from microforce.estimate.offline import estimate_arrays
+from microforce.record.mcapio import SessionWriter, read_messages, read_metadata
 from tests.conftest import Launcher, Router, wait_until
 
 pytestmark = pytest.mark.e2e

@@ -10,13 +10,13 @@ import pytest
 import zenoh
 from numpy.testing import assert_allclose
 
-from acquire.profiles import parse_profile
-from bus import keys
-from bus.model import load_model, paper_model
-from bus.session import ZenohOptions, open_session
-from bus.status import decode_status
-from estimate.sysid import read_session
-from record.mcapio import read_messages
+from microforce.acquire.profiles import parse_profile
+from microforce.bus import keys
+from microforce.bus.model import load_model, paper_model
+from microforce.bus.session import ZenohOptions, open_session
+from microforce.bus.status import decode_status
+from microforce.estimate.sysid import read_session
+from microforce.record.mcapio import read_messages
 from tests.conftest import Launcher, Router, wait_until
 from tests.unit.test_identify import first_peak_and_frequency, write_recording
 

@@ -15,12 +15,12 @@ import pytest
 import zenoh
 from mcap.stream_reader import StreamReader
 
-from bus import keys
-from bus.frame import Frame, encode_frame
-from bus.process import host_name
-from bus.session import ZenohOptions, open_session
-from bus.status import decode_status
-from record.mcapio import SessionWriter, read_messages, read_summary
+from microforce.bus import keys
+from microforce.bus.frame import Frame, encode_frame
+from microforce.bus.process import host_name
+from microforce.bus.session import ZenohOptions, open_session
+from microforce.bus.status import decode_status
+from microforce.record.mcapio import SessionWriter, read_messages, read_summary
 from tests.conftest import ROOT, Launcher, Proc, Router, require_tool, wait_until
 
 pytestmark = pytest.mark.e2e

@@ -8,10 +8,10 @@ from pathlib import Path
 import pytest
 from numpy.testing import assert_allclose
 
-from acquire.profiles import parse_profile
+from microforce.acquire.profiles import parse_profile
+from microforce.visualize.report import FIGURES
 from tests.conftest import Launcher
 from tests.unit.test_identify import write_recording
-from visualize.report import FIGURES
 
 pytestmark = pytest.mark.e2e
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

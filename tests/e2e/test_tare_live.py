@@ -10,11 +10,11 @@ import pytest
 import zenoh
 from numpy.testing import assert_allclose
 
-from bus import keys
-from bus.model import load_model, paper_model
-from bus.session import ZenohOptions, open_session
-from bus.status import decode_status
-from record.mcapio import read_messages
+from microforce.bus import keys
+from microforce.bus.model import load_model, paper_model
+from microforce.bus.session import ZenohOptions, open_session
+from microforce.bus.status import decode_status
+from microforce.record.mcapio import read_messages
 from tests.conftest import Launcher, Router, wait_until
 
 pytestmark = pytest.mark.e2e

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 from numpy.testing import assert_array_equal
 
-from bus.model import paper_model
+from microforce.bus.model import paper_model
+from microforce.visualize.synthetic import FrameSet, read_rrd, write_session
+from microforce.visualize.viewer import rerun_executable
 from tests.conftest import Launcher
-from visualize.synthetic import FrameSet, read_rrd, write_session
-from visualize.viewer import rerun_executable
 
 pytestmark = pytest.mark.e2e
 MESA_ICDS = (
@@ -202,7 +202,7 @@ def test_no_display_and_nowhere_to_show_is_a_one_line_error(tmp_path: Path) -> N
 
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     result = subprocess.run(
-        [sys.executable, "-m", "bus.cli", "visualize"],
+        [sys.executable, "-m", "microforce", "visualize"],
         capture_output=True,
         text=True,
         timeout=30,

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from bus import keys
-from bus.frame import decode_frame
-from bus.session import ZenohOptions, open_session
-from bus.status import decode_status
+from microforce.bus import keys
+from microforce.bus.frame import decode_frame
+from microforce.bus.session import ZenohOptions, open_session
+from microforce.bus.status import decode_status
 from tests.conftest import Launcher, Router
 
 pytestmark = pytest.mark.integration

@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 import zenoh
 
-from acquire.frontend import FrontEnd, FrontEndConfig
-from acquire.profiles import parse_profile
-from bus import keys
-from bus.frame import FLAG_CLIPPED, Frame, decode_frame, encode_frame
-from bus.model import model_from_json
-from bus.session import ZenohOptions, open_session
-from bus.status import decode_status
+from microforce.acquire.frontend import FrontEnd, FrontEndConfig
+from microforce.acquire.profiles import parse_profile
+from microforce.bus import keys
+from microforce.bus.frame import FLAG_CLIPPED, Frame, decode_frame, encode_frame
+from microforce.bus.model import model_from_json
+from microforce.bus.session import ZenohOptions, open_session
+from microforce.bus.status import decode_status
 from tests.conftest import Launcher, Router, wait_until
 
 pytestmark = pytest.mark.integration

@@ -12,9 +12,9 @@ import time
 import pytest
 import zenoh
 
-from bus import keys
-from bus.frame import decode_frame
-from bus.session import ZenohOptions, open_session
+from microforce.bus import keys
+from microforce.bus.frame import decode_frame
+from microforce.bus.session import ZenohOptions, open_session
 from tests.conftest import Launcher, Router
 
 pytestmark = pytest.mark.integration

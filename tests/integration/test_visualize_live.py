@@ -10,12 +10,12 @@ from typing import Any
 import pytest
 import zenoh
 
-from bus import keys
-from bus.frame import encode_frame
-from bus.session import ZenohOptions, open_session
-from bus.status import decode_status
+from microforce.bus import keys
+from microforce.bus.frame import encode_frame
+from microforce.bus.session import ZenohOptions, open_session
+from microforce.bus.status import decode_status
+from microforce.visualize.synthetic import StandInSession, read_rrd
 from tests.conftest import Launcher, Router, wait_until
-from visualize.synthetic import StandInSession, read_rrd
 
 pytestmark = pytest.mark.integration
 

@@ -98,7 +98,7 @@ class Lab:
 
     def start(self, host: str, *args: str) -> Proc:
         """`microforce ARGS...` in `host`."""
-        return self.start_argv(host, [PYTHON, "-m", "bus.cli", *args], label=args[0])
+        return self.start_argv(host, [PYTHON, "-m", "microforce", *args], label=args[0])
 
     def run(
         self, host: str, argv: list[str], *, timeout_secs: float = 60.0
@@ -115,7 +115,7 @@ class Lab:
     def microforce(
         self, host: str, *args: str, timeout_secs: float = 60.0
     ) -> subprocess.CompletedProcess[str]:
-        return self.run(host, [PYTHON, "-m", "bus.cli", *args], timeout_secs=timeout_secs)
+        return self.run(host, [PYTHON, "-m", "microforce", *args], timeout_secs=timeout_secs)
 
     def port_open(self, host: str, address: str, port: int) -> bool:
         """Whether `host` can open a TCP connection to address:port (bounded, ~0.5 s)."""

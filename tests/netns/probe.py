@@ -19,11 +19,11 @@ import time
 import numpy as np
 import zenoh
 
-from bus import keys
-from bus.errors import FrameError
-from bus.frame import Frame, decode_frame, encode_frame
-from bus.process import Deadline, Stopper, run_main
-from bus.session import add_zenoh_arguments, flush, open_session, zenoh_options_from_args
+from microforce.bus import keys
+from microforce.bus.errors import FrameError
+from microforce.bus.frame import Frame, decode_frame, encode_frame
+from microforce.bus.process import Deadline, Stopper, run_main
+from microforce.bus.session import add_zenoh_arguments, flush, open_session, zenoh_options_from_args
 
 
 def _sub(args: argparse.Namespace) -> int:

@@ -71,7 +71,7 @@ def _has_estimate() -> bool:
     if not (ROOT / "estimate" / "cli.py").is_file():
         return False
     result = subprocess.run(
-        [PYTHON, "-m", "bus.cli", "estimate", "--help"],
+        [PYTHON, "-m", "microforce", "estimate", "--help"],
         capture_output=True,
         timeout=30,
         cwd=ROOT,

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from acquire.profiles import parse_profile
-from bus.errors import ConfigError
-from bus.model import load_model, paper_model
-from estimate.characterize import CharacterizeConfig, characterize_recording, run
-from estimate.noise import channel_noise, characterize_arrays
+from microforce.acquire.profiles import parse_profile
+from microforce.bus.errors import ConfigError
+from microforce.bus.model import load_model, paper_model
+from microforce.estimate.characterize import CharacterizeConfig, characterize_recording, run
+from microforce.estimate.noise import channel_noise, characterize_arrays
 from tests.unit.test_identify import write_recording
 
 pytestmark = pytest.mark.unit

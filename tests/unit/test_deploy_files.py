@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from bus.cli import COMMANDS
-from bus.errors import ConfigError
-from bus.frame import Frame, encode_frame
-from bus.session import RECONNECT_RETRY, ZenohOptions, zenoh_config
-from deploy import launch, status, zenoh_cli_codec
+from microforce.bus.cli import COMMANDS
+from microforce.bus.errors import ConfigError
+from microforce.bus.frame import Frame, encode_frame
+from microforce.bus.session import RECONNECT_RETRY, ZenohOptions, zenoh_config
+from microforce.deploy import launch, status, zenoh_cli_codec
 
 pytestmark = pytest.mark.unit
 ROOT = Path(__file__).resolve().parents[2]
@@ -121,7 +121,7 @@ def test_the_example_deployment_gives_every_host_its_processes_with_endpoints() 
     for host in data["hosts"]:
         for spec in launch.host_processes(path, data, host):
             argv = list(spec.argv)
-            command = argv[3] if argv[1:3] == ["-m", "bus.cli"] else argv[0]
+            command = argv[3] if argv[1:3] == ["-m", "microforce"] else argv[0]
             seen.add(command)
             assert "{" not in " ".join(argv)
             if command != "router":

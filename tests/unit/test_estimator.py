@@ -10,11 +10,11 @@ from filterpy.kalman import KalmanFilter
 from numpy.testing import assert_allclose
 from scipy import signal
 
-from acquire.profiles import Profile
-from bus.model import paper_model
-from estimate.figures import simulate
-from estimate.kalman import BlockLti, Design, KalmanRunner, design
-from estimate.offline import estimate_arrays
+from microforce.acquire.profiles import Profile
+from microforce.bus.model import paper_model
+from microforce.estimate.figures import simulate
+from microforce.estimate.kalman import BlockLti, Design, KalmanRunner, design
+from microforce.estimate.offline import estimate_arrays
 
 pytestmark = pytest.mark.unit
 FloatArray = npt.NDArray[np.float64]

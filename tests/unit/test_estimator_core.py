@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from acquire.frontend import FrontEnd, FrontEndConfig
-from acquire.profiles import parse_profile
-from bus.frame import FLAG_CLIPPED, Frame, decode_frame, encode_frame
-from bus.model import paper_model
-from estimate.core import Estimates, Rejection, new_estimator
+from microforce.acquire.frontend import FrontEnd, FrontEndConfig
+from microforce.acquire.profiles import parse_profile
+from microforce.bus.frame import FLAG_CLIPPED, Frame, decode_frame, encode_frame
+from microforce.bus.model import paper_model
+from microforce.estimate.core import Estimates, Rejection, new_estimator
 
 pytestmark = pytest.mark.unit
 

@@ -9,15 +9,15 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from acquire.frontend import FrontEnd, FrontEndConfig
-from acquire.profiles import parse_profile
-from bus import keys
-from bus.errors import RecordingError
-from bus.frame import FLAG_CLIPPED, Frame, encode_frame
-from bus.model import paper_model
-from estimate.offline import estimate_arrays
-from estimate.recording import reestimate
-from record.mcapio import SessionWriter, read_messages, read_metadata
+from microforce.acquire.frontend import FrontEnd, FrontEndConfig
+from microforce.acquire.profiles import parse_profile
+from microforce.bus import keys
+from microforce.bus.errors import RecordingError
+from microforce.bus.frame import FLAG_CLIPPED, Frame, encode_frame
+from microforce.bus.model import paper_model
+from microforce.estimate.offline import estimate_arrays
+from microforce.estimate.recording import reestimate
+from microforce.record.mcapio import SessionWriter, read_messages, read_metadata
 
 pytestmark = pytest.mark.unit
 

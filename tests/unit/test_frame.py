@@ -8,8 +8,15 @@ import numpy as np
 import pytest
 from numpy.testing import assert_array_equal
 
-import bus
-from bus.frame import FIXED_HEADER, FLAG_CLIPPED, MAX_SAMPLES, Frame, decode_frame, encode_frame
+from microforce import bus
+from microforce.bus.frame import (
+    FIXED_HEADER,
+    FLAG_CLIPPED,
+    MAX_SAMPLES,
+    Frame,
+    decode_frame,
+    encode_frame,
+)
 
 pytestmark = pytest.mark.unit
 

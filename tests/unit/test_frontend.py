@@ -7,10 +7,10 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy.signal import find_peaks
 
-from acquire.frontend import Adc, FrontEnd, FrontEndConfig
-from acquire.profiles import parse_profile
-from bus.frame import FLAG_CLIPPED
-from bus.model import paper_model
+from microforce.acquire.frontend import Adc, FrontEnd, FrontEndConfig
+from microforce.acquire.profiles import parse_profile
+from microforce.bus.frame import FLAG_CLIPPED
+from microforce.bus.model import paper_model
 
 pytestmark = pytest.mark.unit
 RATE_HZ = 25_000

@@ -10,16 +10,16 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy import signal
 
-from acquire.frontend import FrontEnd, FrontEndConfig
-from acquire.profiles import parse_profile
-from bus import keys
-from bus.errors import ConfigError
-from bus.frame import encode_frame
-from bus.model import load_model, paper_model
-from estimate.identify import IdentifyConfig, run_identification
-from estimate.offline import estimate_arrays
-from estimate.sysid import Orders, fit_armax, fit_arx, modal_realisation, read_session
-from record.mcapio import SessionWriter
+from microforce.acquire.frontend import FrontEnd, FrontEndConfig
+from microforce.acquire.profiles import parse_profile
+from microforce.bus import keys
+from microforce.bus.errors import ConfigError
+from microforce.bus.frame import encode_frame
+from microforce.bus.model import load_model, paper_model
+from microforce.estimate.identify import IdentifyConfig, run_identification
+from microforce.estimate.offline import estimate_arrays
+from microforce.estimate.sysid import Orders, fit_armax, fit_arx, modal_realisation, read_session
+from microforce.record.mcapio import SessionWriter
 
 pytestmark = pytest.mark.unit
 STEP_AT_S = 0.05
@@ -215,7 +215,7 @@ def test_a_prbs_or_a_chirp_identifies_the_cantilever_too(tmp_path: Path, profile
 def test_under_mismatch_only_the_identified_model_keeps_the_force_error_within_50_un(
     mismatched_step: Path,
 ) -> None:
-    from visualize.report import compute
+    from microforce.visualize.report import compute
 
     session = read_session(mismatched_step)
     identified = run_identification(IdentifyConfig(recording=mismatched_step)).model

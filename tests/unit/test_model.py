@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from bus.errors import ModelError
-from bus.model import load_model, model_from_dict, paper_model
+from microforce.bus.errors import ModelError
+from microforce.bus.model import load_model, model_from_dict, paper_model
 
 pytestmark = pytest.mark.unit
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from acquire.profiles import parse_profile
-from bus.errors import ConfigError
+from microforce.acquire.profiles import parse_profile
+from microforce.bus.errors import ConfigError
 
 pytestmark = pytest.mark.unit
 T = np.arange(0, 0.2, 4e-5)

@@ -10,21 +10,21 @@ import numpy as np
 import pytest
 from mcap.writer import Writer
 
-import record
-from bus.errors import ConfigError, RecordingError
-from bus.frame import Frame, encode_frame
-from bus.status import StatusBoard
-from record.cli import parse_args as parse_record_args
-from record.export import csv_path, write_csv, write_npz
-from record.mcapio import (
+from microforce import record
+from microforce.bus.errors import ConfigError, RecordingError
+from microforce.bus.frame import Frame, encode_frame
+from microforce.bus.status import StatusBoard
+from microforce.record.cli import parse_args as parse_record_args
+from microforce.record.export import csv_path, write_csv, write_npz
+from microforce.record.mcapio import (
     SessionWriter,
     read_messages,
     read_metadata,
     read_summary,
 )
-from record.recorder import Recorder, Rotation, SegmentedWriter, parse_size, segment_path
-from record.recover import recover
-from record.replay import Timeline, apply_command, by_publish_time
+from microforce.record.recorder import Recorder, Rotation, SegmentedWriter, parse_size, segment_path
+from microforce.record.recover import recover
+from microforce.record.replay import Timeline, apply_command, by_publish_time
 
 pytestmark = pytest.mark.unit
 PERIOD_NS = 40_000
@@ -219,7 +219,7 @@ def test_load_and_export_follow_the_interface_layout(tmp_path: Path) -> None:
 
 
 def test_replay_order_is_by_acquisition_time_and_keeps_each_stream_in_order() -> None:
-    from record.mcapio import RecordedMessage
+    from microforce.record.mcapio import RecordedMessage
 
     def message(key: str, publish_ms: int, index: int) -> RecordedMessage:
         return RecordedMessage(key, "x", bytes([index]), 0, publish_ms * 1_000_000, index)

@@ -6,12 +6,12 @@ from pathlib import Path
 
 import pytest
 
-from acquire.profiles import parse_profile
-from bus.errors import ConfigError
-from bus.model import paper_model
-from estimate.sysid import read_session
+from microforce.acquire.profiles import parse_profile
+from microforce.bus.errors import ConfigError
+from microforce.bus.model import paper_model
+from microforce.estimate.sysid import read_session
+from microforce.visualize.report import FIGURES, compute, render, write_html
 from tests.unit.test_identify import write_recording
-from visualize.report import FIGURES, compute, render, write_html
 
 pytestmark = pytest.mark.unit
 

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from acquire.profiles import parse_profile
-from bus.errors import ConfigError
-from bus.model import load_model, paper_model
-from estimate.offline import estimate_arrays
-from estimate.sysid import read_session
-from estimate.tare import TareConfig, run
+from microforce.acquire.profiles import parse_profile
+from microforce.bus.errors import ConfigError
+from microforce.bus.model import load_model, paper_model
+from microforce.estimate.offline import estimate_arrays
+from microforce.estimate.sysid import read_session
+from microforce.estimate.tare import TareConfig, run
 from tests.unit.test_identify import write_recording
 
 pytestmark = pytest.mark.unit

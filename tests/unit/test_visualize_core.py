@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-from bus.frame import Frame
-from bus.model import paper_model
-from visualize.core import (
+from microforce.bus.frame import Frame
+from microforce.bus.model import paper_model
+from microforce.visualize.core import (
     PENDING_FRAMES,
     SessionView,
     ViewConfig,
@@ -16,7 +16,7 @@ from visualize.core import (
     noise_histogram,
     noise_spectrum,
 )
-from visualize.synthetic import StandInSession
+from microforce.visualize.synthetic import StandInSession
 
 pytestmark = pytest.mark.unit
 PERIOD_NS = 40_000
