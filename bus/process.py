@@ -101,7 +101,8 @@ def configure_logging(process: str, *, verbose: bool = False) -> None:
 
 
 def run_main(process: str, body: Callable[[], int]) -> int:
-    """Run a command body; map our errors to a one-line message and exit status 2.
+    """Run a command body; map our errors to a one-line message and their exit status
+    (2 for a usage error, 1 for a runtime failure: `microforce.bus.errors`).
 
     StopRequested and KeyboardInterrupt are a normal stop (status 0). Only this function
     catches broadly, so each error is handled exactly once.
@@ -114,7 +115,7 @@ def run_main(process: str, body: Callable[[], int]) -> int:
         return 0
     except MicroforceError as error:
         print(f"microforce {process}: error: {error}", file=sys.stderr)
-        return 2
+        return error.exit_status
     except BrokenPipeError:  # stdout closed by a pager or `head`: not our error
         return 0
 

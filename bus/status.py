@@ -48,6 +48,7 @@ class StreamStats:
     lost_frames: int = 0
     out_of_order: int = 0
     rejected: int = 0
+    clock_steps: int = 0
     last_seq: int | None = None
     rejected_reasons: Counter[str] = field(default_factory=Counter)
     _window_samples: int = 0
@@ -56,6 +57,29 @@ class StreamStats:
 
     def observe(self, seq: int, n_samples: int) -> int:
         """Count a frame; return how many frames were missing before it (0 if none)."""
+        missing = self._sequence(seq)
+        self.frames += 1
+        self.samples += n_samples
+        self._window_samples += n_samples
+        return missing
+
+    def skip(self, seq: int) -> int:
+        """A frame that arrived but was rejected: its seq is no gap, its samples not counted."""
+        return self._sequence(seq)
+
+    def clock_step(self, seq: int, error_ns: int) -> None:
+        """The stream's clock stepped at `seq` (t0 off by half a frame or more)."""
+        self.clock_steps += 1
+        log.error(
+            "%s/%s: seq %d: t0 is %+.3f ms from where the stream was (the clock stepped)",
+            self.sensor,
+            self.name,
+            seq,
+            error_ns * 1e-6,
+        )
+
+    def _sequence(self, seq: int) -> int:
+        """Note `seq`; count and log a gap or a seq going back; return the frames missing."""
         missing = 0
         if self.last_seq is not None:
             expected = self.last_seq + 1
@@ -81,9 +105,6 @@ class StreamStats:
                     seq,
                 )
         self.last_seq = seq
-        self.frames += 1
-        self.samples += n_samples
-        self._window_samples += n_samples
         return missing
 
     def restart(self) -> None:
@@ -112,6 +133,7 @@ class StreamStats:
             "lost_frames": self.lost_frames,
             "out_of_order": self.out_of_order,
             "rejected": self.rejected,
+            "clock_steps": self.clock_steps,
             "rejected_reasons": dict(self.rejected_reasons),
             "last_seq": self.last_seq,
         }

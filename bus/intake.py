@@ -1,0 +1,234 @@
+"""Taking a frame in: decode it, check it against its key, place it in its stream, count it.
+
+Every consumer of frames (the estimator, the recorder, the visualiser, offline re-estimation,
+identification) takes each payload through the `Intake` of its stream, so a frame is judged
+the same way everywhere and every rejection is counted under one of the `REASONS`::
+
+    intake = Intake(board.sensor("s1").stream("adc", "in"), sensor="s1", require=ADC_CHANNELS)
+    accepted = intake.accept(payload)   # None: rejected, counted and logged
+    if accepted is not None:
+        accepted.frame, accepted.continuity.link, accepted.continuity.missing_samples
+
+The continuity rule (`Continuity`), by seq first: a frame follows the last one when its seq
+is the next and its t0 lies within half a frame of where the last one ended (a real front
+end stamps frames with a measured clock, so t0 jitters; a discrepancy of half a frame or more
+is a clock step, not jitter). A seq jump is a *gap*: its `missing_samples` counts the samples
+lost on the wire (frames × the last frame's length) and those of frames rejected in between,
+so a consumer can bridge a short gap or restart after a long one. A seq at or below the last
+one means the publisher restarted (or a replay looped): the stream starts afresh.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from microforce.bus.errors import FrameError
+from microforce.bus.frame import FLAG_CLIPPED, Frame, decode_frame
+from microforce.bus.status import StreamStats
+
+log = logging.getLogger("microforce")
+
+REASONS: dict[str, str] = {
+    "malformed": "the payload is not a valid microforce frame",
+    "sensor": "the frame's sensor is not the one its key names",
+    "time": "t0 is negative, or the frame's last sample lies beyond int64 ns",
+    "channels": "a channel this consumer needs is missing",
+    "period": "the sample period is not the model's",
+    "clipped": "FLAG_CLIPPED: a sample sat on an ADC rail (the values there are not the signal)",
+    "non_finite": "a NaN or infinite sample",
+}
+"""Every reason a frame can be rejected for, as counted in status (``rejected_reasons``)."""
+
+INT64_MAX = (1 << 63) - 1
+
+
+class Link(Enum):
+    """How a frame follows the last accepted frame of its stream."""
+
+    FIRST = "first"
+    """Nothing came before it (or the stream was restarted on purpose)."""
+    NEXT = "next"
+    """The very next frame: carry on."""
+    GAP = "gap"
+    """Frames were lost or rejected in between (`Continuity.missing_samples`)."""
+    BACK = "back"
+    """Its seq is at or below the last one: the publisher restarted, or a replay looped."""
+    CLOCK = "clock"
+    """Its seq is the next one, but its t0 is half a frame or more from where it should be."""
+
+
+@dataclass(frozen=True)
+class Continuity:
+    """How a frame follows the last accepted one, and what is missing between them."""
+
+    link: Link
+    missing_frames: int = 0
+    """Frames lost on the wire (seq jump) before this one."""
+    missing_samples: int = 0
+    """Samples between the last accepted frame's end and this one's start: lost ones plus
+    those of rejected frames (0 unless `link` is GAP)."""
+    t0_error_ns: int = 0
+    """This frame's t0 minus where it was expected (clock jitter, when `link` is NEXT)."""
+
+    @property
+    def follows(self) -> bool:
+        """Whether the state of a filter can be carried straight over to this frame."""
+        return self.link is Link.NEXT
+
+
+FIRST = Continuity(Link.FIRST)
+
+
+@dataclass(frozen=True)
+class Accepted:
+    """A frame an `Intake` accepted, with how it follows the last one."""
+
+    frame: Frame
+    continuity: Continuity
+
+
+class ContinuityTracker:
+    """The continuity rule for one stream: `place` every accepted frame, `skip` every frame
+    with a valid header that was rejected."""
+
+    def __init__(self) -> None:
+        self._last_seq: int | None = None  # of the last frame seen (accepted or skipped)
+        self._end_ns = 0  # where the last accepted frame ended
+        self._frame_samples = 0  # the last accepted frame's length
+        self._period_ns = 0
+        self._skipped_samples = 0  # lost or rejected since the last accepted frame
+
+    def reset(self) -> None:
+        """Start afresh: the next frame is FIRST (a seek, a loop, a reset on request)."""
+        self._last_seq = None
+        self._skipped_samples = 0
+
+    def skip(self, frame: Frame) -> None:
+        """A rejected frame: its samples (and any lost before it) are missing."""
+        last = self._last_seq
+        if last is None or frame.seq <= last:
+            self._last_seq = None  # nothing accepted to carry on from
+            return
+        self._skipped_samples += (frame.seq - last - 1) * self._frame_samples + frame.n_samples
+        self._last_seq = frame.seq
+
+    def place(self, frame: Frame) -> Continuity:
+        """How `frame` follows the last accepted one; it becomes the last one."""
+        last = self._last_seq
+        if last is None:
+            result = FIRST
+        elif frame.seq <= last:
+            result = Continuity(Link.BACK)
+        else:
+            lost = frame.seq - last - 1
+            missing = self._skipped_samples + lost * self._frame_samples
+            error_ns = frame.t0_ns - (self._end_ns + missing * self._period_ns)
+            half_frame_ns = max(1, self._frame_samples * self._period_ns // 2)
+            if abs(error_ns) >= half_frame_ns:
+                result = Continuity(Link.CLOCK, lost, missing, error_ns)
+            elif missing == 0:
+                result = Continuity(Link.NEXT, 0, 0, error_ns)
+            else:
+                result = Continuity(Link.GAP, lost, missing, error_ns)
+        self._last_seq = frame.seq
+        self._end_ns = frame.t0_ns + frame.n_samples * frame.period_ns
+        self._frame_samples = frame.n_samples
+        self._period_ns = frame.period_ns
+        self._skipped_samples = 0
+        return result
+
+
+class Intake:
+    """One stream of one sensor as a consumer takes it in: decode, check, place, count.
+
+    `require` names the channels this consumer needs; `period_ns` the sample period it
+    expects (None: any); `reject_clipped` and `require_finite` turn on those checks. A frame
+    failing any check is rejected: counted in `stats` under its reason, logged (one line),
+    and its samples are counted as missing before the next accepted frame.
+    """
+
+    def __init__(
+        self,
+        stats: StreamStats,
+        *,
+        sensor: str,
+        require: tuple[str, ...] = (),
+        period_ns: float | None = None,
+        period_tol_ns: float = 0.5,
+        reject_clipped: bool = False,
+        require_finite: bool = False,
+    ) -> None:
+        self.stats = stats
+        self.sensor = sensor
+        self.require = require
+        self.period_ns = period_ns
+        self.period_tol_ns = max(period_tol_ns, 1e-6 * (period_ns or 0.0))
+        self.reject_clipped = reject_clipped
+        self.require_finite = require_finite
+        self.tracker = ContinuityTracker()
+
+    def accept(self, payload: bytes | bytearray | memoryview) -> Accepted | None:
+        """Decode and accept one payload; None if it was rejected (counted and logged)."""
+        try:
+            frame = decode_frame(payload)
+        except FrameError as error:
+            self.stats.reject("malformed", str(error))
+            return None
+        return self.accept_frame(frame)
+
+    def accept_frame(self, frame: Frame) -> Accepted | None:
+        """Accept an already decoded frame (offline readers); None if it was rejected."""
+        if frame.sensor != self.sensor:
+            self.stats.reject(
+                "sensor",
+                f"seq {frame.seq}: a frame of sensor {frame.sensor!r} on {self.sensor}'s key",
+            )
+            return None
+        problem = self.problem(frame)
+        if problem is not None:
+            reason, detail = problem
+            self.stats.reject(reason, f"seq {frame.seq}: {detail}")
+            self.stats.skip(frame.seq)
+            self.tracker.skip(frame)
+            return None
+        self.stats.observe(frame.seq, frame.n_samples)
+        continuity = self.tracker.place(frame)
+        if continuity.link is Link.CLOCK:
+            self.stats.clock_step(frame.seq, continuity.t0_error_ns)
+        return Accepted(frame, continuity)
+
+    def problem(self, frame: Frame) -> tuple[str, str] | None:
+        """(reason, detail) of the first check `frame` fails, or None if it passes them all."""
+        if frame.t0_ns < 0 or frame.t0_ns + frame.duration_ns > INT64_MAX:
+            return "time", f"t0_ns {frame.t0_ns} + {frame.duration_ns} ns is outside 0..2^63-1"
+        channels = frame.channels
+        missing = [name for name in self.require if name not in channels]
+        if missing:
+            return "channels", f"no {' or '.join(missing)} channel (has {', '.join(channels)})"
+        if self.period_ns is not None and abs(frame.period_ns - self.period_ns) > (
+            self.period_tol_ns
+        ):
+            return "period", (
+                f"sample period {frame.period_ns} ns is not the expected {self.period_ns:g} ns"
+            )
+        if self.reject_clipped and frame.flags & FLAG_CLIPPED:
+            return "clipped", "FLAG_CLIPPED: an ADC input sat on a rail"
+        if self.require_finite:
+            for name in self.require or tuple(channels):
+                values = channels[name]
+                # A sum is finite when every sample is (or it overflowed: then look closer).
+                if not math.isfinite(float(np.add.reduce(values))):
+                    bad = int(np.count_nonzero(~np.isfinite(values)))
+                    if bad:
+                        return "non_finite", f"{bad} NaN/inf sample(s) in {name}"
+        return None
+
+    def restart(self) -> None:
+        """The next frame starts afresh on purpose (a replay's loop or seek, a reset)."""
+        self.tracker.reset()
+        self.stats.restart()
