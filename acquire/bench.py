@@ -32,7 +32,7 @@ from microforce.bus import keys
 from microforce.bus.frame import decode_frame, encode_frame
 from microforce.bus.localrouter import local_router
 from microforce.bus.session import ZenohOptions, open_session
-from microforce.bus.status import decode_status
+from microforce.bus.watch import StatusWatch
 
 RATE_HZ = 25_000
 
@@ -119,10 +119,10 @@ def zenoh_max_rate(endpoint: str, duration_secs: float) -> tuple[float, int]:
 
 
 def realtime_lateness(endpoint: str, seconds: float) -> dict[str, Any]:
-    with open_session(ZenohOptions(mode="client", connect=(endpoint,))) as session:
-        sub = session.declare_subscriber(
-            keys.status_key("s1", "acquire"), zenoh.handlers.FifoChannel(256)
-        )
+    with (
+        open_session(ZenohOptions(mode="client", connect=(endpoint,))) as session,
+        StatusWatch(session, keys.status_key("s1", "acquire")) as watch,
+    ):
         subprocess.run(
             [
                 sys.executable,
@@ -141,20 +141,17 @@ def realtime_lateness(endpoint: str, seconds: float) -> dict[str, Any]:
             timeout=seconds + 60,
             check=True,
         )
-        final: dict[str, Any] = {}
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline and final.get("state") != "finished":
-            sample = sub.try_recv()
-            if sample is None:
-                time.sleep(0.01)
-                continue
-            final = decode_status(sample.payload.to_bytes())
-    info = final.get("info", {})
+        final = watch.wait(
+            lambda w: s if (s := w.latest("acquire")) is not None and s.final else None,
+            timeout_secs=5,
+            what="acquire's final status",
+        )
+    adc = final.stream("adc")
     return {
-        "lateness_p50_ms": info.get("lateness_p50_ms"),
-        "lateness_p99_ms": info.get("lateness_p99_ms"),
-        "late_frames": info.get("late_frames"),
-        "realtime_frames": final.get("streams", {}).get("adc", {}).get("frames"),
+        "lateness_p50_ms": final.info.get("lateness_p50_ms"),
+        "lateness_p99_ms": final.info.get("lateness_p99_ms"),
+        "late_frames": final.info.get("late_frames"),
+        "realtime_frames": adc.frames if adc is not None else None,
     }
 
 

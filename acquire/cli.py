@@ -14,8 +14,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from microforce.acquire.frontend import NOISE_SHAPES, Adc, FrontEnd, FrontEndConfig
 from microforce.acquire.profiles import parse_profile
 from microforce.bus import keys
@@ -23,15 +21,10 @@ from microforce.bus.cli import parser_for
 from microforce.bus.errors import ConfigError
 from microforce.bus.frame import encode_frame
 from microforce.bus.model import load_model
-from microforce.bus.process import Stopper, liveliness_token, run_main
-from microforce.bus.session import (
-    ZenohOptions,
-    add_zenoh_arguments,
-    flush,
-    open_session,
-    zenoh_options_from_args,
-)
-from microforce.bus.status import StatusBoard, StatusPublisher
+from microforce.bus.node import Node
+from microforce.bus.process import run_main
+from microforce.bus.session import ZenohOptions, add_zenoh_arguments, zenoh_options_from_args
+from microforce.bus.window import Window
 
 log = logging.getLogger("microforce")
 PACES = ("realtime", "max")
@@ -191,110 +184,85 @@ def parse_args(argv: list[str] | None) -> AcquireConfig:
     )
 
 
-class LatenessStats:
-    """Publication lateness against each frame's deadline, kept for percentiles."""
-
-    def __init__(self, frame_secs: float) -> None:
-        self.frame_secs = frame_secs
-        self.values_ms: list[float] = []
-        self.late_frames = 0
-
-    def add(self, lateness_s: float) -> None:
-        self.values_ms.append(lateness_s * 1e3)
-        if lateness_s > self.frame_secs:
-            self.late_frames += 1
-            if self.late_frames == 1 or self.late_frames % 100 == 0:
-                log.error(
-                    "frame published %.1f ms late (%d late so far)",
-                    lateness_s * 1e3,
-                    self.late_frames,
-                )
-
-    def percentile_ms(self, q: float) -> float:
-        recent = self.values_ms[-10000:]
-        return float(np.percentile(recent, q)) if recent else 0.0
-
-
 def run(config: AcquireConfig) -> int:
     fe_config = config.front_end
-    stopper = Stopper().install()
-    board = StatusBoard("acquire")
-    sensor = board.sensor(fe_config.sensor)
-    adc_stats = sensor.stream("adc", "out")
-    truth_stats = sensor.stream("truth", "out")
-    lateness = LatenessStats(config.frame_secs)
+    with Node("acquire", config.zenoh, sensors=[fe_config.sensor]) as node:
+        adc_pub = node.publisher(fe_config.sensor, keys.ADC)
+        truth_pub = node.publisher(fe_config.sensor, keys.TRUTH)
+        sensor = node.board.sensor(fe_config.sensor)
+        adc_stats = sensor.stream("adc", "out")
+        truth_stats = sensor.stream("truth", "out")
+        lateness_s = Window()  # publication lateness against each frame's deadline
+        late_frames = 0
+        front = FrontEnd(fe_config, start_ns=time.time_ns())
 
-    def refresh_info() -> None:
-        sensor.info.update(
-            pace=config.pace,
-            frame_samples=fe_config.frame_samples,
-            late_frames=lateness.late_frames,
-            lateness_p50_ms=round(lateness.percentile_ms(50), 3),
-            lateness_p99_ms=round(lateness.percentile_ms(99), 3),
-            clipped_frames=front.clipped_frames,
-            voltage=fe_config.voltage.spec,
-            force=fe_config.force.spec,
+        def refresh_info() -> None:
+            late = lateness_s.summary(scale=1e3, digits=3)
+            sensor.info.update(
+                pace=config.pace,
+                frame_samples=fe_config.frame_samples,
+                late_frames=late_frames,
+                lateness_p50_ms=late["p50"],
+                lateness_p99_ms=late["p99"],
+                clipped_frames=front.clipped_frames,
+                voltage=fe_config.voltage.spec,
+                force=fe_config.force.spec,
+            )
+
+        refresh_info()
+        node.every(config.status_interval_secs / 2, refresh_info)
+        node.running()
+        log.info(
+            "sensor %s: %d-sample frames at %.0f Hz, pace %s, %s",
+            fe_config.sensor,
+            fe_config.frame_samples,
+            1 / fe_config.model.period_s,
+            config.pace,
+            f"{config.duration_secs} s" if config.duration_secs else "until stopped",
         )
-
-    try:
-        with open_session(config.zenoh) as session, liveliness_token(session, "acquire"):
-            adc_pub = keys.declare_stream_publisher(session, fe_config.sensor, keys.ADC)
-            truth_pub = keys.declare_stream_publisher(session, fe_config.sensor, keys.TRUTH)
-            front = FrontEnd(fe_config, start_ns=time.time_ns())
-            refresh_info()
-            board.state = "running"
-            log.info(
-                "sensor %s: %d-sample frames at %.0f Hz, pace %s, %s",
-                fe_config.sensor,
-                fe_config.frame_samples,
-                1 / fe_config.model.period_s,
-                config.pace,
-                f"{config.duration_secs} s" if config.duration_secs else "until stopped",
-            )
-            with StatusPublisher(
-                session, board, interval_secs=config.status_interval_secs, on_tick=refresh_info
-            ) as status:
-                start = time.monotonic()
-                # One origin for the sensor clock and the pacing: frame k's last sample is
-                # then due exactly when it is published (else t0 ran ms ahead of it).
-                front.start_ns = time.time_ns()
-                total = config.n_frames
-                # At --pace max, simulate ~0.1 s of samples per pass (the same samples, less
-                # per-call overhead); in real time, one frame per deadline.
-                per_pass = (
-                    1
-                    if config.pace == "realtime"
-                    else max(1, MAX_PACE_SAMPLES // fe_config.frame_samples)
-                )
-                while (total is None or front.seq < total) and not stopper.requested:
-                    count = per_pass if total is None else min(per_pass, total - front.seq)
-                    for adc, truth in front.next_block(count):
-                        if config.pace == "realtime":
-                            deadline = start + (adc.seq + 1) * config.frame_secs
-                            if not stopper.sleep(deadline - time.monotonic()):
-                                break
-                            lateness.add(time.monotonic() - deadline)
-                        elif stopper.requested:
-                            break
-                        adc_pub.put(encode_frame(adc))
-                        truth_pub.put(encode_frame(truth))
-                        adc_stats.observe(adc.seq, adc.n_samples)
-                        truth_stats.observe(truth.seq, truth.n_samples)
-                board.state = "finished" if not stopper.requested else "stopped"
-                refresh_info()
-                flush(session)
-                status.close()
-                # No publisher.undeclare() here: the undeclaration travels at control priority,
-                # overtakes frames still queued for a slow subscriber, and the router then drops
-                # them (measured: 1475 of 3000 delivered). Closing the session loses nothing.
-            log.info(
-                "published %d frames (%d samples per stream), %d late",
-                adc_stats.frames,
-                adc_stats.samples,
-                lateness.late_frames,
-            )
-    finally:
-        stopper.restore()
+        start = time.monotonic()
+        # One origin for the sensor clock and the pacing: frame k's last sample is then due
+        # exactly when it is published (else t0 ran ms ahead of it).
+        front.start_ns = time.time_ns()
+        total = config.n_frames
+        # At --pace max, simulate ~0.1 s of samples per pass (the same samples, less per-call
+        # overhead); in real time, one frame per deadline.
+        per_pass = (
+            1 if config.pace == "realtime" else max(1, MAX_PACE_SAMPLES // fe_config.frame_samples)
+        )
+        stopper = node.stopper
+        while (total is None or front.seq < total) and not stopper.requested:
+            count = per_pass if total is None else min(per_pass, total - front.seq)
+            for adc, truth in front.next_block(count):
+                if config.pace == "realtime":
+                    deadline = start + (adc.seq + 1) * config.frame_secs
+                    if not node.sleep(deadline - time.monotonic()):
+                        break
+                    late = time.monotonic() - deadline
+                    lateness_s.add(late)
+                    if late > config.frame_secs:
+                        late_frames += 1
+                        if late_frames == 1 or late_frames % 100 == 0:
+                            log.error(
+                                "frame published %.1f ms late (%d late so far)",
+                                late * 1e3,
+                                late_frames,
+                            )
+                elif stopper.requested:
+                    break
+                adc_pub.put(encode_frame(adc))
+                truth_pub.put(encode_frame(truth))
+                adc_stats.observe(adc.seq, adc.n_samples)
+                truth_stats.observe(truth.seq, truth.n_samples)
+        if not stopper.requested:
+            node.finish()
+        refresh_info()
+    log.info(
+        "published %d frames (%d samples per stream), %d late",
+        adc_stats.frames,
+        adc_stats.samples,
+        late_frames,
+    )
     return 0
 
 

@@ -168,13 +168,28 @@ def encode_frame(frame: Frame) -> bytes:
     return head + bytes(header_len - len(head)) + data.tobytes()
 
 
-def decode_frame(payload: bytes | bytearray | memoryview) -> Frame:
-    """Parse a ``microforce.frame.v1`` payload.
+@dataclass(frozen=True)
+class FrameHeader:
+    """A frame's header, validated: everything but the samples (see `decode_header`)."""
 
-    Raises `FrameError` (a `ValueError`) naming the problem for a payload that is truncated,
-    oversized, inconsistent or of another version. The channel arrays are read-only views of
-    the payload (no copy).
-    """
+    sensor: str
+    seq: int
+    t0_ns: int
+    period_ns: int
+    n_samples: int
+    flags: int
+    channel_names: tuple[str, ...]
+    header_len: int
+
+    @property
+    def duration_ns(self) -> int:
+        return self.n_samples * self.period_ns
+
+
+def decode_header(payload: bytes | bytearray | memoryview) -> FrameHeader:
+    """Parse and check a ``microforce.frame.v1`` payload's header and length, without
+    touching its samples (for whoever needs only seq, times and names: a recorder, a
+    replay). Raises `FrameError` naming the problem, as `decode_frame` does."""
     buf = memoryview(payload).cast("B")
     size = len(buf)
     if size < FIXED_HEADER.size:
@@ -200,6 +215,8 @@ def decode_frame(payload: bytes | bytearray | memoryview) -> Frame:
         raise FrameError(f"frame: {n_channels} channels, must be 1..{MAX_CHANNELS}")
     if not 1 <= n_samples <= MAX_SAMPLES:
         raise FrameError(f"frame: {n_samples} samples, must be 1..{MAX_SAMPLES}")
+    if period_ns <= 0:
+        raise FrameError(f"frame: period_ns must be positive, got {period_ns}")
     if header_len % 8 or header_len < FIXED_HEADER.size:
         raise FrameError(f"frame: header_len {header_len} is not a multiple of 8 >= 40")
     expected = header_len + 8 * n_channels * n_samples
@@ -218,6 +235,7 @@ def decode_frame(payload: bytes | bytearray | memoryview) -> Frame:
     if sensor_len == 0 or end > header_len:
         raise FrameError(f"frame: sensor id length {sensor_len} does not fit the header")
     sensor = _ascii(buf[pos:end], "sensor id")
+    _check_name("sensor id", sensor, SENSOR_PATTERN)
     pos = end
     names: list[str] = []
     for index in range(n_channels):
@@ -227,27 +245,37 @@ def decode_frame(payload: bytes | bytearray | memoryview) -> Frame:
         end = pos + 1 + name_len
         if name_len == 0 or end > header_len:
             raise FrameError(f"frame: channel name {index} (length {name_len}) overruns header")
-        names.append(_ascii(buf[pos + 1 : end], "channel name"))
+        name = _ascii(buf[pos + 1 : end], "channel name")
+        _check_name("channel name", name)
+        names.append(name)
         pos = end
     if len(set(names)) != len(names):
         raise FrameError(f"frame: duplicate channel names {names}")
     if any(buf[pos:header_len]):
         raise FrameError("frame: non-zero header padding")
-    data = np.frombuffer(buf, dtype="<f8", count=n_channels * n_samples, offset=header_len)
-    data = data.reshape(n_channels, n_samples)
-    try:
-        return Frame(
-            sensor=sensor,
-            seq=seq,
-            t0_ns=t0_ns,
-            period_ns=period_ns,
-            channels={name: data[row] for row, name in enumerate(names)},
-            flags=flags,
-        )
-    except FrameError:
-        raise
-    except ValueError as error:  # pragma: no cover - Frame raises FrameError itself
-        raise FrameError(f"frame: {error}") from error
+    return FrameHeader(sensor, seq, t0_ns, period_ns, n_samples, flags, tuple(names), header_len)
+
+
+def decode_frame(payload: bytes | bytearray | memoryview) -> Frame:
+    """Parse a ``microforce.frame.v1`` payload.
+
+    Raises `FrameError` (a `ValueError`) naming the problem for a payload that is truncated,
+    oversized, inconsistent or of another version. The channel arrays are read-only views of
+    the payload (no copy).
+    """
+    header = decode_header(payload)
+    names = header.channel_names
+    data = np.frombuffer(
+        payload, dtype="<f8", count=len(names) * header.n_samples, offset=header.header_len
+    ).reshape(len(names), header.n_samples)
+    return Frame(
+        sensor=header.sensor,
+        seq=header.seq,
+        t0_ns=header.t0_ns,
+        period_ns=header.period_ns,
+        channels={name: data[row] for row, name in enumerate(names)},
+        flags=header.flags,
+    )
 
 
 def _ascii(raw: memoryview, kind: str) -> str:

@@ -47,6 +47,7 @@ class Stopper:
         self._in_wait = False
         self._event = threading.Event()
         self._previous: dict[int, object] = {}
+        self._callbacks: list[Callable[[], None]] = []
 
     def install(self) -> Stopper:
         if threading.current_thread() is threading.main_thread():
@@ -71,6 +72,12 @@ class Stopper:
             log.info("stopping (%s)", reason)
         self.requested = True
         self._event.set()
+        for callback in self._callbacks:
+            callback()
+
+    def on_request(self, callback: Callable[[], None]) -> None:
+        """Call `callback` (which must not block) whenever a stop is requested."""
+        self._callbacks.append(callback)
 
     @contextmanager
     def waiting(self) -> Iterator[None]:

@@ -9,21 +9,17 @@ Defaults, chosen so that nothing reaches beyond this host unless asked to:
 - multicast scouting off (a lab network asks for it in its own config file);
 - peers and routers listen on 127.0.0.1 only unless ``--listen`` says otherwise.
 
-Reconnection (measured with eclipse-zenoh 1.10.2, see deploy/README.md): a client whose
-router dies keeps its subscribers, publishers and liveliness tokens and re-declares them when
-it reconnects; its puts meanwhile return at once (nothing routes them: those frames are lost,
-and consumers count the seq gap). How soon it reconnects is set by ``connect/retry``: Zenoh's
-default backs off to 4 s between attempts (up to 4 s of waiting; 2.7-3.0 s measured); ours
-caps it at 1 s (0.16-0.47 s measured, `microforce bench reconnect`), so a pipeline resumes
-within about a second of its router's return.
-These defaults also apply under a ``--zenoh-config`` file wherever the file is silent.
+These also apply under a ``--zenoh-config`` file wherever the file is silent:
+- ``connect/retry`` backs off to 1 s at most (Zenoh's default: 4 s), so a client whose router
+  comes back resumes within about a second (`microforce bench reconnect`). Meanwhile its
+  puts go nowhere; consumers count the seq gap.
+- ``block/wait_before_close`` 60 s: Zenoh closes a whole transport when one BLOCK message
+  waits 5 s for queue room, which silently dropped everything after a slow consumer's 5 s.
+  A frozen peer is still dropped by its lease.
 
-Shared memory off (``transport/shared_memory/enabled``), config file or not. With it on
-(Zenoh's default), payloads of 3 KB and more (adc frames are) travel between the processes
-of one host in SHM buffers, and a consumer frozen for 7 s lost 13-46 frames and got others
-thousands of frames early (tests/e2e/test_frozen_consumer.py fails with it on). It buys
-nothing here, where payloads are copied bytes; and its lazy start-up stalled an early put
-5-7 ms and left two watchdog threads waking every 50 ms in every process.
+Shared memory is off, config file or not (``transport/shared_memory/enabled``): between the
+processes of one host it lost frames to a frozen consumer (tests/e2e/test_frozen_consumer.py)
+and bought nothing here, where payloads are copied bytes anyway.
 """
 
 from __future__ import annotations
@@ -38,7 +34,7 @@ from pathlib import Path
 
 import zenoh
 
-from microforce.bus.errors import ConfigError
+from microforce.bus.errors import ConfigError, SessionError
 
 log = logging.getLogger("microforce")
 
@@ -189,12 +185,9 @@ def zenoh_config(options: ZenohOptions) -> zenoh.Config:
             insert("connect/exit_on_failure", {"client": True})
     if silent("connect/retry"):
         insert("connect/retry", RECONNECT_RETRY)
-    insert(SHM_KEY, False)  # see the module docstring: with it on, frames were lost
+    insert(SHM_KEY, False)  # see the module docstring
     if config.get_json(BLOCK_WAIT_KEY) == str(ZENOH_BLOCK_WAIT_US):
-        # Zenoh closes a whole transport when one BLOCK message waits 5 s for queue room:
-        # a consumer slower than its publisher for 5 s then lost everything after, silently
-        # (measured: 2987 of 20000 frames). A frozen peer is still dropped by its lease.
-        insert(BLOCK_WAIT_KEY, BLOCK_WAIT_US)
+        insert(BLOCK_WAIT_KEY, BLOCK_WAIT_US)  # see the module docstring
     return config
 
 
@@ -206,34 +199,61 @@ def _uses_security(config: zenoh.Config, options: ZenohOptions) -> bool:
 
 @contextmanager
 def open_session(options: ZenohOptions) -> Iterator[zenoh.Session]:
-    """Open a Zenoh session and close it on the way out, whatever happens."""
+    """Open a Zenoh session and close it on the way out, whatever happens.
+
+    A session that cannot be opened is a `SessionError` (exit status 1) whose one line names
+    the endpoint and the fix, never Zenoh's internals (source paths, Rust error chains)."""
     config = zenoh_config(options)
     try:
         session = zenoh.open(config)
     except Exception as error:  # zenoh's ZError: unreachable router, port in use, bad TLS
-        message = " ".join(str(error).split())
-        where = ", ".join(options.connect or options.listen) or "the configured endpoints"
-        if _uses_security(config, options):
-            # A refused TLS handshake or password shows only as a timeout: say so.
-            message += (
-                " (with TLS or a password, a refusal looks like this timeout: check the CA,"
-                " the certificate and key, the router's name in its certificate, the user"
-                " and password)"
-            )
-        raise ConfigError(
-            f"cannot open a Zenoh {options.mode} session ({where}): {message}"
-        ) from error
+        raise SessionError(_why_not_open(str(error), config, options)) from error
     try:
         yield session
     finally:
         session.close()
 
 
+def _why_not_open(text: str, config: zenoh.Config, options: ZenohOptions) -> str:
+    """One line for a user, from Zenoh's error text and what we asked it to do."""
+    connect = list(options.connect) or _json_list(config.get_json("connect/endpoints"))
+    listen = list(options.listen) or _json_list(config.get_json("listen/endpoints"))
+    lowered = text.lower()
+    if "address already in use" in lowered or "addrinuse" in lowered:
+        where = ", ".join(listen) or "the configured listen endpoint"
+        return f"cannot listen on {where}: the port is in use (give another with --listen)"
+    if options.mode == "client":
+        where = ", ".join(connect) or DEFAULT_ROUTER
+        if _uses_security(config, options):
+            # A refused TLS handshake or password shows only as a timeout: say so.
+            return (
+                f"no router accepted us at {where} within {options.connect_timeout_secs:g} s: "
+                "with TLS or a password a refusal looks like this; check the CA, the "
+                "certificate and key, the router's name in its certificate, the user and "
+                "password"
+            )
+        return (
+            f"no router at {where}: start `microforce router` (or zenohd) there, or pass "
+            "--connect ENDPOINT"
+        )
+    detail = text.splitlines()[0] if text else "unknown error"
+    detail = detail.split(" at ")[0].strip().rstrip(".")  # drop Zenoh's source location
+    return f"cannot open a Zenoh {options.mode} session: {detail}"
+
+
+def _json_list(value: str) -> list[str]:
+    try:
+        parsed = json.loads(value)
+    except ValueError:
+        return []
+    return [str(item) for item in parsed] if isinstance(parsed, list) else []
+
+
 FLUSH_SECS = 10.0
 """How long `flush` waits by default. Behind a slow subscriber the tail of a BLOCK stream
-waits in the queues, and the reply comes only once the router has taken it all: 2 s lost
-311 of 3000 frames of tests/integration/test_slow_consumer.py (an ~11 MB backlog, ~7.5 s to
-drain) once shared memory was off. Stop timeouts (`up`, `launch`) are longer than this."""
+waits in the queues, and the reply comes only once the router has taken it all
+(tests/integration/test_slow_consumer.py drains a backlog of several seconds). The stop
+timeouts of `up` and `launch` are longer than this."""
 
 
 def flush(session: zenoh.Session, *, timeout_secs: float = FLUSH_SECS) -> bool:

@@ -1,37 +1,29 @@
-"""Stream statistics and the ~1 Hz status message every process publishes.
+"""Stream statistics, and the status every process publishes about once a second.
 
-Message ``microforce.status.v1`` (JSON) on ``microforce/<s>/status/<process>``::
-
-    {"schema": "microforce.status.v1", "process": "estimate", "sensor": "s1",
-     "host": "lab-pc", "pid": 1234, "time_ns": ..., "uptime_s": 12.0, "state": "running",
-     "streams": {"adc": {"direction": "in", "frames": 1200, "samples": 300000,
-                         "rate_hz": 25000.0, "gaps": 0, "lost_frames": 0,
-                         "out_of_order": 0, "rejected": 0, "last_seq": 1199}, ...},
-     "rejected": {"nan": 0, ...}, "info": {...}}
-
-A *gap* is a jump in a stream's seq (``lost_frames`` counts the frames missing); a frame with
-a seq at or below the last one is *out of order* (a restarted publisher or a replay loop).
-Each is logged as an error when it happens: lost data is never silent.
+`StreamStats` counts one stream: frames, samples, rate, gaps (a jump in seq; `lost_frames`
+counts the frames missing), frames out of order (a seq at or below the last one: a restarted
+publisher or a replay loop), clock steps and rejected frames by reason. Each gap, seq going
+back, clock step and rejection is logged as an error when it happens: lost data is never
+silent. `StatusBoard` holds a process's streams per sensor and makes its `Status` messages
+(`microforce.bus.messages`, ``microforce.status.v1``); `StatusPublisher` puts them.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import zenoh
 
 from microforce.bus import keys
+from microforce.bus.messages import STATUS_SCHEMA, Status, StreamStatus
 from microforce.bus.process import host_name
 
-SCHEMA = "microforce.status.v1"
 log = logging.getLogger("microforce")
 
 
@@ -117,26 +109,27 @@ class StreamStats:
         self.rejected_reasons[reason] += 1
         log.error("%s/%s: rejected frame: %s", self.sensor or "?", self.name, detail)
 
-    def snapshot(self) -> dict[str, Any]:
+    def snapshot(self) -> StreamStatus:
+        """The counters now, as they go into a status message (the rate over ~0.5 s+)."""
         now = time.monotonic()
         elapsed = now - self._window_start
         if elapsed >= 0.5:
             self.rate_hz = self._window_samples / elapsed
             self._window_samples = 0
             self._window_start = now
-        return {
-            "direction": self.direction,
-            "frames": self.frames,
-            "samples": self.samples,
-            "rate_hz": round(self.rate_hz, 3),
-            "gaps": self.gaps,
-            "lost_frames": self.lost_frames,
-            "out_of_order": self.out_of_order,
-            "rejected": self.rejected,
-            "clock_steps": self.clock_steps,
-            "rejected_reasons": dict(self.rejected_reasons),
-            "last_seq": self.last_seq,
-        }
+        return StreamStatus(
+            direction=self.direction,
+            frames=self.frames,
+            samples=self.samples,
+            rate_hz=self.rate_hz,
+            gaps=self.gaps,
+            lost_frames=self.lost_frames,
+            out_of_order=self.out_of_order,
+            rejected=self.rejected,
+            clock_steps=self.clock_steps,
+            rejected_reasons=dict(self.rejected_reasons),
+            last_seq=self.last_seq,
+        )
 
 
 @dataclass
@@ -163,6 +156,7 @@ class StatusBoard:
         self.state = "starting"
         self.sensors: dict[str, SensorStatus] = {}
         self.info: dict[str, Any] = {}
+        self.replayed = False  # a replay's board: its messages say so
         self._lock = threading.Lock()
 
     def sensor(self, sensor: str) -> SensorStatus:
@@ -172,85 +166,73 @@ class StatusBoard:
                 status = self.sensors.setdefault(sensor, SensorStatus(sensor))
         return status
 
-    def messages(self) -> list[tuple[str, dict[str, Any]]]:
-        """(key, message) for every sensor seen so far (none before the first; liveliness shows
-        the process meanwhile)."""
+    def messages(self) -> list[tuple[str, Status]]:
+        """(key, status) for every sensor seen so far (none before the first; liveliness
+        shows the process meanwhile)."""
         with self._lock:
             sensors = list(self.sensors.values())
         now_ns = time.time_ns()
-        out = []
-        for status in sensors:
-            message = {
-                "schema": SCHEMA,
-                "process": self.process,
-                "sensor": status.sensor,
-                "host": host_name(),
-                "pid": os.getpid(),
-                "time_ns": now_ns,
-                "uptime_s": round(time.monotonic() - self.started, 3),
-                "state": self.state,
-                "streams": {n: s.snapshot() for n, s in list(status.streams.items())},
-                "info": {**self.info, **status.info},
-            }
-            out.append((keys.status_key(status.sensor, self.process), message))
-        return out
-
-
-def encode_status(message: dict[str, Any]) -> bytes:
-    return json.dumps(message, allow_nan=False, default=str).encode("utf-8")
-
-
-def decode_status(payload: bytes) -> dict[str, Any]:
-    """Parse a status payload; raises ValueError for anything that is not one."""
-    data = json.loads(payload)
-    if not isinstance(data, dict) or data.get("schema") != SCHEMA:
-        raise ValueError("not a microforce.status.v1 message")
-    return data
+        uptime_s = time.monotonic() - self.started
+        return [
+            (
+                keys.status_key(status.sensor, self.process),
+                Status(
+                    process=self.process,
+                    sensor=status.sensor,
+                    host=host_name(),
+                    pid=os.getpid(),
+                    time_ns=now_ns,
+                    uptime_s=uptime_s,
+                    state=self.state,
+                    streams={n: s.snapshot() for n, s in list(status.streams.items())},
+                    info={**self.info, **status.info},
+                    replayed=self.replayed,
+                ),
+            )
+            for status in sensors
+        ]
 
 
 class StatusPublisher:
     """Publishes a `StatusBoard` about once a second from a background thread.
 
     The thread only reads counters and puts JSON (it never touches a process's data path).
-    `close()` publishes a last message with state ``stopped`` and joins the thread.
+    `close()` joins it and puts a last message with the board's final state.
     """
 
     def __init__(
-        self,
-        session: zenoh.Session,
-        board: StatusBoard,
-        *,
-        interval_secs: float = 1.0,
-        on_tick: Callable[[], None] | None = None,
+        self, session: zenoh.Session, board: StatusBoard, *, interval_secs: float = 1.0
     ) -> None:
         self._session = session
         self._board = board
         self._interval = interval_secs
-        self._on_tick = on_tick
         self._stop = threading.Event()
+        self._soon = threading.Event()
         self._thread = threading.Thread(target=self._run, name="status", daemon=True)
 
-    def __enter__(self) -> StatusPublisher:
+    def start(self) -> None:
         self._thread.start()
-        return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def publish_soon(self) -> None:
+        """Publish now from the status thread, not waiting for the next second."""
+        self._soon.set()
 
     def publish_now(self) -> None:
         for key, message in self._board.messages():
             # Status is a snapshot: if the network is congested the next one replaces it.
             self._session.put(
                 key,
-                encode_status(message),
-                encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(SCHEMA),
+                message.to_json(),
+                encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(STATUS_SCHEMA),
                 congestion_control=zenoh.CongestionControl.DROP,
             )
 
     def _run(self) -> None:
-        while not self._stop.wait(self._interval):
-            if self._on_tick is not None:
-                self._on_tick()
+        while True:
+            self._soon.wait(self._interval)
+            self._soon.clear()
+            if self._stop.is_set():
+                return
             try:
                 self.publish_now()
             except zenoh.ZError as error:  # a closing session: report and keep going
@@ -259,6 +241,7 @@ class StatusPublisher:
     def close(self) -> None:
         if self._thread.is_alive():
             self._stop.set()
+            self._soon.set()
             self._thread.join(timeout=5)
         if self._board.state in ("starting", "running"):
             self._board.state = "stopped"

@@ -28,7 +28,8 @@ import zenoh
 
 from microforce.bus import keys
 from microforce.bus.cli import parser_for
-from microforce.bus.errors import ConfigError
+from microforce.bus.errors import ConfigError, MessageError
+from microforce.bus.messages import Status
 from microforce.bus.process import Deadline, Stopper, run_main
 from microforce.bus.session import (
     ZenohOptions,
@@ -36,7 +37,6 @@ from microforce.bus.session import (
     open_session,
     zenoh_options_from_args,
 )
-from microforce.bus.status import decode_status
 
 log = logging.getLogger("microforce")
 REPORT_SCHEMA = "microforce.status-report.v1"
@@ -90,7 +90,7 @@ class ProcessView:
     host: str
     pid: int
     alive: bool = False
-    status: dict[str, dict[str, Any]] = field(default_factory=dict)
+    status: dict[str, Status] = field(default_factory=dict)
 
     @property
     def ident(self) -> tuple[str, str, int]:
@@ -102,7 +102,7 @@ class ProcessView:
             "host": self.host,
             "pid": self.pid,
             "alive": self.alive,
-            "status": [self.status[s] for s in sorted(self.status)],
+            "status": [self.status[s].to_dict() for s in sorted(self.status)],
         }
 
 
@@ -141,24 +141,23 @@ class Gatherer:
 
     def status(self, key: str, payload: bytes) -> None:
         try:
-            message = decode_status(payload)
-            process, host, pid = str(message["process"]), str(message["host"]), message["pid"]
-            sensor = str(message["sensor"])
-            if not isinstance(pid, int):
-                raise ValueError("pid is not an integer")
-        except (ValueError, KeyError) as error:
+            message = Status.from_json(payload)
+        except MessageError as error:
             self.malformed += 1
             log.error("ignored a malformed status message on %s: %s", key, error)
             return
         # Match the token's spelling of the host (keys sanitises it into one key chunk).
-        token_host = keys.liveliness_key(process, host, pid).split("/")[3]
-        view = self._view(process, token_host, pid)
-        previous = view.status.get(sensor)
-        if previous is None or previous.get("time_ns", 0) <= message.get("time_ns", 0):
-            view.status[sensor] = message
+        token_host = keys.liveliness_key(message.process, message.host, message.pid).split("/")[3]
+        view = self._view(message.process, token_host, message.pid)
+        previous = view.status.get(message.sensor)
+        if previous is None or previous.time_ns <= message.time_ns:
+            view.status[message.sensor] = message
+
+    def views(self) -> list[ProcessView]:
+        return sorted(self.processes.values(), key=lambda v: (v.host, v.process, v.pid))
 
     def report(self) -> dict[str, Any]:
-        views = sorted(self.processes.values(), key=lambda v: (v.host, v.process, v.pid))
+        views = self.views()
         return {
             "schema": REPORT_SCHEMA,
             "time_ns": time.time_ns(),
@@ -174,12 +173,12 @@ def totals(views: list[ProcessView]) -> dict[str, int]:
     out.update(gaps=0, lost_frames=0, rejected=0, out_of_order=0)
     for view in views:
         for message in view.status.values():
-            for stream in message.get("streams", {}).values():
-                if stream.get("direction") != "in":
-                    continue
-                for name in ("gaps", "lost_frames", "rejected", "out_of_order"):
-                    value = stream.get(name, 0)
-                    out[name] += value if isinstance(value, int) else 0
+            for stream in message.streams.values():
+                if stream.direction == "in":
+                    out["gaps"] += stream.gaps
+                    out["lost_frames"] += stream.lost_frames
+                    out["rejected"] += stream.rejected
+                    out["out_of_order"] += stream.out_of_order
     return out
 
 
@@ -198,8 +197,8 @@ def _router_summary(payload: bytes) -> dict[str, Any] | None:
     }
 
 
-def gather(session: zenoh.Session, config: StatusConfig, stopper: Stopper) -> dict[str, Any]:
-    """One round: subscribe, ask, collect for config.wait_secs, return the report."""
+def gather(session: zenoh.Session, config: StatusConfig, stopper: Stopper) -> Gatherer:
+    """One round: subscribe, ask, collect for config.wait_secs; what was gathered."""
     gatherer = Gatherer()
     status_sub = session.declare_subscriber(
         keys.status_key(config.sensor, "*"), zenoh.handlers.FifoChannel(4096)
@@ -236,7 +235,7 @@ def gather(session: zenoh.Session, config: StatusConfig, stopper: Stopper) -> di
     finally:
         token_sub.undeclare()
         status_sub.undeclare()
-    return gatherer.report()
+    return gatherer
 
 
 def _fmt_rate(value: object) -> str:
@@ -245,8 +244,8 @@ def _fmt_rate(value: object) -> str:
     return f"{value / 1000:.1f}k" if value >= 1000 else f"{value:.0f}"
 
 
-def format_table(report: dict[str, Any]) -> str:
-    """The report as a fixed-width table, one line per stream (or per process without any)."""
+def format_table(gatherer: Gatherer) -> str:
+    """What was gathered as a fixed-width table, one line per stream (or per process)."""
     header = (
         "HOST",
         "PROCESS",
@@ -263,25 +262,28 @@ def format_table(report: dict[str, Any]) -> str:
         "REJECTED",
     )
     rows: list[tuple[str, ...]] = []
-    for proc in report["processes"]:
-        base = (proc["host"], proc["process"], str(proc["pid"]), "yes" if proc["alive"] else "no")
-        if not proc["status"]:
+    views = gatherer.views()
+    for view in views:
+        base = (view.host, view.process, str(view.pid), "yes" if view.alive else "no")
+        if not view.status:
             rows.append((*base, "-", "-", "-", "-", "-", "-", "-", "-", "-"))
-        for message in proc["status"]:
-            streams = message.get("streams") or {"-": {}}
-            for name, stream in sorted(streams.items()):
+        for sensor in sorted(view.status):
+            message = view.status[sensor]
+            if not message.streams:
+                rows.append((*base, message.state, sensor, "-", "-", "-", "-", "-", "-", "-"))
+            for name, stream in sorted(message.streams.items()):
                 rows.append(
                     (
                         *base,
-                        str(message.get("state", "-")),
-                        str(message.get("sensor", "-")),
+                        message.state,
+                        sensor,
                         name,
-                        str(stream.get("direction", "-")),
-                        _fmt_rate(stream.get("rate_hz")),
-                        str(stream.get("frames", "-")),
-                        str(stream.get("gaps", "-")),
-                        str(stream.get("lost_frames", "-")),
-                        str(stream.get("rejected", "-")),
+                        stream.direction,
+                        _fmt_rate(stream.rate_hz),
+                        str(stream.frames),
+                        str(stream.gaps),
+                        str(stream.lost_frames),
+                        str(stream.rejected),
                     )
                 )
     widths = [max(len(r[i]) for r in (header, *rows)) for i in range(len(header))]
@@ -289,23 +291,23 @@ def format_table(report: dict[str, Any]) -> str:
     out = ["  ".join(c.ljust(w) for c, w in zip(header, widths, strict=True)).rstrip(), *lines]
     if not rows:
         out.append("(no microforce process found)")
-    t = report["totals"]
+    t = totals(views)
     out.append(
         f"{t['alive']} alive of {t['processes']} process(es); inputs: {t['gaps']} gap(s), "
         f"{t['lost_frames']} lost frame(s), {t['rejected']} rejected, "
         f"{t['out_of_order']} out of order"
     )
-    for router in report["routers"]:
+    for router in gatherer.routers:
         locators = ", ".join(str(x) for x in router.get("locators") or []) or "?"
         out.append(f"router {router.get('zid')} at {locators}: {router.get('sessions')} session(s)")
     return "\n".join(out)
 
 
-def emit(report: dict[str, Any], config: StatusConfig, out: TextIO) -> None:
+def emit(gatherer: Gatherer, config: StatusConfig, out: TextIO) -> None:
     if config.as_json:
-        out.write(json.dumps(report, default=str) + "\n")
+        out.write(json.dumps(gatherer.report(), default=str) + "\n")
     else:
-        out.write(format_table(report) + "\n")
+        out.write(format_table(gatherer) + "\n")
         if config.watch:
             out.write("\n")
     out.flush()
@@ -316,10 +318,10 @@ def run(config: StatusConfig) -> int:
     try:
         with open_session(config.zenoh) as session:
             while True:
-                report = gather(session, config, stopper)
+                gathered = gather(session, config, stopper)
                 if stopper.requested:
                     break
-                emit(report, config, sys.stdout)
+                emit(gathered, config, sys.stdout)
                 if not config.watch:
                     break
     finally:

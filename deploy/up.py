@@ -1,6 +1,7 @@
 """`microforce up`: the whole pipeline on this host, each part its own OS process.
 
-Starts a router on a free 127.0.0.1 port, then acquire, estimate, record (with -o) and
+Starts a router on tcp/127.0.0.1:7447 (a free port if that one is taken, and says which),
+then acquire, estimate, record (with -o) and
 visualize (unless --no-viz), all clients of that router. It ends by itself after --duration,
 or on SIGINT/SIGTERM, in pipeline order: acquire stops first; each downstream process is
 stopped only once its status shows it has handled the last frame (bounded wait), so the
@@ -16,24 +17,25 @@ import logging
 import signal
 import subprocess
 import sys
-import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
-
-import zenoh
 
 from microforce.acquire.cli import add_scenario_arguments
 from microforce.bus import keys
 from microforce.bus.cli import parser_for
-from microforce.bus.errors import ConfigError
-from microforce.bus.localrouter import free_port
-from microforce.bus.process import Deadline, Stopper, has_display, run_main, stop_child
-from microforce.bus.session import ZenohOptions, open_session
-from microforce.bus.status import decode_status
+from microforce.bus.errors import ConfigError, NoAnswerError
+from microforce.bus.localrouter import free_port, port_open
+from microforce.bus.messages import Status
+from microforce.bus.process import Stopper, has_display, run_main, stop_child
+from microforce.bus.session import DEFAULT_ROUTER, ZenohOptions, open_session
+from microforce.bus.watch import StatusWatch
 
 log = logging.getLogger("microforce")
 DRAIN_SECS = 15.0
+DEFAULT_PORT = 7447
 SCENARIO_FLAGS = (
     "sensor",
     "duration",
@@ -184,7 +186,6 @@ class Supervisor:
         self.config = config
         self.stopper = stopper
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
-        self.status: dict[str, dict[str, Any]] = {}
 
     def spawn(self, name: str, argv: tuple[str, ...]) -> subprocess.Popen[bytes]:
         proc = subprocess.Popen(
@@ -197,20 +198,8 @@ class Supervisor:
         log.info("started %s (pid %d)", name, proc.pid)
         return proc
 
-    def poll_status(self, sub: zenoh.Subscriber[Any]) -> None:
-        sample = sub.try_recv()
-        while sample is not None:
-            try:
-                message = decode_status(sample.payload.to_bytes())
-                self.status[message["process"]] = message
-            except ValueError as error:
-                log.error("ignored a malformed status message on %s: %s", sample.key_expr, error)
-            sample = sub.try_recv()
-
-    def last_seq(self, process: str, stream: str) -> int | None:
-        streams = self.status.get(process, {}).get("streams", {})
-        value = streams.get(stream, {}).get("last_seq")
-        return value if isinstance(value, int) else None
+    def alive(self, name: str) -> Callable[[], bool]:
+        return lambda: self.procs[name].poll() is None and not self.stopper.requested
 
     def stop(self, name: str, timeout_secs: float = 15.0) -> int | None:
         # Longer than a child's final flush (bus.session.FLUSH_SECS), so it is not cut short.
@@ -223,11 +212,17 @@ class Supervisor:
         return proc.returncode
 
 
+def router_endpoint() -> str:
+    """tcp/127.0.0.1:7447 (where every command looks by default) when it is free, else a
+    free port (then every other tool needs ``--connect``)."""
+    port = DEFAULT_PORT if not port_open(DEFAULT_PORT) else free_port()
+    return f"tcp/127.0.0.1:{port}"
+
+
 def run(config: UpConfig) -> int:
     stopper = Stopper().install()
     supervisor = Supervisor(config, stopper)
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = router_endpoint()
     children = pipeline(config)
     failed = False
     try:
@@ -235,31 +230,47 @@ def run(config: UpConfig) -> int:
             "router",
             ("router", "--listen", endpoint, *[a for e in config.listen for a in ("--listen", e)]),
         )
-        options = ZenohOptions(mode="client", connect=(endpoint,))
-        with open_session(options) as session:
-            status_sub = session.declare_subscriber(
-                keys.status_key(config.sensor, "*"), zenoh.handlers.FifoChannel(1024)
+        if endpoint == DEFAULT_ROUTER:
+            log.info("router at %s: other tools find it with no --connect", endpoint)
+        else:
+            log.warning(
+                "%s is taken: the router is at %s; give other tools --connect %s",
+                DEFAULT_ROUTER,
+                endpoint,
+                endpoint,
             )
+        options = ZenohOptions(mode="client", connect=(endpoint,))
+        with (
+            open_session(options) as session,
+            StatusWatch(session, keys.status_key(config.sensor, "*")) as watch,
+        ):
             # Downstream first, so every consumer is subscribed before the first frame.
             for child in reversed(children):
                 supervisor.spawn(child.name, (*child.argv, "--connect", endpoint))
                 if child.name != "acquire":
-                    ready = Deadline(20)
-                    while child.name not in supervisor.status and not ready.expired():
-                        supervisor.poll_status(status_sub)
+                    try:
+                        watch.wait(
+                            partial(StatusWatch.latest, process=child.name),
+                            timeout_secs=20,
+                            what=f"{child.name} started",
+                            alive=supervisor.alive(child.name),
+                        )
+                    except NoAnswerError:
                         if supervisor.procs[child.name].poll() is not None:
-                            raise ConfigError(f"{child.name} exited at start-up; see its error")
-                        stopper.sleep(0.05)
+                            raise ConfigError(
+                                f"{child.name} exited at start-up; see its error"
+                            ) from None
+                        if not stopper.requested:
+                            raise
             acquire = supervisor.procs["acquire"]
-            while acquire.poll() is None and not stopper.requested:
-                supervisor.poll_status(status_sub)
-                stopper.sleep(0.1)
+            while acquire.poll() is None and stopper.sleep(0.1):
+                pass
             if stopper.requested:
                 supervisor.stop("acquire")
             failed |= acquire.returncode not in (0, None)
-            final = _final_seq(supervisor, status_sub)
+            final = _final_seq(watch)
             for child in children[1:]:
-                _drain(supervisor, status_sub, child, final)
+                _drain(supervisor, watch, child, final)
                 failed |= supervisor.stop(child.name) not in (0, None)
             if config.output:
                 log.info("recorded to %s", config.output)
@@ -272,38 +283,34 @@ def run(config: UpConfig) -> int:
     return 1 if failed else 0
 
 
-def _final_seq(supervisor: Supervisor, sub: zenoh.Subscriber[Any]) -> int | None:
+def _final_seq(watch: StatusWatch) -> int | None:
     """The last adc seq acquire published, from its final status (bounded wait)."""
-    deadline = Deadline(3)
-    while not deadline.expired():
-        supervisor.poll_status(sub)
-        status = supervisor.status.get("acquire", {})
-        if status.get("state") in ("finished", "stopped"):
-            return supervisor.last_seq("acquire", "adc")
-        time.sleep(0.05)
-    return supervisor.last_seq("acquire", "adc")
+
+    def final(w: StatusWatch) -> Status | None:
+        status = w.latest("acquire")
+        return status if status is not None and status.final else None
+
+    with contextlib.suppress(NoAnswerError):
+        watch.wait(final, timeout_secs=3, what="acquire's final status")
+    return watch.last_seq("acquire", "adc")
 
 
-def _drain(
-    supervisor: Supervisor, sub: zenoh.Subscriber[Any], child: Child, final: int | None
-) -> None:
+def _drain(supervisor: Supervisor, watch: StatusWatch, child: Child, final: int | None) -> None:
+    """Wait (bounded) until `child` has handled the last frame of each of its inputs."""
     if final is None or not child.inputs:
         return
-    deadline = Deadline(DRAIN_SECS)
-    while not deadline.expired():
-        supervisor.poll_status(sub)
-        seen = [supervisor.last_seq(child.name, s) for s in child.inputs]
-        if all(s is not None and s >= final for s in seen):
-            return
-        if supervisor.procs[child.name].poll() is not None:
-            return
-        time.sleep(0.05)
-    log.error(
-        "%s had not handled the last frame (seq %d) after %.0f s; stopping it anyway",
-        child.name,
-        final,
-        DRAIN_SECS,
-    )
+
+    def done(w: StatusWatch) -> bool | None:
+        seen = [w.last_seq(child.name, s) for s in child.inputs]
+        return True if all(s is not None and s >= final for s in seen) else None
+
+    with contextlib.suppress(NoAnswerError):
+        watch.wait(
+            done,
+            timeout_secs=DRAIN_SECS,
+            what=f"{child.name} at seq {final}",
+            alive=lambda: supervisor.procs[child.name].poll() is None,
+        )
 
 
 def main(argv: list[str] | None = None) -> int:

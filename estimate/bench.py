@@ -167,30 +167,11 @@ def publish_main(argv: list[str]) -> int:
     return 0
 
 
-def _status_collector(session: Any) -> tuple[Any, dict[str, dict[str, Any]]]:
-    import zenoh
-
-    from microforce.bus import keys
-
-    sub = session.declare_subscriber(
-        keys.status_key("*", "estimate"), zenoh.handlers.FifoChannel(100_000)
-    )
-    return sub, {}
-
-
-def _drain_status(sub: Any, latest: dict[str, dict[str, Any]]) -> None:
-    from microforce.bus.status import decode_status
-
-    sample = sub.try_recv()
-    while sample is not None:
-        message = decode_status(sample.payload.to_bytes())
-        latest[message["sensor"]] = message
-        sample = sub.try_recv()
-
-
 def trial(endpoint: str, sensors: int, seconds: float) -> dict[str, Any]:
     """Run one estimator and one N-sensor publisher for `seconds`; did it keep up?"""
+    from microforce.bus import keys
     from microforce.bus.session import ZenohOptions, open_session
+    from microforce.bus.watch import StatusWatch
 
     python = sys.executable
     est = subprocess.Popen(
@@ -201,13 +182,13 @@ def trial(endpoint: str, sensors: int, seconds: float) -> dict[str, Any]:
     )
     try:
         with open_session(ZenohOptions(mode="client", connect=(endpoint,))) as session:
-            sub, latest = _status_collector(session)
+            watch = StatusWatch(session, keys.status_key("*", "estimate"))
             time.sleep(1.5)  # the estimator imports and subscribes (the publisher also waits)
             pub = subprocess.run(
                 [
                     python,
                     "-m",
-                    "estimate.bench",
+                    "microforce.estimate.bench",
                     "publish",
                     "--connect",
                     endpoint,
@@ -226,21 +207,18 @@ def trial(endpoint: str, sensors: int, seconds: float) -> dict[str, Any]:
             deadline = time.monotonic() + 5.0
             done = False
             while time.monotonic() < deadline:
-                _drain_status(sub, latest)
-                seen = [
-                    latest.get(f"b{i:03d}", {}).get("streams", {}).get("adc", {}).get("last_seq")
-                    for i in range(sensors)
-                ]
+                seen = [watch.last_seq("estimate", "adc", f"b{i:03d}") for i in range(sensors)]
                 if all(s == final_seq for s in seen):
                     done = True
                     break
                 time.sleep(0.1)
             drain_s = round(5.0 - (deadline - time.monotonic()), 2)
             time.sleep(1.1)  # one more status period: the percentiles of the whole run
-            _drain_status(sub, latest)
+            latest = watch.latest("estimate")
+            watch.close()
     finally:
         stop_child(est)
-    info = next(iter(latest.values()), {}).get("info", {}) if latest else {}
+    info = dict(latest.info) if latest is not None else {}
     lag_p50 = info.get("lag_p50_ms")
     # Kept up: every frame handled within the drain (no backlog left) and the typical data
     # lag bounded. The lag is measured against each frame's sensor-clock time, so a

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from microforce.bus.cli import parser_for
-from microforce.bus.errors import ConfigError
+from microforce.bus.errors import ConfigError, MessageError, OutputError
 from microforce.bus.model import Model, load_model
 from microforce.bus.process import Stopper, run_main
 from microforce.bus.session import (
@@ -31,7 +31,7 @@ from microforce.bus.session import (
 )
 from microforce.estimate.noise import NoiseReport, characterize_arrays
 from microforce.estimate.sysid import read_session
-from microforce.estimate.tare import ControlError, send_command
+from microforce.estimate.tare import send_command
 
 DEFAULT_LIVE_SAMPLES = 25_000
 
@@ -158,7 +158,7 @@ def update_model(path: Path, measurement_var_m2: float, input_var_v2: float) -> 
     try:
         model.save(path)
     except OSError as error:
-        raise ConfigError(f"cannot write {path}: {error.strerror}") from error
+        raise OutputError(f"cannot write {path}: {error.strerror}") from error
     return model
 
 
@@ -200,7 +200,7 @@ def _line(name: str, noise: dict[str, Any], unit: str) -> list[str]:
 def live_result(config: CharacterizeConfig, sensor: str, reply: dict[str, Any]) -> dict[str, Any]:
     """Check one live reply, store it if asked, and return what to print."""
     if not isinstance(reply.get("measurement_noise_var_m2"), int | float):
-        raise ControlError(f"the estimator's reply has no measurement_noise_var_m2: {reply}")
+        raise MessageError(f"the estimator's reply has no measurement_noise_var_m2: {reply}")
     result: dict[str, Any] = {"source": "live", "sensor": sensor, **reply}
     if config.update is not None:
         current = load_model(config.update)
@@ -218,13 +218,19 @@ def run_live(config: CharacterizeConfig) -> int:
     sensor = config.sensor or "s1"
     timeout = config.timeout_secs or 10.0 + config.samples * 4e-5 * 2
     count = config.count if config.count is not None else (None if config.every_secs else 1)
-    command = {"command": "characterize", "samples": config.samples}
     stopper = Stopper().install()
     done = 0
     try:
         with open_session(config.zenoh) as session:
             while count is None or done < count:
-                reply = send_command(session, stopper, sensor, command, timeout_secs=timeout)
+                with stopper.waiting():
+                    reply = send_command(
+                        session,
+                        sensor,
+                        "characterize",
+                        timeout_secs=timeout,
+                        samples=config.samples,
+                    )
                 result = live_result(config, sensor, reply)
                 done += 1
                 if config.as_json:

@@ -13,41 +13,31 @@ import contextlib
 import json
 import logging
 import math
-import queue
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
-import numpy as np
 import zenoh
 
 from microforce.bus import keys
 from microforce.bus.cli import parser_for
-from microforce.bus.errors import ConfigError, FrameError
-from microforce.bus.frame import decode_frame, encode_frame
+from microforce.bus.control import ControlCall
+from microforce.bus.errors import ConfigError, MessageError
+from microforce.bus.frame import encode_frame
+from microforce.bus.intake import Intake
 from microforce.bus.model import Model, load_model
-from microforce.bus.process import Stopper, liveliness_token, run_main
-from microforce.bus.session import (
-    ZenohOptions,
-    add_zenoh_arguments,
-    flush,
-    open_session,
-    zenoh_options_from_args,
-)
-from microforce.bus.status import SensorStatus, StatusBoard, StatusPublisher
-from microforce.estimate.core import Estimates, SensorEstimator, new_estimator
+from microforce.bus.node import Node
+from microforce.bus.process import run_main
+from microforce.bus.session import ZenohOptions, add_zenoh_arguments, zenoh_options_from_args
+from microforce.bus.status import SensorStatus
+from microforce.bus.window import Window
+from microforce.estimate.core import Accumulator, Estimates, SensorEstimator, new_estimator
 from microforce.estimate.kalman import MODES
 
 log = logging.getLogger("microforce")
 PROCESS = "estimate"
 MAX_COMMAND_SAMPLES = 100_000_000
-LATENCY_WINDOW = 10_000
-WAKE_INTERVAL_SECS = 0.2
-WAKE_SENSOR = "estimate-wakeup"  # '*' mode: a sensor id for the local wake-up key
-WAKE_MARK = b"microforce-estimate-wakeup"  # the attachment of a wake-up (empty payload)
 
 
 @dataclass(frozen=True)
@@ -167,398 +157,228 @@ def _estimator_mode_synonym(argv: list[str] | None) -> list[str]:
     return out
 
 
-class LatencyWindow:
-    """The latest receipt-to-publication latencies, for percentiles in status."""
+@dataclass
+class _Sensor:
+    """One sensor's share of the live estimator."""
 
-    def __init__(self, size: int = LATENCY_WINDOW) -> None:
-        self._values = np.zeros(size)
-        self._count = 0
-
-    def add(self, seconds: float) -> None:
-        self._values[self._count % self._values.size] = seconds
-        self._count += 1
-
-    def percentile_ms(self, q: float) -> float | None:
-        n = min(self._count, self._values.size)
-        return round(float(np.percentile(self._values[:n], q)) * 1e3, 4) if n else None
-
-
-class _Waker:
-    """Wakes the main loop out of its blocking adc ``recv()`` without touching its state.
-
-    The main loop blocks on the adc FifoChannel (the fastest consumer, no thread hop on the
-    data path). A wake-up is an empty sample marked by its attachment, put on the subscribed
-    key with ``allowed_destination=SESSION_LOCAL``: it never leaves this session, and an empty
-    payload is never a frame (an unmarked one is counted as malformed). It is sent by a timer
-    every `interval_secs` (so the wait is bounded: the status info is refreshed and queries
-    are answered while no adc arrives, without spinning) and right after each query arrives
-    (threads that only queue the query).
-    """
-
-    def __init__(self, session: zenoh.Session, key: str, *, interval_secs: float) -> None:
-        self._session, self._key, self._interval = session, key, interval_secs
-        self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
-        self.queries: queue.SimpleQueue[tuple[str, zenoh.Query]] = queue.SimpleQueue()
-
-    def wake(self) -> None:
-        # A put fails only while the session closes: then there is nobody left to wake.
-        with contextlib.suppress(zenoh.ZError):
-            self._session.put(
-                self._key,
-                b"",
-                attachment=WAKE_MARK,
-                allowed_destination=zenoh.Locality.SESSION_LOCAL,
-            )
-
-    def start(self, handlers: dict[str, Any]) -> None:
-        self._spawn("tick", self._tick)
-        for kind, handler in handlers.items():
-            self._spawn(kind, lambda k=kind, h=handler: self._forward(k, h))
-
-    def _spawn(self, name: str, target: Any) -> None:
-        thread = threading.Thread(target=target, name=f"estimate-{name}", daemon=True)
-        thread.start()
-        self._threads.append(thread)
-
-    def _tick(self) -> None:
-        while not self._stop.wait(self._interval):
-            self.wake()
-
-    def _forward(self, kind: str, handler: Any) -> None:
-        try:
-            while True:
-                query = handler.recv()
-                self.queries.put((kind, query))
-                self.wake()
-        except zenoh.ZError:
-            return  # the session closed: nothing more will come
-
-    def stop(self) -> None:
-        self._stop.set()
+    intake: Intake
+    estimator: SensorEstimator
+    deflection: zenoh.Publisher
+    force: zenoh.Publisher | None
+    status: SensorStatus
 
 
 class LiveEstimator:
-    """The live shell's state: one `SensorEstimator` and two publishers per sensor."""
+    """The live shell's state: per sensor, its intake, its estimator and its publishers."""
 
-    def __init__(self, config: EstimateConfig, session: zenoh.Session, board: StatusBoard):
+    def __init__(self, config: EstimateConfig, node: Node) -> None:
         self.config = config
-        self.session = session
-        self.board = board
+        self.node = node
         self.model = load_model(config.model_path)
-        self.estimators: dict[str, SensorEstimator] = {}
-        self.publishers: dict[str, tuple[zenoh.Publisher, zenoh.Publisher | None]] = {}
-        self.latency = LatencyWindow()
-        self.lag = LatencyWindow()
-        self.rejected_unknown = 0
-        self._sensor_by_key: dict[str, str] = {}
+        self.sensors: dict[str, _Sensor] = {}
+        self.latency_s = Window()  # adc receipt -> force publication, steady state
+        self.lag_s = Window()  # end of the adc frame's samples -> force publication
+        self.rejected_keys = 0
+        self._sensor_by_key: dict[str, str | None] = {}
         self.busy_secs = 0.0  # main-thread time spent on adc frames
         self.published_frames = 0
         self._busy_mark = (time.monotonic(), 0.0)
 
     # --- sensors ---------------------------------------------------------------------------
-    def estimator(self, sensor: str) -> SensorEstimator:
-        found = self.estimators.get(sensor)
+    def sensor(self, sensor: str) -> _Sensor:
+        found = self.sensors.get(sensor)
         if found is None:
-            found = new_estimator(
+            est = new_estimator(
                 sensor,
                 self.model,
                 self.config.mode,
                 random_walk_n2_per_sample=self.config.random_walk_n2_per_sample,
                 block=self.config.block,
             )
-            self.estimators[sensor] = found
-            defl = keys.declare_stream_publisher(self.session, sensor, keys.DEFLECTION)
-            force = (
-                keys.declare_stream_publisher(self.session, sensor, keys.FORCE)
-                if found.design.C_force is not None
-                else None
+            status = self.node.board.sensor(sensor)
+            force = est.design.C_force is not None
+            found = _Sensor(
+                intake=est.intake(status.stream("adc", "in")),
+                estimator=est,
+                deflection=self.node.publisher(sensor, keys.DEFLECTION),
+                force=self.node.publisher(sensor, keys.FORCE) if force else None,
+                status=status,
             )
-            self.publishers[sensor] = (defl, force)
-            self.status(sensor)
+            status.stream("deflection", "out")
+            if force:
+                status.stream("force", "out")
+            self.sensors[sensor] = found
             log.info(
                 "sensor %s: %s mode, model %s, start-up %d samples time-varying",
                 sensor,
-                found.mode,
-                found.design.model.name,
-                len(found.design.schedule.K),
+                est.mode,
+                est.design.model.name,
+                len(est.design.schedule.K),
             )
         return found
 
-    def status(self, sensor: str) -> SensorStatus:
-        status = self.board.sensor(sensor)
-        status.stream("adc", "in")
-        status.stream("deflection", "out")
-        if self.config.mode == "force":
-            status.stream("force", "out")
-        return status
+    def _sensor_of(self, key: str) -> str | None:
+        if key in self._sensor_by_key:
+            return self._sensor_by_key[key]
+        try:
+            sensor: str | None = keys.check_sensor(keys.parse_key(key).sensor)
+        except ConfigError as error:
+            sensor = None
+            log.error("ignored samples on %s: %s", key, error)
+        if len(self._sensor_by_key) < 100_000:
+            self._sensor_by_key[key] = sensor
+        return sensor
 
     def refresh_info(self) -> None:
         now = time.monotonic()
         since, busy_then = self._busy_mark
+        board = self.node.board
         if now - since >= 0.5:
-            self.board.info["main_thread_busy"] = round(
-                (self.busy_secs - busy_then) / (now - since), 3
-            )
+            board.info["main_thread_busy"] = round((self.busy_secs - busy_then) / (now - since), 3)
             self._busy_mark = (now, self.busy_secs)
-        self.board.info.update(
+        latency = self.latency_s.summary(scale=1e3)
+        lag = self.lag_s.summary(scale=1e3)
+        board.info.update(
             mode=self.config.mode,
-            sensors=len(self.estimators),
-            latency_p50_ms=self.latency.percentile_ms(50),
-            latency_p99_ms=self.latency.percentile_ms(99),
-            lag_p50_ms=self.lag.percentile_ms(50),
-            lag_p99_ms=self.lag.percentile_ms(99),
+            sensors=len(self.sensors),
+            rejected_keys=self.rejected_keys,
+            latency_p50_ms=latency["p50"],
+            latency_p99_ms=latency["p99"],
+            lag_p50_ms=lag["p50"],
+            lag_p99_ms=lag["p99"],
         )
-        for sensor, est in list(self.estimators.items()):
-            self.board.sensor(sensor).info.update(est.info())
+        for one in list(self.sensors.values()):
+            one.status.info.update(one.estimator.info())
 
     # --- adc -------------------------------------------------------------------------------
-    def _sensor_of(self, key: str) -> str:
-        sensor = self._sensor_by_key.get(key)
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        """One adc sample: accepted, filtered, and its derived frames published at once."""
+        received_ns = time.perf_counter_ns()
+        sensor = self._sensor_of(str(sample.key_expr))
         if sensor is None:
-            sensor = keys.check_sensor(keys.parse_key(key).sensor)
-            if len(self._sensor_by_key) < 100_000:
-                self._sensor_by_key[key] = sensor
-        return sensor
+            self.rejected_keys += 1
+            return
+        one = self.sensor(sensor)
+        accepted = one.intake.accept(sample.payload.to_bytes())
+        if accepted is not None:
+            est = one.estimator
+            steady = est.runner.converged  # latency figures leave out the start-up phase
+            result = est.process(accepted)
+            if result.reset and est.frames > 1:
+                log.warning(
+                    "%s: filter restarted at seq %d (%s before)",
+                    sensor,
+                    accepted.frame.seq,
+                    accepted.continuity.link.value,
+                )
+            self.publish(one, result)
+            if steady:
+                frame = accepted.frame
+                self.latency_s.add((time.perf_counter_ns() - received_ns) * 1e-9)
+                self.lag_s.add((time.time_ns() - frame.t0_ns - frame.duration_ns) * 1e-9)
+            if est.has_pending:
+                self.finish_commands(est)
+        self.busy_secs += (time.perf_counter_ns() - received_ns) * 1e-9
 
-    def on_adc(self, sample: zenoh.Sample, payload: bytes, received_ns: int) -> None:
-        key = str(sample.key_expr)
-        try:
-            sensor = self._sensor_of(key)
-        except ConfigError as error:
-            self.rejected_unknown += 1
-            log.error("rejected a sample on %s: %s", key, error)
-            return
-        est = self.estimator(sensor)
-        stats = self.board.sensor(sensor).streams["adc"]
-        try:
-            frame = decode_frame(payload)
-        except FrameError as error:
-            stats.reject("malformed", str(error))
-            est.invalidate()
-            return
-        stats.observe(frame.seq, frame.n_samples)
-        if frame.sensor != sensor:
-            stats.reject("sensor", f"seq {frame.seq}: frame of sensor {frame.sensor!r} on {key}")
-            est.invalidate()
-            return
-        steady = est.runner.converged  # latency figures leave out the start-up phase
-        result = est.process(frame)
-        if not isinstance(result, Estimates):
-            stats.reject(result.reason, result.detail)
-            return
-        if result.reset and est.frames > 1:
-            log.warning(
-                "%s: filter reset at seq %d (gap or rejected frame before)", sensor, frame.seq
-            )
-        self.publish(sensor, result)
-        if steady:
-            self.latency.add((time.perf_counter_ns() - received_ns) * 1e-9)
-            self.lag.add((time.time_ns() - frame.t0_ns - frame.duration_ns) * 1e-9)
-        if est.has_pending:
-            self.finish_commands(est)
-
-    def publish(self, sensor: str, result: Estimates) -> None:
-        defl_pub, force_pub = self.publishers[sensor]
-        streams = self.board.sensor(sensor).streams
+    def publish(self, one: _Sensor, result: Estimates) -> None:
+        streams = one.status.streams
         # Force first: it is what the instrument is for (lowest latency).
-        if force_pub is not None and result.force is not None:
-            force_pub.put(encode_frame(result.force))
+        if one.force is not None and result.force is not None:
+            one.force.put(encode_frame(result.force))
             streams["force"].observe(result.force.seq, result.force.n_samples)
-        defl_pub.put(encode_frame(result.deflection))
+        one.deflection.put(encode_frame(result.deflection))
         self.published_frames += 1
         streams["deflection"].observe(result.deflection.seq, result.deflection.n_samples)
 
     # --- queries ---------------------------------------------------------------------------
-    def _query_sensor(self, query: zenoh.Query) -> str | None:
-        try:
-            sensor = keys.parse_key(str(query.key_expr)).sensor
-            return keys.check_sensor(sensor)
-        except ConfigError:
-            return None
-
     def on_model_query(self, query: zenoh.Query) -> None:
-        sensor = self._query_sensor(query)
+        """The model in use, for every sensor the query's key matches."""
         try:
-            if sensor is None:  # a wildcard: answer for every sensor handled
-                for name, est in self.estimators.items():
-                    query.reply(keys.model_key(name), est.model().to_json(), encoding=_JSON)
-                if self.config.sensor != "*" and self.config.sensor not in self.estimators:
-                    query.reply(
-                        keys.model_key(self.config.sensor), self.model.to_json(), encoding=_JSON
-                    )
-            else:
-                known = self.estimators.get(sensor)
-                model = known.model() if known is not None else self.model
-                query.reply(keys.model_key(sensor), model.to_json(), encoding=_JSON)
+            wanted = zenoh.KeyExpr(str(query.key_expr))
+            names = set(self.sensors)
+            if self.config.sensor != "*":
+                names.add(self.config.sensor)
+            with contextlib.suppress(ConfigError):  # one sensor named: even before its data
+                names.add(keys.check_sensor(keys.parse_key(str(query.key_expr)).sensor))
+            for name in sorted(names):
+                key = keys.model_key(name)
+                if wanted.intersects(zenoh.KeyExpr(key)):
+                    one = self.sensors.get(name)
+                    model = one.estimator.model() if one is not None else self.model
+                    query.reply(key, model.to_json(), encoding=_JSON)
         finally:
             query.drop()
 
-    def on_control_query(self, query: zenoh.Query) -> None:
-        sensor = self._query_sensor(query)
+    def on_control(self, call: ControlCall) -> None:
+        """tare, characterize (over the next ``samples`` samples) and reset."""
+        one = self.sensor(call.sensor)
+        est = one.estimator
+        name = call.command
+        if name == "reset":
+            for acc in est.cancel_pending():
+                _pending(acc).refuse("cancelled by a reset")
+            est.reset()
+            log.info("%s: reset on request", call.sensor)
+            call.reply()
+            return
+        if name not in ("tare", "characterize"):
+            call.refuse(f"unknown command {name!r}: tare, characterize or reset")
+            return
+        if name == "tare" and est.design.C_force is None:
+            call.refuse("tare needs force mode (this estimator runs deflection)")
+            return
         try:
-            if sensor is None:
-                raise _CommandError("name one sensor in the key (no wildcard)")
-            command = _parse_command(query)
-            est = self.estimator(sensor)
-            name = command["command"]
-            if name == "reset":
-                for acc in est.cancel_pending():
-                    _reply_error(acc.token, "cancelled by a reset")
-                est.reset()
-                log.info("%s: reset on request", sensor)
-                _reply(query, sensor, {"ok": True, "command": "reset"})
-                return
-            if name == "tare" and est.design.C_force is None:
-                raise _CommandError("tare needs force mode (this estimator runs deflection)")
-            samples = command.get("samples", round(1.0 / est.design.model.period_s))
-            if isinstance(samples, bool) or not isinstance(samples, int):
-                raise _CommandError(f"samples must be an integer, got {samples!r}")
-            if not 1 <= samples <= MAX_COMMAND_SAMPLES:
-                raise _CommandError(f"samples must be 1..{MAX_COMMAND_SAMPLES}, got {samples}")
-            est.start(name, samples, token=Pending(query, sensor))
-            log.info("%s: %s over the next %d samples", sensor, name, samples)
-            return  # replied when the samples have been seen; the query is kept until then
-        except _CommandError as error:
-            _reply_error(Pending(query, sensor), str(error))
+            samples = call.request.arg("samples", int, round(1.0 / est.design.model.period_s))
+        except MessageError as error:
+            call.refuse(str(error))
+            return
+        if not 1 <= samples <= MAX_COMMAND_SAMPLES:
+            call.refuse(f"samples must be 1..{MAX_COMMAND_SAMPLES}, got {samples}")
+            return
+        est.start(name, samples, token=call)
+        log.info("%s: %s over the next %d samples", call.sensor, name, samples)
+        # answered when the samples have been seen (finish_commands)
 
     def finish_commands(self, est: SensorEstimator) -> None:
         for acc, reply in est.finished():
-            token = acc.token
-            assert isinstance(token, Pending)
+            call = _pending(acc)
             if reply.get("ok"):
-                log.info("%s: %s done: %s", token.sensor, acc.command, json.dumps(reply))
-                _reply(token.query, token.sensor or est.sensor, {"command": acc.command, **reply})
+                result = {k: v for k, v in reply.items() if k != "ok"}
+                log.info("%s: %s done: %s", call.sensor, acc.command, json.dumps(result))
+                call.reply(result)
             else:
-                _reply_error(acc.token, str(reply.get("error")))
-
-    def cancel_all(self) -> None:
-        for est in self.estimators.values():
-            for acc in est.cancel_pending():
-                _reply_error(acc.token, "the estimator is stopping")
+                call.refuse(str(reply.get("error")))
 
 
 _JSON = zenoh.Encoding.APPLICATION_JSON
 
 
-class _CommandError(Exception):
-    """A control query that cannot be honoured (answered with reply_err, not raised)."""
-
-
-def _parse_command(query: zenoh.Query) -> dict[str, Any]:
-    payload = query.payload
-    if payload is None:
-        raise _CommandError('send a JSON payload, e.g. {"command": "tare", "samples": 25000}')
-    try:
-        command = json.loads(payload.to_bytes())
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise _CommandError(f"payload is not JSON: {error}") from error
-    if not isinstance(command, dict) or command.get("command") not in (
-        "tare",
-        "characterize",
-        "reset",
-    ):
-        raise _CommandError("command must be one of tare, characterize, reset")
-    return command
-
-
-def _reply(query: zenoh.Query, sensor: str, body: dict[str, Any]) -> None:
-    try:
-        query.reply(
-            keys.control_key(sensor, PROCESS), json.dumps(body, allow_nan=False), encoding=_JSON
-        )
-    finally:
-        query.drop()
-
-
-@dataclass(frozen=True)
-class Pending:
-    """A control query waiting for its reply, and the sensor it is about."""
-
-    query: zenoh.Query
-    sensor: str | None
-
-
-def _reply_error(token: object, message: str) -> None:
-    assert isinstance(token, Pending)
-    log.error("control %s: %s", token.sensor or "?", message)
-    try:
-        token.query.reply_err(json.dumps({"ok": False, "error": message}), encoding=_JSON)
-    finally:
-        token.query.drop()
-
-
-def _is_wakeup(sample: zenoh.Sample) -> bool:
-    """An empty sample with our mark: one of `_Waker`'s (anything else empty is malformed)."""
-    attachment = sample.attachment
-    return attachment is not None and attachment.to_bytes() == WAKE_MARK
+def _pending(acc: Accumulator) -> ControlCall:
+    assert isinstance(acc.token, ControlCall)
+    return acc.token
 
 
 def run_live(config: EstimateConfig) -> int:
-    stopper = Stopper().install()
-    board = StatusBoard(PROCESS)
-    try:
-        with open_session(config.zenoh) as session, liveliness_token(session, PROCESS):
-            live = LiveEstimator(config, session, board)
-            if config.sensor != "*":
-                live.estimator(config.sensor)  # status from the start (up waits for it)
-            adc = session.declare_subscriber(
-                keys.stream_key(config.sensor, keys.ADC), zenoh.handlers.FifoChannel(256)
-            )
-            models = session.declare_queryable(
-                keys.model_key(config.sensor), zenoh.handlers.FifoChannel(64)
-            )
-            controls = session.declare_queryable(
-                keys.control_key(config.sensor, PROCESS), zenoh.handlers.FifoChannel(64)
-            )
-            # Any key the adc subscription matches will do for the (local, empty) wake-ups.
-            wake_key = keys.stream_key(
-                config.sensor if config.sensor != "*" else WAKE_SENSOR, keys.ADC
-            )
-            waker = _Waker(session, wake_key, interval_secs=WAKE_INTERVAL_SECS)
-            waker.start({"model": models, "control": controls})
-            board.state = "running"
-            log.info(
-                "estimating %s in %s mode (model %s)",
-                "every sensor" if config.sensor == "*" else f"sensor {config.sensor}",
-                config.mode,
-                live.model.name,
-            )
-            with StatusPublisher(
-                session, board, interval_secs=config.status_interval_secs, on_tick=None
-            ) as status:
-                live.refresh_info()
-                next_info = time.monotonic()
-                while not stopper.requested:
-                    # Not inside stopper.waiting(): a stop raised just as recv() returns
-                    # would drop that frame. The waker's tick bounds the wait instead.
-                    sample = adc.recv()
-                    received_ns = time.perf_counter_ns()
-                    payload = sample.payload.to_bytes()
-                    if payload or not _is_wakeup(sample):
-                        live.on_adc(sample, payload, received_ns)
-                        live.busy_secs += (time.perf_counter_ns() - received_ns) * 1e-9
-                    while not waker.queries.empty():
-                        kind, query = waker.queries.get_nowait()
-                        if kind == "model":
-                            live.on_model_query(query)
-                        else:
-                            live.on_control_query(query)
-                    if time.monotonic() >= next_info:  # status info, on the main thread
-                        live.refresh_info()
-                        next_info = time.monotonic() + 0.5
-                waker.stop()
-                # Stop taking adc first: with a backlog, a full FifoChannel would hold
-                # session.close() back (the receiving task blocks on it).
-                adc.undeclare()
-                board.state = "stopped"
-                live.cancel_all()
-                live.refresh_info()
-                if live.published_frames:
-                    flush(session)
-                status.close()
-    finally:
-        stopper.restore()
+    sensors = [] if config.sensor == "*" else [config.sensor]
+    with Node(PROCESS, config.zenoh, sensors=sensors) as node:
+        live = LiveEstimator(config, node)
+        for sensor in sensors:
+            live.sensor(sensor)  # publishers and status from the start (up waits for it)
+        inbox = node.inbox(keys.stream_key(config.sensor, keys.ADC), depth=256)
+        node.serve(keys.model_key(config.sensor), live.on_model_query)
+        node.serve_control(config.sensor, live.on_control)
+        node.every(0.5, live.refresh_info)
+        live.refresh_info()
+        node.running()
+        log.info(
+            "estimating %s in %s mode (model %s)",
+            "every sensor" if config.sensor == "*" else f"sensor {config.sensor}",
+            config.mode,
+            live.model.name,
+        )
+        for sample in inbox:
+            live.on_sample(sample)
+        live.refresh_info()
     return 0
 
 

@@ -1,22 +1,17 @@
 """The estimator's pure core: adc frames in, deflection and force frames out, per sensor.
 
-No Zenoh here: `SensorEstimator.process(frame)` validates one adc frame, runs the filter over
-it and returns the derived frames (or the reason it was rejected), so it is tested with plain
-lists of frames. The live shell (estimate/cli.py) and the offline re-estimation
-(estimate/recording.py) both use it.
+No Zenoh here: a sensor's adc frames go through its `intake` (`microforce.bus.intake`:
+decoded, checked, placed in the stream, counted; a frame it cannot filter is rejected there
+under its reason: ``malformed``, ``sensor``, ``time``, ``channels``, ``period``, ``clipped``,
+``non_finite``), then `SensorEstimator.process` runs the filter over each accepted frame and
+returns the derived frames, so it is tested with plain lists of frames. The live shell
+(estimate/cli.py) and the offline re-estimation (estimate/recording.py) both use it.
 
 Continuity (documented in docs/estimator.md): the filter state is carried from one frame to
-the next only when the new frame is the very next one, by seq and by time. After a seq gap,
-a seq going back, a time jump or a rejected frame, the next accepted frame *resets* the
-filter: it restarts from the plant's equilibrium under that frame's first input, with the
-start-up prior P0 and the time-varying gains. The inputs during the missing samples are
-unknown, so propagating across them would be a guess; a reset is honest and its σ says so.
-
-Rejected (counted by reason, logged, and the process goes on): ``channels`` (no v_in_v /
-v_out_v), ``clipped`` (FLAG_CLIPPED: a sample sat on an ADC rail, the values there are not
-the signal), ``period`` (sample period does not match the model), ``non_finite`` (NaN or
-inf samples). The shell adds ``malformed`` (undecodable payload) and ``sensor`` (the frame's
-sensor differs from its key's).
+the next only when the intake says the new frame follows the last one. After a gap, a seq
+going back, a clock step or a rejected frame, the next accepted frame *resets* the filter:
+it restarts from the plant's equilibrium under that frame's first input, with the start-up
+prior P0 and the time-varying gains.
 """
 
 from __future__ import annotations
@@ -29,21 +24,14 @@ import numpy as np
 import numpy.typing as npt
 
 from microforce.bus import keys
-from microforce.bus.frame import FLAG_CLIPPED, Frame
+from microforce.bus.frame import Frame
+from microforce.bus.intake import Accepted, Intake
 from microforce.bus.model import Model
+from microforce.bus.status import StreamStats
 from microforce.estimate.kalman import Design, KalmanRunner, design
 
 FloatArray = npt.NDArray[np.float64]
-PERIOD_TOL_NS = 0.5
-_add = np.add.reduce
-
-
-@dataclass(frozen=True)
-class Rejection:
-    """Why a frame was not filtered: a reason key (counted in status) and a one-line detail."""
-
-    reason: str
-    detail: str
+ADC_CHANNELS = ("v_in_v", "v_out_v")
 
 
 @dataclass(frozen=True)
@@ -88,16 +76,11 @@ class SensorEstimator:
     frames: int = 0
     runner: KalmanRunner = field(init=False)
     offset_n: float = field(init=False)
-    _period_ns: float = field(default=0.0, init=False)
-    _period_tol_ns: float = field(default=0.0, init=False)
-    _last_seq: int | None = field(default=None, init=False)
-    _next_t0_ns: int | None = field(default=None, init=False)
+    _restart: bool = field(default=False, init=False)
     _pending: list[Accumulator] = field(default_factory=list, init=False)
 
     def __post_init__(self) -> None:
         keys.check_sensor(self.sensor)
-        self._period_ns = self.design.model.period_s * 1e9
-        self._period_tol_ns = max(PERIOD_TOL_NS, 1e-6 * self._period_ns)
         self.runner = KalmanRunner(self.design, block=self.block)
         self.offset_n = self.design.model.offset_n
 
@@ -110,61 +93,34 @@ class SensorEstimator:
         return self.design.model.with_values(offset_n=self.offset_n)
 
     # --- the data path ---------------------------------------------------------------------
-    def check(self, frame: Frame) -> Rejection | None:
-        """Why `frame` cannot be filtered, or None if it can."""
-        channels = frame.channels
-        if "v_in_v" not in channels or "v_out_v" not in channels:
-            missing = [c for c in ("v_in_v", "v_out_v") if c not in channels]
-            return Rejection(
-                "channels",
-                f"seq {frame.seq}: no {' or '.join(missing)} channel "
-                f"(has {', '.join(frame.channels)})",
-            )
-        if frame.flags & FLAG_CLIPPED:
-            return Rejection(
-                "clipped",
-                f"seq {frame.seq}: FLAG_CLIPPED: an ADC input sat on a rail; not filtered",
-            )
-        expected_ns = self._period_ns
-        if abs(frame.period_ns - expected_ns) > self._period_tol_ns:
-            return Rejection(
-                "period",
-                f"seq {frame.seq}: sample period {frame.period_ns} ns does not match the "
-                f"model's {expected_ns:g} ns ({self.design.model.name})",
-            )
-        v_in, v_out = channels["v_in_v"], channels["v_out_v"]
-        # A sum is finite when every sample is (or it overflowed: then look closer).
-        if not math.isfinite(float(_add(v_in)) + float(_add(v_out))):
-            for name, values in (("v_in_v", v_in), ("v_out_v", v_out)):
-                bad = int(np.count_nonzero(~np.isfinite(values)))
-                if bad:
-                    return Rejection(
-                        "non_finite", f"seq {frame.seq}: {bad} NaN/inf sample(s) in {name}"
-                    )
-        return None
-
-    def invalidate(self) -> None:
-        """A frame was lost or rejected: the next accepted frame restarts the filter."""
-        self._last_seq = None
-        self._next_t0_ns = None
-
-    def process(self, frame: Frame) -> Estimates | Rejection:
-        """Filter one adc frame; a rejected frame leaves the state to be reset."""
-        rejection = self.check(frame)
-        if rejection is not None:
-            self.invalidate()
-            return rejection
-        reset = (
-            self._last_seq is None
-            or frame.seq != self._last_seq + 1
-            or frame.t0_ns != self._next_t0_ns
+    def intake(self, stats: StreamStats) -> Intake:
+        """The intake of this sensor's adc stream: the frames this estimator can filter
+        (both channels, the model's period, not clipped, finite); every other is rejected
+        and counted under its reason (`microforce.bus.intake.REASONS`)."""
+        return Intake(
+            stats,
+            sensor=self.sensor,
+            require=ADC_CHANNELS,
+            period_ns=self.design.model.period_s * 1e9,
+            reject_clipped=True,
+            require_finite=True,
         )
+
+    def reset(self) -> None:
+        """Restart the filter at the next frame (the `reset` command)."""
+        self._restart = True
+
+    def process(self, accepted: Accepted) -> Estimates:
+        """Filter one accepted adc frame. The state is carried over only from the frame
+        just before (`Continuity.follows`); after a gap, a clock step, a seq going back or
+        a reset, the filter restarts at this frame."""
+        frame = accepted.frame
+        reset = self._restart or not accepted.continuity.follows
         if reset:
             if self.runner.x_prior is not None:
                 self.resets += 1
             self.runner.reset()
-        self._last_seq = frame.seq
-        self._next_t0_ns = frame.t0_ns + frame.n_samples * frame.period_ns
+            self._restart = False
         self.frames += 1
         u = np.ascontiguousarray(frame.channels["v_in_v"], dtype=np.float64)
         z = self.design.measurement_m(frame.channels["v_out_v"])
@@ -232,10 +188,6 @@ class SensorEstimator:
         if x_prior is not None:
             self.runner.x_prior = x_prior
             self.runner.k = max(converged, len(new.schedule.K))
-
-    def reset(self) -> None:
-        """The `reset` command: restart the filter at the next frame."""
-        self.invalidate()
 
     def cancel_pending(self) -> list[Accumulator]:
         pending, self._pending = self._pending, []

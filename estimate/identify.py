@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from microforce.bus.cli import parser_for
-from microforce.bus.errors import ConfigError, ModelError, RecordingError
+from microforce.bus.errors import ConfigError, ModelError, OutputError, RecordingError
 from microforce.bus.model import Model, load_model
 from microforce.bus.process import run_main
 from microforce.estimate.noise import input_moves
@@ -286,7 +286,7 @@ def run(config: IdentifyConfig) -> int:
         try:
             result.model.save(config.output)
         except OSError as error:
-            raise ConfigError(f"cannot write {config.output}: {error.strerror}") from error
+            raise OutputError(f"cannot write {config.output}: {error.strerror}") from error
     if config.as_json:
         data = result.to_dict()
         data["model_file"] = str(config.output) if config.output is not None else None

@@ -3,7 +3,8 @@
 Every message of the input is copied unchanged, except the derived channels
 (``microforce/<s>/deflection`` and ``.../force`` of every sensor with an adc stream), which are
 recomputed from the adc frames with the chosen model, mode and tuning (optionally smoothed).
-Each sensor's adc stream is cut into runs of consecutive accepted frames (by seq and time);
+Each sensor's adc stream is cut into runs of accepted frames that follow each other (the
+intake's continuity rule, `microforce.bus.intake`);
 each run is estimated as one piece by `estimate_arrays`, so a gap or a rejected frame
 restarts the filter exactly as the live estimator does. A derived frame carries the seq and
 times of its adc frame and is logged at the adc frame's log time.
@@ -13,7 +14,6 @@ from __future__ import annotations
 
 import json
 import logging
-from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,19 +21,17 @@ from typing import Any
 import numpy as np
 
 from microforce.bus import keys
-from microforce.bus.errors import ConfigError, ModelError, RecordingError
+from microforce.bus.errors import ConfigError, RecordingError
 from microforce.bus.frame import Frame, decode_frame, encode_frame
-from microforce.bus.model import Model, model_from_json, paper_model
-from microforce.estimate.core import Rejection, SensorEstimator, derived_frame
+from microforce.bus.model import Model, paper_model
+from microforce.bus.status import StatusBoard
+from microforce.estimate.core import SensorEstimator, derived_frame
 from microforce.estimate.kalman import design
 from microforce.estimate.offline import estimate_arrays
-from microforce.record.mcapio import (
-    MODEL_METADATA_PREFIX,
-    RecordedMessage,
-    SessionWriter,
-    read_messages,
-    read_metadata,
-)
+from microforce.record.layout import MODEL_METADATA_PREFIX
+from microforce.record.models import Metadata, recorded_model
+from microforce.record.reader import RecordedMessage, read_messages, read_metadata
+from microforce.record.writer import SessionWriter
 
 log = logging.getLogger("microforce")
 DERIVED = (keys.DEFLECTION.name, keys.FORCE.name)
@@ -53,16 +51,15 @@ class Summary:
     written_frames: int = 0
 
 
-def _model_for(sensor: str, metadata: dict[str, dict[str, str]], model: Model | None) -> Model:
+def _model_for(sensor: str, metadata: Metadata, model: Model | None, source: Path) -> Model:
+    """--model if given, else the model recorded for `sensor`, else the paper's (said)."""
     if model is not None:
         return model
-    record = metadata.get(MODEL_METADATA_PREFIX + sensor)
-    if record and "json" in record:
-        try:
-            return model_from_json(record["json"], source=f"recording model of {sensor}")
-        except ModelError as error:
-            log.warning("%s: recorded model unusable (%s); using the paper's", sensor, error)
-    return paper_model()
+    found = recorded_model(metadata, sensor, source=source)
+    if found is None:
+        log.warning("%s: no usable model recorded for %s; using the paper's", source, sensor)
+        return paper_model()
+    return found
 
 
 def reestimate(
@@ -96,7 +93,7 @@ def reestimate(
         out.append((message.log_time_ns, order, message.key, message.payload, None))
     models: dict[str, Model] = {}
     for sensor, frames in adc_by_sensor.items():
-        used = _model_for(sensor, metadata, model)
+        used = _model_for(sensor, metadata, model, input_path)
         models[sensor] = used
         frames.sort(key=lambda pair: pair[0].log_time_ns)
         derived, facts = _estimate_sensor(
@@ -162,35 +159,17 @@ def _estimate_sensor(
     random_walk_n2_per_sample: float | None,
 ) -> tuple[list[tuple[int, Frame]], dict[str, Any]]:
     d = design(model, mode, random_walk_n2_per_sample=random_walk_n2_per_sample)
-    checker = SensorEstimator(sensor, d)
-    rejected: Counter[str] = Counter()
+    stats = StatusBoard("estimate").sensor(sensor).stream("adc", "in")
+    intake = SensorEstimator(sensor, d).intake(stats)
     runs: list[_Run] = []
-    current: _Run | None = None
-    last: Frame | None = None
     for message, frame in frames:
-        problem = checker.check(frame)
-        if problem is None and frame.sensor != sensor:
-            problem = Rejection(
-                "sensor", f"seq {frame.seq}: frame of sensor {frame.sensor!r} on {sensor}"
-            )
-        if problem is not None:
-            rejected[problem.reason] += 1
-            log.error("%s/adc: rejected frame: %s", sensor, problem.detail)
-            current = None
-            last = None
+        accepted = intake.accept_frame(frame)
+        if accepted is None:
             continue
-        contiguous = (
-            last is not None
-            and current is not None
-            and frame.seq == last.seq + 1
-            and frame.t0_ns == last.t0_ns + last.n_samples * last.period_ns
-        )
-        if not contiguous:
-            current = _Run()
-            runs.append(current)
-        assert current is not None
-        current.frames.append((message, frame))
-        last = frame
+        if not accepted.continuity.follows or not runs:
+            runs.append(_Run())
+        runs[-1].frames.append((message, frame))
+    rejected = dict(stats.rejected_reasons)
     if frames and not runs:
         reasons = ", ".join(f"{k}: {v}" for k, v in rejected.items())
         raise RecordingError(f"{sensor}: every adc frame was rejected ({reasons})")
@@ -235,7 +214,7 @@ def _estimate_sensor(
     facts = {
         "adc_frames": len(frames),
         "runs": len(runs),
-        "rejected": dict(rejected),
+        "rejected": rejected,
         "model": model.name,
     }
     return derived, facts

@@ -550,7 +550,7 @@ def _concatenate(
 
 def read_session(path: str | Path, sensor: str | None = None) -> SessionArrays:
     """The adc and truth streams of one sensor (default: the only one) as arrays."""
-    from microforce.record.mcapio import read_messages
+    from microforce.record.reader import read_messages
 
     path = Path(path)
     streams: dict[tuple[str, str], list[tuple[int, int, int, int, dict[str, FloatArray]]]] = {}

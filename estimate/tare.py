@@ -32,7 +32,9 @@ import zenoh
 
 from microforce.bus import keys
 from microforce.bus.cli import parser_for
-from microforce.bus.errors import ConfigError, MicroforceError
+from microforce.bus.control import ask
+from microforce.bus.errors import ConfigError, MessageError, OutputError
+from microforce.bus.messages import ControlRequest
 from microforce.bus.model import Model, load_model
 from microforce.bus.process import Stopper, run_main
 from microforce.bus.session import (
@@ -47,63 +49,45 @@ DEFAULT_SAMPLES = 2500
 CONTROL_PROCESS = "estimate"
 
 
-class ControlError(MicroforceError, RuntimeError):
-    """A control query got no reply, or the process refused the command."""
-
-
 def send_command(
     session: zenoh.Session,
-    stopper: Stopper,
     sensor: str,
-    command: dict[str, Any],
+    command: str,
     *,
     timeout_secs: float,
     process: str = CONTROL_PROCESS,
+    **args: Any,
 ) -> dict[str, Any]:
-    """Send one command to a process's control queryable on an open session; its reply."""
-    key = keys.control_key(sensor, process)
-    with stopper.waiting():
-        replies = session.get(key, payload=json.dumps(command), timeout=timeout_secs)
-        for reply in replies:
-            if reply.ok is None:
-                text = reply.err.payload.to_string() if reply.err is not None else "?"
-                raise ControlError(f"{key}: the {process} replied with an error: {text}")
-            return _parse_reply(key, reply.ok.payload.to_bytes())
-    raise ControlError(
-        f"no reply on {key} within {timeout_secs:g} s: is `microforce {process}` running "
-        f"for sensor {sensor}, and reachable?"
+    """Send one command to a process's control key on an open session; its result.
+    `NoAnswerError` if nobody answered, `CommandRefusedError` if it was refused."""
+    (reply, *_others) = ask(
+        session,
+        sensor=sensor,
+        process=process,
+        request=ControlRequest(command, args),
+        timeout_secs=timeout_secs,
     )
+    return dict(reply.result)
 
 
 def control_query(
     options: ZenohOptions,
     sensor: str,
-    command: dict[str, Any],
+    command: str,
     *,
     timeout_secs: float,
     process: str = CONTROL_PROCESS,
+    **args: Any,
 ) -> dict[str, Any]:
-    """Open a session, send one command (`send_command`) and return the reply."""
+    """Open a session, send one command (`send_command`) and return its result."""
     stopper = Stopper().install()
     try:
-        with open_session(options) as session:
+        with open_session(options) as session, stopper.waiting():
             return send_command(
-                session, stopper, sensor, command, timeout_secs=timeout_secs, process=process
+                session, sensor, command, timeout_secs=timeout_secs, process=process, **args
             )
     finally:
         stopper.restore()
-
-
-def _parse_reply(key: str, payload: bytes) -> dict[str, Any]:
-    try:
-        data = json.loads(payload)
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise ControlError(f"{key}: the reply is not JSON: {error}") from error
-    if not isinstance(data, dict):
-        raise ControlError(f"{key}: the reply is not a JSON object")
-    if data.get("ok") is not True:
-        raise ControlError(f"{key}: command refused: {data.get('error', 'no reason given')}")
-    return data
 
 
 @dataclass(frozen=True)
@@ -185,7 +169,7 @@ def store_offset(path: Path, offset_n: float) -> Model:
     try:
         model.save(path)
     except OSError as error:
-        raise ConfigError(f"cannot write {path}: {error.strerror}") from error
+        raise OutputError(f"cannot write {path}: {error.strerror}") from error
     return model
 
 
@@ -237,13 +221,10 @@ def run(config: TareConfig) -> int:
             timeout = 10.0 + config.samples * 4e-5 * 2
         sensor = config.sensor or "s1"
         reply = control_query(
-            config.zenoh,
-            sensor,
-            {"command": "tare", "samples": config.samples},
-            timeout_secs=timeout,
+            config.zenoh, sensor, "tare", timeout_secs=timeout, samples=config.samples
         )
         if "offset_n" not in reply or not isinstance(reply["offset_n"], int | float):
-            raise ControlError(f"the estimator's tare reply has no offset_n: {reply}")
+            raise MessageError(f"the estimator's tare reply has no offset_n: {reply}")
         result = {"source": "live", "sensor": sensor, **reply}
         if config.model is not None:
             store_offset(config.model, float(reply["offset_n"]))

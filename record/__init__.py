@@ -1,6 +1,7 @@
 """record: MCAP recording, replay, export and recovery of microforce sessions.
 
-`record.mcapio` is the small API every other package uses to write and read recordings;
+`microforce.record.writer` and `microforce.record.reader` are what every other package uses
+to write and read recordings (their layout: `microforce.record.layout`);
 `record.load` reads one into numpy arrays (see `record.arrays`)::
 
     from microforce import record

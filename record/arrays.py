@@ -26,8 +26,9 @@ import numpy.typing as npt
 
 from microforce.bus import keys as keyspace
 from microforce.bus.errors import ConfigError, RecordingError
-from microforce.bus.model import Model, model_from_json
-from microforce.record.mcapio import MODEL_METADATA_PREFIX, read_messages, read_metadata
+from microforce.bus.model import Model
+from microforce.record.models import recorded_model
+from microforce.record.reader import read_messages, read_metadata
 
 
 @dataclass(frozen=True, eq=False)
@@ -78,10 +79,7 @@ class Recording:
 
     def model(self, sensor: str) -> Model | None:
         """The model recorded for `sensor` (asked of the estimator), or None."""
-        record = self.metadata.get(MODEL_METADATA_PREFIX + sensor)
-        if record is None or "json" not in record:
-            return None
-        return model_from_json(record["json"], source=f"{self.path}:{sensor}")
+        return recorded_model(self.metadata, sensor, source=self.path)
 
     def arrays(self) -> dict[str, npt.NDArray[Any]]:
         """The export layout: ``K/t_ns``, ``K/<channel>``, ``K/frame_seq`` per stream K."""

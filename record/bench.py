@@ -22,6 +22,7 @@ Figures:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shutil
 import struct
@@ -33,17 +34,17 @@ from io import BytesIO
 from pathlib import Path
 from typing import Any
 
-import zenoh
 from mcap.writer import CompressionType, Writer
 
 from microforce.bus import keys
 from microforce.bus.cli import parser_for
+from microforce.bus.errors import NoAnswerError
 from microforce.bus.frame import FIXED_HEADER, encode_frame
 from microforce.bus.localrouter import local_router
 from microforce.bus.process import host_name, stop_child
 from microforce.bus.session import ZenohOptions, flush, open_session
-from microforce.bus.status import decode_status
-from microforce.record.mcapio import read_messages
+from microforce.bus.watch import StatusWatch
+from microforce.record.reader import read_messages
 from microforce.record.replay import matched
 
 RATE_HZ = 25_000
@@ -146,9 +147,7 @@ def run(argv: list[str]) -> dict[str, Any]:
         )  # fmt: skip
         try:
             with open_session(ZenohOptions(mode="client", connect=(endpoint,))) as session:
-                status = session.declare_subscriber(
-                    keys.status_key("*", "record"), zenoh.handlers.FifoChannel(1 << 16)
-                )
+                status = StatusWatch(session, keys.status_key("*", "record"))
                 token = keys.liveliness_key("record", host_name(), recorder.pid)
                 _wait(lambda: any(r.ok for r in session.liveliness().get(token, timeout=1)), 20)
                 pubs = [keys.declare_stream_publisher(session, s, keys.ADC) for s in sensors]
@@ -227,20 +226,20 @@ def _wait(predicate: Any, timeout_secs: float) -> None:
         time.sleep(0.05)
 
 
-def _final_seqs(status: Any, sensors: list[str], final: int, *, timeout_secs: float) -> int:
+def _final_seqs(status: StatusWatch, sensors: list[str], final: int, *, timeout_secs: float) -> int:
     """Wait until the recorder's status shows `final` for every stream; the lowest seen."""
-    seen = dict.fromkeys(sensors, -1)
-    deadline = time.monotonic() + timeout_secs
-    while min(seen.values()) < final and time.monotonic() < deadline:
-        sample = status.try_recv()
-        if sample is None:
-            time.sleep(0.05)
-            continue
-        message = decode_status(sample.payload.to_bytes())
-        value = message.get("streams", {}).get("adc", {}).get("last_seq")
-        if isinstance(value, int) and message["sensor"] in seen:
-            seen[message["sensor"]] = value
-    return min(seen.values())
+
+    def lowest() -> int:
+        seen = [status.last_seq("record", "adc", sensor) for sensor in sensors]
+        return min(-1 if s is None else s for s in seen)
+
+    with contextlib.suppress(NoAnswerError):
+        status.wait(
+            lambda _w: True if lowest() >= final else None,
+            timeout_secs=timeout_secs,
+            what=f"every stream recorded up to seq {final}",
+        )
+    return lowest()
 
 
 if __name__ == "__main__":  # pragma: no cover

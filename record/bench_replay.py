@@ -46,7 +46,8 @@ from microforce.bus.cli import parser_for
 from microforce.bus.errors import ConfigError
 from microforce.bus.localrouter import free_port, local_router
 from microforce.bus.session import ZenohOptions, open_session
-from microforce.record.mcapio import SessionWriter, read_messages
+from microforce.record.reader import read_messages
+from microforce.record.writer import SessionWriter
 
 
 def make_recording(path: Path, secs: float) -> int:
@@ -202,12 +203,10 @@ def run(argv: list[str]) -> dict[str, Any]:
             timed, late_p99_ms = replay_once(
                 network, session, path, prefix="rp", speed=1.0, frames=frames
             )
-            # The baseline sleeps in its own process right after the replay, not
-            # alongside: its wake-ups every 10 ms, at a phase of their own, competed for
-            # the 2 cores with the replay's (measured: e2e p99 0.9-2.6 ms with it after,
-            # 1.0-3.1 ms with it alongside).
+            # The baseline sleeps in its own process right after the replay, not alongside:
+            # its own wake-ups every 10 ms would compete with the replay's for the cores.
             sleeper = subprocess.run(
-                [sys.executable, "-c", "import sys; from record.bench_replay import "
+                [sys.executable, "-c", "import sys; from microforce.record.bench_replay import "
                  f"sleep_baseline; print(sleep_baseline({args.secs}))"],
                 capture_output=True, stdin=subprocess.DEVNULL, timeout=120, check=True,
             )  # fmt: skip

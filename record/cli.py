@@ -1,29 +1,21 @@
 """`microforce record -o FILE.mcap`: record microforce keys to MCAP, losslessly.
 
-A thin Zenoh shell around `record.recorder`: one FIFO subscription per ``--key`` (default:
-every microforce key), drained in the main loop (never in a Zenoh callback; a full FIFO
-pushes back on the BLOCK publishers instead of dropping). The main loop alone writes, so
-rotation (SIGHUP, --rotate-size, --rotate-secs) happens between two messages and loses none.
+A thin Zenoh shell around `microforce.record.recorder`, on the process kit
+(`microforce.bus.node`): one FIFO subscription for the first ``--key`` (default: every
+microforce key), further ones forwarded into it; received on the main thread, which alone
+writes, so rotation (SIGHUP, --rotate-size, --rotate-secs) happens between two messages and
+loses none. A full FIFO pushes back on the BLOCK publishers instead of dropping.
 
-Receiving: one `Receiver` thread per subscription blocks in ``recv()``, stamps each
-sample's receive time (log_time) and hands batches to the main loop through a bounded queue;
-it never decodes or writes. The main loop validates and appends to the open chunk; chunks
-are compressed and written on `record.mcapio`'s helper threads (zstd, crc32 and write
-release the GIL), so receive times stay precise and the loop is not stalled by them. The
-main loop waits on that queue at most ``WAKE_SECS``, so the flush (about once a second),
-rotation by age, model queries and a stop request are handled on time even when no data
-arrives, without a busy spin. No blocking
-wait sits inside ``stopper.waiting()``: a signal raised just as ``recv()`` returned would
-drop the sample it returned; the signal sets the stop flag, the main loop wakes the
-receivers (an empty session-local put, never recorded), and they hand over what is queued.
+The main loop validates, stamps the receive time (log_time) and appends to the open chunk;
+chunks are compressed and written on `microforce.record.reader`'s helper threads (zstd,
+crc32 and write release the GIL). Its timers flush the open chunk (``--flush-secs``: what a
+crash can lose), check rotation and ask the estimator for the models of new sensors.
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
-import queue
 import signal
 import sys
 import threading
@@ -38,15 +30,10 @@ from mcap.writer import CompressionType
 
 from microforce.bus import keys
 from microforce.bus.cli import parser_for
-from microforce.bus.errors import ConfigError, RecordingError
-from microforce.bus.process import Deadline, Stopper, host_name, liveliness_token, run_main
-from microforce.bus.session import (
-    ZenohOptions,
-    add_zenoh_arguments,
-    open_session,
-    zenoh_options_from_args,
-)
-from microforce.bus.status import StatusBoard, StatusPublisher
+from microforce.bus.errors import ConfigError, OutputError
+from microforce.bus.node import Node
+from microforce.bus.process import host_name, run_main
+from microforce.bus.session import ZenohOptions, add_zenoh_arguments, zenoh_options_from_args
 from microforce.record.recorder import Recorder, Rotation, SegmentedWriter, parse_size
 
 log = logging.getLogger("microforce")
@@ -56,10 +43,8 @@ COMPRESSIONS = {
     "lz4": CompressionType.LZ4,
     "none": CompressionType.NONE,
 }
-IDLE_WAIT_SECS = 0.002
-WAKE_SECS = 0.1
-DRAIN_SECS = 10.0
-BATCH = 512  # messages drained from one FIFO before the loop looks at the clock again
+BATCH = 512  # messages taken from the FIFO at once, before the loop looks at the clock
+HOUSEKEEPING_SECS = 0.1  # rotation by size or age, SIGHUP, models of new sensors
 MODEL_QUERY_SECS = 1.0
 
 
@@ -72,8 +57,8 @@ class RecordConfig:
     flush_secs: float = 1.0
     rotation: Rotation = field(default_factory=Rotation)
     queue_depth: int = 16384
-    # Chunks are compressed on a helper thread; at 256 KiB zstd level 1 costs the least CPU
-    # on sensor frames (measured 380 MB/s per core, 325 at 1 and 4 MiB; ratio 3.68 vs 3.76).
+    # Chunks are compressed on a helper thread; 256 KiB costs zstd level 1 the least CPU per
+    # byte on sensor frames, at about the same ratio as larger chunks.
     chunk_size: int = 256 << 10
     compression: str = "zstd"
     argv: tuple[str, ...] = ()
@@ -220,42 +205,21 @@ def versions() -> dict[str, str]:
 
 
 class ModelQueries:
-    """Asks the estimator for the model of each sensor, without blocking the main loop."""
+    """Asks the estimator for the model of each sensor; stores each reply as it comes (on
+    the main thread), without waiting for it."""
 
-    def __init__(self, session: zenoh.Session, writer: SegmentedWriter) -> None:
-        self.session = session
+    def __init__(self, node: Node, writer: SegmentedWriter) -> None:
+        self.node = node
         self.writer = writer
-        self.pending: list[tuple[str, Any, float]] = []
 
     def ask(self, sensor: str) -> None:
-        key = keys.model_key(sensor)
-        replies = self.session.get(
-            key, handler=zenoh.handlers.FifoChannel(64), timeout=MODEL_QUERY_SECS
-        )
-        self.pending.append((sensor, replies, time.monotonic() + MODEL_QUERY_SECS + 0.5))
+        self.node.get(keys.model_key(sensor), self._store, timeout_secs=MODEL_QUERY_SECS)
 
-    def poll(self) -> None:
-        still: list[tuple[str, Any, float]] = []
-        for sensor, replies, deadline in self.pending:
-            done = False
-            while True:
-                try:
-                    reply = replies.try_recv()
-                except zenoh.ZError:  # the query is over and its channel closed
-                    done = True
-                    break
-                if reply is None:
-                    break
-                self._store(reply)
-            if not done and time.monotonic() < deadline:
-                still.append((sensor, replies, deadline))
-            elif sensor != "*" and sensor not in self.writer.models:
-                log.info("no model served for sensor %s (no estimator live)", sensor)
-        self.pending = still
-
-    def _store(self, reply: Any) -> None:
+    def _store(self, reply: zenoh.Reply) -> None:
         if reply.ok is None:
-            log.warning("model query failed: %s", reply.err.payload.to_string())
+            error = reply.err.payload.to_string() if reply.err is not None else "?"
+            if error != "Timeout":  # Zenoh's word for "no (more) replies"
+                log.warning("model query failed: %s", error)
             return
         sample = reply.ok
         try:
@@ -270,18 +234,15 @@ class ModelQueries:
 
 
 def run(config: RecordConfig) -> int:
-    stopper = Stopper().install()
     rotate_requested = threading.Event()
 
     def on_hup(_signum: int, _frame: FrameType | None) -> None:
         rotate_requested.set()
 
     previous_hup = signal.signal(signal.SIGHUP, on_hup)
-    board = StatusBoard(PROCESS)
-    for sensor in config.sensors:
-        board.sensor(sensor)
     try:
-        with open_session(config.zenoh) as session, liveliness_token(session, PROCESS):
+        with Node(PROCESS, config.zenoh, sensors=config.sensors) as node:
+            board = node.board
             run_metadata: dict[str, Any] = {
                 "command": ["microforce", "record", *config.argv],
                 "keys": list(config.key_exprs),
@@ -302,12 +263,11 @@ def run(config: RecordConfig) -> int:
                 compression=COMPRESSIONS[config.compression],
             )
             recorder = Recorder(writer, board)
-            board.info["file"] = str(writer.path)
-            models = ModelQueries(session, writer)
-            subs = [
-                session.declare_subscriber(expr, zenoh.handlers.FifoChannel(config.queue_depth))
-                for expr in config.key_exprs
-            ]
+            models = ModelQueries(node, writer)
+            first, *others = config.key_exprs
+            inbox = node.inbox(first, depth=config.queue_depth)
+            for expr in others:
+                inbox.also(expr)
 
             def refresh() -> None:
                 board.info.update(
@@ -317,45 +277,37 @@ def run(config: RecordConfig) -> int:
                     rejected_messages=recorder.rejected_keys,
                 )
 
-            stop_receiving = threading.Event()
-            inbox: queue.Queue[list[Received]] = queue.Queue(
-                maxsize=max(4, config.queue_depth // BATCH)
-            )
-            receivers = [
-                Receiver(sub, expr, inbox, stop_receiving)
-                for sub, expr in zip(subs, config.key_exprs, strict=True)
-            ]
-            failed = True
+            def housekeeping() -> None:
+                if rotate_requested.is_set() or writer.due():
+                    rotate_requested.clear()
+                    writer.rotate()
+                for sensor in recorder.new_sensors:
+                    if sensor not in writer.models:
+                        models.ask(sensor)
+                recorder.new_sensors.clear()
+
+            refresh()
+            node.every(config.flush_secs, lambda: writer.current.flush(sync=True))
+            node.every(HOUSEKEEPING_SECS, housekeeping)
+            node.every(0.5, refresh)
+            models.ask("*")
+            node.running()
+            log.info("recording %s to %s", ", ".join(config.key_exprs), config.output)
             try:
-                with StatusPublisher(session, board, on_tick=refresh) as status:
-                    models.ask("*")
-                    board.state = "running"
-                    log.info("recording %s to %s", ", ".join(config.key_exprs), config.output)
-                    for receiver in receivers:
-                        receiver.start()
-                    loop(
-                        config,
-                        stopper=stopper,
-                        inbox=inbox,
-                        receivers=receivers,
-                        stop_receiving=stop_receiving,
-                        session=session,
-                        recorder=recorder,
-                        models=models,
-                        rotate_requested=rotate_requested,
-                    )
-                    failed = False
-                    board.state = "stopped"
-                    refresh()
-                    status.close()
+                for batch in inbox.batches(BATCH):
+                    log_time_ns = time.time_ns()
+                    for sample in batch:
+                        recorder.handle(
+                            str(sample.key_expr), sample.payload.to_bytes(), log_time_ns
+                        )
+                    if recorder.new_sensors:
+                        housekeeping()
+                refresh()
             finally:
-                if stop_receivers(session, receivers, inbox, stop_receiving):
-                    for sub in subs:
-                        sub.undeclare()
                 try:
                     writer.finish()  # also after an unexpected error: keep the file readable
-                except RecordingError:
-                    if not failed:
+                except OutputError:
+                    if sys.exc_info()[0] is None:
                         raise
                     # else the write failure already on its way out says what became of it
             log.info(
@@ -365,185 +317,7 @@ def run(config: RecordConfig) -> int:
             )
     finally:
         signal.signal(signal.SIGHUP, previous_hup)
-        stopper.restore()
     return 0
-
-
-WAKE_ATTACHMENT = b"microforce-record-wake"
-Received = tuple[str, bytes, int]  # key, payload, receive time (ns since the epoch)
-
-
-def wake_key(expr: str) -> str | None:
-    """A concrete key inside `expr`, for the local wake-up puts (None if none is found)."""
-    chunks = []
-    for chunk in expr.split("/"):
-        concrete = "_wake" if chunk in ("*", "**") else chunk.replace("$*", "")
-        chunks.append(concrete or "_wake")
-    key = "/".join(chunks)
-    try:
-        if zenoh.KeyExpr(expr).intersects(zenoh.KeyExpr(key)):
-            return key
-    except zenoh.ZError:
-        pass
-    return None
-
-
-def is_wake(sample: Any) -> bool:
-    attachment = sample.attachment
-    return (
-        attachment is not None
-        and len(sample.payload) == 0
-        and attachment.to_bytes() == WAKE_ATTACHMENT
-    )
-
-
-class Receiver(threading.Thread):
-    """Takes samples off one subscription's FIFO, stamps their receive time, and hands them
-    to the main loop in batches. It does nothing else with them (no decoding, no writing).
-
-    Blocks in ``recv()``; `wake()` ends that wait with an empty session-local put (never
-    recorded) on a key of the subscription. A full inbox blocks it, which fills the FIFO,
-    which slows the BLOCK publishers: nothing is dropped."""
-
-    def __init__(
-        self,
-        sub: Any,
-        expr: str,
-        inbox: queue.Queue[list[Received]],
-        stop: threading.Event,
-    ) -> None:
-        super().__init__(name=f"receive {expr}", daemon=True)
-        self.sub = sub
-        self.wake_key = wake_key(expr)
-        self.inbox = inbox
-        self.stop = stop
-        self.error: BaseException | None = None
-
-    def wake(self, session: zenoh.Session) -> None:
-        if self.wake_key is not None:
-            session.put(
-                self.wake_key,
-                b"",
-                attachment=WAKE_ATTACHMENT,
-                allowed_destination=zenoh.Locality.SESSION_LOCAL,
-                congestion_control=zenoh.CongestionControl.DROP,
-            )
-
-    def run(self) -> None:
-        try:
-            while not self.stop.is_set():
-                if self.wake_key is not None:
-                    first = self.sub.recv()
-                else:  # no key to wake it with: poll
-                    first = self.sub.try_recv()
-                    if first is None:
-                        self.stop.wait(IDLE_WAIT_SECS)
-                        continue
-                self._take(first)
-            # Stopping: hand over what is queued already, then end.
-            self._take(None)
-        except zenoh.ZError as error:  # the session went away under us
-            self.error = error
-
-    def _take(self, first: Any) -> None:
-        """Batch `first` and whatever else is queued (all of it, when `first` is None)."""
-        sub = self.sub
-        while True:
-            batch: list[Received] = []
-            sample = first if first is not None else sub.try_recv()
-            first = None
-            while sample is not None:
-                if not is_wake(sample):
-                    batch.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
-                if len(batch) >= BATCH:
-                    break
-                sample = sub.try_recv()
-            if batch:
-                self.inbox.put(batch)
-            if sample is None:
-                return
-
-
-def stop_receivers(
-    session: zenoh.Session,
-    receivers: list[Receiver],
-    inbox: queue.Queue[list[Received]],
-    stop: threading.Event,
-) -> bool:
-    """Stop the receiver threads (after the main loop has stored what it wanted: anything
-    still handed over now is discarded, which only happens on a write failure). True once
-    they have all ended, so that the subscriptions can be undeclared (undeclaring one a
-    thread is blocked on fails)."""
-    stop.set()
-    deadline = Deadline(5.0)
-    for receiver in receivers:
-        if receiver.is_alive():
-            try:
-                receiver.wake(session)
-            except zenoh.ZError as error:
-                log.warning("could not wake a receiver: %s", error)
-    while any(r.is_alive() for r in receivers) and not deadline.expired():
-        with contextlib.suppress(queue.Empty):  # discarded: see the docstring
-            inbox.get(timeout=0.05)
-    return not any(r.is_alive() for r in receivers)
-
-
-def loop(
-    config: RecordConfig,
-    *,
-    stopper: Stopper,
-    inbox: queue.Queue[list[Received]],
-    receivers: list[Receiver],
-    stop_receiving: threading.Event,
-    session: zenoh.Session,
-    recorder: Recorder,
-    models: ModelQueries,
-    rotate_requested: threading.Event,
-) -> None:
-    """Store what the receivers hand over until stopped, then until they have handed over
-    everything queued. Waits at most WAKE_SECS at a time, so the flush (about once a
-    second), rotation, model queries and a stop request are handled on time without data."""
-    writer = recorder.writer
-    next_flush = time.monotonic() + config.flush_secs
-    drain_deadline: Deadline | None = None
-    drained = 0
-    while True:
-        try:
-            batch: list[Received] | None = inbox.get(timeout=WAKE_SECS)
-        except queue.Empty:
-            batch = None
-        if batch is not None:
-            for key, payload, log_time_ns in batch:
-                recorder.handle(key, payload, log_time_ns)
-            if drain_deadline is not None:
-                drained += len(batch)
-        now = time.monotonic()
-        if now >= next_flush:
-            writer.current.flush(sync=True)
-            next_flush = now + config.flush_secs
-        if rotate_requested.is_set() or writer.due():
-            rotate_requested.clear()
-            writer.rotate()
-            next_flush = time.monotonic() + config.flush_secs
-        if recorder.new_sensors:
-            for sensor in recorder.new_sensors:
-                if sensor not in writer.models:
-                    models.ask(sensor)
-            recorder.new_sensors.clear()
-        if models.pending:
-            models.poll()
-        if stopper.requested and drain_deadline is None:
-            drain_deadline = Deadline(DRAIN_SECS)
-            stop_receiving.set()
-            for receiver in receivers:
-                receiver.wake(session)
-        if drain_deadline is not None:
-            if not any(r.is_alive() for r in receivers) and inbox.empty():
-                log.info("stored %d messages queued at the stop", drained)
-                return
-            if drain_deadline.expired():
-                log.error("receivers still busy %.0f s after the stop; finishing", DRAIN_SECS)
-                return
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from microforce.bus.cli import parser_for
-from microforce.bus.errors import ConfigError, RecordingError
+from microforce.bus.errors import ConfigError, OutputError, RecordingError
 from microforce.bus.process import run_main
 from microforce.record.arrays import Recording, StreamArrays, load
 
@@ -97,7 +97,7 @@ def run(config: ExportConfig) -> int:
                 write_csv(stream, path)
                 written.append(path)
     except OSError as error:
-        raise RecordingError(f"cannot write {config.output}: {error.strerror}") from error
+        raise OutputError(f"cannot write {config.output}: {error.strerror}") from error
     for key, stream in recording.streams.items():
         print(
             f"{key}: {stream.frame_seq.shape[0]} frames, {stream.n_samples} samples, "

@@ -1,8 +1,9 @@
 """The recorder's core, without Zenoh: received (key, payload, time) in, MCAP segments out.
 
-`Recorder.handle` sorts each message by its key (`bus.keys.parse_key`): a frame stream's
-payload is validated with `bus.decode_frame`, counted (`StreamStats.observe`: gaps are logged)
-and stored unchanged; a status message is stored as JSON; anything else, and any payload that
+`Recorder.handle` sorts each message by its key (`microforce.bus.keys.parse_key`): a frame
+stream's payload goes through its stream's `Intake` (decoded, checked against its key,
+counted: gaps are logged) and is stored unchanged; a status message is checked as one and
+stored as JSON; anything else, and any payload that
 fails validation, is counted as rejected, logged and dropped (a recording holds only what its
 schema describes, so every reader can trust it; the status and the file's ``microforce.stats``
 metadata say how many were dropped and why).
@@ -15,7 +16,6 @@ single-threaded, so the message after the last one of a segment is the first of 
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from dataclasses import dataclass
@@ -25,10 +25,12 @@ from typing import Any
 from mcap.writer import CompressionType
 
 from microforce.bus import keys
-from microforce.bus.errors import ConfigError, FrameError, RecordingError
-from microforce.bus.frame import decode_frame
-from microforce.bus.status import StatusBoard, StreamStats
-from microforce.record.mcapio import MCAP_MAGIC, RUN_METADATA, STATS_METADATA, SessionWriter
+from microforce.bus.errors import ConfigError, MessageError, RecordingError
+from microforce.bus.intake import Intake
+from microforce.bus.messages import Status
+from microforce.bus.status import StatusBoard
+from microforce.record.layout import MCAP_MAGIC, RUN_METADATA, STATS_METADATA
+from microforce.record.writer import SessionWriter
 
 log = logging.getLogger("microforce")
 
@@ -163,10 +165,10 @@ class Recorder:
         self.rejected_keys = 0
         self.new_sensors: list[str] = []  # sensors seen for the first time, for the shell
         self._seen_sensors: set[str] = set()
-        self._routes: dict[str, tuple[str, StreamStats | None]] = {}
+        self._routes: dict[str, tuple[str, Intake | None]] = {}
         writer.stats_provider = self.stats
 
-    def _route(self, key: str) -> tuple[str, StreamStats | None]:
+    def _route(self, key: str) -> tuple[str, Intake | None]:
         route = self._routes.get(key)
         if route is not None:
             return route
@@ -180,7 +182,8 @@ class Recorder:
                     self._seen_sensors.add(info.sensor)
                     self.new_sensors.append(info.sensor)
                 name = info.prefix + info.kind
-                route = ("frame", self.board.sensor(info.sensor).stream(name, "in"))
+                stats = self.board.sensor(info.sensor).stream(name, "in")
+                route = ("frame", Intake(stats, sensor=info.sensor))
             elif info.kind == "status":
                 route = ("status", None)
             else:
@@ -190,25 +193,21 @@ class Recorder:
 
     def handle(self, key: str, payload: bytes, log_time_ns: int) -> bool:
         """Store one received message; False if it was rejected (counted and logged)."""
-        kind, stats = self._route(key)
+        kind, intake = self._route(key)
         if kind == "frame":
-            assert stats is not None
-            try:
-                frame = decode_frame(payload)
-            except FrameError as error:
-                stats.reject("malformed", f"{key}: {error}")
+            assert intake is not None
+            accepted = intake.accept(payload)
+            if accepted is None:
                 return False
-            if frame.sensor != stats.sensor:
-                stats.reject("sensor-mismatch", f"{key}: the frame says sensor {frame.sensor!r}")
-                return False
-            stats.observe(frame.seq, frame.n_samples)
-            self.writer.current.write_frame(key, payload, log_time_ns=log_time_ns, frame=frame)
+            self.writer.current.write_frame(
+                key, payload, log_time_ns=log_time_ns, frame=accepted.frame
+            )
             return True
         if kind == "status":
             try:
-                json.loads(payload)
-            except ValueError as error:
-                self._reject_key(key, f"status is not JSON ({error})")
+                Status.from_json(payload)
+            except MessageError as error:
+                self._reject_key(key, f"not a status message ({error})")
                 return False
             self.writer.current.write_json(key, payload, log_time_ns=log_time_ns)
             return True
@@ -223,7 +222,7 @@ class Recorder:
     def stats(self) -> dict[str, Any]:
         """Per-stream counters (``sensor/stream``) and the rejected-key count."""
         streams = {
-            f"{sensor}/{name}": stats.snapshot()
+            f"{sensor}/{name}": stats.snapshot().to_dict()
             for sensor, status in list(self.board.sensors.items())
             for name, stats in list(status.streams.items())
         }

@@ -37,10 +37,10 @@ from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from microforce.bus.cli import parser_for
-from microforce.bus.errors import ConfigError, FrameError, RecordingError
+from microforce.bus.errors import ConfigError, FrameError, OutputError, RecordingError
 from microforce.bus.frame import decode_frame
 from microforce.bus.process import run_main
-from microforce.record.mcapio import FRAME_ENCODING, MCAP_MAGIC
+from microforce.record.layout import FRAME_ENCODING, MCAP_MAGIC
 
 log = logging.getLogger("microforce")
 RECORD_HEAD = struct.Struct("<BQ")
@@ -301,7 +301,7 @@ def recover(source: Path, output: Path) -> Report:
             try:
                 out = open(output, "wb")  # noqa: SIM115 - closed below
             except OSError as error:
-                raise RecordingError(f"cannot write {output}: {error.strerror}") from error
+                raise OutputError(f"cannot write {output}: {error.strerror}") from error
             with out:
                 writer = Writer(out, compression=CompressionType.ZSTD, enable_data_crcs=True)
                 salvager = Salvager(handle, writer, report)
@@ -319,11 +319,11 @@ def recover(source: Path, output: Path) -> Report:
                     {"source": str(source), "report": json.dumps(report.as_dict())},
                 )
                 writer.finish()
-    except RecordingError:
+    except (RecordingError, OutputError):
         output.unlink(missing_ok=True)
         raise
     except OSError as error:
-        raise RecordingError(f"cannot write {output}: {error.strerror or error}") from error
+        raise OutputError(f"cannot write {output}: {error.strerror or error}") from error
     return report
 
 

@@ -5,25 +5,20 @@ their seq and times, so downstream processes see what they saw live) and its str
 (`keys.declare_stream_publisher`; status keys as status is published). ``--key-prefix P``
 publishes on ``P/<key>`` instead, so replayed data cannot be mistaken for live data.
 
-Timing follows publish_time (the acquisition time), scheduled on the monotonic clock:
-message i goes out at ``anchor + (t_i - t_anchor) / speed``, in publish-time order (each
-stream keeps its recorded order; across streams, messages are sorted by acquisition time
-within a 2 s window of file order, see `by_publish_time`; a message already late goes at
-once). ``--speed 0`` publishes as fast as possible.
-Positions (``--start``, ``--end``, seek) are seconds since the acquisition time of the first
-recorded message.
+Timing follows publish_time (the acquisition time), scheduled on the monotonic clock
+(`microforce.record.timeline`): in publish-time order (each stream keeps its recorded order;
+across streams, messages are sorted by acquisition time within a 2 s window of file order);
+a message already late goes at once. ``--speed 0`` publishes as fast as possible. Positions
+(``--start``, ``--end``, seek) are seconds since the acquisition time of the first recorded
+message. Messages are read ahead on a helper thread and garbage is collected only in idle
+time (`microforce.record.pacing`).
 
-Control, while running: a queryable on ``microforce/<s>/control/replay`` for every sensor
-in the file (`keys.control_key`). Each query parameter is a command, applied in order, and
-every reply is the replay's state as JSON::
-
-    session.get("microforce/s1/control/replay?pause")
-    session.get("microforce/s1/control/replay?seek=12.5;speed=2;resume")
-    session.get("microforce/s1/control/replay")          # state only
-
-From a shell, ``microforce replay --control CMD [--control CMD ...] [--sensor ID]`` sends
-one such query and prints each replay's reply as one JSON line (exit 2 if none answered, or
-if a command was refused)::
+Control, while running, with the one control protocol (`microforce.bus.control`) on
+``microforce/<s>/control/replay`` for every sensor in the file: ``pause``, ``resume``,
+``seek`` (``{"position_s": 12.5}``), ``speed`` (``{"speed": 2}``), ``stop`` and ``status``;
+each reply's result is the replay's state. From a shell, ``microforce replay --control CMD
+[--control CMD ...] [--sensor ID]`` sends them in order and prints each replay's last state
+as one JSON line (exit 1 if none answered, 2 if a command was refused)::
 
     microforce replay --control pause
     microforce replay --control seek=12.5 --control speed=2 --control resume
@@ -36,16 +31,11 @@ stderr when it is a terminal, else one log line every 5 s.
 from __future__ import annotations
 
 import argparse
-import gc
-import heapq
 import json
 import logging
 import math
-import queue
 import sys
-import threading
 import time
-from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,32 +45,38 @@ import zenoh
 
 from microforce.bus import keys
 from microforce.bus.cli import parser_for
-from microforce.bus.errors import ConfigError, RecordingError
-from microforce.bus.frame import FIXED_HEADER, SENSOR_PATTERN
-from microforce.bus.process import Deadline, Stopper, liveliness_token, run_main
+from microforce.bus.control import ControlCall, ask
+from microforce.bus.errors import ConfigError, FrameError
+from microforce.bus.frame import SENSOR_PATTERN, decode_header
+from microforce.bus.messages import STATUS_SCHEMA, ControlReply, ControlRequest
+from microforce.bus.node import Node
+from microforce.bus.process import Deadline, Stopper, run_main
 from microforce.bus.session import (
     ZenohOptions,
     add_zenoh_arguments,
-    flush,
     open_session,
     zenoh_options_from_args,
 )
-from microforce.bus.status import SCHEMA as STATUS_SCHEMA
-from microforce.bus.status import StatusBoard, StatusPublisher, StreamStats
-from microforce.record.mcapio import (
-    FRAME_ENCODING,
-    RecordedMessage,
-    RecordingInfo,
-    read_info,
-    read_messages,
+from microforce.bus.status import StreamStats
+from microforce.bus.window import Window
+from microforce.record.layout import FRAME_ENCODING
+from microforce.record.pacing import IdleCollector, Prefetcher
+from microforce.record.reader import RecordedMessage, read_info, read_messages
+from microforce.record.timeline import (
+    CONTROL_COMMANDS,
+    SEEK_MARGIN_NS,
+    Progress,
+    Timeline,
+    apply_command,
+    by_publish_time,
+    publish_span,
 )
 
 log = logging.getLogger("microforce")
 PROCESS = "replay"
-SLICE_SECS = 0.05  # longest sleep between looks at the control queryable
-SEEK_MARGIN_NS = 5_000_000_000  # log time may trail acquisition time by this much
+SLICE_SECS = 0.05  # longest sleep at a time while paused
 MATCH_WAIT_SECS = 2.0
-REORDER_HORIZON_NS = 2_000_000_000
+CONTROL_TIMEOUT_SECS = 3.0
 
 
 @dataclass(frozen=True)
@@ -120,42 +116,37 @@ def normalise_prefix(prefix: str) -> str:
     return prefix + "/"
 
 
-CONTROL_COMMANDS = ("pause", "resume", "seek", "speed", "stop", "status")
-CONTROL_TIMEOUT_SECS = 3.0
-
-
 @dataclass(frozen=True)
-class ControlRequest:
+class ControlCommands:
     """``--control``: commands for running replays, not a replay of our own."""
 
-    commands: tuple[str, ...]  # "pause", "seek=12.5", ...
+    requests: tuple[ControlRequest, ...]
     sensor: str = "*"
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
     timeout_secs: float = CONTROL_TIMEOUT_SECS
 
-    def __post_init__(self) -> None:
-        for command in self.commands:
-            name, _, value = command.partition("=")
-            if name not in CONTROL_COMMANDS:
-                raise ConfigError(
-                    f"--control {command!r}: unknown command (pause, resume, seek=SECS, "
-                    "speed=X, stop, status)"
-                )
-            if (name in ("seek", "speed")) != bool(value) or any(c in value for c in ";&?"):
-                raise ConfigError(
-                    f"--control {command!r}: seek and speed take =NUMBER, the others nothing"
-                )
-        if self.sensor != "*":
-            keys.check_sensor(self.sensor)
 
-    @property
-    def selector(self) -> str:
-        key = keys.control_key(self.sensor, PROCESS)
-        wanted = [c for c in self.commands if c != "status"]
-        return key + ("?" + ";".join(wanted) if wanted else "")
+def parse_control(text: str) -> ControlRequest:
+    """``pause``, ``seek=12.5``, ``speed=2`` ... as a `ControlRequest`."""
+    name, _, value = text.partition("=")
+    if name not in CONTROL_COMMANDS:
+        raise ConfigError(
+            f"--control {text!r}: unknown command (pause, resume, seek=SECS, speed=X, stop, status)"
+        )
+    if (name in ("seek", "speed")) != bool(value):
+        raise ConfigError(f"--control {text!r}: seek and speed take =NUMBER, the others nothing")
+    if not value:
+        return ControlRequest(name)
+    try:
+        number = float(value)
+    except ValueError:
+        raise ConfigError(f"--control {text!r}: {value!r} is not a number") from None
+    if not (math.isfinite(number) and number >= 0):
+        raise ConfigError(f"--control {text!r}: must be a number >= 0")
+    return ControlRequest(name, {"position_s" if name == "seek" else "speed": number})
 
 
-def parse_args(argv: list[str] | None) -> ReplayConfig | ControlRequest:
+def parse_args(argv: list[str] | None) -> ReplayConfig | ControlCommands:
     parser = parser_for(PROCESS, "publish a recording back onto Zenoh")
     parser.add_argument("source", type=Path, metavar="FILE.mcap", nargs="?")
     parser.add_argument(
@@ -197,8 +188,12 @@ def parse_args(argv: list[str] | None) -> ReplayConfig | ControlRequest:
     if args.control:
         if args.source is not None:
             raise ConfigError("--control commands running replays: give no FILE.mcap with it")
-        return ControlRequest(
-            commands=tuple(args.control), sensor=args.sensor, zenoh=zenoh_options_from_args(args)
+        if args.sensor != "*":
+            keys.check_sensor(args.sensor)
+        return ControlCommands(
+            requests=tuple(parse_control(c) for c in args.control),
+            sensor=args.sensor,
+            zenoh=zenoh_options_from_args(args),
         )
     if args.source is None:
         raise ConfigError("give the FILE.mcap to replay (or --control CMD)")
@@ -216,77 +211,6 @@ def parse_args(argv: list[str] | None) -> ReplayConfig | ControlRequest:
         key_prefix=normalise_prefix(args.key_prefix),
         progress=args.progress,
     )
-
-
-@dataclass
-class Timeline:
-    """Where the replay is: positions in ns since `origin_ns` (an acquisition time)."""
-
-    origin_ns: int
-    origin_log_ns: int
-    duration_ns: int
-    speed: float
-    paused: bool = False
-    position_ns: int = 0
-    loops: int = 0
-    published: int = 0
-    seek_to_ns: int | None = None
-    stop: bool = False
-    # the schedule: position anchor_pos_ns is due at monotonic anchor_mono
-    anchor_mono: float | None = None
-    anchor_pos_ns: int = 0
-
-    def reanchor(self) -> None:
-        self.anchor_mono = None
-
-    def due_in(self, position_ns: int) -> float:
-        """Seconds until the message at `position_ns` is due (<= 0: now)."""
-        if self.speed == 0:
-            return 0.0
-        now = time.monotonic()
-        if self.anchor_mono is None:
-            self.anchor_mono, self.anchor_pos_ns = now, position_ns
-            return 0.0
-        due = self.anchor_mono + (position_ns - self.anchor_pos_ns) / 1e9 / self.speed
-        return due - now
-
-    def state(self) -> dict[str, Any]:
-        return {
-            "position_s": round(self.position_ns / 1e9, 6),
-            "duration_s": round(self.duration_ns / 1e9, 6),
-            "speed": self.speed,
-            "paused": self.paused,
-            "loops": self.loops,
-            "published": self.published,
-        }
-
-
-def apply_command(timeline: Timeline, name: str, value: str) -> str | None:
-    """Apply one control command; return an error text, or None."""
-    try:
-        if name == "pause":
-            timeline.paused = True
-        elif name == "resume":
-            timeline.paused = False
-            timeline.reanchor()
-        elif name == "seek":
-            secs = float(value)
-            if not (math.isfinite(secs) and secs >= 0):
-                return f"seek={value}: must be seconds >= 0"
-            timeline.seek_to_ns = int(secs * 1e9)
-        elif name == "speed":
-            speed = float(value)
-            if not (math.isfinite(speed) and speed >= 0):
-                return f"speed={value}: must be >= 0"
-            timeline.speed = speed
-            timeline.reanchor()
-        elif name == "stop":
-            timeline.stop = True
-        elif name not in ("status", ""):
-            return f"unknown command {name!r} (pause, resume, seek=SECS, speed=X, stop, status)"
-    except ValueError:
-        return f"{name}={value}: not a number"
-    return None
 
 
 class Publishers:
@@ -340,41 +264,8 @@ def matched(publisher: zenoh.Publisher) -> bool:
     return bool(status.matching)
 
 
-class Progress:
-    """A bar on a terminal, a periodic log line otherwise."""
-
-    def __init__(self, enabled: bool) -> None:
-        self.enabled = enabled
-        self.tty = enabled and sys.stderr.isatty()
-        self.next_at = 0.0
-
-    def show(self, timeline: Timeline, *, final: bool = False) -> None:
-        if not self.enabled:
-            return
-        now = time.monotonic()
-        if now < self.next_at and not final:
-            return
-        self.next_at = now + (0.2 if self.tty else 5.0)
-        done = timeline.position_ns / timeline.duration_ns if timeline.duration_ns else 1.0
-        done = min(1.0, max(0.0, done))
-        state = "paused" if timeline.paused else f"x{timeline.speed:g}"
-        text = (
-            f"{timeline.position_ns / 1e9:8.2f} / {timeline.duration_ns / 1e9:.2f} s "
-            f"{state}, {timeline.published} messages"
-        )
-        if self.tty:
-            width = 30
-            bar = "#" * round(done * width)
-            sys.stderr.write(f"\r[{bar:<{width}}] {done * 100:5.1f}% {text}   ")
-            if final:
-                sys.stderr.write("\n")
-            sys.stderr.flush()
-        else:
-            log.info("replay %5.1f%%: %s", done * 100, text)
-
-
 def sensors_of(keys_recorded: list[str]) -> list[str]:
-    """The sensors of the recorded microforce keys (each gets a control queryable)."""
+    """The sensors of the recorded microforce keys (each gets a control key)."""
     sensors: list[str] = []
     for key in keys_recorded:
         try:
@@ -386,178 +277,22 @@ def sensors_of(keys_recorded: list[str]) -> list[str]:
     return sensors
 
 
-def publish_span(path: Path, info: RecordingInfo) -> tuple[int, int, int]:
-    """(first publish time, its log time, last publish time) of the recording."""
-    first: RecordedMessage | None = None
-    for message in read_messages(path):
-        first = message
-        break
-    if first is None or info.end_log_ns is None:
-        raise RecordingError(f"{path}: the recording holds no messages")
-    last_pub = first.publish_time_ns
-    tail_start = max(0, info.end_log_ns - SEEK_MARGIN_NS)
-    for message in read_messages(path, start_time_ns=tail_start):
-        last_pub = max(last_pub, message.publish_time_ns)
-    return first.publish_time_ns, first.log_time_ns, last_pub
-
-
-def by_publish_time(
-    messages: Iterator[RecordedMessage], horizon_ns: int = REORDER_HORIZON_NS
-) -> Iterator[RecordedMessage]:
-    """The messages in publish-time order, sorted within a `horizon_ns` window of file order.
-
-    A file is in receive order; a status message is stamped with its receive time, a frame
-    with its (earlier) acquisition time, so in file order a status message can stand before
-    frames acquired before it. Replaying in file order would hold those frames back. Each
-    stream's own order is kept (its publish times increase); ties keep file order.
-    """
-    heap: list[tuple[int, int, RecordedMessage]] = []
-    newest: int | None = None
-    for index, message in enumerate(messages):
-        heapq.heappush(heap, (message.publish_time_ns, index, message))
-        if newest is None or message.publish_time_ns > newest:
-            newest = message.publish_time_ns
-        while heap[0][0] <= newest - horizon_ns:
-            yield heapq.heappop(heap)[2]
-    while heap:
-        yield heapq.heappop(heap)[2]
-
-
-class Prefetcher:
-    """Reads messages ahead on a helper thread, so decompressing and parsing a chunk (several
-    ms in Python) never delays a message that is due. Bounded: at most `depth` messages."""
-
-    _END = object()
-
-    def __init__(self, messages: Iterator[RecordedMessage], depth: int = 4096) -> None:
-        self._queue: queue.Queue[Any] = queue.Queue(maxsize=depth)
-        self._stop = threading.Event()
-        self._ready = threading.Event()  # the queue was full once, or the reading is done
-        self._messages = messages
-        self._thread = threading.Thread(target=self._run, name="replay-read", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        try:
-            for message in self._messages:
-                while not self._stop.is_set():
-                    try:
-                        self._queue.put(message, timeout=0.1)
-                        break
-                    except queue.Full:
-                        self._ready.set()
-                        continue
-                if self._stop.is_set():
-                    return
-            self._put_end(self._END)
-        except RecordingError as error:  # handed to the main thread, raised there
-            self._put_end(error)
-
-    def _put_end(self, item: Any) -> None:
-        self._ready.set()
-        while not self._stop.is_set():
-            try:
-                self._queue.put(item, timeout=0.1)
-                return
-            except queue.Full:
-                continue
-
-    def wait_ready(self, timeout_secs: float) -> None:
-        """Wait (bounded) until the read-ahead is full, so that the first seconds of a timed
-        replay do not compete with a reader racing to fill it."""
-        self._ready.wait(timeout_secs)
-
-    def __iter__(self) -> Iterator[RecordedMessage]:
-        while True:
-            item = self._queue.get()
-            if item is self._END:
-                return
-            if isinstance(item, RecordingError):
-                raise item
-            yield item
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=5)
-
-
-class IdleCollector:
-    """Python's cycle collector, run by the replay loop in its idle time only.
-
-    Left automatic, a collection runs whenever some thread's allocations trip it, mostly the
-    read-ahead thread's, and holds the GIL while a message falls due: measured, a 1.4 ms
-    young-generation collection at the same message of every run. Here the objects alive at
-    the start are frozen (never scanned again), and a collection runs only where the next
-    message is due in more than `MIN_SLACK_SECS` plus twice what that generation last cost:
-    the young generation every `interval_secs`, the middle one every tenth time, all of them
-    every `full_every_secs` (or at once, whatever the slack, after ten times that: a replay
-    never waits for slack for ever). Refcounting frees what a replay makes; this is only for
-    cycles.
-    """
-
-    MIN_SLACK_SECS = 0.003
-
-    def __init__(self, interval_secs: float = 0.5, full_every_secs: float = 30.0) -> None:
-        self.interval_secs = interval_secs
-        self.full_every_secs = full_every_secs
-        self.was_enabled = gc.isenabled()
-        self.cost_secs = [0.0, 0.0, 0.0]
-        self.runs = 0
-        gc.disable()
-        gc.freeze()
-        now = time.monotonic()
-        self.next_at = now + interval_secs
-        self.last_full = now
-
-    def idle(self, slack_secs: float) -> None:
-        """There are `slack_secs` free before the next message: collect if it is time."""
-        now = time.monotonic()
-        if now < self.next_at:
-            return
-        since_full = now - self.last_full
-        generation = 2 if since_full >= self.full_every_secs else (1 if self.runs % 10 == 9 else 0)
-        overdue = since_full >= 10 * self.full_every_secs
-        if not overdue and slack_secs < self.MIN_SLACK_SECS + 2 * self.cost_secs[generation]:
-            return
-        started = time.perf_counter()
-        gc.collect(generation)
-        self.cost_secs[generation] = time.perf_counter() - started
-        self.runs += 1
-        self.next_at = now + self.interval_secs
-        if generation == 2:
-            self.last_full = now
-
-    def close(self) -> None:
-        gc.unfreeze()
-        if self.was_enabled:
-            gc.enable()
-
-
 class Replayer:
-    """The replay loop: schedule, publish, obey control commands. Single-threaded."""
+    """The replay loop: schedule, publish, obey control commands. Single-threaded: the
+    commands run on the main thread, in the node's waits."""
 
-    def __init__(
-        self,
-        config: ReplayConfig,
-        *,
-        session: zenoh.Session,
-        stopper: Stopper,
-        board: StatusBoard,
-        timeline: Timeline,
-        queryables: list[Any],
-    ) -> None:
+    def __init__(self, config: ReplayConfig, *, node: Node, timeline: Timeline) -> None:
         self.config = config
-        self.session = session
-        self.stopper = stopper
-        self.board = board
+        self.node = node
+        self.stopper = node.stopper
+        self.board = node.board
         self.timeline = timeline
-        self.queryables = queryables
-        self.publishers = Publishers(session, config.key_prefix)
+        self.publishers = Publishers(node.session, config.key_prefix)
+        node.declared_data()
         self.progress = Progress(config.progress)
         self.collector: IdleCollector | None = None
         self._stats: dict[str, StreamStats | None] = {}
-        # how late each timed message went out (the latest 10 000, for the status)
-        self.lateness_s: deque[float] = deque(maxlen=10_000)
+        self.lateness_s = Window()  # how late each timed message went out
         self.start_ns = int(config.start_secs * 1e9)
         self.end_ns = None if config.end_secs is None else int(config.end_secs * 1e9)
 
@@ -580,19 +315,18 @@ class Replayer:
         while frame_pubs and not wait.expired() and not self.stopper.requested:
             if all(matched(p) for p in frame_pubs):
                 break
-            self.poll_control()
-            self.stopper.sleep(0.01)
+            self.node.sleep(0.01)
 
-    def lateness_ms(self) -> dict[str, float] | None:
-        """How late the latest timed messages went out: p50, p99 and max, in ms."""
-        late = sorted(self.lateness_s)
-        if not late:
-            return None
-        return {
-            "p50": late[len(late) // 2] * 1e3,
-            "p99": late[int(0.99 * (len(late) - 1))] * 1e3,
-            "max": late[-1] * 1e3,
-        }
+    def on_control(self, call: ControlCall) -> None:
+        error = apply_command(self.timeline, call.request)
+        if error is not None:
+            call.refuse(error)
+            return
+        if call.command != "status":
+            log.info("control: %s %s", call.command, json.dumps(dict(call.request.args)))
+        call.reply(self.timeline.state())
+        if self.timeline.stop:
+            self.stopper.request("control: stop")
 
     def stats_for(self, message: RecordedMessage) -> StreamStats | None:
         if message.key in self._stats:
@@ -607,48 +341,27 @@ class Replayer:
         self._stats[message.key] = stats
         return stats
 
-    def poll_control(self) -> None:
-        for queryable in self.queryables:
-            while True:
-                query = queryable.try_recv()
-                if query is None:
-                    break
-                errors = []
-                for name, value in query.parameters:
-                    error = apply_command(self.timeline, name, value)
-                    if error is not None:
-                        errors.append(error)
-                    else:
-                        log.info("control: %s%s", name, f"={value}" if value else "")
-                reply = {**self.timeline.state(), "errors": errors}
-                # On the sensor's own key, so that a query for every replay tells them apart.
-                query.reply(queryable.key_expr, json.dumps(reply))
-                query.drop()
-        if self.timeline.stop:
-            self.stopper.request("control: stop")
-
     def wait_until_due(self, position_ns: int) -> bool:
-        """Sleep until the message is due (paused: until resumed); False to abandon it
-        (stop, or a seek)."""
+        """Sleep until the message is due (paused: until resumed), doing commands meanwhile;
+        False to abandon it (stop, or a seek)."""
         timeline = self.timeline
         while True:
-            self.poll_control()
+            self.node.service()
             if self.stopper.requested or timeline.seek_to_ns is not None:
                 return False
             if timeline.paused:
                 self.progress.show(timeline)
                 self._idle(SLICE_SECS)
-                self.stopper.sleep(SLICE_SECS)
+                self.node.sleep(SLICE_SECS)
                 continue
             delay = timeline.due_in(position_ns)
             if delay <= 0:
-                self.lateness_s.append(-delay)
+                self.lateness_s.add(-delay)
                 return True
             # Asleep until due, not spinning the last stretch: a spinning thread is the one
-            # the scheduler preempts when the cores are busy (measured under 2 CPU hogs:
-            # p50 timing error 3.0-3.6 ms spinning the last 1 ms, 0.08-0.18 ms asleep).
+            # the scheduler preempts when the cores are busy.
             self._idle(delay)
-            self.stopper.sleep(min(timeline.due_in(position_ns), SLICE_SECS))
+            self.node.sleep(timeline.due_in(position_ns))
 
     def _idle(self, slack_secs: float) -> None:
         if self.collector is not None:
@@ -704,7 +417,7 @@ class Replayer:
                 now = time.monotonic()
                 if now - last_poll >= SLICE_SECS:  # at full speed, look only now and then
                     last_poll = now
-                    self.poll_control()
+                    self.node.service()
                     self._idle(math.inf)
                 proceed = not self.stopper.requested and timeline.seek_to_ns is None
             else:
@@ -722,9 +435,12 @@ class Replayer:
         timeline.position_ns = position_ns
         timeline.published += 1
         stats = self.stats_for(message)
-        if stats is not None and len(message.payload) >= FIXED_HEADER.size:
-            fields = FIXED_HEADER.unpack_from(message.payload)
-            stats.observe(fields[4], fields[7])  # seq, n_samples
+        if stats is not None:
+            try:
+                header = decode_header(message.payload)
+            except FrameError:
+                return  # the recorder stored only valid frames: a damaged file, counted there
+            stats.observe(header.seq, header.n_samples)
 
 
 def run(config: ReplayConfig) -> int:
@@ -740,111 +456,77 @@ def run(config: ReplayConfig) -> int:
     # The reader thread parses in Python: let the main thread have the GIL back within 1 ms
     # of its deadline (the default switch interval, 5 ms, would be the timing error).
     sys.setswitchinterval(0.001)
-    stopper = Stopper().install()
-    board = StatusBoard(PROCESS)
     timeline = Timeline(origin, origin_log, duration, config.speed)
-    for sensor in sensors:
-        board.sensor(sensor)
-    try:
-        with open_session(config.zenoh) as session, liveliness_token(session, PROCESS):
-            queryables = [
-                session.declare_queryable(
-                    keys.control_key(sensor, PROCESS), zenoh.handlers.FifoChannel(64)
-                )
-                for sensor in sensors
-            ]
-            replayer = Replayer(
-                config,
-                session=session,
-                stopper=stopper,
-                board=board,
-                timeline=timeline,
-                queryables=queryables,
+    with Node(PROCESS, config.zenoh, sensors=sensors) as node:
+        replayer = Replayer(config, node=node, timeline=timeline)
+        for sensor in sensors:
+            node.serve_control(sensor, replayer.on_control)
+
+        def refresh() -> None:
+            late = replayer.lateness_s.summary(scale=1e3, digits=3)
+            node.board.info.update(
+                file=str(config.source),
+                key_prefix=config.key_prefix,
+                lateness_p99_ms=late["p99"],
+                **timeline.state(),
             )
 
-            def refresh() -> None:
-                late = replayer.lateness_ms()
-                board.info.update(
-                    file=str(config.source),
-                    key_prefix=config.key_prefix,
-                    lateness_p99_ms=round(late["p99"], 3) if late else None,
-                    **timeline.state(),
-                )
-
-            refresh()
-            with StatusPublisher(session, board, on_tick=refresh) as status:
-                replayer.declare_all(info.encodings)
-                board.state = "running"
-                log.info(
-                    "replaying %s (%.2f s, %d messages) at speed %g%s",
-                    config.source,
-                    duration / 1e9,
-                    sum(info.counts.values()),
-                    config.speed,
-                    f" on {config.key_prefix}..." if config.key_prefix else "",
-                )
-                replayer.run()
-                board.state = "stopped" if stopper.requested else "finished"
-                refresh()
-                status.close()  # the last status, put before the flush so that it arrives
-                # The tail may still be queued behind a slow subscriber (BLOCK): give it
-                # time to reach the router before the session closes (close drops it).
-                flush(session)
-            # Publishers are not undeclared: the undeclaration overtakes frames still queued
-            # for a slow subscriber and the router drops them; closing the session does not.
-            for queryable in queryables:
-                queryable.undeclare()
-            late = replayer.lateness_ms()
-            if late and config.speed > 0:
-                log.info(
-                    "published %d messages; the latest %d went out late by p50 %.3f ms, "
-                    "p99 %.3f ms, max %.3f ms",
-                    timeline.published,
-                    len(replayer.lateness_s),
-                    late["p50"],
-                    late["p99"],
-                    late["max"],
-                )
-            else:
-                log.info("published %d messages", timeline.published)
-    finally:
-        stopper.restore()
+        refresh()
+        node.every(0.5, refresh)
+        replayer.declare_all(info.encodings)
+        node.running()
+        log.info(
+            "replaying %s (%.2f s, %d messages) at speed %g%s",
+            config.source,
+            duration / 1e9,
+            sum(info.counts.values()),
+            config.speed,
+            f" on {config.key_prefix}..." if config.key_prefix else "",
+        )
+        replayer.run()
+        refresh()
+    late = replayer.lateness_s.summary(scale=1e3, digits=3)
+    if late["p99"] is not None and config.speed > 0:
+        log.info(
+            "published %d messages; the latest %d went out late by p50 %.3f ms, "
+            "p99 %.3f ms, max %.3f ms",
+            timeline.published,
+            min(replayer.lateness_s.count, len(replayer.lateness_s.values())),
+            late["p50"],
+            late["p99"],
+            late["max"],
+        )
+    else:
+        log.info("published %d messages", timeline.published)
     return 0
 
 
-def control(request: ControlRequest) -> int:
-    """Send `request` to the running replays; print each one's state as a JSON line."""
-    answered = 0
-    refused: list[str] = []
-    with open_session(request.zenoh) as session:
-        replies = session.get(request.selector, timeout=request.timeout_secs)
-        for reply in replies:
-            if reply.ok is None:
-                text = reply.err.payload.to_string() if reply.err is not None else "no reply"
-                if text != "Timeout":  # Zenoh's word for a queryable that did not answer
-                    refused.append(text)
-                continue
-            try:
-                state = json.loads(reply.ok.payload.to_string())
-            except ValueError as error:
-                refused.append(f"{reply.ok.key_expr}: the reply is not JSON ({error})")
-                continue
-            answered += 1
-            print(json.dumps({"key": str(reply.ok.key_expr), **state}), flush=True)
-            refused.extend(f"{reply.ok.key_expr}: {e}" for e in state.get("errors", []))
-    if refused:
-        raise ConfigError("; ".join(refused))
-    if not answered:
-        raise ConfigError(
-            f"no replay answered on {keys.control_key(request.sensor, PROCESS)} within "
-            f"{request.timeout_secs:g} s (is one running, on this router?)"
-        )
+def control(commands: ControlCommands) -> int:
+    """Send each command in turn to the running replays; print each one's last state as a
+    JSON line."""
+    last: dict[str, ControlReply] = {}
+    stopper = Stopper().install()
+    try:
+        with open_session(commands.zenoh) as session, stopper.waiting():
+            for request in commands.requests:
+                for reply in ask(
+                    session,
+                    sensor=commands.sensor,
+                    process=PROCESS,
+                    request=request,
+                    timeout_secs=commands.timeout_secs,
+                ):
+                    last[reply.sensor] = reply
+    finally:
+        stopper.restore()
+    for sensor, reply in sorted(last.items()):
+        print(json.dumps({"key": keys.control_key(sensor, PROCESS), **reply.result}), flush=True)
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     def start() -> int:
         parsed = parse_args(argv)
-        return control(parsed) if isinstance(parsed, ControlRequest) else run(parsed)
+        return control(parsed) if isinstance(parsed, ControlCommands) else run(parsed)
 
     return run_main(PROCESS, start)

@@ -15,12 +15,14 @@ Figures (one JSON object):
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import os
 import subprocess
 import sys
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -115,38 +117,29 @@ def _stop(proc: subprocess.Popen[bytes]) -> int:
 
 def live(seconds: float, directory: Path) -> dict[str, Any]:
     """The real processes at 25 kHz for `seconds`; the visualiser's drops, memory, CPU."""
-    import zenoh
 
     from microforce.bus import keys
+    from microforce.bus.errors import NoAnswerError
     from microforce.bus.localrouter import free_port
     from microforce.bus.session import ZenohOptions, open_session
-    from microforce.bus.status import decode_status
+    from microforce.bus.watch import StatusWatch
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     procs: list[subprocess.Popen[bytes]] = []
     net = ("--connect", endpoint)
     try:
         procs.append(_start("router", "--listen", endpoint, log=directory / "router.err"))
-        with open_session(ZenohOptions(mode="client", connect=(endpoint,))) as session:
-            sub = session.declare_subscriber(
-                keys.status_key("s1", "*"), zenoh.handlers.FifoChannel(1024)
-            )
-            status: dict[str, dict[str, Any]] = {}
-
-            def poll() -> None:
-                sample = sub.try_recv()
-                while sample is not None:
-                    message = decode_status(sample.payload.to_bytes())
-                    status[message["process"]] = message
-                    sample = sub.try_recv()
+        with (
+            open_session(ZenohOptions(mode="client", connect=(endpoint,))) as session,
+            StatusWatch(session, keys.status_key("s1", "*")) as watch,
+        ):
 
             def wait_for(process: str, secs: float) -> None:
-                deadline = Deadline(secs)
-                while process not in status and not deadline.expired():
-                    poll()
-                    time.sleep(0.05)
-                if process not in status:
-                    raise RuntimeError(f"bench: {process} did not report within {secs} s")
+                watch.wait(
+                    partial(StatusWatch.latest, process=process),
+                    timeout_secs=secs,
+                    what=f"{process} started",
+                )
 
             rrd = directory / "live.rrd"
             viz = _start(
@@ -155,7 +148,7 @@ def live(seconds: float, directory: Path) -> dict[str, Any]:
             procs.append(viz)
             wait_for("visualize", 60)
             estimator = None
-            if importlib.util.find_spec("estimate.cli") is not None:
+            if importlib.util.find_spec("microforce.estimate.cli") is not None:
                 estimator = _start("estimate", "--sensor", "s1", *net, log=directory / "e.err")
                 procs.append(estimator)
                 wait_for("estimate", 60)
@@ -168,7 +161,6 @@ def live(seconds: float, directory: Path) -> dict[str, Any]:
             started = time.monotonic()
             deadline = Deadline(seconds + 30)
             while acquire.poll() is None and not deadline.expired():
-                poll()
                 value = _rss_mib(viz.pid)
                 if value is not None:
                     rss.append(value)
@@ -176,16 +168,15 @@ def live(seconds: float, directory: Path) -> dict[str, Any]:
             busy_secs = time.monotonic() - started
             cpu_secs = (_cpu_secs(viz.pid) or 0.0) - cpu_start
             last = seconds * 100 - 1
-            drain = Deadline(20)
-            while not drain.expired():
-                poll()
-                streams = status.get("visualize", {}).get("streams", {})
-                wanted = ("adc", "truth", "deflection", "force") if estimator else ("adc",)
-                if all(streams.get(s, {}).get("last_seq") == last for s in wanted):
-                    break
-                time.sleep(0.05)
-            final = status.get("visualize", {})
-            streams = final.get("streams", {})
+            wanted = ("adc", "truth", "deflection", "force") if estimator else ("adc",)
+            with contextlib.suppress(NoAnswerError):
+                watch.wait(
+                    lambda w: all(w.last_seq("visualize", s) == last for s in wanted) or None,
+                    timeout_secs=20,
+                    what="the visualiser at the last frame",
+                )
+            final = watch.latest("visualize")
+            streams = dict(final.streams) if final is not None else {}
             _stop(viz)
     finally:
         for proc in reversed(procs):
@@ -193,8 +184,8 @@ def live(seconds: float, directory: Path) -> dict[str, Any]:
     return {
         "live_secs": seconds,
         "live_estimator": "microforce.estimate.cli" if estimator else "none (adc and truth only)",
-        "live_frames_seen": {k: v.get("frames") for k, v in streams.items()},
-        "live_dropped_frames": sum(v.get("lost_frames", 0) for v in streams.values()),
+        "live_frames_seen": {k: v.frames for k, v in streams.items()},
+        "live_dropped_frames": sum(v.lost_frames for v in streams.values()),
         "live_rss_start_mib": round(rss[1] if len(rss) > 1 else float("nan"), 1),
         "live_rss_max_mib": round(max(rss) if rss else float("nan"), 1),
         "live_rss_end_mib": round(rss[-1] if rss else float("nan"), 1),

@@ -32,17 +32,19 @@ from typing import Any
 
 from microforce.bus import keys
 from microforce.bus.cli import parser_for
-from microforce.bus.errors import ConfigError, FrameError, MicroforceError
-from microforce.bus.frame import FLAG_CLIPPED, Frame, decode_frame
-from microforce.bus.model import Model, load_model, model_from_json
-from microforce.bus.process import Deadline, Stopper, has_display, liveliness_token, run_main
+from microforce.bus.errors import ConfigError, MessageError
+from microforce.bus.frame import FLAG_CLIPPED, Frame
+from microforce.bus.intake import Intake
+from microforce.bus.messages import Status
+from microforce.bus.model import Model, load_model
+from microforce.bus.node import Node
+from microforce.bus.process import Stopper, has_display, run_main
 from microforce.bus.session import (
     ZenohOptions,
     add_zenoh_arguments,
-    open_session,
     zenoh_options_from_args,
 )
-from microforce.bus.status import StatusBoard, StatusPublisher, decode_status
+from microforce.bus.status import StatusBoard
 from microforce.visualize.core import STREAM_CHANNELS, SessionView, ViewConfig
 from microforce.visualize.viewer import RerunOutput, Sinks
 
@@ -278,7 +280,8 @@ class Visualiser:
         self.board = board
         self.view = SessionView(config.view, models=models)
         self.live = live
-        self.statuses: dict[tuple[str, str], dict[str, Any]] = {}
+        self.statuses: dict[tuple[str, str], Status] = {}
+        self._intakes: dict[tuple[str, str], Intake] = {}
         self.clipped: dict[str, int] = {}  # frames with a sample on an ADC rail, per sensor
         self.points_sent = 0
         self.send_calls = 0
@@ -290,24 +293,25 @@ class Visualiser:
     def wants(self, sensor: str) -> bool:
         return self.config.sensor in ("*", sensor)
 
+    def intake(self, sensor: str, stream: str) -> Intake:
+        """The intake of one stream of one sensor: the frames with the channels it shows."""
+        found = self._intakes.get((sensor, stream))
+        if found is None:
+            stats = self.board.sensor(sensor).stream(stream, "in")
+            found = Intake(stats, sensor=sensor, require=keys.STREAMS[stream].channels)
+            self._intakes[(sensor, stream)] = found
+        return found
+
     def frame(self, stream: str, key_sensor: str, payload: bytes) -> None:
-        """One received frame: decoded, counted (gaps = drops), handed to the core."""
-        stats = self.board.sensor(key_sensor).stream(stream, "in")
-        try:
-            frame = decode_frame(payload)
-        except FrameError as error:
-            stats.reject("malformed", str(error))
-            return
-        if frame.sensor != key_sensor:
-            stats.reject("sensor", f"frame of sensor {frame.sensor!r} on {key_sensor!r}'s key")
-            return
-        stats.observe(frame.seq, frame.n_samples)
-        self._add(stream, frame, stats)
+        """One received frame: accepted (gaps = drops, counted), handed to the core."""
+        accepted = self.intake(key_sensor, stream).accept(payload)
+        if accepted is not None:
+            self._add(stream, accepted.frame, self.intake(key_sensor, stream).stats)
 
     def recorded_frame(self, stream: str, frame: Frame) -> None:
-        stats = self.board.sensor(frame.sensor).stream(stream, "in")
-        stats.observe(frame.seq, frame.n_samples)
-        self._add(stream, frame, stats)
+        intake = self.intake(frame.sensor, stream)
+        if intake.accept_frame(frame) is not None:
+            self._add(stream, frame, intake.stats)
 
     def _add(self, stream: str, frame: Frame, stats: Any) -> None:
         if frame.flags & FLAG_CLIPPED:
@@ -327,13 +331,12 @@ class Visualiser:
 
     def status(self, payload: bytes, key: str) -> None:
         try:
-            message = decode_status(payload)
-        except ValueError as error:
+            message = Status.from_json(payload)
+        except MessageError as error:
             log.error("ignored a malformed status message on %s: %s", key, error)
             return
-        sensor, process = str(message.get("sensor")), str(message.get("process"))
-        if self.wants(sensor) or sensor == "_":
-            self.statuses[(sensor, process)] = message
+        if self.wants(message.sensor):
+            self.statuses[(message.sensor, message.process)] = message
 
     def flush(self, *, force: bool = False) -> None:
         now = time.monotonic()
@@ -413,18 +416,17 @@ class Visualiser:
             "| sensor | process | state | stream | rate (Hz) | frames | gaps | lost | rejected |"
         )
         lines.append("|---|---|---|---|---:|---:|---:|---:|---:|")
-        rows: dict[tuple[str, str], dict[str, Any]] = dict(self.statuses)
-        for key, message in self.board.messages():
-            info = keys.parse_key(key)
-            rows[(info.sensor, NAME)] = message
+        rows: dict[tuple[str, str], Status] = dict(self.statuses)
+        for _key, message in self.board.messages():
+            rows[(message.sensor, NAME)] = message
         for (sensor, process), message in sorted(rows.items()):
-            streams = message.get("streams") or {"-": {}}
-            for name, s in sorted(streams.items()):
+            if not message.streams:
+                lines.append(f"| {sensor} | {process} | {message.state} | - | | | | | |")
+            for name, s in sorted(message.streams.items()):
                 lines.append(
-                    f"| {sensor} | {process} | {message.get('state', '?')} | {name} "
-                    f"{s.get('direction', '')} | {s.get('rate_hz', 0):.0f} | "
-                    f"{s.get('frames', 0)} | {s.get('gaps', 0)} | {s.get('lost_frames', 0)} | "
-                    f"{s.get('rejected', 0)} |"
+                    f"| {sensor} | {process} | {message.state} | {name} {s.direction} | "
+                    f"{s.rate_hz:.0f} | {s.frames} | {s.gaps} | {s.lost_frames} | "
+                    f"{s.rejected} |"
                 )
         return "\n".join(lines)
 
@@ -444,25 +446,12 @@ class Visualiser:
         }
 
 
-def recorded_models(path: Path) -> dict[str, Model]:
-    from microforce.record.mcapio import MODEL_METADATA_PREFIX, read_metadata
-
-    models: dict[str, Model] = {}
-    for name, record in read_metadata(path).items():
-        if name.startswith(MODEL_METADATA_PREFIX) and "json" in record:
-            sensor = name[len(MODEL_METADATA_PREFIX) :]
-            try:
-                models[sensor] = model_from_json(record["json"], source=f"{path}:{name}")
-            except MicroforceError as error:
-                log.error("%s: ignored model of %s: %s", path, sensor, error)
-    return models
-
-
 def run_recording(config: VisualizeConfig, output: RerunOutput, stopper: Stopper) -> Visualiser:
-    from microforce.record.mcapio import read_messages
+    from microforce.record.models import recorded_models
+    from microforce.record.reader import read_messages, read_metadata
 
     assert config.input is not None
-    models = recorded_models(config.input)
+    models = recorded_models(read_metadata(config.input), source=config.input)
     if config.model_path is not None:
         models = {"*": load_model(config.model_path)}
     board = StatusBoard(NAME)
@@ -491,80 +480,52 @@ def run_recording(config: VisualizeConfig, output: RerunOutput, stopper: Stopper
     return vis
 
 
-def run_live(config: VisualizeConfig, output: RerunOutput, stopper: Stopper) -> Visualiser:
-    import zenoh
+def run_live(config: VisualizeConfig, output: RerunOutput) -> Visualiser:
+    sensors = [] if config.sensor == "*" else [config.sensor]
+    with Node(NAME, config.zenoh, sensors=sensors) as node:
+        vis = Visualiser(
+            config, output, node.board, {"*": load_model(config.model_path)}, live=True
+        )
 
-    models = {"*": load_model(config.model_path)}
-    board = StatusBoard(NAME)
-    if config.sensor != "*":
-        board.sensor(config.sensor)  # report from the start, before the first frame
-    vis = Visualiser(config, output, board, models, live=True)
+        def refresh() -> None:
+            node.board.info.update(vis.info())
 
-    def refresh() -> None:
-        board.info.update(vis.info())
-
-    with (
-        open_session(config.zenoh) as session,
-        liveliness_token(session, NAME),
-    ):
-        subs = [
-            (
-                name,
-                session.declare_subscriber(
-                    keys.stream_key(config.sensor, name),
-                    zenoh.handlers.RingChannel(config.ring_frames),
-                ),
-            )
-            for name in STREAM_CHANNELS
-        ]
-        status_sub = session.declare_subscriber(
-            keys.status_key("*", "*"), zenoh.handlers.RingChannel(256)
+        # One ring for the sensor's streams and statuses: it keeps the newest, so a slow
+        # viewer never slows the pipeline (what it drops shows as seq gaps, counted).
+        inbox = node.inbox(
+            keys.sensor_keys(config.sensor),
+            depth=config.ring_frames * len(STREAM_CHANNELS),
+            ring=True,
         )
         refresh()
-        board.state = "running"
+        node.every(config.flush_secs, vis.flush)
+        node.every(0.5, refresh)
+        if config.duration_secs is not None:
+            node.every(config.duration_secs, lambda: node.stopper.request("--duration"))
+        node.running()
         log.info(
             "showing %s, %s; ring %d frames per stream",
             "every sensor" if config.sensor == "*" else f"sensor {config.sensor}",
             config.view.decimation_note(40_000),
             config.ring_frames,
         )
-        with StatusPublisher(
-            session, board, interval_secs=config.status_interval_secs, on_tick=refresh
-        ) as status:
-            deadline = Deadline(config.duration_secs)
-            while not stopper.requested and not deadline.expired():
-                received = 0
-                for name, sub in subs:
-                    for _ in range(config.ring_frames):  # bounded: at most a ring's worth
-                        sample = sub.try_recv()
-                        if sample is None:
-                            break
-                        received += 1
-                        try:
-                            sensor = keys.parse_key(str(sample.key_expr)).sensor
-                        except ConfigError:
-                            continue
-                        vis.frame(name, sensor, sample.payload.to_bytes())
-                for _ in range(256):
-                    sample = status_sub.try_recv()
-                    if sample is None:
-                        break
-                    vis.status(sample.payload.to_bytes(), str(sample.key_expr))
-                vis.flush(force=False)
-                if not received:
-                    stopper.sleep(config.idle_secs)  # bounded idle wait, no busy spin
-            board.state = "stopped"
-            vis.flush(force=True)
-            refresh()
-            status.close()
-        for _name, sub in subs:
-            sub.undeclare()
-        status_sub.undeclare()
+        for sample in inbox:
+            key = str(sample.key_expr)
+            try:
+                info = keys.parse_key(key)
+            except ConfigError:
+                continue  # model and control are queries, never samples; nothing else is ours
+            if info.kind in STREAM_CHANNELS and not info.prefix:
+                vis.frame(info.kind, info.sensor, sample.payload.to_bytes())
+            elif info.kind == "status":
+                vis.status(sample.payload.to_bytes(), key)
+        vis.flush(force=True)
+        refresh()
     return vis
 
 
 def run(config: VisualizeConfig) -> int:
-    stopper = Stopper().install()
+    stopper: Stopper | None = None
     sinks = config.sinks
     temp_rrd: Path | None = None
     if config.screenshot is not None and sinks.save is None:
@@ -578,6 +539,7 @@ def run(config: VisualizeConfig) -> int:
             log.info("serving the recording at %s", output.serve_uri)
         try:
             if config.input is not None:
+                stopper = Stopper().install()
                 vis = run_recording(config, output, stopper)
                 if output.serve_uri:
                     # A served recording is for viewers that connect later: keep serving.
@@ -585,7 +547,7 @@ def run(config: VisualizeConfig) -> int:
                     while stopper.sleep(0.5):
                         pass
             else:
-                vis = run_live(config, output, stopper)
+                vis = run_live(config, output)
         finally:
             problems = output.close()
         if problems:
@@ -617,7 +579,8 @@ def run(config: VisualizeConfig) -> int:
     finally:
         if temp_rrd is not None:
             temp_rrd.unlink(missing_ok=True)
-        stopper.restore()
+        if stopper is not None:
+            stopper.restore()
     return 0
 
 

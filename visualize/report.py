@@ -34,7 +34,7 @@ from scipy import signal
 
 from microforce.bus.cli import parser_for
 from microforce.bus.errors import ConfigError, ModelError
-from microforce.bus.model import Model, load_model, model_from_json, paper_model
+from microforce.bus.model import Model, load_model, paper_model
 from microforce.bus.process import run_main
 
 FloatArray = npt.NDArray[np.float64]
@@ -648,12 +648,10 @@ docs/calibration.md.</p>
 # --- the command -----------------------------------------------------------------------------
 def recording_model(path: Path, sensor: str) -> Model | None:
     """The model stored in the recording's metadata for `sensor`, if any."""
-    from microforce.record.mcapio import MODEL_METADATA_PREFIX, read_metadata
+    from microforce.record.models import recorded_model
+    from microforce.record.reader import read_metadata
 
-    record = read_metadata(path).get(MODEL_METADATA_PREFIX + sensor)
-    if record is None or "json" not in record:
-        return None
-    return model_from_json(record["json"], source=f"{path} (model metadata)")
+    return recorded_model(read_metadata(path), sensor, source=path)
 
 
 def run(config: ReportConfig) -> int:

@@ -10,7 +10,6 @@ estimator's do. Nothing here is a filter.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,7 +19,7 @@ from microforce.acquire.frontend import FrontEnd, FrontEndConfig
 from microforce.acquire.profiles import parse_profile
 from microforce.bus import keys
 from microforce.bus.frame import Frame, encode_frame
-from microforce.bus.status import SCHEMA
+from microforce.bus.messages import Status, StreamStatus
 
 STANDIN_SIGMA_M = 1e-8
 STANDIN_SIGMA_N = 3e-5
@@ -110,7 +109,7 @@ def write_session(
 
     Returns every FrameSet written (tests compare against them).
     """
-    from microforce.record.mcapio import SessionWriter
+    from microforce.record.writer import SessionWriter
 
     sessions = [
         StandInSession(s, seed=seed + i, voltage=voltage, force=force)
@@ -132,25 +131,26 @@ def write_session(
                         frame=frame,
                     )
                 if k % 100 == 99:
-                    status = {
-                        "schema": SCHEMA,
-                        "process": "acquire",
-                        "sensor": frames.adc.sensor,
-                        "state": "running",
-                        "streams": {
-                            "adc": {
-                                "direction": "out",
-                                "frames": k + 1,
-                                "rate_hz": 25000.0,
-                                "gaps": 0,
-                                "lost_frames": 0,
-                                "rejected": 0,
-                            }
+                    status = Status(
+                        process="acquire",
+                        sensor=frames.adc.sensor,
+                        host="stand-in",
+                        pid=1,
+                        time_ns=received_ns,
+                        uptime_s=(k + 1) * frames.adc.duration_ns / 1e9,
+                        state="running",
+                        streams={
+                            "adc": StreamStatus(
+                                direction="out",
+                                frames=k + 1,
+                                rate_hz=25000.0,
+                                last_seq=frames.adc.seq,
+                            )
                         },
-                    }
+                    )
                     writer.write_json(
                         keys.status_key(frames.adc.sensor, "acquire"),
-                        json.dumps(status).encode(),
+                        status.to_json(),
                         log_time_ns=received_ns,
                     )
     return written

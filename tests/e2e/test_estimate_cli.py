@@ -18,7 +18,8 @@ from microforce.bus import keys
 from microforce.bus.frame import Frame, encode_frame
 from microforce.bus.model import model_from_json, paper_model
 from microforce.estimate.offline import estimate_arrays
-from microforce.record.mcapio import SessionWriter, read_messages, read_metadata
+from microforce.record.reader import read_messages, read_metadata
+from microforce.record.writer import SessionWriter
 from tests.conftest import Launcher, Router, wait_until
 
 pytestmark = pytest.mark.e2e

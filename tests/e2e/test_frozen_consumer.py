@@ -61,9 +61,10 @@ def test_a_recorder_frozen_for_seven_seconds_misses_no_frame(
             120,
             "the recorder to catch up",
         )
-        status = statuses.get("record") or {}
+        status = statuses.get("record")
         assert recorder.stop() == 0, recorder.stderr()
-    adc = status["streams"]["adc"]
-    assert (adc["lost_frames"], adc["out_of_order"]) == (0, 0), adc
+    assert status is not None
+    adc = status.streams["adc"]
+    assert (adc.lost_frames, adc.out_of_order) == (0, 0), adc
     seqs = [m.sequence for m in frames_of(output, "microforce/s1/adc")]
     assert seqs == list(range(FRAMES))  # every frame, once, in order

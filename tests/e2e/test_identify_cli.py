@@ -7,16 +7,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import zenoh
 from numpy.testing import assert_allclose
 
 from microforce.acquire.profiles import parse_profile
 from microforce.bus import keys
 from microforce.bus.model import load_model, paper_model
 from microforce.bus.session import ZenohOptions, open_session
-from microforce.bus.status import decode_status
+from microforce.bus.watch import StatusWatch
 from microforce.estimate.sysid import read_session
-from microforce.record.mcapio import read_messages
+from microforce.record.reader import read_messages
 from tests.conftest import Launcher, Router, wait_until
 from tests.unit.test_identify import first_peak_and_frequency, write_recording
 
@@ -28,17 +27,7 @@ def record_acquisition(launcher: Launcher, router: Router, path: Path, *scenario
     """acquire --pace max through the router while `microforce record` records it."""
     options = ZenohOptions(mode="client", connect=(router.endpoint,))
     with open_session(options) as session:
-        status = session.declare_subscriber(
-            keys.status_key("*", "record"), zenoh.handlers.FifoChannel(256)
-        )
-        latest: dict[str, dict] = {}
-
-        def recorder_status() -> dict:
-            sample = status.try_recv()
-            while sample is not None:
-                latest["status"] = decode_status(sample.payload.to_bytes())
-                sample = status.try_recv()
-            return latest.get("status", {})
+        watch = StatusWatch(session, keys.status_key("*", "record"))
 
         recorder = launcher.start(
             "record",
@@ -61,7 +50,10 @@ def record_acquisition(launcher: Launcher, router: Router, path: Path, *scenario
         )  # fmt: skip
         assert acquire.wait(60) == 0, acquire.stderr()
         wait_until(
-            lambda: recorder_status().get("info", {}).get("messages", 0) >= 2 * FRAMES,
+            lambda: (
+                (s := watch.latest("record")) is not None
+                and s.info.get("messages", 0) >= 2 * FRAMES
+            ),
             30,
             "every frame recorded",
         )

@@ -16,11 +16,15 @@ import zenoh
 from mcap.stream_reader import StreamReader
 
 from microforce.bus import keys
+from microforce.bus.control import ask
+from microforce.bus.errors import CommandRefusedError
 from microforce.bus.frame import Frame, encode_frame
+from microforce.bus.messages import ControlRequest, Status
 from microforce.bus.process import host_name
 from microforce.bus.session import ZenohOptions, open_session
-from microforce.bus.status import decode_status
-from microforce.record.mcapio import SessionWriter, read_messages, read_summary
+from microforce.bus.watch import StatusWatch
+from microforce.record.reader import read_messages, read_summary
+from microforce.record.writer import SessionWriter
 from tests.conftest import ROOT, Launcher, Proc, Router, require_tool, wait_until
 
 pytestmark = pytest.mark.e2e
@@ -31,26 +35,14 @@ class Statuses:
     """The latest status of every (process, sensor), from a real subscription."""
 
     def __init__(self, session: zenoh.Session) -> None:
-        self.sub = session.declare_subscriber(
-            keys.status_key("*", "*"), zenoh.handlers.FifoChannel(4096)
-        )
-        self.latest: dict[tuple[str, str], dict[str, Any]] = {}
+        self.watch = StatusWatch(session)
 
-    def poll(self) -> None:
-        sample = self.sub.try_recv()
-        while sample is not None:
-            message = decode_status(sample.payload.to_bytes())
-            self.latest[(message["process"], message["sensor"])] = message
-            sample = self.sub.try_recv()
-
-    def get(self, process: str, sensor: str = "s1") -> dict[str, Any] | None:
-        self.poll()
-        return self.latest.get((process, sensor))
+    def get(self, process: str, sensor: str = "s1") -> Status | None:
+        return self.watch.latest(process, sensor)
 
     def last_seq(self, process: str, stream: str, sensor: str = "s1") -> int:
-        status = self.get(process, sensor) or {}
-        value = status.get("streams", {}).get(stream, {}).get("last_seq")
-        return value if isinstance(value, int) else -1
+        value = self.watch.last_seq(process, stream, sensor)
+        return -1 if value is None else value
 
 
 def session_for(router: Router) -> Any:
@@ -263,7 +255,7 @@ def test_a_full_disk_fails_clearly_and_leaves_a_readable_file(
             )
             code = recorder.wait(30)
             acquire.stop()
-        assert code == 2, recorder.stderr()
+        assert code == 1, recorder.stderr()  # a runtime failure
         errors = [line for line in recorder.stderr().splitlines() if "error:" in line]
         assert len(errors) == 1 and "No space left on device" in errors[0], recorder.stderr()
         assert "stays readable" in errors[0]
@@ -354,13 +346,15 @@ def test_replay_obeys_pause_seek_speed_and_stop_while_running(
     synthetic_recording(path, secs=3.0)
     control = keys.control_key("s1", "replay")
 
-    def command(session: zenoh.Session, params: str = "") -> dict[str, Any]:
-        selector = control + (f"?{params}" if params else "")
-        for reply in session.get(selector, timeout=3.0):
-            if reply.ok is not None:
-                state: dict[str, Any] = json.loads(reply.ok.payload.to_string())
-                return state
-        pytest.fail(f"no reply to {selector}")
+    def command(session: zenoh.Session, name: str = "status", **args: Any) -> dict[str, Any]:
+        [reply] = ask(
+            session,
+            sensor="s1",
+            process="replay",
+            request=ControlRequest(name, args),
+            timeout_secs=3.0,
+        )
+        return dict(reply.result)
 
     with session_for(router) as session:
         statuses = Statuses(session)
@@ -371,45 +365,47 @@ def test_replay_obeys_pause_seek_speed_and_stop_while_running(
         cli = launcher.run("replay", "--control", "pause", "--connect", router.endpoint)
         assert cli.returncode == 0, cli.stderr
         paused = json.loads(cli.stdout.splitlines()[0])
-        assert paused["paused"] is True and paused["errors"] == []
+        assert paused["paused"] is True
         assert paused["key"] == control
         held = command(session)["published"]
         paused_ns = time.time_ns()
 
         def status_since_pause() -> bool:
-            status = statuses.get("replay") or {}
-            return bool(status.get("info", {}).get("paused")) and status["time_ns"] > paused_ns
+            status = statuses.get("replay")
+            return status is not None and bool(status.info["paused"]) and status.time_ns > paused_ns
 
         wait_until(status_since_pause, 5, "a status published while paused")
         assert command(session)["published"] == held
-        moved = command(session, "seek=2.5;speed=4;resume")
+        command(session, "seek", position_s=2.5)
+        command(session, "speed", speed=4)
+        moved = command(session, "resume")
         assert moved["speed"] == 4.0 and moved["paused"] is False
         wait_until(lambda: command(session)["loops"] >= 1, 10, "the loop back to the start")
         looped_ns = time.time_ns()
 
-        def status_since_loop() -> dict[str, Any]:
-            status = statuses.get("replay") or {}
-            return status if status.get("time_ns", 0) > looped_ns else {}
+        def status_since_loop() -> Status | None:
+            status = statuses.get("replay")
+            return status if status is not None and status.time_ns > looped_ns else None
 
-        adc = wait_until(status_since_loop, 5, "a status after the loop")["streams"]["adc"]
+        adc = wait_until(status_since_loop, 5, "a status after the loop").streams["adc"]
         # The seek forward and the loop back jump in seq on purpose: neither is a loss.
-        assert (adc["gaps"], adc["out_of_order"]) == (0, 0), adc
-        bad = command(session, "speed=fast")
-        assert bad["errors"] and "not a number" in bad["errors"][0]
+        assert (adc.gaps, adc.out_of_order) == (0, 0), adc
+        with pytest.raises(CommandRefusedError, match="not a float"):
+            command(session, "speed", speed="fast")
         refused = launcher.run("replay", "--control", "speed=fast", "--connect", router.endpoint)
         assert refused.returncode == 2 and "not a number" in refused.stderr
         command(session, "stop")
         assert replay.wait(10) == 0, replay.stderr()
 
-        def last_status() -> dict[str, Any]:
-            status = statuses.get("replay") or {}
-            return status if status.get("state") == "stopped" else {}
+        def last_status() -> Status | None:
+            status = statuses.get("replay")
+            return status if status is not None and status.state == "stopped" else None
 
         # Put before the replay's final flush, so it arrives before the session closes.
         last = wait_until(last_status, 5, "the replay's last status")
-        assert last["info"]["published"] > 0
+        assert last.info["published"] > 0
         nobody = launcher.run("replay", "--control", "status", "--connect", router.endpoint)
-        assert nobody.returncode == 2 and "no replay answered" in nobody.stderr
+        assert nobody.returncode == 1 and "no replay answered" in nobody.stderr
 
 
 def test_up_records_the_demo(launcher: Launcher, tmp_path: Path) -> None:

@@ -61,5 +61,6 @@ def test_bad_arguments_exit_2_with_one_line(
 def test_acquire_without_a_router_fails_clearly(launcher: Launcher) -> None:
     port = free_port()
     result = launcher.run("acquire", "--connect", f"tcp/127.0.0.1:{port}", timeout_secs=40)
-    assert result.returncode == 2
-    assert "cannot open a Zenoh client session" in result.stderr
+    assert result.returncode == 1  # a runtime failure: the command itself was right
+    [line] = result.stderr.strip().splitlines()
+    assert f"no router at tcp/127.0.0.1:{port}: start `microforce router`" in line

@@ -5,16 +5,16 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
-import zenoh
 from numpy.testing import assert_allclose
 
 from microforce.bus import keys
 from microforce.bus.model import load_model, paper_model
 from microforce.bus.session import ZenohOptions, open_session
-from microforce.bus.status import decode_status
-from microforce.record.mcapio import read_messages
+from microforce.bus.watch import StatusWatch
+from microforce.record.reader import read_messages
 from tests.conftest import Launcher, Router, wait_until
 
 pytestmark = pytest.mark.e2e
@@ -28,24 +28,18 @@ def test_tare_and_characterize_live_through_the_running_estimator(
     status_key = keys.status_key("s1", "estimate")
     recording = tmp_path / "session.mcap"
     with open_session(ZenohOptions(mode="client", connect=(router.endpoint,))) as session:
-        statuses = session.declare_subscriber(status_key, zenoh.handlers.FifoChannel(256))
-        latest: dict[str, dict] = {}
+        watch = StatusWatch(session, status_key)
 
-        def estimator_status() -> dict:
-            sample = statuses.try_recv()
-            while sample is not None:
-                latest["s"] = decode_status(sample.payload.to_bytes())
-                sample = statuses.try_recv()
-            return latest.get("s", {})
+        def estimator_info() -> dict[str, Any]:
+            status = watch.latest("estimate", "s1")
+            return dict(status.info) if status is not None else {}
 
         recorder = launcher.start("record", "-o", str(recording), "--key", status_key, *net)
         launcher.start("estimate", "--sensor", "s1", *net)
         launcher.start(
             "acquire", "--duration", "60", "--seed", "51", "--force", f"step:{OFFSET_N}@0", *net
         )
-        wait_until(
-            lambda: estimator_status().get("info", {}).get("converged"), 60, "estimator converged"
-        )
+        wait_until(lambda: estimator_info().get("converged"), 60, "estimator converged")
         model_file = tmp_path / "m.toml"
         paper_model().save(model_file)
         tare = launcher.run(
@@ -53,11 +47,11 @@ def test_tare_and_characterize_live_through_the_running_estimator(
         )
         assert tare.returncode == 0, tare.stderr
         reply = json.loads(tare.stdout)
-        assert reply["ok"] and reply["samples"] == 12500
+        assert reply["samples"] == 12500
         assert_allclose(reply["offset_n"], OFFSET_N, atol=10e-6)
         assert load_model(model_file).offset_n == reply["offset_n"]
         wait_until(
-            lambda: estimator_status().get("info", {}).get("offset_n") == reply["offset_n"],
+            lambda: estimator_info().get("offset_n") == reply["offset_n"],
             10,
             "the offset in the estimator's status",
         )
@@ -79,6 +73,6 @@ def test_tare_and_characterize_live_through_the_running_estimator(
 
 def test_tare_without_an_estimator_fails_in_one_line(launcher: Launcher, router: Router) -> None:
     result = launcher.run("tare", "--timeout", "1", "--connect", router.endpoint)
-    assert result.returncode == 2
+    assert result.returncode == 1  # a runtime failure: the command was right
     lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and "no reply" in lines[0], result.stderr
+    assert len(lines) == 1 and "no estimate answered" in lines[0], result.stderr

@@ -10,8 +10,8 @@ import zenoh
 
 from microforce.bus import keys
 from microforce.bus.frame import decode_frame
+from microforce.bus.messages import Status
 from microforce.bus.session import ZenohOptions, open_session
-from microforce.bus.status import decode_status
 from tests.conftest import Launcher, Router
 
 pytestmark = pytest.mark.integration
@@ -48,7 +48,7 @@ def test_ten_seconds_real_time_arrive_complete_and_on_the_sensor_clock(
         statuses = []
         sample = status_sub.try_recv()
         while sample is not None:
-            statuses.append(decode_status(sample.payload.to_bytes()))
+            statuses.append(Status.from_json(sample.payload.to_bytes()))
             sample = status_sub.try_recv()
 
     for name, received in frames.items():
@@ -61,6 +61,6 @@ def test_ten_seconds_real_time_arrive_complete_and_on_the_sensor_clock(
     assert [f.t0_ns for f in frames["adc"]] == [f.t0_ns for f in frames["truth"]]
     assert statuses, "no status message seen"
     final = statuses[-1]
-    assert final["state"] == "finished"
-    assert final["streams"]["adc"]["frames"] == 1000
-    assert final["streams"]["adc"]["gaps"] == 0
+    assert final.state == "finished"
+    assert final.streams["adc"].frames == 1000
+    assert final.streams["adc"].gaps == 0

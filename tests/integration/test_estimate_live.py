@@ -15,10 +15,13 @@ import zenoh
 from microforce.acquire.frontend import FrontEnd, FrontEndConfig
 from microforce.acquire.profiles import parse_profile
 from microforce.bus import keys
+from microforce.bus.control import ask
+from microforce.bus.errors import CommandRefusedError
 from microforce.bus.frame import FLAG_CLIPPED, Frame, decode_frame, encode_frame
+from microforce.bus.messages import ControlReply, ControlRequest, Status
 from microforce.bus.model import model_from_json
 from microforce.bus.session import ZenohOptions, open_session
-from microforce.bus.status import decode_status
+from microforce.bus.watch import StatusWatch
 from tests.conftest import Launcher, Router, wait_until
 
 pytestmark = pytest.mark.integration
@@ -30,17 +33,23 @@ def with_nan(frame: Frame) -> Frame:
     return replace(frame, channels={"v_in_v": frame.channels["v_in_v"], "v_out_v": v})
 
 
-def get_json(session: zenoh.Session, key: str, payload: dict[str, Any] | None = None) -> list:
-    replies = session.get(
-        key, payload=None if payload is None else json.dumps(payload), timeout=10.0
+def get_json(session: zenoh.Session, key: str) -> list[dict[str, Any]]:
+    return [
+        json.loads(reply.ok.payload.to_bytes())
+        for reply in session.get(key, timeout=10.0)
+        if reply.ok is not None
+    ]
+
+
+def command(session: zenoh.Session, sensor: str, name: str, **args: Any) -> ControlReply:
+    [reply] = ask(
+        session,
+        sensor=sensor,
+        process="estimate",
+        request=ControlRequest(name, args),
+        timeout_secs=10.0,
     )
-    out = []
-    for reply in replies:
-        if reply.ok is not None:
-            out.append(("ok", json.loads(reply.ok.payload.to_bytes())))
-        else:
-            out.append(("err", json.loads(reply.err.payload.to_bytes())))
-    return out
+    return reply
 
 
 def test_two_sensors_bad_frames_rejected_counted_good_ones_flow_and_queries_answer(
@@ -62,9 +71,7 @@ def test_two_sensors_bad_frames_rejected_counted_good_ones_flow_and_queries_answ
             for s in ("s1", "s2")
             for name in ("deflection", "force")
         }
-        status_sub = session.declare_subscriber(
-            keys.status_key("*", "estimate"), zenoh.handlers.FifoChannel(1024)
-        )
+        watch = StatusWatch(session, keys.status_key("*", "estimate"))
         pubs = {s: keys.declare_stream_publisher(session, s, keys.ADC) for s in ("s1", "s2")}
         wait_until(lambda: all(p.matching_status.matching for p in pubs.values()), 10, "match")
         good: dict[str, list[int]] = {"s1": [], "s2": []}
@@ -112,15 +119,16 @@ def test_two_sensors_bad_frames_rejected_counted_good_ones_flow_and_queries_answ
             assert all(f.sensor == sensor and f.period_ns == 40_000 for f in frames)
 
         # The model in use, and the control protocol.
-        [(kind, model_json)] = get_json(session, keys.model_key("s2"))
-        assert kind == "ok"
+        [model_json] = get_json(session, keys.model_key("s2"))
         assert model_from_json(json.dumps(model_json)).name == "haddab2009"
 
         # A tare waits for the next samples: ask, then feed frames until it answers (the
         # query and the frames travel on different channels, so their order is not fixed).
-        def ask(command: dict[str, object]) -> list[dict[str, object]]:
+        def fed(name: str, samples: int) -> ControlReply:
+            """Send a command that waits for samples, feeding frames until it answers."""
+            request = ControlRequest(name, {"samples": samples})
             pending = session.get(
-                keys.control_key("s1", "estimate"), payload=json.dumps(command), timeout=10.0
+                keys.control_key("s1", "estimate"), payload=request.to_json(), timeout=10.0
             )
             deadline = time.monotonic() + 10
             while time.monotonic() < deadline:
@@ -128,60 +136,50 @@ def test_two_sensors_bad_frames_rejected_counted_good_ones_flow_and_queries_answ
                 try:
                     reply = pending.try_recv()
                 except zenoh.ZError:  # closed: the query ended without a reply
-                    return []
+                    break
                 if reply is not None:
                     assert reply.ok is not None, reply.err.payload.to_string()
-                    return [json.loads(reply.ok.payload.to_bytes())]
+                    return ControlReply.from_json(reply.ok.payload.to_bytes())
                 time.sleep(0.01)  # one 10 ms frame's worth between feeds
-            return []
+            raise AssertionError(f"no reply to {name}")
 
-        replies = ask({"command": "tare", "samples": 600})
-        assert len(replies) == 1 and replies[0]["ok"] is True, replies
-        assert replies[0]["samples"] == 600 and np.isfinite(replies[0]["offset_n"])
-        tared_offset_n = replies[0]["offset_n"]
-        replies = ask({"command": "characterize", "samples": 1000})
-        assert len(replies) == 1 and replies[0]["ok"] is True, replies
-        r_new = replies[0]["measurement_noise_var_m2"]
+        reply = fed("tare", 600)
+        assert reply.ok and reply.result["samples"] == 600, reply
+        assert np.isfinite(reply.result["offset_n"])
+        tared_offset_n = reply.result["offset_n"]
+        reply = fed("characterize", 1000)
+        assert reply.ok, reply
+        r_new = reply.result["measurement_noise_var_m2"]
         assert 0.5 * 9.02e-14 < r_new < 2 * 9.02e-14
-        [(kind, served)] = get_json(session, keys.model_key("s1"))
+        [served] = get_json(session, keys.model_key("s1"))
         assert served["noise"]["measurement_var_m2"] == r_new  # the model in use
         assert served["force"]["offset_n"] == tared_offset_n
-        [(kind, reply)] = get_json(session, keys.control_key("s1", "estimate"), {"command": "x"})
-        assert kind == "err" and reply["ok"] is False and "tare" in reply["error"]
-        [(kind, reply)] = get_json(
-            session, keys.control_key("s2", "estimate"), {"command": "reset"}
-        )
-        assert (kind, reply["ok"]) == ("ok", True)
+        with pytest.raises(CommandRefusedError, match="tare, characterize or reset"):
+            command(session, "s1", "x")
+        assert command(session, "s2", "reset").ok
 
-        def final_status() -> dict[str, dict[str, Any]] | None:
-            seen: dict[str, dict[str, Any]] = {}
-            sample = status_sub.try_recv()
-            while sample is not None:
-                message = decode_status(sample.payload.to_bytes())
-                seen[message["sensor"]] = message
-                sample = status_sub.try_recv()
-            final.update(seen)
+        def final_status() -> dict[str, Status] | None:
+            last = {"s1": fronts["s1"].seq - 1, "s2": 29}
+            found = {s: watch.latest("estimate", s) for s in last}
             ok = all(
-                final.get(s, {}).get("streams", {}).get("adc", {}).get("last_seq") == last
-                for s, last in (("s1", fronts["s1"].seq - 1), ("s2", 29))
+                (m := found[s]) is not None and m.streams["adc"].last_seq == last[s] for s in last
             )
-            return final if ok else None
+            return {s: m for s, m in found.items() if m is not None} if ok else None
 
-        final: dict[str, dict[str, Any]] = {}
-        wait_until(final_status, 10, "status with the last seq")
+        final = wait_until(final_status, 10, "status with the last seq")
     for sensor in ("s1", "s2"):
-        adc = final[sensor]["streams"]["adc"]
-        assert adc["rejected_reasons"] == {
+        adc = final[sensor].streams["adc"]
+        assert adc.rejected_reasons == {
             "malformed": 2,
             "non_finite": 1,
             "clipped": 1,
             "period": 1,
             "channels": 1,
         }, adc
-        assert adc["rejected"] == 6
+        assert adc.rejected == 6
         # the frames fed to the tare and the characterisation (30 frames per sensor before)
         extra = fronts["s1"].seq - 30 if sensor == "s1" else 0
-        assert final[sensor]["streams"]["force"]["frames"] == len(good[sensor]) + extra
-    assert final["s2"]["streams"]["adc"]["gaps"] >= 1
-    assert final["s2"]["info"]["resets"] >= 5
+        assert final[sensor].streams["force"].frames == len(good[sensor]) + extra
+    assert final["s2"].streams["adc"].gaps >= 1
+    assert final["s2"].info["resets"] >= 5
     assert proc.stop() == 0, proc.stderr()

@@ -23,15 +23,17 @@ def test_status_lists_processes_and_watch_refreshes_until_stopped(
                               router.endpoint)  # fmt: skip
         assert result.returncode == 0, result.stderr
         report = json.loads(result.stdout)
+        # The routers are asked first, the rest is gathered after: a process that connected
+        # meanwhile shows in the next report's session count.
+        sessions = report["routers"][0]["sessions"] if report["routers"] else 0
         for proc in report["processes"]:
-            if proc["process"] == "acquire" and proc["status"] and proc["alive"]:
+            if proc["process"] == "acquire" and proc["status"] and proc["alive"] and sessions >= 2:
                 return report
         return None
 
-    report = wait_until(acquire_running, 30, "acquire in status")
+    report = wait_until(acquire_running, 30, "acquire in status, its session at the router")
     assert report["schema"] == "microforce.status-report.v1"
     assert {p["process"] for p in report["processes"]} >= {"acquire", "router"}
-    assert report["routers"] and report["routers"][0]["sessions"] >= 2
 
     watch = launcher.start("status", "--watch", "--wait-secs", "0.5", "--connect",
                            router.endpoint)  # fmt: skip

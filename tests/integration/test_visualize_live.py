@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Any
 
 import pytest
 import zenoh
@@ -13,32 +12,20 @@ import zenoh
 from microforce.bus import keys
 from microforce.bus.frame import encode_frame
 from microforce.bus.session import ZenohOptions, open_session
-from microforce.bus.status import decode_status
+from microforce.bus.watch import StatusWatch
 from microforce.visualize.synthetic import StandInSession, read_rrd
 from tests.conftest import Launcher, Router, wait_until
 
 pytestmark = pytest.mark.integration
 
 
-class StatusWatch:
-    """The newest status message of one process, drained from a FIFO subscriber."""
+def visualiser(session: zenoh.Session) -> StatusWatch:
+    return StatusWatch(session, keys.status_key("s1", "visualize"))
 
-    def __init__(self, session: zenoh.Session, sensor: str, process: str) -> None:
-        self.sub = session.declare_subscriber(
-            keys.status_key(sensor, process), zenoh.handlers.FifoChannel(256)
-        )
-        self.last: dict[str, Any] = {}
 
-    def poll(self) -> dict[str, Any]:
-        sample = self.sub.try_recv()
-        while sample is not None:
-            self.last = decode_status(sample.payload.to_bytes())
-            sample = self.sub.try_recv()
-        return self.last
-
-    def last_seq(self, stream: str) -> int | None:
-        value = self.poll().get("streams", {}).get(stream, {}).get("last_seq")
-        return value if isinstance(value, int) else None
+def state(watch: StatusWatch) -> str | None:
+    status = watch.latest("visualize")
+    return status.state if status is not None else None
 
 
 def _publishers(session: zenoh.Session, sensor: str) -> dict[str, zenoh.Publisher]:
@@ -54,11 +41,11 @@ def test_a_real_time_stream_is_shown_whole_with_no_drops(
     rrd = tmp_path / "live.rrd"
     options = ZenohOptions(mode="client", connect=(router.endpoint,))
     with open_session(options) as session:
-        watch = StatusWatch(session, "s1", "visualize")
+        watch = visualiser(session)
         proc = launcher.start(
             "visualize", "--sensor", "s1", "--save", str(rrd), "--connect", router.endpoint
         )
-        wait_until(lambda: watch.poll().get("state") == "running", 30, "visualize running")
+        wait_until(lambda: state(watch) == "running", 30, "visualize running")
         pubs = _publishers(session, "s1")
         source = StandInSession(seed=11)
         n_frames = 200  # 2 s of 25 kHz in 10 ms frames, paced like the sensor
@@ -70,17 +57,20 @@ def test_a_real_time_stream_is_shown_whole_with_no_drops(
             if pause > 0:
                 time.sleep(pause)  # pacing the source at 25 kHz, not waiting for a result
         wait_until(
-            lambda: all(watch.last_seq(s) == n_frames - 1 for s in ("adc", "force")),
+            lambda: all(
+                watch.last_seq("visualize", s) == n_frames - 1
+                for s in ("adc", "truth", "deflection", "force")
+            ),
             20,
             "visualize to have shown the last frame",
         )
-        status = watch.poll()
+        status = watch.latest("visualize")
         assert proc.stop() == 0, proc.stderr()
-    streams = status["streams"]
+    assert status is not None
     for name in ("adc", "truth", "deflection", "force"):
-        assert streams[name]["frames"] == n_frames, name
-        assert streams[name]["lost_frames"] == 0, name
-    assert status["info"]["dropped_frames"] == 0
+        assert status.streams[name].frames == n_frames, name
+        assert status.streams[name].lost_frames == 0, name
+    assert status.info["dropped_frames"] == 0
     contents = read_rrd(rrd)
     # min/max per 25 samples: 20 points per 250-sample frame of noisy data.
     assert contents.scalars["s1/deflection/measured"][1].shape == (n_frames * 20,)
@@ -94,7 +84,7 @@ def test_a_flood_is_dropped_oldest_first_counted_and_said_without_slowing_the_pu
     rrd = tmp_path / "flood.rrd"
     options = ZenohOptions(mode="client", connect=(router.endpoint,))
     with open_session(options) as session:
-        watch = StatusWatch(session, "s1", "visualize")
+        watch = visualiser(session)
         proc = launcher.start(
             "visualize",
             "--sensor",
@@ -106,7 +96,7 @@ def test_a_flood_is_dropped_oldest_first_counted_and_said_without_slowing_the_pu
             "--connect",
             router.endpoint,
         )
-        wait_until(lambda: watch.poll().get("state") == "running", 30, "visualize running")
+        wait_until(lambda: state(watch) == "running", 30, "visualize running")
         pub = keys.declare_stream_publisher(session, "s1", keys.ADC)
         source = StandInSession(seed=12, frame_samples=2500)
         frames = [source.next().adc for _ in range(300)]  # 30 s of samples, made beforehand
@@ -115,15 +105,18 @@ def test_a_flood_is_dropped_oldest_first_counted_and_said_without_slowing_the_pu
         for payload in payloads:
             pub.put(payload)  # BLOCK: a consumer that pushed back would slow this loop
         publish_secs = time.monotonic() - start
-        wait_until(lambda: watch.last_seq("adc") == len(frames) - 1, 20, "the newest frame")
-        status = watch.poll()
+        wait_until(
+            lambda: watch.last_seq("visualize", "adc") == len(frames) - 1, 20, "the newest frame"
+        )
+        status = watch.latest("visualize")
         assert proc.stop() == 0, proc.stderr()
-    adc = status["streams"]["adc"]
-    assert adc["lost_frames"] > 0  # a 4-frame ring cannot hold a burst of 300
+    assert status is not None
+    adc = status.streams["adc"]
+    assert adc.lost_frames > 0  # a 4-frame ring cannot hold a burst of 300
     # Frames dropped before the first one it saw are not a gap it can see; the rest are.
-    assert adc["frames"] + adc["lost_frames"] <= len(frames)
-    assert adc["frames"] < len(frames)
-    assert status["info"]["dropped_frames"] == adc["lost_frames"]
+    assert adc.frames + adc.lost_frames <= len(frames)
+    assert adc.frames < len(frames)
+    assert status.info["dropped_frames"] == adc.lost_frames
     assert publish_secs < 5.0  # 30 s of data went out at network speed
     final = read_rrd(rrd).texts["status"][-1]
-    assert f"{adc['lost_frames']} frame(s) dropped" in final
+    assert f"{adc.lost_frames} frame(s) dropped" in final

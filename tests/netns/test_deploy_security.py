@@ -78,14 +78,14 @@ def test_mtls_refuses_clients_without_the_lab_ca_or_a_certificate(
 
     ca_only = deploy_config("client-tls.json5", tmp_path, certs=certs, **kw)
     result = probe_open(lab, "daq", ca_only)
-    assert result.returncode == 2, result.stdout
+    assert result.returncode == 1, result.stdout  # refused: a runtime failure
     assert "check the CA, the certificate" in result.stderr
 
     foreign = deploy_config(
         "client-mtls.json5", tmp_path, certs=other_ca, out_name="foreign.json5", **kw
     )
     result = probe_open(lab, "daq", foreign)
-    assert result.returncode == 2, result.stdout
+    assert result.returncode == 1, result.stdout  # refused: a runtime failure
 
 
 @pytest.mark.parametrize("router_kind", ROUTERS)
@@ -107,7 +107,7 @@ def test_tls_client_needs_the_lab_ca(lab: Lab, router_kind: str, tmp_path: Path)
         **kw,
     )
     result = probe_open(lab, "daq", no_ca)
-    assert result.returncode == 2, result.stdout
+    assert result.returncode == 1, result.stdout  # refused: a runtime failure
 
 
 def _user_config(lab: Lab, tmp: Path, user: str, password: str) -> Path:
@@ -148,7 +148,7 @@ def test_acl_drops_data_from_the_wrong_host_and_a_wrong_password_is_refused(
         est = _user_config(lab, tmp_path, "estimator", USERS["estimator"])
         rec = _user_config(lab, tmp_path, "recorder", USERS["recorder"])
         wrong = probe_open(lab, "daq", _user_config(lab, tmp_path, "acquisition", "not-it"))
-        assert wrong.returncode == 2, wrong.stdout
+        assert wrong.returncode == 1, wrong.stdout  # refused: a runtime failure
         assert "password" in wrong.stderr
     else:
         certs = make_certs(tmp_path / "certs", lab.hosts["router"].address)

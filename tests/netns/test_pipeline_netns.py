@@ -17,7 +17,7 @@ from typing import Any
 
 import pytest
 
-from microforce.record.mcapio import read_messages
+from microforce.record.reader import read_messages
 from tests.conftest import ROOT, Proc, require_tool, wait_until
 from tests.netns.conftest import PROBE, Lab
 from tests.netns.test_status_netns import _has_estimate

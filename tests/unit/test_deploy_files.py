@@ -265,7 +265,7 @@ def test_status_merges_tokens_and_messages_and_sums_the_losses_of_inputs() -> No
         "out_of_order": 0,
     }  # fmt: skip
     assert gatherer.malformed == 1
-    table = status.format_table(report)
+    table = status.format_table(gatherer)
     assert "store-1  record   42   yes    running  s1      adc     in   25.0k" in table
     assert "daq" in table and "no" in table
     assert status.parse_liveliness_key("microforce/_proc/x/h/notapid") is None

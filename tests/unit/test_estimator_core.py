@@ -13,9 +13,23 @@ from microforce.acquire.frontend import FrontEnd, FrontEndConfig
 from microforce.acquire.profiles import parse_profile
 from microforce.bus.frame import FLAG_CLIPPED, Frame, decode_frame, encode_frame
 from microforce.bus.model import paper_model
-from microforce.estimate.core import Estimates, Rejection, new_estimator
+from microforce.bus.status import StatusBoard, StreamStats
+from microforce.estimate.core import Estimates, SensorEstimator, new_estimator
 
 pytestmark = pytest.mark.unit
+
+
+class Feeder:
+    """A sensor's adc frames through its intake, then the estimator: what the shell does."""
+
+    def __init__(self, est: SensorEstimator) -> None:
+        self.est = est
+        self.stats: StreamStats = StatusBoard("test").sensor("s1").stream("adc", "in")
+        self.intake = est.intake(self.stats)
+
+    def process(self, frame: Frame) -> Estimates | None:
+        accepted = self.intake.accept_frame(frame)
+        return None if accepted is None else self.est.process(accepted)
 
 
 def frames(n: int, *, force: str = "zero", seed: int = 1, noise_scale: float = 1.0) -> list[Frame]:
@@ -47,10 +61,15 @@ def test_every_bad_frame_is_rejected_with_its_reason_and_good_ones_keep_flowing(
         replace(good[10], channels={"v_out_v": good[10].channels["v_out_v"]}),
         good[11],
     ]
-    results = [est.process(frame) for frame in stream]
-    reasons = [r.reason for r in results if isinstance(r, Rejection)]
-    assert reasons == ["non_finite", "non_finite", "clipped", "period", "channels"]
-    accepted = [r for r in results if isinstance(r, Estimates)]
+    feed = Feeder(est)
+    results = [feed.process(frame) for frame in stream]
+    assert feed.stats.rejected_reasons == {
+        "non_finite": 2,
+        "clipped": 1,
+        "period": 1,
+        "channels": 1,
+    }
+    accepted = [r for r in results if r is not None]
     assert [r.deflection.seq for r in accepted] == [0, 1, 3, 5, 7, 9, 11]
     # After each rejected frame the next accepted one restarts the filter.
     assert [r.reset for r in accepted] == [True, False, True, True, True, True, True]
@@ -63,34 +82,41 @@ def test_every_bad_frame_is_rejected_with_its_reason_and_good_ones_keep_flowing(
             r.deflection.period_ns,
         )
         assert np.all(np.isfinite(r.deflection.channels["deflection_m"]))
-    assert "50000 ns does not match the model's 40000 ns" in next(
-        r.detail for r in results if isinstance(r, Rejection) and r.reason == "period"
-    )
+    assert feed.stats.lost_frames == 0  # rejected frames arrived: no gap
 
 
-def test_a_seq_gap_or_time_jump_resets_and_contiguous_frames_do_not() -> None:
+def test_a_seq_gap_or_clock_step_resets_and_jitter_does_not() -> None:
     est = new_estimator("s1", paper_model(), "deflection")
-    good = frames(6)
-    r0, r1 = est.process(good[0]), est.process(good[1])
-    r3 = est.process(good[3])  # seq 2 lost
-    r4 = est.process(replace(good[4], t0_ns=good[4].t0_ns + 1))  # the clock jumped
-    r5 = est.process(good[5])
-    flags = [r.reset for r in (r0, r1, r3, r4, r5) if isinstance(r, Estimates)]
-    assert flags == [True, False, True, True, True]
-    assert isinstance(r5, Estimates) and r5.force is None  # deflection mode: no force frame
+    feed = Feeder(est)
+    good = frames(7)
+    half_frame_ns = good[0].duration_ns // 2
+    results = [
+        feed.process(good[0]),
+        feed.process(good[1]),
+        feed.process(good[3]),  # seq 2 lost
+        feed.process(replace(good[4], t0_ns=good[4].t0_ns + 20_000)),  # clock jitter
+        # a clock step: half a frame beyond where the jittered frame before it ended
+        feed.process(replace(good[5], t0_ns=good[5].t0_ns + 20_000 + half_frame_ns)),
+        feed.process(replace(good[6], t0_ns=good[6].t0_ns + 20_000 + half_frame_ns)),
+    ]
+    flags = [r.reset for r in results if r is not None]
+    assert flags == [True, False, True, False, True, False]
+    last = results[-1]
+    assert last is not None and last.force is None  # deflection mode: no force frame
 
 
 def test_tare_averages_the_next_samples_and_subtracts_them() -> None:
     est = new_estimator("s1", paper_model(), "force")
     stream = frames(60, force="step:2e-3@0")
+    feed = Feeder(est)
     for frame in stream[:20]:
-        est.process(frame)
+        feed.process(frame)
     est.start("tare", 5000)
     outputs = []
     replies = []
     for frame in stream[20:]:
-        result = est.process(frame)
-        assert isinstance(result, Estimates) and result.force is not None
+        result = feed.process(frame)
+        assert result is not None and result.force is not None
         outputs.append(result.force.channels["force_n"])
         replies += est.finished()
     assert len(replies) == 1
@@ -105,12 +131,13 @@ def test_characterize_re_estimates_the_measurement_noise_and_applies_it() -> Non
     model = paper_model()
     est = new_estimator("s1", model, "force")
     stream = frames(60, noise_scale=1.2)  # the sensor got noisier than its model says
+    feed = Feeder(est)
     for frame in stream[:10]:
-        est.process(frame)
+        feed.process(frame)
     est.start("characterize", 50 * 250)
     replies = []
     for frame in stream[10:]:
-        est.process(frame)
+        feed.process(frame)
         replies += est.finished()
     reply = replies[0][1]
     assert reply["ok"] is True
@@ -120,10 +147,10 @@ def test_characterize_re_estimates_the_measurement_noise_and_applies_it() -> Non
 
 
 def test_derived_frames_equal_validated_frames() -> None:
-    est = new_estimator("s1", paper_model(), "force")
+    feed = Feeder(new_estimator("s1", paper_model(), "force"))
     for frame in frames(8):
-        result = est.process(frame)
-        assert isinstance(result, Estimates) and result.force is not None
+        result = feed.process(frame)
+        assert result is not None and result.force is not None
         for derived in (result.deflection, result.force):
             again = decode_frame(encode_frame(derived))
             checked = Frame(

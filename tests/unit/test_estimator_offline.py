@@ -17,7 +17,8 @@ from microforce.bus.frame import FLAG_CLIPPED, Frame, encode_frame
 from microforce.bus.model import paper_model
 from microforce.estimate.offline import estimate_arrays
 from microforce.estimate.recording import reestimate
-from microforce.record.mcapio import SessionWriter, read_messages, read_metadata
+from microforce.record.reader import read_messages, read_metadata
+from microforce.record.writer import SessionWriter
 
 pytestmark = pytest.mark.unit
 

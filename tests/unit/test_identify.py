@@ -19,7 +19,7 @@ from microforce.bus.model import load_model, paper_model
 from microforce.estimate.identify import IdentifyConfig, run_identification
 from microforce.estimate.offline import estimate_arrays
 from microforce.estimate.sysid import Orders, fit_armax, fit_arx, modal_realisation, read_session
-from microforce.record.mcapio import SessionWriter
+from microforce.record.writer import SessionWriter
 
 pytestmark = pytest.mark.unit
 STEP_AT_S = 0.05

@@ -13,18 +13,15 @@ from mcap.writer import Writer
 from microforce import record
 from microforce.bus.errors import ConfigError, RecordingError
 from microforce.bus.frame import Frame, encode_frame
+from microforce.bus.messages import ControlRequest, Status
 from microforce.bus.status import StatusBoard
 from microforce.record.cli import parse_args as parse_record_args
 from microforce.record.export import csv_path, write_csv, write_npz
-from microforce.record.mcapio import (
-    SessionWriter,
-    read_messages,
-    read_metadata,
-    read_summary,
-)
+from microforce.record.reader import read_messages, read_metadata, read_summary
 from microforce.record.recorder import Recorder, Rotation, SegmentedWriter, parse_size, segment_path
 from microforce.record.recover import recover
-from microforce.record.replay import Timeline, apply_command, by_publish_time
+from microforce.record.timeline import Timeline, apply_command, by_publish_time
+from microforce.record.writer import SessionWriter
 
 pytestmark = pytest.mark.unit
 PERIOD_NS = 40_000
@@ -131,7 +128,9 @@ def test_the_recorder_stores_frames_and_status_and_rejects_the_rest(tmp_path: Pa
     recorder = Recorder(writer, board)
     good = encode_frame(frame(0))
     assert recorder.handle("microforce/s1/adc", good, T0_NS)
-    assert recorder.handle("microforce/s1/status/acquire", b'{"a": 1}', T0_NS)
+    status = Status("acquire", "s1", "h", 1, T0_NS, 1.0, "running").to_json()
+    assert recorder.handle("microforce/s1/status/acquire", status, T0_NS)
+    assert not recorder.handle("microforce/s1/status/acquire", b'{"a": 1}', T0_NS)  # no schema
     assert not recorder.handle("microforce/s1/adc", good[:-8], T0_NS)  # truncated frame
     assert not recorder.handle("microforce/s2/adc", encode_frame(frame(1)), T0_NS)  # says s1
     assert not recorder.handle("elsewhere/key", b"x", T0_NS)
@@ -141,7 +140,7 @@ def test_the_recorder_stores_frames_and_status_and_rejects_the_rest(tmp_path: Pa
     stats = board.sensor("s1").streams["adc"]
     assert (stats.frames, stats.rejected, stats.lost_frames, stats.last_seq) == (2, 1, 2, 3)
     assert board.sensor("s2").streams["adc"].rejected == 1
-    assert recorder.rejected_keys == 2
+    assert recorder.rejected_keys == 3
     assert recorder.new_sensors == ["s1", "s2"]
     assert read_summary(tmp_path / "r.mcap") == {
         "microforce/s1/adc": 2,
@@ -219,7 +218,7 @@ def test_load_and_export_follow_the_interface_layout(tmp_path: Path) -> None:
 
 
 def test_replay_order_is_by_acquisition_time_and_keeps_each_stream_in_order() -> None:
-    from microforce.record.mcapio import RecordedMessage
+    from microforce.record.reader import RecordedMessage
 
     def message(key: str, publish_ms: int, index: int) -> RecordedMessage:
         return RecordedMessage(key, "x", bytes([index]), 0, publish_ms * 1_000_000, index)
@@ -240,12 +239,17 @@ def test_replay_order_is_by_acquisition_time_and_keeps_each_stream_in_order() ->
 
 def test_control_commands_change_the_timeline() -> None:
     timeline = Timeline(origin_ns=0, origin_log_ns=0, duration_ns=10**10, speed=1.0)
-    assert apply_command(timeline, "pause", "") is None and timeline.paused
-    assert apply_command(timeline, "speed", "4") is None and timeline.speed == 4.0
-    assert apply_command(timeline, "seek", "2.5") is None and timeline.seek_to_ns == 2_500_000_000
-    assert apply_command(timeline, "resume", "") is None and not timeline.paused
-    assert "not a number" in (apply_command(timeline, "speed", "fast") or "")
-    assert "unknown command" in (apply_command(timeline, "rewind", "") or "")
+
+    def apply(name: str, **args: object) -> str | None:
+        return apply_command(timeline, ControlRequest(name, args))
+
+    assert apply("pause") is None and timeline.paused
+    assert apply("speed", speed=4) is None and timeline.speed == 4.0
+    assert apply("seek", position_s=2.5) is None and timeline.seek_to_ns == 2_500_000_000
+    assert apply("resume") is None and not timeline.paused
+    assert "not a float" in (apply("speed", speed="fast") or "")
+    assert "missing" in (apply("seek") or "")
+    assert "unknown command" in (apply("rewind") or "")
 
 
 def test_the_readme_example_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
