@@ -12,8 +12,12 @@ No other module spells a key expression: they all call the functions here.
 | microforce/<s>/model                  | JSON (queryable)     |                            |
 | microforce/<s>/control/<process>      | queryable: commands  |                            |
 | microforce/_proc/<process>/<host>/<pid> | liveliness token   |                            |
+| a key of an inbox's subscription, `_wake` chunks | empty marked put | session-local, DROP   |
+| @/*/router                            | the routers' admin space (get) | background priority |
+| microforce/_bench/<name>              | benchmark probes     | reliable, BLOCK, data_high |
 
-Sensor ids starting with '_' are reserved: ``microforce/_proc`` holds the liveliness tokens.
+Sensor ids starting with '_' are reserved: ``microforce/_proc`` holds the liveliness tokens,
+``_wake`` the inboxes' local wake-ups, ``_bench`` the benchmarks' probes.
 """
 
 from __future__ import annotations
@@ -57,6 +61,14 @@ DEFLECTION = _data_stream("deflection", "deflection_m", "sigma_m", priority=zeno
 FORCE = _data_stream("force", "force_n", "sigma_n", priority=zenoh.Priority.DATA_HIGH)
 
 STREAMS: dict[str, Stream] = {s.name: s for s in (ADC, TRUTH, DEFLECTION, FORCE)}
+
+STATUS_CONGESTION = zenoh.CongestionControl.DROP
+"""Status is a snapshot: on a congested network the next one replaces it."""
+ROUTER_ADMIN = "@/*/router"
+ADMIN_PRIORITY = zenoh.Priority.BACKGROUND
+"""A query to the routers' admin space leaves after everything queued at the data
+priorities (`microforce.bus.session.flush` relies on it)."""
+WAKE_CHUNK = "_wake"
 
 
 def check_sensor(sensor: str) -> str:
@@ -138,6 +150,81 @@ def parse_key(key: str) -> KeyInfo:
         if kind == "model" and len(rest) == 2:
             return KeyInfo(prefix, sensor, kind, None)
     raise ConfigError(f"not a microforce key: {key!r}")
+
+
+def wake_key(key_expr: str) -> str:
+    """A concrete key inside `key_expr`, its wildcard chunks replaced by the reserved
+    ``_wake`` chunk, for an inbox's local wake-ups (put with `put_wake`)."""
+    chunks = [
+        WAKE_CHUNK if c in ("*", "**") else c.replace("$*", "") or WAKE_CHUNK
+        for c in key_expr.split("/")
+    ]
+    key = "/".join(chunks)
+    if not zenoh.KeyExpr(key_expr).intersects(zenoh.KeyExpr(key)):
+        raise ConfigError(f"no concrete key found inside {key_expr!r}")
+    return key
+
+
+def put_wake(session: zenoh.Session, key: str, mark: bytes) -> None:
+    """An empty put marked by `mark` that never leaves this session."""
+    session.put(
+        key,
+        b"",
+        attachment=mark,
+        allowed_destination=zenoh.Locality.SESSION_LOCAL,
+        congestion_control=zenoh.CongestionControl.DROP,
+    )
+
+
+def put_status(session: zenoh.Session, key: str, payload: bytes) -> None:
+    """Put one status message (``microforce.status.v1``) with status's QoS."""
+    from microforce.bus.messages import STATUS_SCHEMA
+
+    session.put(
+        key,
+        payload,
+        encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(STATUS_SCHEMA),
+        congestion_control=STATUS_CONGESTION,
+    )
+
+
+def declare_status_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher of status messages on `key` (replay republishes recorded status)."""
+    from microforce.bus.messages import STATUS_SCHEMA
+
+    return session.declare_publisher(
+        key,
+        encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(STATUS_SCHEMA),
+        congestion_control=STATUS_CONGESTION,
+    )
+
+
+def declare_frame_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher of frames on a key outside the stream names (replay of a foreign key),
+    with the data streams' QoS."""
+    from microforce.bus.frame import ENCODING
+
+    return session.declare_publisher(
+        key,
+        encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(ENCODING),
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+    )
+
+
+def bench_key(name: str) -> str:
+    """``microforce/_bench/<name>``: a benchmark's probe stream."""
+    return f"{ROOT}/_bench/{name}"
+
+
+def declare_bench_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A benchmark probe with the adc stream's QoS (what a probe stands in for)."""
+    return session.declare_publisher(
+        key,
+        congestion_control=ADC.congestion_control,
+        priority=ADC.priority,
+        reliability=ADC.reliability,
+    )
 
 
 def _token(text: str) -> str:

@@ -59,7 +59,6 @@ STATUS_FLUSH_SECS = 2.0
 """How long a process that published only status waits for its last one to reach the
 router (a process that published data waits `FLUSH_SECS`, its tail may be queued)."""
 WAKE_MARK = b"microforce-wake"
-WAKE_CHUNK = "_wake"  # sensor ids starting with '_' are reserved: no real key has it
 
 
 @dataclass
@@ -282,19 +281,6 @@ class Node:
                 inbox.wake()
 
 
-def wake_key(key_expr: str) -> str:
-    """A concrete key inside `key_expr` (wildcard chunks replaced by a reserved chunk), for
-    the inbox's local wake-ups."""
-    chunks = [
-        WAKE_CHUNK if c in ("*", "**") else c.replace("$*", "") or WAKE_CHUNK
-        for c in key_expr.split("/")
-    ]
-    key = "/".join(chunks)
-    if not zenoh.KeyExpr(key_expr).intersects(zenoh.KeyExpr(key)):
-        raise ValueError(f"no concrete key found inside {key_expr!r}")
-    return key
-
-
 def is_wake(sample: zenoh.Sample) -> bool:
     attachment = sample.attachment
     return attachment is not None and attachment.to_bytes() == WAKE_MARK
@@ -313,7 +299,7 @@ class Inbox:
         ) = zenoh.handlers.RingChannel(depth) if ring else zenoh.handlers.FifoChannel(depth)
         self._sub = self._session.declare_subscriber(key_expr, handler)
         self._others: list[Any] = []
-        self._wake_key = wake_key(key_expr)
+        self._wake_key = keys.wake_key(key_expr)
         self._extra: queue.Queue[zenoh.Sample] = queue.Queue(maxsize=depth)
         self._waiting = False  # the main thread is (about to be) blocked in recv()
         self._consumer: int | None = None  # the thread that iterates (the main thread)
@@ -349,13 +335,7 @@ class Inbox:
             return
         # A put fails only while the session closes: then nobody is left to wake.
         with contextlib.suppress(zenoh.ZError):
-            self._session.put(
-                self._wake_key,
-                b"",
-                attachment=WAKE_MARK,
-                allowed_destination=zenoh.Locality.SESSION_LOCAL,
-                congestion_control=zenoh.CongestionControl.DROP,
-            )
+            keys.put_wake(self._session, self._wake_key, WAKE_MARK)
 
     def __iter__(self) -> Iterator[zenoh.Sample]:
         """Every sample, in arrival order per subscription, until a stop; then the samples

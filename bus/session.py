@@ -34,6 +34,7 @@ from pathlib import Path
 
 import zenoh
 
+from microforce.bus import keys
 from microforce.bus.errors import ConfigError, SessionError
 
 log = logging.getLogger("microforce")
@@ -268,7 +269,7 @@ def flush(session: zenoh.Session, *, timeout_secs: float = FLUSH_SECS) -> bool:
         return False
     answered = 0
     # Lowest priority: it leaves after everything queued at the data priorities.
-    replies = session.get("@/*/router", timeout=timeout_secs, priority=zenoh.Priority.BACKGROUND)
+    replies = session.get(keys.ROUTER_ADMIN, timeout=timeout_secs, priority=keys.ADMIN_PRIORITY)
     for reply in replies:
         if reply.ok is not None:
             answered += 1

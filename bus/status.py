@@ -21,7 +21,7 @@ from typing import Any
 import zenoh
 
 from microforce.bus import keys
-from microforce.bus.messages import STATUS_SCHEMA, Status, StreamStatus
+from microforce.bus.messages import Status, StreamStatus
 from microforce.bus.process import host_name
 
 log = logging.getLogger("microforce")
@@ -219,13 +219,7 @@ class StatusPublisher:
 
     def publish_now(self) -> None:
         for key, message in self._board.messages():
-            # Status is a snapshot: if the network is congested the next one replaces it.
-            self._session.put(
-                key,
-                message.to_json(),
-                encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(STATUS_SCHEMA),
-                congestion_control=zenoh.CongestionControl.DROP,
-            )
+            keys.put_status(self._session, key, message.to_json())
 
     def _run(self) -> None:
         while True:

@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from microforce.bus import keys
 from microforce.bus.cli import parser_for
 from microforce.bus.errors import ConfigError
 from microforce.bus.process import stop_child
@@ -208,14 +209,14 @@ def run(argv: list[str]) -> dict[str, Any]:
         base_out = hosts.logs / "baseline.txt"
         recv = hosts.start(
             "ops",
-            [*me, "receive", "--raw", "--key", "microforce/_bench/raw", "--out", str(base_out),
+            [*me, "receive", "--raw", "--key", keys.bench_key("raw"), "--out", str(base_out),
              "--count", str(n_base), *connect],
             "baseline-receive",
         )  # fmt: skip
         hosts.wait_for("baseline-receive", "ready", recv, 20)
         send = hosts.start(
             "daq",
-            [*me, "send", "--key", "microforce/_bench/raw", "--size", str(size), "--count",
+            [*me, "send", "--key", keys.bench_key("raw"), "--size", str(size), "--count",
              str(n_base), "--interval-ms", str(args.frame_ms), *connect],
             "baseline-send",
         )  # fmt: skip
@@ -230,7 +231,7 @@ def run(argv: list[str]) -> dict[str, Any]:
         pipe_out = hosts.logs / "pipeline.txt"
         recv = hosts.start(
             "ops",
-            [*me, "receive", "--key", "microforce/s1/force", "--out", str(pipe_out),
+            [*me, "receive", "--key", keys.stream_key("s1", keys.FORCE), "--out", str(pipe_out),
              "--frame-ns", str(frame_len_ns), "--secs", str(args.secs + 30), *connect],
             "pipeline-receive",
         )  # fmt: skip
@@ -238,7 +239,7 @@ def run(argv: list[str]) -> dict[str, Any]:
         adc_out = hosts.logs / "adc.txt"
         adc_recv = hosts.start(
             "ops",
-            [*me, "receive", "--key", "microforce/s1/adc", "--out", str(adc_out),
+            [*me, "receive", "--key", keys.stream_key("s1", keys.ADC), "--out", str(adc_out),
              "--frame-ns", str(frame_len_ns), "--secs", str(args.secs + 30), *connect],
             "adc-receive",
         )  # fmt: skip
@@ -339,11 +340,7 @@ def _helper(argv: list[str]) -> int:
         if args.role == "open":
             return 0 if list(session.info.routers_zid()) else 1
         if args.role == "send":
-            pub = session.declare_publisher(
-                args.key,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                priority=zenoh.Priority.DATA_HIGH,
-            )
+            pub = keys.declare_bench_publisher(session, args.key)
             padding = bytes(max(0, args.size - STAMP.size))
             start = time.monotonic()
             for i in range(args.count):

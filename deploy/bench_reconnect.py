@@ -20,6 +20,7 @@ from typing import Any
 
 import zenoh
 
+from microforce.bus import keys
 from microforce.bus.cli import parser_for
 from microforce.bus.errors import ConfigError
 from microforce.bus.process import stop_child
@@ -73,12 +74,9 @@ def _one_round(down_secs: float, *, zenoh_defaults: bool) -> dict[str, float]:
             zenoh.open(config) as pub_session,
             zenoh.open(_client_config(port, zenoh_defaults=zenoh_defaults)) as sub_session,
         ):
-            sub = sub_session.declare_subscriber(
-                "microforce/_bench/reconnect", zenoh.handlers.FifoChannel(100_000)
-            )
-            pub = pub_session.declare_publisher(
-                "microforce/_bench/reconnect", congestion_control=zenoh.CongestionControl.BLOCK
-            )
+            probe = keys.bench_key("reconnect")
+            sub = sub_session.declare_subscriber(probe, zenoh.handlers.FifoChannel(100_000))
+            pub = keys.declare_bench_publisher(pub_session, probe)
             longest_put = 0.0
 
             def put_for(secs: float) -> None:

@@ -48,7 +48,7 @@ from microforce.bus.cli import parser_for
 from microforce.bus.control import ControlCall, ask
 from microforce.bus.errors import ConfigError, FrameError
 from microforce.bus.frame import SENSOR_PATTERN, decode_header
-from microforce.bus.messages import STATUS_SCHEMA, ControlReply, ControlRequest
+from microforce.bus.messages import ControlReply, ControlRequest
 from microforce.bus.node import Node
 from microforce.bus.process import Deadline, Stopper, run_main
 from microforce.bus.session import (
@@ -243,18 +243,8 @@ class Publishers:
             self.frame_publishers.append(publisher)
             return publisher
         if encoding == FRAME_ENCODING:  # a frame stream under a key we do not know
-            return self.session.declare_publisher(
-                self.prefix + key,
-                encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(FRAME_ENCODING),
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE,
-            )
-        # Status, as it is published live: a snapshot the next one replaces.
-        return self.session.declare_publisher(
-            self.prefix + key,
-            encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(STATUS_SCHEMA),
-            congestion_control=zenoh.CongestionControl.DROP,
-        )
+            return keys.declare_frame_publisher(self.session, self.prefix + key)
+        return keys.declare_status_publisher(self.session, self.prefix + key)
 
 
 def matched(publisher: zenoh.Publisher) -> bool:

@@ -117,6 +117,42 @@ class Launcher:
         stop_procs(self.procs)
 
 
+@dataclass(frozen=True)
+class CliResult:
+    """What an in-process `microforce` command did: its exit status and its output."""
+
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+Cli = Callable[..., CliResult]
+
+
+@pytest.fixture
+def cli(capsys: pytest.CaptureFixture[str]) -> Cli:
+    """Run `microforce ARGS...` in this process (the command's own `main`, as the console
+    script does), for checks of what a command says and its exit status. Commands that run
+    for a while, or hold sessions, are started as subprocesses with `launcher` instead."""
+    import logging
+
+    from microforce.bus.cli import main
+
+    def run(*args: str) -> CliResult:
+        # run_main gives the logger a handler on the stderr it finds: the captured one here.
+        logging.getLogger("microforce").handlers.clear()
+        capsys.readouterr()
+        try:
+            code = main(list(args))
+        except SystemExit as exit_:  # argparse's usage errors
+            code = exit_.code if isinstance(exit_.code, int) else 2
+        captured = capsys.readouterr()
+        logging.getLogger("microforce").handlers.clear()
+        return CliResult(code, captured.out, captured.err)
+
+    return run
+
+
 def stop_procs(procs: list[Proc]) -> None:
     """SIGTERM every process still running, newest first; SIGKILL any that outlives 10 s."""
     for proc in reversed(procs):

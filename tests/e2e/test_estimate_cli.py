@@ -20,7 +20,7 @@ from microforce.bus.model import model_from_json, paper_model
 from microforce.estimate.offline import estimate_arrays
 from microforce.record.reader import read_messages, read_metadata
 from microforce.record.writer import SessionWriter
-from tests.conftest import Launcher, Router, wait_until
+from tests.conftest import Cli, Launcher, Router, wait_until
 
 pytestmark = pytest.mark.e2e
 N_FRAMES = 40
@@ -134,10 +134,8 @@ def test_a_truncated_recording_is_a_one_line_error(launcher: Launcher, tmp_path:
         (["--connect", "nowhere"], "invalid endpoint"),
     ],
 )
-def test_bad_arguments_exit_2_with_one_line(
-    launcher: Launcher, args: list[str], message: str
-) -> None:
-    result = launcher.run("estimate", *args, timeout_secs=60)
+def test_bad_arguments_exit_2_with_one_line(cli: Cli, args: list[str], message: str) -> None:
+    result = cli("estimate", *args)
     assert result.returncode == 2, result.stderr
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1, result.stderr

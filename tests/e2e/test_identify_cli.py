@@ -16,7 +16,7 @@ from microforce.bus.session import ZenohOptions, open_session
 from microforce.bus.watch import StatusWatch
 from microforce.estimate.sysid import read_session
 from microforce.record.reader import read_messages
-from tests.conftest import Launcher, Router, wait_until
+from tests.conftest import Cli, Launcher, Router, wait_until
 from tests.unit.test_identify import first_peak_and_frequency, write_recording
 
 pytestmark = pytest.mark.e2e
@@ -156,10 +156,10 @@ def bad_inputs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     ],
 )
 def test_bad_input_exits_2_with_one_line(
-    launcher: Launcher, bad_inputs: dict[str, Path], args: list[str], message: str
+    cli: Cli, bad_inputs: dict[str, Path], args: list[str], message: str
 ) -> None:
     argv = [a.format(**{k: str(v) for k, v in bad_inputs.items()}) for a in args]
-    result = launcher.run(*argv, timeout_secs=60)
+    result = cli(*argv)
     assert result.returncode == 2, result.stderr
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1, result.stderr

@@ -25,7 +25,7 @@ from microforce.bus.session import ZenohOptions, open_session
 from microforce.bus.watch import StatusWatch
 from microforce.record.reader import read_messages, read_summary
 from microforce.record.writer import SessionWriter
-from tests.conftest import ROOT, Launcher, Proc, Router, require_tool, wait_until
+from tests.conftest import ROOT, Cli, Launcher, Proc, Router, require_tool, wait_until
 
 pytestmark = pytest.mark.e2e
 FRAME_KEYS = ("microforce/s1/adc", "microforce/s1/truth")
@@ -300,7 +300,7 @@ def synthetic_recording(path: Path, *, secs: float = 3.0) -> int:
     return count
 
 
-def test_bad_recordings_get_a_one_line_error_and_exit_2(launcher: Launcher, tmp_path: Path) -> None:
+def test_bad_recordings_get_a_one_line_error_and_exit_2(cli: Cli, tmp_path: Path) -> None:
     text = tmp_path / "notes.mcap"
     text.write_text("not a recording\n")
     good = tmp_path / "good.mcap"
@@ -322,11 +322,11 @@ def test_bad_recordings_get_a_one_line_error_and_exit_2(launcher: Launcher, tmp_
             ["replay", str(path), "--connect", "tcp/127.0.0.1:9"],
             ["export", str(path), "-o", str(tmp_path / "out.npz")],
         ):
-            result = launcher.run(*command)
+            result = cli(*command)
             lines = result.stderr.strip().splitlines()
             assert result.returncode == 2 and len(lines) == 1, (command, result.stderr)
             assert message in lines[0], (command, lines)
-    result = launcher.run("recover", str(text), "-o", str(tmp_path / "fixed.mcap"))
+    result = cli("recover", str(text), "-o", str(tmp_path / "fixed.mcap"))
     assert result.returncode == 2 and "not an MCAP file" in result.stderr
     for command, message in (
         (["record", "-o", "/nonexistent/dir/x.mcap"], "does not exist"),
@@ -334,7 +334,7 @@ def test_bad_recordings_get_a_one_line_error_and_exit_2(launcher: Launcher, tmp_
         (["replay", str(good), "--speed", "-1"], "--speed"),
         (["export", str(good), "-o", str(tmp_path / "x.json")], ".npz or .csv"),
     ):
-        result = launcher.run(*command)
+        result = cli(*command)
         assert result.returncode == 2, (command, result.stderr)
         assert message in result.stderr.strip().splitlines()[-1], (command, result.stderr)
 

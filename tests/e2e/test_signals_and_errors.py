@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from tests.conftest import Launcher, Router, free_port, port_open, wait_until
+from tests.conftest import Cli, Launcher, Router, free_port, port_open, wait_until
 
 pytestmark = pytest.mark.e2e
 
@@ -48,14 +48,20 @@ def test_router_exits_zero_within_two_seconds_of_a_signal(launcher: Launcher, si
         (["nosuchcommand"], "unknown command"),
     ],
 )
-def test_bad_arguments_exit_2_with_one_line(
-    launcher: Launcher, args: list[str], message: str
-) -> None:
-    result = launcher.run(*args, timeout_secs=30)
+def test_bad_arguments_exit_2_with_one_line(cli: Cli, args: list[str], message: str) -> None:
+    result = cli(*args)
     assert result.returncode == 2, result.stderr
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1, result.stderr
     assert message in lines[0]
+
+
+def test_the_installed_command_says_a_bad_flag_in_one_line(launcher: Launcher) -> None:
+    """The same check once through the real command, as a user runs it."""
+    result = launcher.run("acquire", "--pace", "fast", timeout_secs=30)
+    assert result.returncode == 2
+    [line] = result.stderr.strip().splitlines()
+    assert "invalid choice" in line
 
 
 def test_acquire_without_a_router_fails_clearly(launcher: Launcher) -> None:

@@ -16,7 +16,7 @@ from numpy.testing import assert_array_equal
 from microforce.bus.model import paper_model
 from microforce.visualize.synthetic import FrameSet, read_rrd, write_session
 from microforce.visualize.viewer import rerun_executable
-from tests.conftest import Launcher
+from tests.conftest import Cli, Launcher
 
 pytestmark = pytest.mark.e2e
 MESA_ICDS = (
@@ -184,17 +184,23 @@ def test_up_without_a_display_saves_the_viewers_rrd(launcher: Launcher, tmp_path
         (["--decimate", "0", "--save", "x.rrd"], "--decimate"),
         (["--window-secs", "-1", "--save", "x.rrd"], "--window-secs"),
         (["--screenshot", "x.jpg"], "must end in .png"),
-        (["--connect-viewer", "rerun+http://127.0.0.1:1/proxy"], "no viewer answers"),
     ],
 )
-def test_bad_arguments_exit_2_with_one_line(
-    launcher: Launcher, args: list[str], message: str
-) -> None:
-    result = launcher.run("visualize", *args, timeout_secs=30)
+def test_bad_arguments_exit_2_with_one_line(cli: Cli, args: list[str], message: str) -> None:
+    result = cli("visualize", *args)
     assert result.returncode == 2, result.stderr
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1, result.stderr
     assert message in lines[0]
+
+
+def test_a_viewer_that_does_not_answer_is_a_one_line_error(launcher: Launcher) -> None:
+    result = launcher.run(
+        "visualize", "--connect-viewer", "rerun+http://127.0.0.1:1/proxy", timeout_secs=30
+    )
+    assert result.returncode == 2, result.stderr
+    [line] = result.stderr.strip().splitlines()
+    assert "no viewer answers" in line
 
 
 def test_no_display_and_nowhere_to_show_is_a_one_line_error(tmp_path: Path) -> None:
