@@ -1,14 +1,10 @@
-"""bus: what every microforce process shares — the Zenoh key space, the frame codec, the
-sensor model, session and status helpers.
+"""microforce.bus: what every microforce process shares: the wire formats (frames, status
+and control messages, the model file), the Zenoh key space with each key's QoS, and the
+process kit (docs/developing.md).
 
-The public Python API for other tools::
+Other tools use the frame codec through the top-level package::
 
-    from microforce import bus
-    frame = bus.decode_frame(sample.payload.to_bytes())   # -> bus.Frame
-    frame.sensor, frame.seq, frame.t0_ns, frame.period_ns, frame.channels["force_n"]
-    payload = bus.encode_frame(frame)
-
-A malformed payload raises `bus.FrameError` (a ValueError) with a message saying what is wrong.
+    from microforce import decode_frame, encode_frame, Frame, FrameError
 """
 
 from microforce.bus.errors import (

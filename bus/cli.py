@@ -7,6 +7,7 @@ as ``python -m PACKAGE``); this module only dispatches to it, importing nothing 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import sys
 from typing import NoReturn
@@ -48,10 +49,13 @@ def parser_for(command: str, description: str) -> ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     if not args or args[0] in ("-h", "--help"):
-        print("usage: microforce COMMAND [OPTIONS]  (microforce COMMAND --help for its options)")
-        print()
-        for name, (_module, summary) in COMMANDS.items():
-            print(f"  {name:<13} {summary}")
+        lines = [
+            "usage: microforce COMMAND [OPTIONS]  (microforce COMMAND --help for its options)",
+            "",
+        ]
+        lines += [f"  {name:<13} {summary}" for name, (_module, summary) in COMMANDS.items()]
+        with contextlib.suppress(BrokenPipeError):  # `microforce --help | head`
+            print("\n".join(lines), flush=True)
         return 0 if args else 2
     if args[0] == "--version":
         from importlib.metadata import version
