@@ -2,7 +2,8 @@
 
 The core (`acquire.frontend.FrontEnd`) yields (adc, truth) frames; this shell paces them on a
 monotonic clock (or as fast as possible), publishes them with BLOCK/reliable QoS and reports
-status about once a second.
+status about once a second. Each adc frame's put carries its put time (`bus.stamps`), from
+which consumers split a frame's latency into hops.
 """
 
 from __future__ import annotations
@@ -22,13 +23,18 @@ from microforce.bus.errors import ConfigError
 from microforce.bus.frame import encode_frame
 from microforce.bus.model import load_model
 from microforce.bus.node import Node
-from microforce.bus.process import run_main
+from microforce.bus.process import precise_timers, run_main
 from microforce.bus.session import ZenohOptions, add_zenoh_arguments, zenoh_options_from_args
+from microforce.bus.stamps import source_stamps
 from microforce.bus.window import Window
 
 log = logging.getLogger("microforce")
 PACES = ("realtime", "max")
 MAX_PACE_SAMPLES = 2500
+REALTIME_AHEAD_SAMPLES = 50
+"""In real time, samples simulated per pass (2 ms at 25 kHz: ten 0.2 ms frames, one 10 ms
+frame): the per-call cost of the simulation is shared, and each frame is still made and put
+at its own deadline."""
 
 
 @dataclass(frozen=True)
@@ -225,20 +231,31 @@ def run(config: AcquireConfig) -> int:
         # exactly when it is published (else t0 ran ms ahead of it).
         front.start_ns = time.time_ns()
         total = config.n_frames
-        # At --pace max, simulate ~0.1 s of samples per pass (the same samples, less per-call
-        # overhead); in real time, one frame per deadline.
-        per_pass = (
-            1 if config.pace == "realtime" else max(1, MAX_PACE_SAMPLES // fe_config.frame_samples)
-        )
+        # Simulate ~0.1 s of samples per pass at --pace max, ~2 ms in real time (the same
+        # samples, less per-call overhead); in real time each frame still waits for its own
+        # deadline, and is made just before that wait (`iter_block`).
+        ahead = REALTIME_AHEAD_SAMPLES if config.pace == "realtime" else MAX_PACE_SAMPLES
+        per_pass = max(1, ahead // fe_config.frame_samples)
+        if config.pace == "realtime":
+            precise_timers()  # a deadline's wait ends within ~1 µs of it, not 50 µs
         stopper = node.stopper
         while (total is None or front.seq < total) and not stopper.requested:
             count = per_pass if total is None else min(per_pass, total - front.seq)
-            for adc, truth in front.next_block(count):
+            for adc, truth in front.iter_block(count):
+                # Encoded before the wait: after it, only the puts stand between the frame's
+                # deadline and its publication.
+                adc_payload, truth_payload = encode_frame(adc), encode_frame(truth)
+                late = 0.0
                 if config.pace == "realtime":
                     deadline = start + (adc.seq + 1) * config.frame_secs
                     if not node.sleep(deadline - time.monotonic()):
                         break
                     late = time.monotonic() - deadline
+                elif stopper.requested:
+                    break
+                adc_pub.put(adc_payload, attachment=source_stamps(time.time_ns()))
+                truth_pub.put(truth_payload)
+                if config.pace == "realtime":
                     lateness_s.add(late)
                     if late > config.frame_secs:
                         late_frames += 1
@@ -248,10 +265,6 @@ def run(config: AcquireConfig) -> int:
                                 late * 1e3,
                                 late_frames,
                             )
-                elif stopper.requested:
-                    break
-                adc_pub.put(encode_frame(adc))
-                truth_pub.put(encode_frame(truth))
                 adc_stats.observe(adc.seq, adc.n_samples)
                 truth_stats.observe(truth.seq, truth.n_samples)
         if not stopper.requested:

@@ -17,6 +17,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,7 +26,7 @@ from scipy import signal
 
 from microforce.acquire.profiles import Profile, parse_profile
 from microforce.bus.errors import ConfigError
-from microforce.bus.frame import FLAG_CLIPPED, Frame
+from microforce.bus.frame import FLAG_CLIPPED, Frame, trusted_frame
 from microforce.bus.keys import check_sensor
 from microforce.bus.model import Model, paper_model
 
@@ -171,6 +172,13 @@ class FrontEnd:
         generators draw the same stream whatever the block size; only the per-call overhead
         is shared (what `--pace max` needs).
         """
+        return list(self.iter_block(n_frames))
+
+    def iter_block(self, n_frames: int) -> Iterator[tuple[Frame, Frame]]:
+        """`next_block`, with each pair made only when it is asked for: the simulation of
+        the whole block runs at the first, each frame is then a few µs (a real-time loop
+        spreads the work over its waits). Left before its end, the block's remaining samples
+        are skipped (the simulation has moved past them)."""
         frame_n = self.config.frame_samples
         n = n_frames * frame_n
         k0 = self.sample_index
@@ -187,28 +195,32 @@ class FrontEnd:
         v_in = voltage_v + self._sigma_in_v * self._rng_input.standard_normal(n)
         v_out_v, clipped_out = self.config.vout_adc.convert(v_out, frame_n)
         v_in_v, clipped_in = self.config.vin_adc.convert(v_in, frame_n)
-        pairs = []
+        sensor = self.config.sensor
         for i in range(n_frames):
-            part = slice(i * frame_n, (i + 1) * frame_n)
+            start = i * frame_n
+            part = slice(start, start + frame_n)
             flags = FLAG_CLIPPED if clipped_out[i] or clipped_in[i] else 0
             if flags:
                 self.clipped_frames += 1
-            t0_ns = self.start_ns + (k0 + i * frame_n) * self.period_ns
-            adc = Frame(
-                sensor=self.config.sensor,
+            t0_ns = self.start_ns + (k0 + start) * self.period_ns
+            # Valid by construction (a checked sensor id, fixed names, float64 slices of
+            # one length): built without Frame's checks (bus.frame.trusted_frame).
+            adc = trusted_frame(
+                sensor=sensor,
                 seq=self.seq,
                 t0_ns=t0_ns,
                 period_ns=self.period_ns,
                 channels={"v_in_v": v_in_v[part], "v_out_v": v_out_v[part]},
+                n_samples=frame_n,
                 flags=flags,
             )
-            truth = Frame(
-                sensor=self.config.sensor,
+            truth = trusted_frame(
+                sensor=sensor,
                 seq=self.seq,
                 t0_ns=t0_ns,
                 period_ns=self.period_ns,
                 channels={"deflection_m": deflection_m[part], "force_n": force_n[part]},
+                n_samples=frame_n,
             )
-            pairs.append((adc, truth))
             self.seq += 1
-        return pairs
+            yield adc, truth

@@ -130,42 +130,83 @@ class Frame:
         )
 
 
+def trusted_frame(
+    *,
+    sensor: str,
+    seq: int,
+    t0_ns: int,
+    period_ns: int,
+    channels: dict[str, FloatArray],
+    n_samples: int,
+    flags: int = 0,
+) -> Frame:
+    """A Frame built without `Frame`'s checks, for code whose fields are valid by
+    construction: a decoder that has checked the header, a producer of 1-D float64 arrays
+    of `n_samples` under fixed names for an id it validated once. At 25 kHz in frames of 5
+    samples the checks were a third of a frame's path. tests/unit/test_frame.py checks the
+    result equals a checked Frame."""
+    frame = object.__new__(Frame)
+    put = object.__setattr__
+    put(frame, "sensor", sensor)
+    put(frame, "seq", seq)
+    put(frame, "t0_ns", t0_ns)
+    put(frame, "period_ns", period_ns)
+    put(frame, "channels", MappingProxyType(channels))
+    put(frame, "flags", flags)
+    put(frame, "n_samples", n_samples)
+    return frame
+
+
 def header_length(sensor: str, channel_names: list[str]) -> int:
     """Bytes before the sample data for these names, padded to a multiple of 8."""
     raw = FIXED_HEADER.size + len(sensor) + sum(1 + len(name) for name in channel_names)
     return (raw + 7) // 8 * 8
 
 
+_NAMES_CACHE_SIZE = 1024
+"""Distinct (sensor, channel names) kept by the codec's caches (a fleet's streams)."""
+_names_part: dict[tuple[str, tuple[str, ...]], tuple[int, bytes]] = {}
+
+
+def _encoded_names(sensor: str, names: tuple[str, ...]) -> tuple[int, bytes]:
+    """(header_len, the header's bytes after the fixed part, padding included)."""
+    found = _names_part.get((sensor, names))
+    if found is None:
+        header_len = header_length(sensor, list(names))
+        if header_len > 0xFFFF:  # pragma: no cover - impossible with the name limits above
+            raise FrameError("frame: header too long")
+        raw = sensor.encode("ascii") + b"".join(
+            bytes([len(name)]) + name.encode("ascii") for name in names
+        )
+        found = (header_len, raw + bytes(header_len - FIXED_HEADER.size - len(raw)))
+        if len(_names_part) >= _NAMES_CACHE_SIZE:
+            _names_part.clear()
+        _names_part[(sensor, names)] = found
+    return found
+
+
 def encode_frame(frame: Frame) -> bytes:
     """Serialise a frame to the ``microforce.frame.v1`` wire format."""
-    names = list(frame.channels)
-    header_len = header_length(frame.sensor, names)
-    if header_len > 0xFFFF:  # pragma: no cover - impossible with the name limits above
-        raise FrameError("frame: header too long")
-    parts = [
-        FIXED_HEADER.pack(
-            MAGIC,
-            VERSION,
-            len(names),
-            frame.flags,
-            frame.seq,
-            frame.t0_ns,
-            frame.period_ns,
-            frame.n_samples,
-            header_len,
-            len(frame.sensor),
-            0,
-        ),
-        frame.sensor.encode("ascii"),
-    ]
-    for name in names:
-        parts.append(bytes([len(name)]))
-        parts.append(name.encode("ascii"))
-    head = b"".join(parts)
+    channels = frame.channels
+    names = tuple(channels)
+    header_len, names_part = _encoded_names(frame.sensor, names)
+    head = FIXED_HEADER.pack(
+        MAGIC,
+        VERSION,
+        len(names),
+        frame.flags,
+        frame.seq,
+        frame.t0_ns,
+        frame.period_ns,
+        frame.n_samples,
+        header_len,
+        len(frame.sensor),
+        0,
+    )
     data = np.empty((len(names), frame.n_samples), dtype="<f8")
     for row, name in enumerate(names):
-        data[row] = frame.channels[name]
-    return head + bytes(header_len - len(head)) + data.tobytes()
+        data[row] = channels[name]
+    return head + names_part + data.tobytes()
 
 
 @dataclass(frozen=True)
@@ -230,6 +271,29 @@ def decode_header(payload: bytes | bytearray | memoryview) -> FrameHeader:
             f"frame: oversized: {size} bytes, header says {header_len} + 8*{n_channels}*"
             f"{n_samples} = {expected}"
         )
+    if header_len > _CACHED_HEADER_MAX:  # only padding can make it this long: not cached
+        sensor, names = _check_names(buf, n_channels, sensor_len, header_len)
+    else:
+        raw_names = bytes(buf[FIXED_HEADER.size : header_len])
+        known = _decoded_names.get((n_channels, sensor_len, raw_names))
+        if known is None:
+            known = _check_names(buf, n_channels, sensor_len, header_len)
+            if len(_decoded_names) >= _NAMES_CACHE_SIZE:
+                _decoded_names.clear()
+            _decoded_names[(n_channels, sensor_len, raw_names)] = known
+        sensor, names = known
+    return FrameHeader(sensor, seq, t0_ns, period_ns, n_samples, flags, names, header_len)
+
+
+_CACHED_HEADER_MAX = header_length("s" * MAX_NAME_LEN, ["c" * MAX_NAME_LEN] * MAX_CHANNELS)
+_decoded_names: dict[tuple[int, int, bytes], tuple[str, tuple[str, ...]]] = {}
+"""Header name parts already checked, so a stream's frames are not checked again each
+(the names of a stream do not change from frame to frame)."""
+
+
+def _check_names(
+    buf: memoryview, n_channels: int, sensor_len: int, header_len: int
+) -> tuple[str, tuple[str, ...]]:
     pos = FIXED_HEADER.size
     end = pos + sensor_len
     if sensor_len == 0 or end > header_len:
@@ -253,7 +317,7 @@ def decode_header(payload: bytes | bytearray | memoryview) -> FrameHeader:
         raise FrameError(f"frame: duplicate channel names {names}")
     if any(buf[pos:header_len]):
         raise FrameError("frame: non-zero header padding")
-    return FrameHeader(sensor, seq, t0_ns, period_ns, n_samples, flags, tuple(names), header_len)
+    return sensor, tuple(names)
 
 
 def decode_frame(payload: bytes | bytearray | memoryview) -> Frame:
@@ -268,12 +332,15 @@ def decode_frame(payload: bytes | bytearray | memoryview) -> Frame:
     data = np.frombuffer(
         payload, dtype="<f8", count=len(names) * header.n_samples, offset=header.header_len
     ).reshape(len(names), header.n_samples)
-    return Frame(
+    # Every field was checked by decode_header; seq (u64), t0_ns (i64), flags (u16) fit by
+    # the struct's own widths.
+    return trusted_frame(
         sensor=header.sensor,
         seq=header.seq,
         t0_ns=header.t0_ns,
         period_ns=header.period_ns,
         channels={name: data[row] for row, name in enumerate(names)},
+        n_samples=header.n_samples,
         flags=header.flags,
     )
 

@@ -14,6 +14,7 @@ No other module spells a key expression: they all call the functions here.
 | microforce/_proc/<process>/<host>/<pid> | liveliness token   |                            |
 | a key of an inbox's subscription, `_wake` chunks | empty marked put | session-local, DROP   |
 | @/*/router                            | the routers' admin space (get) | background priority |
+| @/<zid>/peer                          | a linked peer's admin space (get) | background priority |
 | microforce/_bench/<name>              | benchmark probes     | reliable, BLOCK, data_high |
 
 Sensor ids starting with '_' are reserved: ``microforce/_proc`` holds the liveliness tokens,
@@ -65,6 +66,13 @@ STREAMS: dict[str, Stream] = {s.name: s for s in (ADC, TRUTH, DEFLECTION, FORCE)
 STATUS_CONGESTION = zenoh.CongestionControl.DROP
 """Status is a snapshot: on a congested network the next one replaces it."""
 ROUTER_ADMIN = "@/*/router"
+
+
+def peer_admin(zid: str) -> str:
+    """``@/<zid>/peer``: one peer's admin space (`flush` asks a directly linked peer)."""
+    return f"@/{zid}/peer"
+
+
 ADMIN_PRIORITY = zenoh.Priority.BACKGROUND
 """A query to the routers' admin space leaves after everything queued at the data
 priorities (`microforce.bus.session.flush` relies on it)."""

@@ -13,6 +13,8 @@ between frames, so files are finished and sessions closed on the same path eithe
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import logging
 import os
 import signal
@@ -125,6 +127,18 @@ def run_main(process: str, body: Callable[[], int]) -> int:
         return error.exit_status
     except BrokenPipeError:  # stdout closed by a pager or `head`: not our error
         return 0
+
+
+PR_SET_TIMERSLACK = 29
+PRECISE_SLACK_NS = 1_000
+
+
+def precise_timers() -> None:
+    """Let this thread's timed waits end within ~1 µs of their deadline, not Linux's
+    default 50 µs of timer slack (a pacing loop's waits: `microforce acquire` at 25 kHz).
+    A no-op where prctl is not available."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_TIMERSLACK, PRECISE_SLACK_NS, 0, 0, 0)
 
 
 def host_name() -> str:

@@ -7,9 +7,15 @@ file (``--zenoh-config``) is the base; flags given on the command line override 
 Defaults, chosen so that nothing reaches beyond this host unless asked to:
 - mode ``client``, connecting to ``tcp/127.0.0.1:7447`` (`microforce router`'s default);
 - multicast scouting off (a lab network asks for it in its own config file);
-- peers and routers listen on 127.0.0.1 only unless ``--listen`` says otherwise.
+- a read-only admin space in peers and routers (what `flush` asks).
 
 These also apply under a ``--zenoh-config`` file wherever the file is silent:
+- a router listens on ``tcp/127.0.0.1:7447`` and a peer nowhere, unless ``--listen`` says
+  otherwise (Zenoh's default binds every interface);
+- gossip scouting off: a peer links only to the endpoints it is given. With gossip on (Zenoh's
+  default) peers learn each other's locators from the router and mesh directly, so data
+  would flow on links nobody configured, past the router and its access control
+  (deploy/README.md, "Direct links").
 - ``connect/retry`` backs off to 1 s at most (Zenoh's default: 4 s), so a client whose router
   comes back resumes within about a second (`microforce bench reconnect`). Meanwhile its
   puts go nowhere; consumers count the seq gap.
@@ -45,6 +51,9 @@ ZENOH_BLOCK_WAIT_US = 5_000_000  # Zenoh's default
 BLOCK_WAIT_US = 60_000_000
 MODES = ("peer", "client", "router")
 SHM_KEY = "transport/shared_memory/enabled"
+GOSSIP_KEY = "scouting/gossip/enabled"
+_ZENOH_DEFAULT_LISTEN = zenoh.Config().get_json("listen/endpoints")
+"""What a config file silent on listen endpoints gets from Zenoh: every interface."""
 RECONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 """``connect/retry``: how often a lost router (or peer) endpoint is tried again."""
 
@@ -163,19 +172,25 @@ def zenoh_config(options: ZenohOptions) -> zenoh.Config:
     insert("mode", options.mode)
     if not from_file:
         insert("scouting/multicast/enabled", False)
+    if silent(GOSSIP_KEY):
+        insert(GOSSIP_KEY, False)  # see the module docstring
     if options.connect:
         insert("connect/endpoints", list(options.connect))
     elif not from_file and options.mode == "client":
         insert("connect/endpoints", [DEFAULT_ROUTER])
     if options.listen:
         insert("listen/endpoints", list(options.listen))
-    elif not from_file and options.mode in ("peer", "router"):
+    elif options.mode in ("peer", "router") and (
+        not from_file or config.get_json("listen/endpoints") == _ZENOH_DEFAULT_LISTEN
+    ):
         # Zenoh's default binds every interface; nothing here is served beyond this host
-        # unless --listen or the config file says so.
-        default = "tcp/127.0.0.1:7447" if options.mode == "router" else "tcp/127.0.0.1:0"
-        insert("listen/endpoints", [default])
-    if options.mode == "router" and not from_file:
-        # Lets clients' `flush` ask the router whether their data has arrived (read only).
+        # unless --listen or the config file says so. A peer listens nowhere: with scouting
+        # off nobody could find a port of its own choosing anyway, and every listener is a
+        # way in that does not cross the router (and its access control).
+        insert("listen/endpoints", [DEFAULT_ROUTER] if options.mode == "router" else [])
+    if options.mode in ("peer", "router") and not from_file:
+        # Lets `flush` ask a router (or a directly linked peer) whether the data put so far
+        # has arrived (read only).
         insert("adminspace", {"enabled": True, "permissions": {"read": True, "write": False}})
     if options.mode == "client":
         # Wait a bounded time for a router at start-up, then fail with a clear message,
@@ -258,21 +273,32 @@ timeouts of `up` and `launch` are longer than this."""
 
 
 def flush(session: zenoh.Session, *, timeout_secs: float = FLUSH_SECS) -> bool:
-    """Wait until what this session has put so far has reached the routers it talks to.
+    """Wait until what this session has put so far has reached the routers it talks to,
+    and the peers it is linked to directly.
 
-    ``session.close()`` does not flush. A query to the routers' admin space travels behind
-    the data already queued on the same links, so its reply means the data got there (the
-    router then delivers it whatever we do). Returns False if no router answered in time
-    (peer mode, or a router that does not answer admin queries).
+    ``session.close()`` does not flush. A query to a router's admin space (or a linked
+    peer's) travels behind the data already queued on the same link, so its reply means the
+    data got there (the router then delivers it whatever we do). A peer without an admin
+    space does not answer, and is not waited for. Returns False if no router answered in
+    time (or, with no router, no peer).
     """
-    if not list(session.info.routers_zid()):
+    routers = list(session.info.routers_zid())
+    peers = [str(zid) for zid in session.info.peers_zid()]
+    if not routers and not peers:
         return False
-    answered = 0
-    # Lowest priority: it leaves after everything queued at the data priorities.
-    replies = session.get(keys.ROUTER_ADMIN, timeout=timeout_secs, priority=keys.ADMIN_PRIORITY)
-    for reply in replies:
-        if reply.ok is not None:
-            answered += 1
-    if not answered:
+    # Lowest priority: it leaves after everything queued at the data priorities. Every
+    # query is sent before any reply is awaited, so the waits overlap.
+    selectors = ([keys.ROUTER_ADMIN] if routers else []) + [keys.peer_admin(p) for p in peers]
+    pending = [
+        (selector, session.get(selector, timeout=timeout_secs, priority=keys.ADMIN_PRIORITY))
+        for selector in selectors
+    ]
+    answered = {"router": 0, "peer": 0}
+    for selector, replies in pending:
+        for reply in replies:
+            if reply.ok is not None:
+                answered["router" if selector == keys.ROUTER_ADMIN else "peer"] += 1
+    if routers and not answered["router"]:
         log.warning("flush: no router answered within %.1f s; the tail may be late", timeout_secs)
-    return answered > 0
+        return False
+    return answered["router"] > 0 or answered["peer"] > 0

@@ -50,8 +50,10 @@ class Window:
         def scaled(value: float | None) -> float | None:
             return None if value is None else round(value * scale, digits)
 
+        n = min(self.count, self._values.size)
+        p50, p99 = np.percentile(self._values[:n], (50, 99)) if n else (None, None)
         return {
-            "p50": scaled(self.percentile(50)),
-            "p99": scaled(self.percentile(99)),
+            "p50": scaled(None if p50 is None else float(p50)),
+            "p99": scaled(None if p99 is None else float(p99)),
             "max": scaled(self.maximum),
         }

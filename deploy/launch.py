@@ -25,6 +25,7 @@ child has ended by itself: 0 if all ended with 0.
 
 from __future__ import annotations
 
+import json
 import logging
 import re
 import shlex
@@ -33,9 +34,12 @@ import subprocess
 import sys
 import time
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import zenoh
 
 from microforce.bus.cli import COMMANDS, parser_for
 from microforce.bus.errors import ConfigError
@@ -95,24 +99,8 @@ def host_processes(path: Path, data: dict[str, Any], host: str) -> tuple[Process
     hosts: dict[str, Any] = data["hosts"]
     if host not in hosts:
         raise ConfigError(f"{path}: no host {host!r}; hosts: {', '.join(sorted(hosts))}")
-    addresses = {
-        name: str(entry["address"])
-        for name, entry in hosts.items()
-        if isinstance(entry, dict) and "address" in entry
-    }
-
-    def expand(text: str, where: str) -> str:
-        def one(match: re.Match[str]) -> str:
-            name = match.group(1)
-            if name not in addresses:
-                raise ConfigError(f"{where}: {{{name}}} names no host with an address")
-            return addresses[name]
-
-        return PLACEHOLDER.sub(one, text)
-
-    entries = hosts[host].get("processes", []) if isinstance(hosts[host], dict) else None
-    if not isinstance(entries, list):
-        raise ConfigError(f"{path}: hosts.{host}.processes must be an array of tables")
+    expand = _expander(hosts)
+    entries = _entries(path, hosts, host)
     specs: list[ProcessSpec] = []
     names: set[str] = set()
     for index, entry in enumerate(entries):
@@ -134,10 +122,8 @@ def host_processes(path: Path, data: dict[str, Any], host: str) -> tuple[Process
         flags = ("-c", "-l", "-e") if command == "zenohd" else _NET_FLAGS
         if "mode" in entry and command != "zenohd":
             net += ["--mode", str(entry["mode"])]
-        if "zenoh_config" in entry:
-            config_path = Path(expand(str(entry["zenoh_config"]), where))
-            if not config_path.is_absolute():
-                config_path = path.parent / config_path
+        config_path = _config_path(path, entry, where, expand)
+        if config_path is not None:
             net += [flags[0], str(config_path)]
         for key, flag in (("listen", flags[1]), ("connect", flags[2])):
             for endpoint in _strings(entry.get(key, []), f"{where}.{key}"):
@@ -151,6 +137,135 @@ def host_processes(path: Path, data: dict[str, Any], host: str) -> tuple[Process
     if not specs:
         raise ConfigError(f"{path}: host {host!r} runs no process")
     return tuple(specs)
+
+
+def _expander(hosts: dict[str, Any]) -> Callable[[str, str], str]:
+    """Replaces each ``{HOST}`` in a text by that host's address."""
+    addresses = {
+        name: str(entry["address"])
+        for name, entry in hosts.items()
+        if isinstance(entry, dict) and "address" in entry
+    }
+
+    def expand(text: str, where: str) -> str:
+        def one(match: re.Match[str]) -> str:
+            name = match.group(1)
+            if name not in addresses:
+                raise ConfigError(f"{where}: {{{name}}} names no host with an address")
+            return addresses[name]
+
+        return PLACEHOLDER.sub(one, text)
+
+    return expand
+
+
+def _entries(path: Path, hosts: dict[str, Any], host: str) -> list[Any]:
+    entries = hosts[host].get("processes", []) if isinstance(hosts[host], dict) else None
+    if not isinstance(entries, list):
+        raise ConfigError(f"{path}: hosts.{host}.processes must be an array of tables")
+    return entries
+
+
+def _config_path(
+    path: Path, entry: dict[str, Any], where: str, expand: Callable[[str, str], str]
+) -> Path | None:
+    if "zenoh_config" not in entry:
+        return None
+    config_path = Path(expand(str(entry["zenoh_config"]), where))
+    return config_path if config_path.is_absolute() else path.parent / config_path
+
+
+def check_direct_links(path: Path, data: dict[str, Any], host: str) -> None:
+    """Refuse a peer that listens, in a deployment whose router enforces access control,
+    unless the peer enforces it too (deploy/README.md, "Direct links").
+
+    Links to a peer's listener do not cross the router, so the router's ACL never sees what
+    flows on them: anyone who can link there could put adc into an estimator, or read its
+    force. Such a peer must authenticate every link (mutual TLS, or user/password) and apply
+    access control itself, with gossip off (which would let peers link on their own).
+    Another host's zenoh_config that is not on this host is left out (keep a deployment's
+    files together, as deploy/ does, and every host checks the whole deployment); `host`'s
+    own must be here."""
+    hosts: dict[str, Any] = data["hosts"]
+    expand = _expander(hosts)
+    routers: list[Path] = []
+    listeners: list[tuple[str, str, list[str], zenoh.Config | None]] = []
+    for name in hosts:
+        for index, entry in enumerate(_entries(path, hosts, name)):
+            if not isinstance(entry, dict):
+                continue  # host_processes says what is wrong with it
+            where = f"{path}: hosts.{name}.processes[{index}]"
+            config_path = _config_path(path, entry, where, expand)
+            config = None
+            if config_path is not None:
+                if name != host and not config_path.is_file():
+                    continue  # another host's own file
+                config = _read_zenoh_config(config_path, where)
+            mode = (
+                entry.get("mode")
+                or _json(config, "mode")
+                or ("router" if entry.get("command") in ("router", "zenohd") else "client")
+            )
+            if mode == "router" and config is not None and _json(config, ACL_ENABLED):
+                assert config_path is not None
+                routers.append(config_path)
+            if mode != "peer":
+                continue
+            listen = [expand(e, where) for e in _strings(entry.get("listen", []), where)]
+            if not listen and config is not None:
+                from_file = _json(config, "listen/endpoints")
+                listen = [str(e) for e in from_file] if isinstance(from_file, list) else []
+            if listen:
+                listeners.append((where, str(entry.get("command")), listen, config))
+    if not routers:
+        return
+    for where, command, listen, config in listeners:
+        problem = _unguarded(listen, config)
+        if problem is not None:
+            raise ConfigError(
+                f"{where}: {command} listens on {', '.join(listen)} as a Zenoh peer, in a "
+                f"deployment whose router enforces access control ({routers[0].name}): links "
+                f"to that listener do not cross the router, so its ACL never sees them, and "
+                f"{problem}. Give it a zenoh_config with mutual TLS and its own "
+                "access_control (deploy/peer-estimator-acl-mtls.json5), or run it as a client"
+            )
+
+
+ACL_ENABLED = "access_control/enabled"
+
+
+def _unguarded(listen: list[str], config: zenoh.Config | None) -> str | None:
+    """What leaves a peer's listener open, or None if it is guarded."""
+    if config is None:
+        return "it has no zenoh_config of its own"
+    if not _json(config, ACL_ENABLED):
+        return "its zenoh_config has no access_control"
+    if _json(config, "scouting/gossip/enabled") is True:
+        return "its zenoh_config turns gossip on"
+    secure = all(e.split("/", 1)[0] in ("tls", "quic") for e in listen)
+    mtls = secure and _json(config, "transport/link/tls/enable_mtls") is True
+    if not mtls and _json(config, "transport/auth/usrpwd/dictionary_file") is None:
+        return "its zenoh_config authenticates no link (mutual TLS, or user/password)"
+    return None
+
+
+def _read_zenoh_config(config_path: Path, where: str) -> zenoh.Config:
+    if not config_path.is_file():
+        raise ConfigError(f"{where}: zenoh_config {config_path}: no such file")
+    try:
+        return zenoh.Config.from_file(str(config_path))
+    except zenoh.ZError as error:  # keep its text on one line
+        message = " ".join(str(error).split())
+        raise ConfigError(f"{where}: zenoh_config {config_path}: {message}") from error
+
+
+def _json(config: zenoh.Config | None, key: str) -> Any:
+    if config is None:
+        return None
+    try:
+        return json.loads(config.get_json(key))
+    except (zenoh.ZError, ValueError):  # a key Zenoh's schema does not have
+        return None
 
 
 def parse_args(argv: list[str] | None) -> LaunchConfig:
@@ -178,10 +293,12 @@ def parse_args(argv: list[str] | None) -> LaunchConfig:
     if args.max_restarts < 0 or args.stop_timeout <= 0:
         raise ConfigError("--max-restarts must be >= 0 and --stop-timeout > 0")
     data = load_deployment(args.file)
+    processes = host_processes(args.file, data, args.host)
+    check_direct_links(args.file, data, args.host)
     return LaunchConfig(
         file=args.file,
         host=args.host,
-        processes=host_processes(args.file, data, args.host),
+        processes=processes,
         dry_run=args.dry_run,
         max_restarts=args.max_restarts,
         stop_timeout_secs=args.stop_timeout,

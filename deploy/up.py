@@ -1,11 +1,14 @@
 """`microforce up`: the whole pipeline on this host, each part its own OS process.
 
 Starts a router on tcp/127.0.0.1:7447 (a free port if that one is taken, and says which),
-then acquire, estimate, record (with -o) and
-visualize (unless --no-viz), all clients of that router. It ends by itself after --duration,
-or on SIGINT/SIGTERM, in pipeline order: acquire stops first; each downstream process is
-stopped only once its status shows it has handled the last frame (bounded wait), so the
-recording and the estimate are complete; the router goes last.
+then acquire, estimate, record (with -o) and visualize (unless --no-viz), all clients of that
+router (``--topology router``, the default). ``--topology direct`` is the low-latency one
+(deploy/README.md, "Direct links"): acquire and estimate are Zenoh peers linked directly
+(the estimator listens on a free port of 127.0.0.1, which `up` prints for a controller to
+link to), both also linked to the router, which serves the recorder, the viewer and status.
+It ends by itself after --duration, or on SIGINT/SIGTERM, in pipeline order: acquire stops
+first; each downstream process is stopped only once its status shows it has handled the last
+frame (bounded wait), so the recording and the estimate are complete; the router goes last.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import signal
 import subprocess
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -36,6 +39,7 @@ from microforce.bus.watch import StatusWatch
 log = logging.getLogger("microforce")
 DRAIN_SECS = 15.0
 DEFAULT_PORT = 7447
+TOPOLOGIES = ("router", "direct")
 SCENARIO_FLAGS = (
     "sensor",
     "duration",
@@ -65,6 +69,25 @@ class Child:
     name: str
     argv: tuple[str, ...]
     inputs: tuple[str, ...] = ()
+    network: tuple[str, ...] = ()  # its Zenoh flags
+
+
+@dataclass(frozen=True)
+class Endpoints:
+    """Where the pipeline's processes meet: the router, and (direct topology) the
+    estimator's own listener."""
+
+    router: str
+    estimator: str | None = None
+
+    def flags(self, name: str) -> tuple[str, ...]:
+        """The Zenoh flags of the child `name`."""
+        to_router = ("--connect", self.router)
+        if self.estimator is None or name not in ("acquire", "estimate"):
+            return to_router
+        if name == "estimate":
+            return ("--mode", "peer", "--listen", self.estimator, *to_router)
+        return ("--mode", "peer", *to_router, "--connect", self.estimator)
 
 
 @dataclass(frozen=True)
@@ -76,6 +99,7 @@ class UpConfig:
     rrd_path: Path | None = None
     listen: tuple[str, ...] = ()
     estimator_argv: tuple[str, ...] = ()
+    topology: str = "router"
     children: tuple[Child, ...] = field(default_factory=tuple)
 
 
@@ -123,6 +147,13 @@ def parse_args(argv: list[str] | None) -> UpConfig:
         default=None,
         help="the estimator's mode (default: the estimator's default)",
     )
+    parser.add_argument(
+        "--topology",
+        choices=TOPOLOGIES,
+        default="router",
+        help="router: every process a client of the router (default); direct: acquire and "
+        "estimate linked directly as Zenoh peers, for the lowest latency (deploy/README.md)",
+    )
     defaults = vars(parser.parse_args([]))
     args = parser.parse_args(argv)
     keys.check_sensor(args.sensor)
@@ -143,10 +174,11 @@ def parse_args(argv: list[str] | None) -> UpConfig:
         rrd_path=rrd,
         listen=tuple(args.listen),
         estimator_argv=estimator,
+        topology=args.topology,
     )
 
 
-def pipeline(config: UpConfig) -> list[Child]:
+def pipeline(config: UpConfig, endpoints: Endpoints) -> list[Child]:
     """The children to start, in pipeline order (router excluded)."""
     deflection_only = config.estimator_argv == ("--estimator-mode", "deflection")
     children = [
@@ -170,7 +202,7 @@ def pipeline(config: UpConfig) -> list[Child]:
     if config.viewer:
         save = ("--save", str(config.rrd_path)) if config.rrd_path else ()
         children.append(Child("visualize", ("visualize", "--sensor", config.sensor, *save)))
-    return children
+    return [replace(child, network=endpoints.flags(child.name)) for child in children]
 
 
 def _die_with_parent() -> None:
@@ -223,7 +255,8 @@ def run(config: UpConfig) -> int:
     stopper = Stopper().install()
     supervisor = Supervisor(config, stopper)
     endpoint = router_endpoint()
-    children = pipeline(config)
+    direct = f"tcp/127.0.0.1:{free_port()}" if config.topology == "direct" else None
+    children = pipeline(config, Endpoints(endpoint, direct))
     failed = False
     try:
         supervisor.spawn(
@@ -246,7 +279,14 @@ def run(config: UpConfig) -> int:
         ):
             # Downstream first, so every consumer is subscribed before the first frame.
             for child in reversed(children):
-                supervisor.spawn(child.name, (*child.argv, "--connect", endpoint))
+                supervisor.spawn(child.name, (*child.argv, *child.network))
+                if child.name == "estimate" and direct is not None:
+                    log.info(
+                        "direct topology: acquire and estimate are linked on %s; a controller "
+                        "links there too (--mode peer --connect %s)",
+                        direct,
+                        direct,
+                    )
                 if child.name != "acquire":
                     try:
                         watch.wait(

@@ -30,6 +30,7 @@ from microforce.bus.model import Model, load_model
 from microforce.bus.node import Node
 from microforce.bus.process import run_main
 from microforce.bus.session import ZenohOptions, add_zenoh_arguments, zenoh_options_from_args
+from microforce.bus.stamps import derived_stamps, source_put_ns
 from microforce.bus.status import SensorStatus
 from microforce.bus.window import Window
 from microforce.estimate.core import Accumulator, Estimates, SensorEstimator, new_estimator
@@ -252,8 +253,11 @@ class LiveEstimator:
 
     # --- adc -------------------------------------------------------------------------------
     def on_sample(self, sample: zenoh.Sample) -> None:
-        """One adc sample: accepted, filtered, and its derived frames published at once."""
+        """One adc sample: accepted, filtered, and its derived frames published at once
+        (each put stamped with the adc frame's put, its receipt here and its own put:
+        `bus.stamps`)."""
         received_ns = time.perf_counter_ns()
+        received_wall_ns = time.time_ns()
         sensor = self._sensor_of(str(sample.key_expr))
         if sensor is None:
             self.rejected_keys += 1
@@ -271,7 +275,9 @@ class LiveEstimator:
                     accepted.frame.seq,
                     accepted.continuity.link.value,
                 )
-            self.publish(one, result)
+            attachment = sample.attachment
+            source_ns = source_put_ns(None if attachment is None else attachment.to_bytes())
+            self.publish(one, result, source_ns=source_ns, received_ns=received_wall_ns)
             if steady:
                 frame = accepted.frame
                 self.latency_s.add((time.perf_counter_ns() - received_ns) * 1e-9)
@@ -280,13 +286,20 @@ class LiveEstimator:
                 self.finish_commands(est)
         self.busy_secs += (time.perf_counter_ns() - received_ns) * 1e-9
 
-    def publish(self, one: _Sensor, result: Estimates) -> None:
+    def publish(
+        self, one: _Sensor, result: Estimates, *, source_ns: int = 0, received_ns: int = 0
+    ) -> None:
         streams = one.status.streams
         # Force first: it is what the instrument is for (lowest latency).
         if one.force is not None and result.force is not None:
-            one.force.put(encode_frame(result.force))
+            payload = encode_frame(result.force)
+            stamps = derived_stamps(source_ns, received_ns, time.time_ns())
+            one.force.put(payload, attachment=stamps)
             streams["force"].observe(result.force.seq, result.force.n_samples)
-        one.deflection.put(encode_frame(result.deflection))
+        payload = encode_frame(result.deflection)
+        one.deflection.put(
+            payload, attachment=derived_stamps(source_ns, received_ns, time.time_ns())
+        )
         self.published_frames += 1
         streams["deflection"].observe(result.deflection.seq, result.deflection.n_samples)
 

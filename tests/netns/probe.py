@@ -6,6 +6,8 @@
 - ``put KEY --count N``: publish N frames on KEY (seq ``--first``...), BLOCK and reliable,
   flush, print ``done``.
 - ``open``: open a session and report ``open`` (exit 0) or the error (exit 2).
+- ``peers --secs S``: open a session (a peer) and wait up to S s for a link to another
+  peer; print ``peers N`` (exit 0 if N > 0, else 1).
 
 Network flags are microforce's own (``--connect``, ``--zenoh-config``, ...).
 """
@@ -79,6 +81,17 @@ def _open(args: argparse.Namespace) -> int:
     return 0
 
 
+def _peers(args: argparse.Namespace) -> int:
+    with open_session(zenoh_options_from_args(args)) as session:
+        deadline = Deadline(args.secs)
+        linked = list(session.info.peers_zid())
+        while not linked and not deadline.expired():
+            time.sleep(0.05)
+            linked = list(session.info.peers_zid())
+        print("peers", len(linked), flush=True)
+    return 0 if linked else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="probe")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -93,10 +106,12 @@ def main(argv: list[str] | None = None) -> int:
     put.add_argument("--tag", type=int, default=0)
     put.add_argument("--interval-secs", type=float, default=0.001)
     opener = commands.add_parser("open")
-    for p in (sub, put, opener):
+    peers = commands.add_parser("peers")
+    peers.add_argument("--secs", type=float, default=5.0)
+    for p in (sub, put, opener, peers):
         add_zenoh_arguments(p)
     args = parser.parse_args(argv)
-    body = {"sub": _sub, "put": _put, "open": _open}[args.command]
+    body = {"sub": _sub, "put": _put, "open": _open, "peers": _peers}[args.command]
     return run_main(f"probe {args.command}", lambda: body(args))
 
 

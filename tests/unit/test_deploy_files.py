@@ -26,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy"
 ROUTER_CONFIGS = sorted(DEPLOY.glob("router-*.json5"))
 CLIENT_CONFIGS = sorted(DEPLOY.glob("client-*.json5"))
+PEER_CONFIGS = sorted(DEPLOY.glob("peer-*.json5"))
 
 
 def test_there_is_a_router_config_for_each_security_variant() -> None:
@@ -46,13 +47,16 @@ def test_there_is_a_router_config_for_each_security_variant() -> None:
     }
 
 
-@pytest.mark.parametrize("path", ROUTER_CONFIGS + CLIENT_CONFIGS, ids=lambda p: p.name)
+@pytest.mark.parametrize(
+    "path", ROUTER_CONFIGS + CLIENT_CONFIGS + PEER_CONFIGS, ids=lambda p: p.name
+)
 def test_every_config_is_valid_zenoh_with_explicit_endpoints_and_fast_reconnection(
     path: Path,
 ) -> None:
     config = zenoh.Config.from_file(str(path))
     mode = json.loads(config.get_json("mode"))
-    assert mode == ("router" if path.name.startswith("router-") else "client")
+    assert mode == path.name.split("-")[0]  # router-, client-, peer-
+    assert json.loads(config.get_json("scouting/gossip/enabled")) is False
     assert json.loads(config.get_json("scouting/multicast/enabled")) is False
     assert json.loads(config.get_json("transport/shared_memory/enabled")) is False
     retry = json.loads(config.get_json("connect/retry"))
@@ -60,6 +64,10 @@ def test_every_config_is_valid_zenoh_with_explicit_endpoints_and_fast_reconnecti
     endpoints = json.loads(config.get_json("listen/endpoints" if mode == "router" else
                                            "connect/endpoints"))  # fmt: skip
     assert endpoints, "explicit endpoints"
+    if mode == "peer":  # a peer listens only where it is meant to be linked to
+        listen = json.loads(config.get_json("listen/endpoints"))
+        assert isinstance(listen, list)
+        assert bool(listen) == ("estimator" in path.name)
     secure = any(word in path.name for word in ("tls", "mtls"))
     assert all(e.startswith("tls/") for e in endpoints) == secure
 
@@ -79,6 +87,111 @@ def test_the_acl_lets_only_the_acquisition_host_publish_adc_and_the_estimator_it
         assert rules["publish-adc"]["key_exprs"] == ["microforce/*/adc", "microforce/*/truth"]
         assert subjects[policy["publish-adc"][0]][attribute] == ["acquisition"]
         assert subjects[policy["publish-estimates"][0]][attribute] == ["estimator"]
+
+
+@pytest.mark.parametrize("name", ["peer-estimator-acl-mtls.json5", "peer-estimator-acl.json5"])
+def test_the_direct_estimator_authenticates_every_link_and_lets_only_acquisition_put_adc(
+    name: str,
+) -> None:
+    config = zenoh.Config.from_file(str(DEPLOY / name))
+    acl = json.loads(config.get_json("access_control"))
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    rules = {r["id"]: r for r in acl["rules"]}
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    policy = {p["rules"][0]: p["subjects"] for p in acl["policies"]}
+    assert rules["publish-adc"]["key_exprs"] == ["microforce/*/adc", "microforce/*/truth"]
+    assert rules["publish-adc"]["flows"] == ["ingress"]
+    attribute = "cert_common_names" if "mtls" in name else "usernames"
+    assert subjects[policy["publish-adc"][0]][attribute] == ["acquisition"]
+    listen = json.loads(config.get_json("listen/endpoints"))
+    if "mtls" in name:
+        assert all(e.startswith("tls/") for e in listen)
+        assert json.loads(config.get_json("transport/link/tls/enable_mtls")) is True
+    else:
+        assert json.loads(config.get_json("transport/auth/usrpwd/dictionary_file"))
+    assert launch._unguarded(listen, config) is None
+
+
+DIRECT = ("deployment-direct.toml", "deployment-direct-mtls.toml")
+
+
+@pytest.mark.parametrize("name", DIRECT)
+def test_the_direct_deployments_link_acquire_and_the_estimator_and_keep_the_router(
+    name: str,
+) -> None:
+    path = DEPLOY / name
+    data = launch.load_deployment(path)
+    hosts = {h: data["hosts"][h]["address"] for h in data["hosts"]}
+    proto = "tls" if "mtls" in name else "tcp"
+    router, estimator = f"{proto}/{hosts['router']}:7447", f"{proto}/{hosts['compute']}:7448"
+    argv = {}
+    for host in data["hosts"]:
+        for spec in launch.host_processes(path, data, host):
+            argv[spec.name] = list(spec.argv)
+
+    def values(command: str, flag: str) -> list[str]:
+        words = argv[command]
+        return [words[i + 1] for i, word in enumerate(words) if word == flag]
+
+    assert values("acquire", "--connect") == [router, estimator]
+    assert values("estimate", "--listen") == [estimator]
+    assert values("estimate", "--connect") == [router]
+    for consumer in ("record", "visualize"):
+        assert values(consumer, "--connect") == [router] and not values(consumer, "--listen")
+    launch.check_direct_links(path, data, "compute")
+
+
+def _secured_copy(tmp_path: Path, old: str, new: str, config: str | None = None) -> Path:
+    """deployment-direct-mtls.toml with one line changed, its configs referred to by path
+    (`config`, if given, is the estimator's config text to use instead)."""
+    text = (DEPLOY / "deployment-direct-mtls.toml").read_text()
+    for shipped in ("router-acl-mtls.json5", "peer-acquisition-mtls.json5",
+                    "peer-estimator-acl-mtls.json5"):  # fmt: skip
+        text = text.replace(f'"{shipped}"', json.dumps(str(DEPLOY / shipped)))
+    if config is not None:
+        (tmp_path / "estimator.json5").write_text(config)
+    assert old in text
+    path = tmp_path / "d.toml"
+    path.write_text(text.replace(old, new))
+    return path
+
+
+@pytest.mark.parametrize(
+    ("change", "why"),
+    [
+        ("no config", "it has no zenoh_config of its own"),
+        ("no acl", "its zenoh_config has no access_control"),
+        ("gossip", "its zenoh_config turns gossip on"),
+        ("plain tcp", "authenticates no link"),
+    ],
+)
+def test_launch_refuses_a_listening_peer_that_would_bypass_the_routers_acl(
+    tmp_path: Path, change: str, why: str
+) -> None:
+    shipped = (DEPLOY / "peer-estimator-acl-mtls.json5").read_text()
+    line = f"zenoh_config = {json.dumps(str(DEPLOY / 'peer-estimator-acl-mtls.json5'))}"
+    own = f"zenoh_config = {json.dumps(str(tmp_path / 'estimator.json5'))}"
+    if change == "no config":
+        path = _secured_copy(tmp_path, line, 'mode = "peer"')
+    elif change == "no acl":
+        config = shipped.replace("access_control: {\n    enabled: true", "access_control: {\n"
+                                 "    enabled: false")  # fmt: skip
+        assert config != shipped
+        path = _secured_copy(tmp_path, line, own, config)
+    elif change == "gossip":
+        config = shipped.replace("gossip: { enabled: false }", "gossip: { enabled: true }")
+        path = _secured_copy(tmp_path, line, own, config)
+    else:
+        path = _secured_copy(tmp_path, 'listen = ["tls/{compute}:7448"]',
+                             'listen = ["tcp/{compute}:7448"]')  # fmt: skip
+    data = launch.load_deployment(path)
+    with pytest.raises(ConfigError, match="do not cross the router") as error:
+        launch.check_direct_links(path, data, "compute")
+    assert why in str(error.value)
+    # Without access control on the router there is nothing to bypass: the lab's plain
+    # direct deployment is accepted as it is.
+    plain = DEPLOY / "deployment-direct.toml"
+    launch.check_direct_links(plain, launch.load_deployment(plain), "compute")
 
 
 def test_session_defaults_reconnect_within_a_second_unless_the_file_says_otherwise(
@@ -102,6 +215,23 @@ def test_session_defaults_reconnect_within_a_second_unless_the_file_says_otherwi
     kept = zenoh_config(ZenohOptions(config_file=own))
     assert json.loads(kept.get_json("connect/retry"))["period_init_ms"] == 3000
     assert json.loads(kept.get_json("connect/timeout_ms")) == 1500
+
+
+def test_peers_link_only_where_told_gossip_off_and_no_listener_by_default(
+    tmp_path: Path,
+) -> None:
+    silent = tmp_path / "silent.json5"
+    silent.write_text('{ mode: "peer", connect: { endpoints: ["tcp/127.0.0.1:1"] } }')
+    for options in (ZenohOptions(mode="peer"), ZenohOptions(mode="peer", config_file=silent)):
+        config = zenoh_config(options)
+        assert json.loads(config.get_json("scouting/gossip/enabled")) is False
+        assert json.loads(config.get_json("listen/endpoints")) == []
+    router = zenoh_config(ZenohOptions(mode="router", config_file=silent))
+    assert json.loads(router.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    own = tmp_path / "own.json5"
+    own.write_text('{ mode: "peer", scouting: { gossip: { enabled: true } } }')
+    kept = zenoh_config(ZenohOptions(mode="peer", config_file=own))
+    assert json.loads(kept.get_json("scouting/gossip/enabled")) is True  # the file's choice
 
 
 def test_shared_memory_is_off_even_where_a_config_file_turns_it_on(tmp_path: Path) -> None:

@@ -14,8 +14,10 @@ from microforce.bus.frame import (
     FLAG_CLIPPED,
     MAX_SAMPLES,
     Frame,
+    FrameError,
     decode_frame,
     encode_frame,
+    trusted_frame,
 )
 
 pytestmark = pytest.mark.unit
@@ -155,3 +157,45 @@ def test_decoded_channels_are_read_only_views() -> None:
     decoded = decode_frame(GOOD)
     with pytest.raises(ValueError):
         decoded.channels["v_in_v"][0] = 1.0
+
+
+def _fields(frame: Frame) -> tuple[object, ...]:
+    return (frame.sensor, frame.seq, frame.t0_ns, frame.period_ns, frame.flags, frame.n_samples,
+            type(frame.channels), list(frame.channels))  # fmt: skip
+
+
+def test_a_decoded_frame_equals_a_checked_frame_of_the_same_fields() -> None:
+    # decode_frame builds its Frame without Frame's checks (decode_header made them).
+    frame = make_frame(n=5)
+    decoded = decode_frame(encode_frame(frame))
+    assert _fields(decoded) == _fields(frame)
+    for name in frame.channels:
+        assert decoded.channels[name].dtype == np.float64 and decoded.channels[name].ndim == 1
+        assert_array_equal(decoded.channels[name], frame.channels[name])
+
+
+def test_a_trusted_frame_equals_a_checked_one() -> None:
+    checked = make_frame(n=7)
+    trusted = trusted_frame(
+        sensor=checked.sensor, seq=checked.seq, t0_ns=checked.t0_ns,
+        period_ns=checked.period_ns, channels=dict(checked.channels), n_samples=7,
+        flags=checked.flags,
+    )  # fmt: skip
+    assert _fields(trusted) == _fields(checked)
+    assert encode_frame(trusted) == encode_frame(checked)
+
+
+def test_the_codec_caches_never_mix_up_streams_and_still_reject_bad_names() -> None:
+    # The names part of each stream's header is checked once and cached: frames of other
+    # streams decode to their own names, and a bad name is rejected every time it comes.
+    a = make_frame(n=3, sensor="a1", channels={"x": np.zeros(3)})
+    b = make_frame(n=3, sensor="b2", channels={"y": np.ones(3), "z": np.ones(3)})
+    for _ in range(3):
+        assert list(decode_frame(encode_frame(a)).channels) == ["x"]
+        decoded_b = decode_frame(encode_frame(b))
+        assert decoded_b.sensor == "b2" and list(decoded_b.channels) == ["y", "z"]
+    bad = bytearray(encode_frame(a))
+    bad[FIXED_HEADER.size] = ord("!")  # the sensor id's first character
+    for _ in range(2):
+        with pytest.raises(FrameError, match="invalid sensor id"):
+            decode_frame(bytes(bad))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
@@ -9,7 +11,7 @@ from scipy.signal import find_peaks
 
 from microforce.acquire.frontend import Adc, FrontEnd, FrontEndConfig
 from microforce.acquire.profiles import parse_profile
-from microforce.bus.frame import FLAG_CLIPPED
+from microforce.bus.frame import FLAG_CLIPPED, Frame, encode_frame
 from microforce.bus.model import paper_model
 
 pytestmark = pytest.mark.unit
@@ -162,3 +164,24 @@ def test_blocks_are_bit_identical_to_frame_by_frame() -> None:
         for f1, f2 in ((a1, a2), (t1, t2)):
             for name in f1.channels:
                 assert np.array_equal(f1.channels[name], f2.channels[name])
+
+
+@pytest.mark.parametrize("voltage", ["zero", "step:15@0.001", "prbs:5", "file"])
+def test_frames_made_one_at_a_time_equal_checked_frames(voltage: str, tmp_path: Path) -> None:
+    # iter_block builds its frames without Frame's checks: they are what Frame() would build.
+    if voltage == "file":
+        path = tmp_path / "v.csv"
+        path.write_text("t_s,v\n0,0\n0.001,3\n0.002,-2\n")
+        voltage = f"file:{path}"
+    config = FrontEndConfig(voltage=parse_profile(voltage), seed=3, frame_samples=5)
+    pairs = list(FrontEnd(config, start_ns=11).iter_block(8))
+    assert len(pairs) == 8
+    for adc, truth in pairs:
+        for frame in (adc, truth):
+            checked = Frame(sensor=frame.sensor, seq=frame.seq, t0_ns=frame.t0_ns,
+                            period_ns=frame.period_ns, channels=dict(frame.channels),
+                            flags=frame.flags)  # fmt: skip
+            assert encode_frame(frame) == encode_frame(checked)
+            assert frame.n_samples == checked.n_samples == 5
+            assert all(v.dtype == np.float64 and v.ndim == 1 for v in frame.channels.values())
+    assert [a.seq for a, _ in pairs] == list(range(8))
