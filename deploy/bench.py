@@ -2,20 +2,33 @@
 
 Four network namespaces stand for four hosts on one bridge (as in tests/netns; needs root):
 ``daq`` runs `microforce acquire` (1 ms frames by default), ``router`` a `microforce router`,
-``compute`` `microforce estimate`, and ``ops`` a receiver of ``microforce/s1/force``. For each
-force frame the receiver notes its wall-clock receipt (one kernel, one clock for every
-namespace) and the figure is
+``compute`` `microforce estimate`, and ``ops`` a receiver of ``microforce/s1/force`` (a
+controller). For each force frame the receiver notes its wall-clock receipt (one kernel, one
+clock for every namespace) and the figure is
 
     latency beyond the frame = receipt time - (t0 of the adc frame + frame length)
 
-that is, how long after its last sample was acquired a frame's force reaches another host:
-acquire's pacing, two network hops through the router, decoding, the Kalman filter and
-encoding. The first ``--warmup-secs`` are left out (start-up of the estimator).
+that is, how long after its last sample was acquired a frame's force reaches another host.
+``--topology router`` (the default): every process a client of the router, so the path is
+acquire -> router -> estimator -> router -> receiver. ``--topology direct`` (deploy/README.md,
+"Direct links"): acquire and the estimator linked as Zenoh peers, the receiver linked to the
+estimator, so the path is acquire -> estimator -> receiver; the router still serves status and
+an adc receiver on ops (what a recorder gets). The first ``--warmup-secs`` are left out of the
+percentiles (start-up of the estimator), not out of the counts or the maxima.
 
-Baseline, in the same run, between the same namespaces through the same router: raw Zenoh
-put -> receive latency of a payload of the force frame's size (the sender stamps
-``time.time_ns()`` into it), at the same rate. ``ratio_p50``/``ratio_p99`` are the pipeline's
-figure over the baseline's.
+Per hop (``hops``), from the timing stamps each frame carries (`microforce.bus.stamps`):
+``pacing`` (frame end -> acquire's put), ``to_estimator`` (-> the estimator's receipt),
+``estimator`` (-> its put of the force frame), ``to_consumer`` (-> the receiver's receipt);
+each with p50, p99, mean and its share of the mean total. ``estimator_behind_max_ms`` is the
+largest (estimator's put - frame end) over every frame: how far behind real time it ever was.
+
+Baselines, in the same run, between the same namespaces, of a payload of the force frame's
+size at the frame rate (the sender stamps ``time.time_ns()`` into it), measured while the
+pipeline runs (``--baseline before``: for 5 s before it, as earlier versions did): a raw
+put -> receive through the router (``baseline_*``: daq -> router -> ops, one router hop),
+and over a direct peer link (``direct_baseline_*``: daq -> ops). ``ratio_p50`` /
+``ratio_p99`` are the pipeline's figures over the router baseline's; ``direct_ratio_*`` over
+the direct one's.
 
 Without root it runs the same processes on 127.0.0.1 (``"where": "loopback"``).
 """
@@ -36,6 +49,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from microforce.bus import keys
 from microforce.bus.cli import parser_for
@@ -46,6 +60,9 @@ SUBNET = "10.214.0"  # used only inside the namespaces this benchmark creates
 HOSTS = ("router", "daq", "compute", "ops")
 PYTHON = sys.executable
 STAMP = struct.Struct("<q")
+TOPOLOGIES = ("router", "direct")
+HOPS = ("pacing", "to_estimator", "estimator", "to_consumer")
+MISSING = -(1 << 62)  # a hop the receiver could not split (a frame without stamps)
 
 
 class Hosts:
@@ -140,12 +157,68 @@ def _read_values(path: Path) -> list[int]:
     return [int(line) for line in path.read_text().split()] if path.exists() else []
 
 
+def _read_rows(path: Path) -> npt.NDArray[np.int64]:
+    """The receiver's rows: seq, total, then each hop (ns; MISSING where not split)."""
+    if not path.exists() or not path.read_text().strip():
+        return np.zeros((0, 2 + len(HOPS)), dtype=np.int64)
+    return np.loadtxt(path, dtype=np.int64, ndmin=2)
+
+
+def _hop_figures(rows: npt.NDArray[np.int64]) -> dict[str, dict[str, float | None]]:
+    """p50, p99, mean (ms) of each hop, and its share of the mean total."""
+    total_mean = float(np.mean(rows[:, 1])) if len(rows) else 0.0
+    out: dict[str, dict[str, float | None]] = {}
+    for index, hop in enumerate(HOPS, start=2):
+        values = rows[:, index][rows[:, index] != MISSING] / 1e6
+        if not len(values):
+            out[hop] = {"p50_ms": None, "p99_ms": None, "mean_ms": None, "share": None}
+            continue
+        mean = float(np.mean(values))
+        out[hop] = {
+            "p50_ms": round(float(np.percentile(values, 50)), 4),
+            "p99_ms": round(float(np.percentile(values, 99)), 4),
+            "mean_ms": round(mean, 4),
+            "share": round(mean * 1e6 / total_mean, 3) if total_mean else None,
+        }
+    return out
+
+
+HOP_PATHS = {
+    "router": {
+        "pacing": "frame end -> acquire's put",
+        "to_estimator": "acquire -> router -> estimator (receipt)",
+        "estimator": "estimator: receipt -> put of the force frame",
+        "to_consumer": "estimator -> router -> receiver",
+    },
+    "direct": {
+        "pacing": "frame end -> acquire's put",
+        "to_estimator": "acquire -> estimator over the direct link (receipt)",
+        "estimator": "estimator: receipt -> put of the force frame",
+        "to_consumer": "estimator -> receiver over the direct link",
+    },
+}
+
+
 def run(argv: list[str]) -> dict[str, Any]:
     parser = parser_for("bench latency", __doc__.splitlines()[0] if __doc__ else "")
     parser.add_argument("--secs", type=float, default=10.0, help="pipeline run length")
     parser.add_argument("--frame-ms", type=float, default=1.0, help="adc frame length (ms)")
     parser.add_argument("--warmup-secs", type=float, default=1.0)
     parser.add_argument("--where", choices=("auto", "netns", "loopback"), default="auto")
+    parser.add_argument(
+        "--topology",
+        choices=TOPOLOGIES,
+        default="router",
+        help="router: every process a client of the router; direct: acquire, estimator and "
+        "receiver linked as Zenoh peers (deploy/README.md)",
+    )
+    parser.add_argument(
+        "--baseline",
+        choices=("during", "before"),
+        default="during",
+        help="measure the baselines while the pipeline runs (default: both see the same "
+        "load) or for 5 s before it",
+    )
     parser.add_argument(
         "--rt-priority",
         type=int,
@@ -169,6 +242,9 @@ def run(argv: list[str]) -> dict[str, Any]:
     args = parser.parse_args(argv)
     if not (0 < args.warmup_secs < args.secs <= 600):
         raise ConfigError("--secs must be in (--warmup-secs, 600]")
+    samples = args.frame_ms * 25  # the paper's sensor: 25 kHz
+    if not (samples >= 1 and abs(samples - round(samples)) < 1e-6):
+        raise ConfigError(f"--frame-ms {args.frame_ms} is not a whole number of 0.04 ms samples")
     netns = args.where == "netns" or (args.where == "auto" and os.geteuid() == 0)
     if netns and (os.geteuid() != 0 or shutil.which("ip") is None):
         raise ConfigError("--where netns needs root and iproute2")
@@ -182,6 +258,8 @@ def run(argv: list[str]) -> dict[str, Any]:
     mf = [PYTHON, "-m", "microforce"]
     me = [PYTHON, "-m", "microforce.deploy.bench"]
     frame_len_ns = round(args.frame_ms * 1e6)
+    n_frames = round(args.secs * 1000 / args.frame_ms)
+    warm = round(args.warmup_secs * 1000 / args.frame_ms)
     try:
         hosts.setup()
         if args.router == "zenohd":
@@ -203,36 +281,61 @@ def run(argv: list[str]) -> dict[str, Any]:
                 raise ConfigError("bench: the router did not come up")
             time.sleep(0.1)
 
-        # Baseline: raw put -> receive of a force-sized payload, daq -> router -> ops.
+        # Baselines: raw put -> receive of a force-sized payload, daq -> ops, through the
+        # router and over a direct peer link; at the frame rate, before the pipeline or
+        # (default) while it runs, so that both see the machine as it is then.
         size = _force_payload_size(args.frame_ms)
-        n_base = round(min(args.secs, 5.0) * 1000 / args.frame_ms)
-        base_out = hosts.logs / "baseline.txt"
-        recv = hosts.start(
-            "ops",
-            [*me, "receive", "--raw", "--key", keys.bench_key("raw"), "--out", str(base_out),
-             "--count", str(n_base), *connect],
-            "baseline-receive",
-        )  # fmt: skip
-        hosts.wait_for("baseline-receive", "ready", recv, 20)
-        send = hosts.start(
-            "daq",
-            [*me, "send", "--key", keys.bench_key("raw"), "--size", str(size), "--count",
-             str(n_base), "--interval-ms", str(args.frame_ms), *connect],
-            "baseline-send",
-        )  # fmt: skip
-        send.wait(timeout=args.secs + 60)
-        recv.wait(timeout=30)
-        base = _read_values(base_out)
-        warm = round(args.warmup_secs * 1000 / args.frame_ms)
-        base_p50, base_p99, base_n = _percentiles(base[min(warm, len(base) // 2) :])
+        during = args.baseline == "during"
+        n_base = n_frames if during else round(min(args.secs, 5.0) * 1000 / args.frame_ms)
+        base_warm = min(warm, n_base // 2)
+        direct_ep = f"tcp/{hosts.address['ops']}:{port + 2 if netns else _free_port()}"
+        baseline_nets = {
+            "router": (connect, connect),
+            "direct": (["--mode", "peer", "--listen", direct_ep, *extra],
+                       ["--mode", "peer", "--connect", direct_ep, *extra]),
+        }  # fmt: skip
+        baseline_runs: dict[str, tuple[subprocess.Popen[bytes], Path]] = {}
+        senders: list[subprocess.Popen[bytes]] = []
 
-        # The pipeline: acquire (daq) -> router -> estimate (compute) -> router -> ops.
-        est = hosts.start("compute", [*mf, "estimate", "--sensor", "s1", *connect], "estimate")
+        def start_baseline(name: str) -> subprocess.Popen[bytes]:
+            recv_net, send_net = baseline_nets[name]
+            key = keys.bench_key(f"raw-{name}")
+            out = hosts.logs / f"baseline-{name}.txt"
+            recv = hosts.start(
+                "ops",
+                [*me, "receive", "--raw", "--key", key, "--out", str(out), "--count",
+                 str(n_base), "--secs", str(args.secs + 120), *recv_net],
+                f"baseline-{name}-receive",
+            )  # fmt: skip
+            hosts.wait_for(f"baseline-{name}-receive", "ready", recv, 20)
+            baseline_runs[name] = (recv, out)
+            return hosts.start(
+                "daq",
+                [*me, "send", "--key", key, "--size", str(size), "--count", str(n_base),
+                 "--interval-ms", str(args.frame_ms), *send_net],
+                f"baseline-{name}-send",
+            )  # fmt: skip
+
+        if not during:
+            for name in baseline_nets:
+                start_baseline(name).wait(timeout=args.secs + 60)
+
+        # The pipeline: acquire (daq) -> estimate (compute) -> receiver (ops), through the
+        # router or over direct links; an adc receiver on ops is a client of the router.
+        estimator_ep = f"tcp/{hosts.address['compute']}:{port + 1 if netns else _free_port()}"
+        if args.topology == "direct":
+            est_net = ["--mode", "peer", "--listen", estimator_ep, *connect]
+            acq_net = ["--mode", "peer", *connect, "--connect", estimator_ep]
+            recv_net = ["--mode", "peer", "--connect", estimator_ep, *extra]
+        else:
+            est_net, acq_net, recv_net = connect, connect, connect
+        est = hosts.start("compute", [*mf, "estimate", "--sensor", "s1", *est_net], "estimate")
         pipe_out = hosts.logs / "pipeline.txt"
         recv = hosts.start(
             "ops",
             [*me, "receive", "--key", keys.stream_key("s1", keys.FORCE), "--out", str(pipe_out),
-             "--frame-ns", str(frame_len_ns), "--secs", str(args.secs + 30), *connect],
+             "--frame-ns", str(frame_len_ns), "--secs", str(args.secs + 60), "--count",
+             str(n_frames), *recv_net],
             "pipeline-receive",
         )  # fmt: skip
         hosts.wait_for("pipeline-receive", "ready", recv, 20)
@@ -240,51 +343,88 @@ def run(argv: list[str]) -> dict[str, Any]:
         adc_recv = hosts.start(
             "ops",
             [*me, "receive", "--key", keys.stream_key("s1", keys.ADC), "--out", str(adc_out),
-             "--frame-ns", str(frame_len_ns), "--secs", str(args.secs + 30), *connect],
+             "--frame-ns", str(frame_len_ns), "--secs", str(args.secs + 60), "--count",
+             str(n_frames), *connect],
             "adc-receive",
         )  # fmt: skip
         hosts.wait_for("adc-receive", "ready", adc_recv, 20)
         _wait_status(hosts, netns, connect, "estimate")
+        if during:
+            senders = [start_baseline(name) for name in baseline_nets]
         acquire = hosts.start(
             "daq",
             [*mf, "acquire", "--frame-ms", str(args.frame_ms), "--duration", str(args.secs),
-             "--seed", "1", *connect],
+             "--seed", "1", *acq_net],
             "acquire",
         )  # fmt: skip
-        acquire.wait(timeout=args.secs + 60)
-        n_frames = round(args.secs * 1000 / args.frame_ms)
-        deadline = time.monotonic() + 15
-        while len(_read_values(pipe_out)) < n_frames and time.monotonic() < deadline:
-            time.sleep(0.05)
+        acquire.wait(timeout=args.secs + 120)
+        deadline = time.monotonic() + 30
+        while (recv.poll() is None or adc_recv.poll() is None) and time.monotonic() < deadline:
+            time.sleep(0.05)  # each receiver ends by itself at --count
+        for sender in senders:
+            sender.wait(timeout=60)
         hosts.stop(recv)
         hosts.stop(adc_recv)
         hosts.stop(est)
-        values = _read_values(pipe_out)
-        p50, p99, n = _percentiles(values[warm:])
-        adc_p50, adc_p99, _ = _percentiles(_read_values(adc_out)[warm:])
+        rows = _read_rows(pipe_out)
+        adc_rows = _read_rows(adc_out)
+        baselines = {}
+        for name, (base_recv, out) in baseline_runs.items():
+            hosts.stop(base_recv)
+            baselines[name] = _percentiles(_read_values(out)[base_warm:])
     finally:
         hosts.teardown()
+    if not len(rows):
+        raise ConfigError("bench: no force frame was received")
+    seqs = rows[:, 0]
+    steady = rows[seqs >= warm]
+    p50, p99, n = _percentiles(steady[:, 1].tolist())
+    adc_p50, adc_p99, _ = _percentiles(adc_rows[adc_rows[:, 0] >= warm][:, 1].tolist())
+    (base_p50, base_p99, base_n), (dbase_p50, dbase_p99, dbase_n) = (
+        baselines["router"],
+        baselines["direct"],
+    )
+    # The estimator's put - frame end = pacing + to_estimator + estimator, every frame.
+    upto_estimator = rows[:, 2:5]
+    split = np.all(upto_estimator != MISSING, axis=1)
+    behind_ns = np.sum(upto_estimator[split], axis=1) if np.any(split) else np.zeros(1)
+    unique = np.unique(seqs)
     return {
         "where": "netns" if netns else "loopback",
+        "topology": args.topology,
+        "baseline": args.baseline,
         "router": args.router,
         "rt_priority": args.rt_priority,
         "frame_ms": args.frame_ms,
+        "secs": args.secs,
         "frames_expected": n_frames,
-        "frames_received": len(values),
+        "frames_received": len(rows),
+        "lost_frames": int(n_frames - len(unique)),
+        "duplicate_frames": int(len(rows) - len(unique)),
+        "adc_frames_received_via_router": len(adc_rows),
         "samples": n,
         "latency_beyond_frame_p50_ms": round(p50, 4),
         "latency_beyond_frame_p99_ms": round(p99, 4),
+        "latency_beyond_frame_max_ms": round(float(np.max(rows[:, 1])) / 1e6, 4),
         "goal_p99_ms": 2.0,
-        # The same figure for the adc frames themselves, received on the same host: what
-        # acquire's pacing and one hop through the router cost before the estimator.
+        "estimator_behind_max_ms": round(float(np.max(behind_ns)) / 1e6, 4),
+        "hops": _hop_figures(steady),
+        "hop_paths": HOP_PATHS[args.topology],
+        # The adc frames, received on ops from the router (what a recorder gets): acquire's
+        # pacing and one router hop.
         "adc_beyond_frame_p50_ms": round(adc_p50, 4),
         "adc_beyond_frame_p99_ms": round(adc_p99, 4),
         "baseline_payload_bytes": size,
         "baseline_samples": base_n,
         "baseline_put_to_receive_p50_ms": round(base_p50, 4),
         "baseline_put_to_receive_p99_ms": round(base_p99, 4),
+        "direct_baseline_samples": dbase_n,
+        "direct_baseline_put_to_receive_p50_ms": round(dbase_p50, 4),
+        "direct_baseline_put_to_receive_p99_ms": round(dbase_p99, 4),
         "ratio_p50": round(p50 / base_p50, 2),
         "ratio_p99": round(p99 / base_p99, 2),
+        "direct_ratio_p50": round(p50 / dbase_p50, 2),
+        "direct_ratio_p99": round(p99 / dbase_p99, 2),
     }
 
 
@@ -314,7 +454,7 @@ def _wait_status(hosts: Hosts, netns: bool, connect: list[str], process: str) ->
 def _helper(argv: list[str]) -> int:
     import zenoh
 
-    from microforce.bus.frame import decode_frame
+    from microforce.bus.frame import decode_header
     from microforce.bus.process import Stopper, StopRequested
     from microforce.bus.session import (
         add_zenoh_arguments,
@@ -322,6 +462,7 @@ def _helper(argv: list[str]) -> int:
         open_session,
         zenoh_options_from_args,
     )
+    from microforce.bus.stamps import Hops, read_stamps
 
     parser = argparse.ArgumentParser(prog="deploy.bench")
     parser.add_argument("role", choices=("send", "receive", "open"))
@@ -349,15 +490,22 @@ def _helper(argv: list[str]) -> int:
                 pub.put(STAMP.pack(time.time_ns()) + padding)
             flush(session)  # no undeclare: it would overtake the tail (see acquire/cli.py)
             return 0
+        if args.mode == "peer" and args.connect:
+            # A controller linked to the estimator: ready once the link is up, so that its
+            # subscription is known there before the first frame.
+            deadline = time.monotonic() + 20
+            while not list(session.info.peers_zid()) and time.monotonic() < deadline:
+                time.sleep(0.02)
         sub = session.declare_subscriber(args.key, zenoh.handlers.FifoChannel(65536))
         print("ready", flush=True)
-        values: list[int] = []
+        rows: list[str] = []
+        count = 0
         # A blocking receive (not a polling loop, which would take the CPU the pipeline
         # needs); SIGTERM, or the alarm at --secs, ends it.
         signal.setitimer(signal.ITIMER_REAL, args.secs)
         signal.signal(signal.SIGALRM, lambda *_: stopper.request("--secs elapsed"))
         try:
-            while not (args.count and len(values) >= args.count):
+            while not (args.count and count >= args.count):
                 try:
                     with stopper.waiting():
                         sample = sub.recv()
@@ -365,14 +513,23 @@ def _helper(argv: list[str]) -> int:
                     break
                 now = time.time_ns()
                 payload = sample.payload.to_bytes()
+                count += 1
                 if args.raw:
-                    values.append(now - STAMP.unpack_from(payload)[0])
-                else:
-                    frame = decode_frame(payload)
-                    values.append(now - frame.t0_ns - args.frame_ns)
+                    rows.append(str(now - STAMP.unpack_from(payload)[0]))
+                    continue
+                header = decode_header(payload)
+                attachment = sample.attachment
+                stamps = read_stamps(None if attachment is None else attachment.to_bytes())
+                hops = Hops.of(stamps, frame_end_ns=header.t0_ns + args.frame_ns, received_ns=now)
+                split = (hops.pacing, hops.to_estimator, hops.estimator, hops.to_consumer)
+                if stamps is not None and not stamps.estimator_put_ns:  # an adc frame
+                    split = (stamps.source_put_ns - header.t0_ns - args.frame_ns, None, None,
+                             None)  # fmt: skip
+                cells = " ".join(str(MISSING if v is None else v) for v in split)
+                rows.append(f"{header.seq} {hops.total} {cells}")
         finally:
             assert args.out is not None
-            args.out.write_text("\n".join(str(v) for v in values) + "\n")
+            args.out.write_text("\n".join(rows) + "\n")
             sub.undeclare()
     return 0
 

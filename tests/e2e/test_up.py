@@ -5,9 +5,11 @@ from __future__ import annotations
 import os
 import re
 import signal
+from pathlib import Path
 
 import pytest
 
+from microforce.record.reader import read_messages
 from tests.conftest import Launcher, wait_until
 
 pytestmark = pytest.mark.e2e
@@ -46,3 +48,18 @@ def test_up_stops_cleanly_on_a_signal(launcher: Launcher, sig: int) -> None:
     assert proc.stop(sig, timeout_secs=30) == 0, proc.stderr()
     pids = child_pids(proc.stderr())
     assert pids and not [name for name, pid in pids.items() if alive(pid)]
+
+
+def test_up_direct_topology_links_acquire_and_estimate_and_records_every_frame(
+    launcher: Launcher, tmp_path: Path
+) -> None:
+    out = tmp_path / "direct.mcap"
+    proc = launcher.start("up", "--topology", "direct", "--duration", "2", "--frame-ms", "1",
+                          "--no-viz", "--seed", "1", "-o", str(out))  # fmt: skip
+    assert proc.wait(120) == 0, proc.stderr()
+    assert "direct topology: acquire and estimate are linked on tcp/127.0.0.1:" in proc.stderr()
+    seqs: dict[str, list[int]] = {}
+    for message in read_messages(out, frames_only=True):
+        seqs.setdefault(message.key.rsplit("/", 1)[1], []).append(message.frame().seq)
+    for stream in ("adc", "truth", "deflection", "force"):
+        assert seqs.get(stream) == list(range(2000)), (stream, len(seqs.get(stream, [])))
