@@ -23,8 +23,9 @@ each with p50, p99, mean and its share of the mean total. ``estimator_behind_max
 largest (estimator's put - frame end) over every frame: how far behind real time it ever was.
 
 Baselines, in the same run, between the same namespaces, of a payload of the force frame's
-size at the frame rate (the sender stamps ``time.time_ns()`` into it), measured while the
-pipeline runs (``--baseline before``: for 5 s before it, as earlier versions did): a raw
+size at the frame rate (at most 1 kHz while the pipeline runs; the sender stamps
+``time.time_ns()`` into it), measured while the pipeline runs (``--baseline before``: for 5 s
+before it, as earlier versions did): a raw
 put -> receive through the router (``baseline_*``: daq -> router -> ops, one router hop),
 and over a direct peer link (``direct_baseline_*``: daq -> ops). ``ratio_p50`` /
 ``ratio_p99`` are the pipeline's figures over the router baseline's; ``direct_ratio_*`` over
@@ -63,6 +64,7 @@ STAMP = struct.Struct("<q")
 TOPOLOGIES = ("router", "direct")
 HOPS = ("pacing", "to_estimator", "estimator", "to_consumer")
 MISSING = -(1 << 62)  # a hop the receiver could not split (a frame without stamps)
+BASELINE_MIN_INTERVAL_MS = 1.0
 
 
 class Hosts:
@@ -286,8 +288,11 @@ def run(argv: list[str]) -> dict[str, Any]:
         # (default) while it runs, so that both see the machine as it is then.
         size = _force_payload_size(args.frame_ms)
         during = args.baseline == "during"
-        n_base = n_frames if during else round(min(args.secs, 5.0) * 1000 / args.frame_ms)
-        base_warm = min(warm, n_base // 2)
+        # While the pipeline runs, at most 1 kHz: at 0.2 ms frames two baselines at the frame
+        # rate took as much CPU as the pipeline they measure against.
+        base_interval_ms = max(args.frame_ms, BASELINE_MIN_INTERVAL_MS) if during else args.frame_ms
+        n_base = round((args.secs if during else min(args.secs, 5.0)) * 1000 / base_interval_ms)
+        base_warm = min(round(args.warmup_secs * 1000 / base_interval_ms), n_base // 2)
         direct_ep = f"tcp/{hosts.address['ops']}:{port + 2 if netns else _free_port()}"
         baseline_nets = {
             "router": (connect, connect),
@@ -312,7 +317,7 @@ def run(argv: list[str]) -> dict[str, Any]:
             return hosts.start(
                 "daq",
                 [*me, "send", "--key", key, "--size", str(size), "--count", str(n_base),
-                 "--interval-ms", str(args.frame_ms), *send_net],
+                 "--interval-ms", str(base_interval_ms), *send_net],
                 f"baseline-{name}-send",
             )  # fmt: skip
 
@@ -415,6 +420,7 @@ def run(argv: list[str]) -> dict[str, Any]:
         "adc_beyond_frame_p50_ms": round(adc_p50, 4),
         "adc_beyond_frame_p99_ms": round(adc_p99, 4),
         "baseline_payload_bytes": size,
+        "baseline_interval_ms": base_interval_ms,
         "baseline_samples": base_n,
         "baseline_put_to_receive_p50_ms": round(base_p50, 4),
         "baseline_put_to_receive_p99_ms": round(base_p99, 4),
