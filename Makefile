@@ -14,7 +14,7 @@ $(BIN)/microforce: pyproject.toml
 setup: $(BIN)/microforce
 
 demo: setup
-	$(BIN)/microforce up --duration 10 --voltage step:15@0.05 -o demo.mcap
+	$(BIN)/microforce up --duration 10 --voltage step:15@0.05 -o demo.mcap --overwrite
 
 test: setup
 	$(BIN)/python -m pytest

@@ -72,6 +72,7 @@ class UpConfig:
     sensor: str
     scenario_argv: tuple[str, ...]
     output: Path | None = None
+    overwrite: bool = False
     viewer: bool = True
     rrd_path: Path | None = None
     listen: tuple[str, ...] = ()
@@ -101,6 +102,9 @@ def parse_args(argv: list[str] | None) -> UpConfig:
         metavar="FILE.mcap",
         help="record the session to this MCAP file",
     )
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace an existing recording at -o"
+    )
     parser.add_argument("--no-viz", action="store_true", help="leave the Rerun viewer out")
     parser.add_argument(
         "--save-rrd",
@@ -128,6 +132,10 @@ def parse_args(argv: list[str] | None) -> UpConfig:
     keys.check_sensor(args.sensor)
     if args.output is not None and args.output.suffix != ".mcap":
         raise ConfigError(f"-o {args.output}: the recording must end in .mcap")
+    if args.output is not None and not args.overwrite:
+        from microforce.record.recorder import refuse_existing
+
+        refuse_existing(args.output)
     from microforce.acquire.cli import front_end_from_args
 
     front_end_from_args(args)  # validate the scenario here: one error, before any child starts
@@ -139,6 +147,7 @@ def parse_args(argv: list[str] | None) -> UpConfig:
         sensor=args.sensor,
         scenario_argv=scenario_argv(args, defaults),
         output=args.output,
+        overwrite=args.overwrite,
         viewer=not args.no_viz,
         rrd_path=rrd,
         listen=tuple(args.listen),
@@ -163,7 +172,14 @@ def pipeline(config: UpConfig) -> list[Child]:
             Child(
                 "record",
                 # --sensor: record's status names the sensor before data flows (the wait below)
-                ("record", "-o", str(config.output), "--sensor", config.sensor),
+                (
+                    "record",
+                    "-o",
+                    str(config.output),
+                    "--sensor",
+                    config.sensor,
+                    *(("--overwrite",) if config.overwrite else ()),
+                ),
                 inputs=streams,  # deflection mode publishes no force
             )
         )

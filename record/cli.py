@@ -34,7 +34,13 @@ from microforce.bus.errors import ConfigError, OutputError
 from microforce.bus.node import Node
 from microforce.bus.process import host_name, run_main
 from microforce.bus.session import ZenohOptions, add_zenoh_arguments, zenoh_options_from_args
-from microforce.record.recorder import Recorder, Rotation, SegmentedWriter, parse_size
+from microforce.record.recorder import (
+    Recorder,
+    Rotation,
+    SegmentedWriter,
+    parse_size,
+    refuse_existing,
+)
 
 log = logging.getLogger("microforce")
 PROCESS = "record"
@@ -124,6 +130,11 @@ def parse_args(argv: list[str] | None) -> RecordConfig:
         default=16384,
         help="messages buffered per subscription before publishers are slowed (default 16384)",
     )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing recording at -o (default: refuse, exit 2)",
+    )
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
     output: Path = args.output
@@ -133,6 +144,8 @@ def parse_args(argv: list[str] | None) -> RecordConfig:
         raise ConfigError(f"-o {output}: is a directory")
     if not output.parent.is_dir():
         raise ConfigError(f"-o {output}: directory {output.parent} does not exist")
+    if not args.overwrite:
+        refuse_existing(output)
     sensors = tuple(keys.check_sensor(sensor) for sensor in args.sensor)
     key_exprs = tuple(keys.sensor_keys(sensor) for sensor in sensors) + tuple(args.key)
     key_exprs = distinct_key_exprs(key_exprs or (keys.ALL_KEYS,))

@@ -16,6 +16,7 @@ single-threaded, so the message after the last one of a segment is the first of 
 
 from __future__ import annotations
 
+import glob
 import logging
 import time
 from dataclasses import dataclass
@@ -131,6 +132,26 @@ class SegmentedWriter:
 
     def finish(self) -> None:
         self._finish_current()
+
+
+def existing_recordings(base: Path) -> list[Path]:
+    """The files a recording to `base` would replace: the base and its rotated segments
+    (empty files hold nothing to lose and are not counted)."""
+    found = [base] if base.is_file() and base.stat().st_size > 0 else []
+    pattern = f"{glob.escape(base.stem)}-[0-9][0-9][0-9]{glob.escape(base.suffix)}"
+    found += sorted(p for p in base.parent.glob(pattern) if p.stat().st_size > 0)
+    return found
+
+
+def refuse_existing(base: Path, *, flag: str = "-o") -> None:
+    """ConfigError (exit 2) if recording to `base` would replace a file (give --overwrite)."""
+    found = existing_recordings(base)
+    if found:
+        more = f" (and {len(found) - 1} more segment(s))" if len(found) > 1 else ""
+        raise ConfigError(
+            f"{flag} {base}: {found[0]} exists{more}; give --overwrite to replace it, "
+            "or another name"
+        )
 
 
 def keep_unfinished(path: Path) -> Path | None:

@@ -18,8 +18,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from microforce.bus.errors import MessageError, RecordingError
+from microforce.bus.errors import FrameError, MessageError, RecordingError
+from microforce.bus.frame import decode_header
 from microforce.bus.messages import ControlRequest
+from microforce.record.layout import FRAME_ENCODING
 from microforce.record.reader import RecordedMessage, RecordingInfo, read_messages
 
 log = logging.getLogger("microforce")
@@ -105,18 +107,47 @@ def apply_command(timeline: Timeline, request: ControlRequest) -> str | None:
 
 
 def publish_span(path: Path, info: RecordingInfo) -> tuple[int, int, int]:
-    """(first publish time, its log time, last publish time) of the recording."""
-    first: RecordedMessage | None = None
-    for message in read_messages(path):
-        first = message
-        break
-    if first is None or info.end_log_ns is None:
-        raise RecordingError(f"{path}: the recording holds no messages")
-    last_pub = first.publish_time_ns
-    tail_start = max(0, info.end_log_ns - SEEK_MARGIN_NS)
-    for message in read_messages(path, start_time_ns=tail_start):
-        last_pub = max(last_pub, message.publish_time_ns)
-    return first.publish_time_ns, first.log_time_ns, last_pub
+    """(first acquisition time, the log time of that frame, end of the last frame's
+    acquisition) over the recording's frame streams: the one time base of replay, filter and
+    the exports. Status messages are stamped with their receive time, another clock, and do
+    not count (a ``--pace max`` recording holds 120 s of data received in 5 s).
+
+    Each stream's acquisition times increase in file order, so its first message and its
+    last ones suffice: read per key through the file's index, not the whole file.
+    """
+    frame_keys = [k for k, e in info.encodings.items() if e == FRAME_ENCODING]
+    if not frame_keys or info.end_log_ns is None:
+        raise RecordingError(f"{path}: the recording holds no frames (no microforce data)")
+    first: tuple[int, int] | None = None
+    end: int | None = None
+    for key in frame_keys:
+        for message in read_messages(path, keys=[key]):
+            if first is None or message.publish_time_ns < first[0]:
+                first = (message.publish_time_ns, message.log_time_ns)
+            break
+        tail = read_messages(path, keys=[key], start_time_ns=info.end_log_ns - SEEK_MARGIN_NS)
+        last = _last_end(tail)
+        if last is None:  # the stream ended long before the file: read it all
+            last = _last_end(read_messages(path, keys=[key]))
+        if last is not None:
+            end = last if end is None else max(end, last)
+    if first is None or end is None:
+        raise RecordingError(f"{path}: the recording holds no frames (no microforce data)")
+    return first[0], first[1], end
+
+
+def _last_end(messages: Iterator[RecordedMessage]) -> int | None:
+    """The acquisition time just after the last sample of the last frame among `messages`."""
+    last: RecordedMessage | None = None
+    for message in messages:
+        last = message
+    if last is None:
+        return None
+    try:
+        header = decode_header(last.payload)
+    except FrameError:
+        return last.publish_time_ns
+    return header.t0_ns + header.duration_ns
 
 
 def by_publish_time(
