@@ -61,6 +61,11 @@ class SessionError(RunError, ConnectionError):
     """A Zenoh session could not be opened (no router, a busy port, a refused handshake)."""
 
 
+class ServeError(RunError, OSError):
+    """A server could not listen (a busy port, an address not on this host): the message
+    names the flag that changes it."""
+
+
 class OutputError(RunError, OSError):
     """Writing an output failed while running (disk full, read-only directory, I/O error)."""
 

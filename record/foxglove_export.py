@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from microforce.bus.errors import OutputError, RecordingError
+from microforce.bus.frame import Frame, decode_frame
 from microforce.bus.progress import Progress
 from microforce.record.foxglove_messages import (
     MESSAGE_ENCODING,
@@ -94,11 +95,8 @@ class FoxgloveChannels:
             )
         return channel
 
-    def log_frame(self, key: str, payload: bytes) -> int:
-        """Log the kept samples of one frame payload; how many."""
-        from microforce.bus.frame import decode_frame
-
-        frame = decode_frame(payload)
+    def log_frame(self, key: str, frame: Frame) -> int:
+        """Log the kept samples of one frame; how many."""
         channel = self.frame_channel(key, tuple(frame.channels), frame.period_ns)
         kept = 0
         try:
@@ -174,7 +172,7 @@ def export_foxglove(
 def _log(channels: FoxgloveChannels, message: RecordedMessage) -> None:
     if message.is_frame:
         try:
-            channels.log_frame(message.key, message.payload)
+            channels.log_frame(message.key, decode_frame(message.payload))
         except RecordingError:
             raise
         except ValueError as error:  # FrameError: the recorder stored only valid frames
