@@ -19,8 +19,10 @@ from __future__ import annotations
 
 import logging
 import sys
+import threading
 import time
 from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from types import TracebackType
 from typing import Any, TextIO, TypeVar
 
@@ -103,7 +105,9 @@ class Progress:
         """The progress as one line of text."""
         elapsed = (time.monotonic() if now is None else now) - self.started
         unit = f" {self.unit}" if self.unit else ""
-        if self.total:
+        if self.total is None and self.unit == "s":  # `busy`: only the time is known
+            counts = f"working, {elapsed:.0f} s"
+        elif self.total:
             share = min(100.0, 100.0 * self.done / self.total)
             counts = f"{share:.0f}% ({self.done:.0f}/{self.total:.0f}{unit}, {elapsed:.1f} s)"
         else:
@@ -136,3 +140,27 @@ class Progress:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+@contextmanager
+def busy(what: str, *, enabled: bool = True) -> Iterator[Progress]:
+    """Progress of a step whose share done nobody can tell (reading then fitting, inside a
+    library): the elapsed time, redrawn on a terminal, a line every `LINE_SECS` otherwise,
+    from a helper thread that only reads the clock."""
+    progress = Progress(what, unit="s", enabled=enabled)
+    done = threading.Event()
+
+    def tick() -> None:
+        while not done.wait(0.5 if progress.is_bar else LINE_SECS):
+            progress.set(time.monotonic() - progress.started)
+
+    thread = threading.Thread(target=tick, name="progress", daemon=True)
+    if enabled:
+        thread.start()
+    try:
+        yield progress
+    finally:
+        done.set()
+        if enabled:
+            thread.join(timeout=2)
+        progress.close()

@@ -146,6 +146,8 @@ class Gatherer:
             self.malformed += 1
             log.error("ignored a malformed status message on %s: %s", key, error)
             return
+        if message.replayed and message.process != "replay":
+            return  # a recorded process's status published again: not a live process
         # Match the token's spelling of the host (keys sanitises it into one key chunk).
         token_host = keys.liveliness_key(message.process, message.host, message.pid).split("/")[3]
         view = self._view(message.process, token_host, message.pid)

@@ -252,7 +252,10 @@ def run_live(config: CharacterizeConfig) -> int:
 def run(config: CharacterizeConfig) -> int:
     if config.live:
         return run_live(config)
-    report, sensor = characterize_recording(config)
+    from microforce.bus.progress import busy
+
+    with busy("characterize"):
+        report, sensor = characterize_recording(config)
     data = report.to_dict()
     result = {"source": str(config.recording), "sensor": sensor, **data}
     if config.update is not None:

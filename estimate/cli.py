@@ -384,18 +384,22 @@ def run_live(config: EstimateConfig) -> int:
 
 def run(config: EstimateConfig) -> int:
     if config.offline:
+        from microforce.bus.progress import busy
         from microforce.estimate.recording import reestimate
+        from microforce.record.summary import require_frames
 
         assert config.input_path is not None and config.output_path is not None
         model: Model | None = load_model(config.model_path) if config.model_path else None
-        reestimate(
-            config.input_path,
-            config.output_path,
-            model=model,
-            mode=config.mode,
-            smoother=config.smoother,
-            random_walk_n2_per_sample=config.random_walk_n2_per_sample,
-        )
+        require_frames(config.input_path, streams=("adc",))
+        with busy("estimate"):
+            reestimate(
+                config.input_path,
+                config.output_path,
+                model=model,
+                mode=config.mode,
+                smoother=config.smoother,
+                random_walk_n2_per_sample=config.random_walk_n2_per_sample,
+            )
         return 0
     return run_live(config)
 

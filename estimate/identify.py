@@ -281,7 +281,10 @@ def _summary(result: Identification, output: Path | None) -> str:
 
 
 def run(config: IdentifyConfig) -> int:
-    result = run_identification(config)
+    from microforce.bus.progress import busy
+
+    with busy("identify"):
+        result = run_identification(config)
     if config.output is not None:
         try:
             result.model.save(config.output)

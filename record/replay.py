@@ -1,17 +1,29 @@
 """`microforce replay FILE.mcap`: publish a recording back onto Zenoh, with its timing.
 
-Every recorded key is republished with its payload unchanged (byte for byte: frames keep
-their seq and times, so downstream processes see what they saw live) and its stream's QoS
-(`keys.declare_stream_publisher`; status keys as status is published). ``--key-prefix P``
-publishes on ``P/<key>`` instead, so replayed data cannot be mistaken for live data.
+Every recorded frame stream is republished with its payload unchanged (byte for byte:
+frames keep their seq and times, so downstream processes see what they saw live) and its
+stream's QoS (`keys.declare_stream_publisher`). ``--key-prefix P`` publishes on ``P/<key>``
+instead, so replayed data cannot be mistaken for live data.
 
-Timing follows publish_time (the acquisition time), scheduled on the monotonic clock
-(`microforce.record.timeline`): in publish-time order (each stream keeps its recorded order;
-across streams, messages are sorted by acquisition time within a 2 s window of file order);
-a message already late goes at once. ``--speed 0`` publishes as fast as possible. Positions
-(``--start``, ``--end``, seek) are seconds since the acquisition time of the first recorded
-message. Messages are read ahead on a helper thread and garbage is collected only in idle
-time (`microforce.record.pacing`).
+Safe by default:
+- the recorded status messages are not republished: they describe processes that are not
+  running, and `microforce status` would show them as live ghosts (`microforce info` shows
+  what they said); the replay's own status is marked ``"replayed": true``;
+- before it publishes, the replay looks for live processes (liveliness tokens and their
+  status) that publish a key it would publish, and refuses (exit 2) with one line naming
+  them: a replay beside a live estimator would double every force frame. ``--key-prefix``
+  avoids the clash, ``--allow-live`` publishes anyway;
+- a file holding a key outside the microforce key space (``/robot/pose``) is refused with
+  one line (`microforce filter --key` keeps the microforce keys).
+
+One time base, the acquisition time (publish_time): the length, the positions (``--start``,
+``--end``, seek: seconds since the first frame's acquisition time), the progress (of the
+selected window) and the pacing all follow it, scheduled on the monotonic clock
+(`microforce.record.timeline`): in acquisition-time order (each stream keeps its recorded
+order; across streams, frames are sorted within a 2 s window of file order); a message
+already late goes at once. ``--speed 0`` publishes as fast as possible. Messages are read
+ahead on a helper thread and garbage is collected only in idle time
+(`microforce.record.pacing`).
 
 Control, while running, with the one control protocol (`microforce.bus.control`) on
 ``microforce/<s>/control/replay`` for every sensor in the file: ``pause``, ``resume``,
@@ -46,7 +58,7 @@ import zenoh
 from microforce.bus import keys
 from microforce.bus.cli import parser_for
 from microforce.bus.control import ControlCall, ask
-from microforce.bus.errors import ConfigError, FrameError
+from microforce.bus.errors import ConfigError, FrameError, RecordingError
 from microforce.bus.frame import SENSOR_PATTERN, decode_header
 from microforce.bus.messages import STATUS_SCHEMA, ControlReply, ControlRequest
 from microforce.bus.node import Node
@@ -90,6 +102,7 @@ class ReplayConfig:
     key_prefix: str = ""
     progress: bool = True
     match_wait_secs: float = MATCH_WAIT_SECS
+    allow_live: bool = False
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed) and self.speed >= 0):
@@ -164,6 +177,11 @@ def parse_args(argv: list[str] | None) -> ReplayConfig | ControlCommands:
         help="publish on P/<recorded key>, so the replay cannot be mistaken for live data",
     )
     parser.add_argument(
+        "--allow-live",
+        action="store_true",
+        help="publish even onto keys that a live process publishes (default: refuse)",
+    )
+    parser.add_argument(
         "--progress",
         action=argparse.BooleanOptionalAction,
         default=True,
@@ -210,6 +228,7 @@ def parse_args(argv: list[str] | None) -> ReplayConfig | ControlCommands:
         end_secs=args.end,
         key_prefix=normalise_prefix(args.key_prefix),
         progress=args.progress,
+        allow_live=args.allow_live,
     )
 
 
@@ -289,19 +308,23 @@ class Replayer:
         self.timeline = timeline
         self.publishers = Publishers(node.session, config.key_prefix)
         node.declared_data()
-        self.progress = Progress(config.progress)
+        self.start_ns = int(config.start_secs * 1e9)
+        self.end_ns = None if config.end_secs is None else int(config.end_secs * 1e9)
+        window_end = min(self.end_ns or timeline.duration_ns, timeline.duration_ns)
+        self.progress = Progress(config.progress, window_ns=(self.start_ns, window_end))
         self.collector: IdleCollector | None = None
         self._stats: dict[str, StreamStats | None] = {}
         self.lateness_s = Window()  # how late each timed message went out
-        self.start_ns = int(config.start_secs * 1e9)
-        self.end_ns = None if config.end_secs is None else int(config.end_secs * 1e9)
 
     def messages_from(self, position_ns: int) -> Iterator[RecordedMessage]:
+        """The frames from `position_ns` on (status messages are not replayed)."""
         timeline = self.timeline
         start_log = None
-        if position_ns > 0:
+        if position_ns > 0 and timeline.log_follows_acquisition:
             start_log = max(0, timeline.origin_log_ns + position_ns - SEEK_MARGIN_NS)
-        for message in read_messages(self.config.source, start_time_ns=start_log):
+        # else (a --pace max recording: 120 s acquired, received in 5 s) receive time says
+        # nothing about where a position lies: read from the start, skip by acquisition time.
+        for message in read_messages(self.config.source, frames_only=True, start_time_ns=start_log):
             if message.publish_time_ns - timeline.origin_ns >= position_ns:
                 yield message
 
@@ -443,9 +466,70 @@ class Replayer:
             stats.observe(header.seq, header.n_samples)
 
 
+def check_keys(source: Path, encodings: dict[str, str]) -> dict[str, str]:
+    """The frame keys to replay; RecordingError (one line) for a key outside microforce's."""
+    frames: dict[str, str] = {}
+    for key, encoding in encodings.items():
+        try:
+            info = keys.parse_key(key)
+        except ConfigError:
+            raise RecordingError(
+                f"{source}: channel {key!r} ({encoding}) is not a microforce key: replay "
+                "publishes microforce recordings only (`microforce filter --key K` keeps "
+                "the keys you want)"
+            ) from None
+        if encoding == FRAME_ENCODING and info.kind in keys.STREAMS:
+            frames[key] = encoding
+    if not frames:
+        raise RecordingError(f"{source}: no microforce frame streams to replay")
+    return frames
+
+
+LIVE_STATUS_WAIT_SECS = 2.5  # over two status periods: every live process has said what it does
+
+
+def live_publishers(options: ZenohOptions, wanted: set[str]) -> dict[str, str]:
+    """The keys of `wanted` that a live process publishes, each with who does (from the
+    liveliness tokens and those processes' status: streams with direction "out")."""
+    from microforce.bus.watch import StatusWatch
+    from microforce.deploy.status import parse_liveliness_key
+
+    with open_session(options) as session:
+        alive: set[tuple[str, str, int]] = set()
+        for reply in session.liveliness().get(keys.LIVELINESS_ALL, timeout=1.0):
+            if reply.ok is not None:
+                ident = parse_liveliness_key(str(reply.ok.key_expr))
+                if ident is not None:
+                    alive.add(ident)
+        if not alive:
+            return {}
+        found: dict[str, str] = {}
+        with StatusWatch(session, keys.status_key("*", "*")) as watch:
+            deadline = Deadline(LIVE_STATUS_WAIT_SECS)
+            while not deadline.expired():
+                seen = {(s.process, s.host, s.pid) for s in watch.all()}
+                if alive <= seen:
+                    break
+                time.sleep(0.05)
+            for status in watch.all():
+                if (status.process, status.host, status.pid) not in alive or status.final:
+                    continue
+                for name, stream in status.streams.items():
+                    prefix, _, kind = name.rpartition("/")
+                    if stream.direction != "out" or kind not in keys.STREAMS:
+                        continue
+                    key = (prefix + "/" if prefix else "") + keys.stream_key(status.sensor, kind)
+                    if key in wanted:
+                        found.setdefault(
+                            key, f"{status.process} (pid {status.pid} on {status.host})"
+                        )
+    return found
+
+
 def run(config: ReplayConfig) -> int:
     info = read_info(config.source)
-    sensors = sensors_of(list(info.counts))
+    frame_keys = check_keys(config.source, info.encodings)
+    sensors = sensors_of(list(frame_keys))
     origin, origin_log, last = publish_span(config.source, info)
     duration = max(0, last - origin)
     if config.start_secs * 1e9 > duration:
@@ -457,7 +541,19 @@ def run(config: ReplayConfig) -> int:
     # of its deadline (the default switch interval, 5 ms, would be the timing error).
     sys.setswitchinterval(0.001)
     timeline = Timeline(origin, origin_log, duration, config.speed)
+    if info.end_log_ns is not None and duration > 0:
+        timeline.log_follows_acquisition = (info.end_log_ns - origin_log) >= 0.9 * duration
+    if not config.allow_live:
+        clash = live_publishers(config.zenoh, {config.key_prefix + k for k in frame_keys})
+        if clash:
+            key, who = next(iter(clash.items()))
+            more = f" (and {len(clash) - 1} more key(s))" if len(clash) > 1 else ""
+            raise ConfigError(
+                f"{key} is published live by {who}{more}: a replay onto it would mix the two; "
+                "give --key-prefix P to replay beside it, or --allow-live to mix on purpose"
+            )
     with Node(PROCESS, config.zenoh, sensors=sensors) as node:
+        node.board.replayed = True
         replayer = Replayer(config, node=node, timeline=timeline)
         for sensor in sensors:
             node.serve_control(sensor, replayer.on_control)
@@ -473,13 +569,13 @@ def run(config: ReplayConfig) -> int:
 
         refresh()
         node.every(0.5, refresh)
-        replayer.declare_all(info.encodings)
+        replayer.declare_all(frame_keys)
         node.running()
         log.info(
-            "replaying %s (%.2f s, %d messages) at speed %g%s",
+            "replaying %s (%.2f s, %d frames) at speed %g%s",
             config.source,
             duration / 1e9,
-            sum(info.counts.values()),
+            sum(info.counts[k] for k in frame_keys),
             config.speed,
             f" on {config.key_prefix}..." if config.key_prefix else "",
         )

@@ -11,12 +11,14 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from microforce.bus import keys as keyspace
 from microforce.bus.errors import ConfigError, FrameError, RecordingError
 from microforce.bus.frame import FrameHeader, decode_header
-from microforce.record.reader import RecordedMessage
+from microforce.record.layout import FRAME_ENCODING
+from microforce.record.reader import RecordedMessage, RecordingInfo, read_info
 
 
 @dataclass
@@ -161,3 +163,27 @@ def summarise(messages: Iterable[RecordedMessage]) -> Summary:
     for message in messages:
         summary.add(message)
     return summary
+
+
+def require_frames(path: Path, *, streams: tuple[str, ...] = ()) -> RecordingInfo:
+    """The recording's info, or RecordingError (exit 2, one line) when it holds no
+    microforce frame stream (of one of `streams`, e.g. ``("adc",)``, when given): a command
+    given someone else's MCAP says so instead of finishing with nothing."""
+    info = read_info(path)
+    found = []
+    for key, encoding in info.encodings.items():
+        if encoding != FRAME_ENCODING:
+            continue
+        try:
+            kind = keyspace.parse_key(key).kind
+        except ConfigError:
+            continue
+        if not streams or kind in streams:
+            found.append(key)
+    if not found:
+        what = " or ".join(streams) + " " if streams else ""
+        keys_text = ", ".join(sorted(info.encodings)) or "none"
+        raise RecordingError(
+            f"{path}: no microforce data (no {what}frame stream; its channels: {keys_text})"
+        )
+    return info

@@ -43,6 +43,9 @@ class Timeline:
     published: int = 0
     seek_to_ns: int | None = None
     stop: bool = False
+    # receive time advances with acquisition time (a real-time recording), so a position
+    # can be looked up by log time; not so for a --pace max one
+    log_follows_acquisition: bool = True
     # the schedule: position anchor_pos_ns is due at monotonic anchor_mono
     anchor_mono: float | None = None
     anchor_pos_ns: int = 0
@@ -173,12 +176,14 @@ def by_publish_time(
 
 
 class Progress:
-    """A bar on a terminal, a periodic log line otherwise."""
+    """A bar on a terminal, a periodic log line otherwise: the position within the selected
+    window (``--start`` to ``--end``, acquisition time)."""
 
-    def __init__(self, enabled: bool) -> None:
+    def __init__(self, enabled: bool, *, window_ns: tuple[int, int] | None = None) -> None:
         self.enabled = enabled
         self.tty = enabled and sys.stderr.isatty()
         self.next_at = 0.0
+        self.window_ns = window_ns
 
     def show(self, timeline: Timeline, *, final: bool = False) -> None:
         if not self.enabled:
@@ -187,12 +192,14 @@ class Progress:
         if now < self.next_at and not final:
             return
         self.next_at = now + (0.2 if self.tty else 5.0)
-        done = timeline.position_ns / timeline.duration_ns if timeline.duration_ns else 1.0
+        start, end = self.window_ns or (0, timeline.duration_ns)
+        span = end - start
+        done = (timeline.position_ns - start) / span if span > 0 else 1.0
         done = min(1.0, max(0.0, done))
         state = "paused" if timeline.paused else f"x{timeline.speed:g}"
         text = (
-            f"{timeline.position_ns / 1e9:8.2f} / {timeline.duration_ns / 1e9:.2f} s "
-            f"{state}, {timeline.published} messages"
+            f"{timeline.position_ns / 1e9:8.2f} s in {start / 1e9:.2f}..{end / 1e9:.2f} s "
+            f"{state}, {timeline.published} frames"
         )
         if self.tty:
             width = 30

@@ -449,8 +449,10 @@ class Visualiser:
 def run_recording(config: VisualizeConfig, output: RerunOutput, stopper: Stopper) -> Visualiser:
     from microforce.record.models import recorded_models
     from microforce.record.reader import read_messages, read_metadata
+    from microforce.record.summary import require_frames
 
     assert config.input is not None
+    require_frames(config.input)
     models = recorded_models(read_metadata(config.input), source=config.input)
     if config.model_path is not None:
         models = {"*": load_model(config.model_path)}

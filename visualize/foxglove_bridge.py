@@ -148,9 +148,9 @@ class Bridge:
         self.samples_out = 0
 
     def handle(self, key: str, payload: bytes) -> None:
-        intake = self.intakes.get(key, False)
-        if intake is False:
-            intake = self.intakes[key] = self._intake(key)
+        if key not in self.intakes:
+            self.intakes[key] = self._intake(key)
+        intake = self.intakes[key]
         if intake is None:
             if _is_status(key):
                 self.channels.json_channel(key).log(payload, log_time=time.time_ns())

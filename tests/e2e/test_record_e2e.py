@@ -332,7 +332,7 @@ def test_bad_recordings_get_a_one_line_error_and_exit_2(launcher: Launcher, tmp_
         (["record", "-o", "/nonexistent/dir/x.mcap"], "does not exist"),
         (["record", "-o", str(tmp_path / "x.txt")], "must end in .mcap"),
         (["replay", str(good), "--speed", "-1"], "--speed"),
-        (["export", str(good), "-o", str(tmp_path / "x.json")], ".npz or .csv"),
+        (["export", str(good), "-o", str(tmp_path / "x.json")], ".npz, .csv or .mcap"),
     ):
         result = launcher.run(*command)
         assert result.returncode == 2, (command, result.stderr)

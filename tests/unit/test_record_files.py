@@ -211,7 +211,8 @@ def test_load_and_export_follow_the_interface_layout(tmp_path: Path) -> None:
     write_csv(adc, csv)
     assert csv.name == "out.microforce.s1.adc.csv"
     table = np.genfromtxt(csv, delimiter=",", names=True, dtype=None)
-    assert table.dtype.names == ("t_ns", "v_in_v", "v_out_v", "frame_seq")
+    assert table.dtype.names == ("t_ns", "t_s", "v_in_v", "v_out_v", "frame_seq")
+    np.testing.assert_allclose(table["t_s"], (adc.t_ns - adc.t_ns[0]) / 1e9, atol=1e-9)
     np.testing.assert_array_equal(table["t_ns"], adc.t_ns)
     np.testing.assert_array_equal(table["v_out_v"], adc.channels["v_out_v"])  # bit for bit
     np.testing.assert_array_equal(table["frame_seq"], np.repeat(np.arange(8), 250))
