@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import html
 import json
 from pathlib import Path
 
@@ -9,7 +10,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from microforce.acquire.profiles import parse_profile
-from microforce.visualize.report import FIGURES
+from microforce.visualize.report_figures import CAPTIONS, FIGURES, PNG_DPI
 from tests.conftest import Launcher
 from tests.unit.test_identify import write_recording
 
@@ -31,8 +32,15 @@ def check_report(out: Path, numbers: dict) -> None:
     for name in FIGURES:
         figure = out / name
         assert figure.stat().st_size > 1000, name
-        assert figure.read_bytes()[:8] == PNG_MAGIC, name
-        assert f'src="{name}"' in page
+        head = figure.read_bytes()[:24]
+        assert head[:8] == PNG_MAGIC, name
+        width_px = int.from_bytes(head[16:20], "big")
+        assert width_px >= 6 * PNG_DPI, (name, width_px)  # 200 dpi, at least 6 inches wide
+        vector = figure.with_suffix(".svg").read_text(encoding="utf-8")
+        assert vector.lstrip().startswith("<?xml") and "<svg" in vector, name
+        assert f'src="{name}"' in page and f'href="{figure.stem}.svg"' in page
+        assert html.escape(CAPTIONS[name]) in page
+    assert "time from the step" in (out / "step_static.svg").read_text(encoding="utf-8")
     assert json.loads((out / "report.json").read_text()) == numbers
 
 

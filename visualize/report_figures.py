@@ -1,0 +1,263 @@
+"""The figures of `microforce report`, drawn from `visualize.report_data.ReportData`.
+
+Each figure is written twice: as SVG (vector, for a paper) and as PNG at `PNG_DPI` dpi (for a
+page or a slide), with times counted from the input step (ms in the zooms, s over the whole
+session), units on every axis, and a caption (`CAPTIONS`) that says what it shows.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import signal
+
+from microforce.visualize.report_data import TRANSIENT_SECS, ReportData
+
+PNG_DPI = 200
+VECTOR_SUFFIX = ".svg"
+DYNAMIC_ZOOM_SECS = (-0.002, 0.025)
+STATIC_ZOOM_SECS = 0.02
+FIGURES = (
+    "step_response.png",
+    "step_dynamic.png",
+    "step_static.png",
+    "noise_time.png",
+    "noise_histogram.png",
+    "noise_spectrum.png",
+    "tradeoff.png",
+)
+"""The PNG of each figure, in order; the SVG has the same stem."""
+CAPTIONS = {
+    "step_response.png": "Deflection over the whole session: the raw gauge measurement, the "
+    "Kalman estimate and (in simulation) the true deflection; time from the input step.",
+    "step_dynamic.png": "The first 25 ms after the step: the estimate keeps the cantilever's "
+    "ringing (its resonance) while the measurement's noise is gone.",
+    "step_static.png": "20 ms of the static window, long after the step: the measurement's noise "
+    "against the estimate.",
+    "noise_time.png": "The measurement noise (measured minus true deflection) and the Kalman "
+    "estimate's error over the static window, each with its standard deviation.",
+    "noise_histogram.png": "Histogram of the measurement noise against a Gaussian of the same "
+    "standard deviation.",
+    "noise_spectrum.png": "Power spectral density (Welch) of the measurement noise and of the "
+    "estimate's error over the static window.",
+    "tradeoff.png": "Static noise against the RMS error over the 50 ms after the step, in force "
+    "units: the Kalman estimators against 2nd-order Butterworth low-pass filters of the raw "
+    "deflection at several cut-offs (lower left is better).",
+}
+
+
+COLOURS = {"measured": "#9a9a9a", "kalman": "#1f5fbf", "force": "#d97a00", "truth": "#000000"}
+FONT_PT = 10
+
+
+def _figure(width: float = 7.0, height: float = 3.8) -> Any:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height), dpi=PNG_DPI, layout="constrained")
+    return fig
+
+
+def _style(ax: Any) -> None:
+    ax.grid(True, which="both", alpha=0.3)
+    ax.tick_params(labelsize=FONT_PT - 1)
+    ax.xaxis.label.set_size(FONT_PT)
+    ax.yaxis.label.set_size(FONT_PT)
+    ax.title.set_size(FONT_PT + 1)
+
+
+def _save(fig: Any, path: Path) -> None:
+    """The PNG at `PNG_DPI` dpi and, beside it, the SVG (text kept as text)."""
+    import matplotlib
+
+    with matplotlib.rc_context({"svg.fonttype": "none"}):
+        fig.savefig(path.with_suffix(VECTOR_SUFFIX), format="svg")
+    fig.savefig(path, format="png", dpi=PNG_DPI)
+
+
+def _origin_s(data: ReportData) -> float:
+    """Times are shown from the input step (from the session's start without one)."""
+    return 0.0 if data.step is None else data.step * data.period_s
+
+
+def time_label(data: ReportData, unit: str) -> str:
+    return f"time from the step ({unit})" if data.step is not None else f"time ({unit})"
+
+
+def _deflection_axes(
+    ax: Any, data: ReportData, index: slice, *, title: str, scale: float = 1e3, unit: str = "ms"
+) -> None:
+    t = (data.t_s[index] - _origin_s(data)) * scale
+    ax.plot(
+        t,
+        data.measured.deflection_m[index] * 1e6,
+        color=COLOURS["measured"],
+        lw=0.6,
+        label="measured (raw gauge)",
+    )
+    ax.plot(
+        t,
+        data.kalman.deflection_m[index] * 1e6,
+        color=COLOURS["kalman"],
+        lw=1.2,
+        label="estimated (Kalman)",
+    )
+    if data.truth_m is not None:
+        ax.plot(
+            t,
+            data.truth_m[index] * 1e6,
+            color=COLOURS["truth"],
+            lw=0.9,
+            ls="--",
+            label="true (simulation)",
+        )
+    ax.set_xlabel(time_label(data, unit))
+    ax.set_ylabel("deflection δ (µm)")
+    ax.set_title(title)
+    ax.margins(x=0)
+    _style(ax)
+    ax.legend(loc="best", fontsize=FONT_PT - 2, framealpha=0.9)
+
+
+def _nothing(fig: Any, text: str) -> None:
+    ax = fig.add_subplot()
+    ax.text(0.5, 0.5, text, ha="center", va="center", fontsize=FONT_PT)
+    ax.set_axis_off()
+
+
+def render(data: ReportData, output_dir: Path) -> list[Path]:
+    """Write every figure (PNG and SVG) into output_dir; return the PNGs (FIGURES order)."""
+    rate = 1.0 / data.period_s
+    n = data.t_s.size
+    paths = [output_dir / name for name in FIGURES]
+    by_name = dict(zip(FIGURES, paths, strict=True))
+
+    fig = _figure()
+    _deflection_axes(
+        fig.add_subplot(), data, slice(0, n), title="Step response", scale=1.0, unit="s"
+    )
+    _save(fig, by_name["step_response.png"])
+
+    fig = _figure()
+    if data.step is not None:
+        lo = max(0, data.step + round(DYNAMIC_ZOOM_SECS[0] * rate))
+        hi = min(n, data.step + round(DYNAMIC_ZOOM_SECS[1] * rate))
+        _deflection_axes(fig.add_subplot(), data, slice(lo, hi), title="The step, zoomed")
+    else:
+        _nothing(fig, "no input step in this session")
+    _save(fig, by_name["step_dynamic.png"])
+
+    fig = _figure()
+    lo = data.static.start
+    hi = min(data.static.stop, lo + round(STATIC_ZOOM_SECS * rate))
+    _deflection_axes(fig.add_subplot(), data, slice(lo, hi), title="Static window, zoomed")
+    _save(fig, by_name["step_static.png"])
+
+    raw_noise = data.noise(data.measured)
+    est_noise = data.noise(data.kalman)
+    t_ms = (data.t_s[data.static] - _origin_s(data)) * 1e3
+    fig = _figure(7.0, 5.0)
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    ax1.plot(t_ms, raw_noise * 1e6, color=COLOURS["measured"], lw=0.5)
+    ax1.set_ylabel("measured − true (µm)")
+    ax1.set_title(f"Measurement noise (σ = {np.std(raw_noise) * 1e9:.1f} nm)")
+    ax2.plot(t_ms, est_noise * 1e9, color=COLOURS["kalman"], lw=0.8)
+    ax2.set_ylabel("estimated − true (nm)")
+    ax2.set_xlabel(time_label(data, "ms"))
+    ax2.set_title(f"Kalman estimate's error (σ = {np.std(est_noise) * 1e9:.3g} nm)")
+    for ax in (ax1, ax2):
+        ax.margins(x=0)
+        _style(ax)
+    _save(fig, by_name["noise_time.png"])
+
+    fig = _figure(6.0, 4.0)
+    ax = fig.add_subplot()
+    sigma = float(np.std(raw_noise))
+    ax.hist(
+        raw_noise * 1e6,
+        bins=80,
+        density=True,
+        color=COLOURS["measured"],
+        alpha=0.7,
+        label="measured noise",
+    )
+    grid = np.linspace(-5 * sigma, 5 * sigma, 400) + float(np.mean(raw_noise))
+    pdf = np.exp(-0.5 * ((grid - np.mean(raw_noise)) / sigma) ** 2) / (
+        sigma * math.sqrt(2 * math.pi)
+    )
+    ax.plot(grid * 1e6, pdf * 1e-6, color="#b00000", lw=1.2, label="Gaussian, same σ")
+    ax.set_xlabel("noise (µm)")
+    ax.set_ylabel("probability density (1/µm)")
+    ax.set_title("Measurement noise: histogram")
+    ax.legend(fontsize=FONT_PT - 2)
+    _style(ax)
+    _save(fig, by_name["noise_histogram.png"])
+
+    fig = _figure()
+    ax = fig.add_subplot()
+    nperseg = min(2048, 1 << ((raw_noise.size // 8).bit_length() - 1))
+    for noise, colour, label in (
+        (raw_noise, COLOURS["measured"], "measured − true"),
+        (est_noise, COLOURS["kalman"], "estimated − true"),
+    ):
+        freq, psd = signal.welch(noise, fs=rate, nperseg=nperseg)
+        ax.loglog(freq[1:], psd[1:], color=colour, lw=1.0, label=label)
+    ax.set_xlabel("frequency (Hz)")
+    ax.set_ylabel("power spectral density (m²/Hz)")
+    ax.set_title("Noise spectrum (Welch)")
+    ax.legend(fontsize=FONT_PT - 2)
+    _style(ax)
+    _save(fig, by_name["noise_spectrum.png"])
+
+    fig = _figure(6.5, 4.8)
+    ax = fig.add_subplot()
+    if data.tradeoff:
+        lows = [p for p in data.tradeoff if p["cutoff_hz"] is not None]
+        ax.plot(
+            [p["static_noise_n"] * 1e6 for p in lows],
+            [p["transient_rms_error_n"] * 1e6 for p in lows],
+            "o-",
+            color=COLOURS["measured"],
+            label="2nd-order Butterworth low-pass",
+        )
+        for index, p in enumerate(lows):
+            # Neighbouring cut-offs sit close on a log scale: stagger their labels.
+            ax.annotate(
+                f"{p['cutoff_hz']:g} Hz",
+                (p["static_noise_n"] * 1e6, p["transient_rms_error_n"] * 1e6),
+                fontsize=FONT_PT - 3,
+                textcoords="offset points",
+                xytext=(0, -14 - 9 * (index % 3)),
+                ha="center",
+                arrowprops={"arrowstyle": "-", "color": "#bbbbbb", "lw": 0.5},
+            )
+        marks = {
+            "Kalman (paper's filter)": ("*", COLOURS["kalman"]),
+            "Kalman, force mode": ("D", COLOURS["force"]),
+            "measured": ("s", COLOURS["truth"]),
+        }
+        for p in data.tradeoff:
+            if p["cutoff_hz"] is None:
+                marker, colour = marks[p["filter"]]
+                ax.plot(
+                    p["static_noise_n"] * 1e6,
+                    p["transient_rms_error_n"] * 1e6,
+                    marker,
+                    color=colour,
+                    ms=9,
+                    ls="none",
+                    label=p["filter"],
+                )
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("static noise σ (µN)")
+        ax.set_ylabel(f"RMS error, {TRANSIENT_SECS * 1e3:g} ms after the step (µN)")
+        fig.legend(fontsize=FONT_PT - 2, loc="outside lower center", ncols=2)
+        _style(ax)
+    else:
+        _nothing(fig, "needs a step and the simulation's truth")
+    ax.set_title("Static noise against transient error")
+    _save(fig, by_name["tradeoff.png"])
+    return paths
