@@ -1,7 +1,9 @@
-"""A `microforce router` child process on a free 127.0.0.1 port, for benchmarks and demos."""
+"""Local ports: a free one, whether one is taken, and a `microforce router` child process on
+a free 127.0.0.1 port, for benchmarks and demos."""
 
 from __future__ import annotations
 
+import errno
 import socket
 import subprocess
 import sys
@@ -9,7 +11,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-from microforce.bus.errors import ConfigError
+from microforce.bus.errors import ConfigError, ServeError
 from microforce.bus.process import stop_child
 
 
@@ -25,6 +27,27 @@ def port_open(port: int, host: str = "127.0.0.1") -> bool:
     with socket.socket() as sock:
         sock.settimeout(0.2)
         return sock.connect_ex((host, port)) == 0
+
+
+def ensure_can_listen(host: str, port: int, *, flag: str) -> None:
+    """ServeError (exit 1, one line naming `flag`) unless a TCP server could listen on
+    host:port now: checked before a server that fails late or obscurely is started."""
+    if port == 0:
+        return
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except OSError as error:
+        raise ServeError(f"cannot serve on {host}:{port}: {error.strerror or error}") from error
+    family, kind, proto, _name, address = infos[0]
+    with socket.socket(family, kind, proto) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as servers bind
+        try:
+            sock.bind(address)
+        except OSError as error:
+            reason = "the port is in use" if error.errno == errno.EADDRINUSE else error.strerror
+            raise ServeError(
+                f"cannot serve on {host}:{port}: {reason} (give another with {flag})"
+            ) from error
 
 
 @contextmanager

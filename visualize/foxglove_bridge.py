@@ -117,6 +117,9 @@ def start_server(config: FoxgloveConfig, context: Any) -> Any:
     """foxglove-sdk's WebSocket server on --host/--port; a one-line error if it cannot bind."""
     import foxglove
 
+    from microforce.bus.localrouter import ensure_can_listen
+
+    ensure_can_listen(config.host, config.port, flag="--port, or --port 0 for any free one")
     try:
         return foxglove.start_server(
             name="microforce",

@@ -208,6 +208,10 @@ class RerunOutput:
             targets.append(rr.GrpcSink(sinks.connect_url))
         self.serve_uri: str | None = None
         if sinks.serve_bind is not None:
+            from microforce.bus.localrouter import ensure_can_listen
+
+            # Checked first: Rerun's server would fail on its own thread, after "serving".
+            ensure_can_listen(sinks.serve_bind, sinks.serve_port, flag="--serve-port")
             server = rr.GrpcServerSink(
                 sinks.serve_bind,
                 sinks.serve_port,
