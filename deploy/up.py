@@ -247,7 +247,7 @@ def run(config: UpConfig) -> int:
             ("router", "--listen", endpoint, *[a for e in config.listen for a in ("--listen", e)]),
         )
         if endpoint == DEFAULT_ROUTER:
-            log.info("router at %s: other tools find it with no --connect", endpoint)
+            log.info("the router is at %s, where every tool looks by default", endpoint)
         else:
             log.warning(
                 "%s is taken: the router is at %s; give other tools --connect %s",
