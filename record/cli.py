@@ -33,6 +33,7 @@ from microforce.bus.cli import parser_for
 from microforce.bus.errors import ConfigError, OutputError
 from microforce.bus.node import Node
 from microforce.bus.process import host_name, run_main
+from microforce.bus.progress import Progress
 from microforce.bus.session import ZenohOptions, add_zenoh_arguments, zenoh_options_from_args
 from microforce.record.recorder import (
     Recorder,
@@ -282,13 +283,28 @@ def run(config: RecordConfig) -> int:
             for expr in others:
                 inbox.also(expr)
 
+            # Live counts on a terminal (a service's log gets the status, not a line a second).
+            counts = Progress("record", unit="msg", enabled=sys.stderr.isatty())
+
             def refresh() -> None:
+                messages = writer.messages_total + writer.current.messages_written
                 board.info.update(
                     file=str(writer.path),
                     segments=len(writer.paths),
-                    messages=writer.messages_total + writer.current.messages_written,
+                    messages=messages,
                     rejected_messages=recorder.rejected_keys,
                 )
+                if counts.is_bar:
+                    gaps = sum(
+                        stats.gaps
+                        for status in list(board.sensors.values())
+                        for stats in list(status.streams.values())
+                    )
+                    counts.note(
+                        f"{writer.path.name}, {writer.current.bytes_on_disk / 1e6:.1f} MB, "
+                        f"{gaps} gap(s), {recorder.rejected_keys} rejected"
+                    )
+                    counts.set(messages)
 
             def housekeeping() -> None:
                 if rotate_requested.is_set() or writer.due():
@@ -317,6 +333,7 @@ def run(config: RecordConfig) -> int:
                         housekeeping()
                 refresh()
             finally:
+                counts.close()
                 try:
                     writer.finish()  # also after an unexpected error: keep the file readable
                 except OutputError:

@@ -187,6 +187,9 @@ class Recorder:
         self.new_sensors: list[str] = []  # sensors seen for the first time, for the shell
         self._seen_sensors: set[str] = set()
         self._routes: dict[str, tuple[str, Intake | None]] = {}
+        # per stream (sensor, name): [first acquisition time, end of the last frame], for
+        # the stats' rate over the whole file
+        self._spans: dict[tuple[str, str], list[int]] = {}
         writer.stats_provider = self.stats
 
     def _route(self, key: str) -> tuple[str, Intake | None]:
@@ -220,9 +223,14 @@ class Recorder:
             accepted = intake.accept(payload)
             if accepted is None:
                 return False
-            self.writer.current.write_frame(
-                key, payload, log_time_ns=log_time_ns, frame=accepted.frame
-            )
+            frame = accepted.frame
+            self.writer.current.write_frame(key, payload, log_time_ns=log_time_ns, frame=frame)
+            span = self._spans.get((intake.sensor, intake.stats.name))
+            end = frame.t0_ns + frame.duration_ns
+            if span is None:
+                self._spans[(intake.sensor, intake.stats.name)] = [frame.t0_ns, end]
+            else:
+                span[1] = max(span[1], end)
             return True
         if kind == "status":
             try:
@@ -241,12 +249,18 @@ class Recorder:
             log.error("rejected a message on %s: %s (%d so far)", key, why, self.rejected_keys)
 
     def stats(self) -> dict[str, Any]:
-        """Per-stream counters (``sensor/stream``) and the rejected-key count."""
-        streams = {
-            f"{sensor}/{name}": stats.snapshot().to_dict()
-            for sensor, status in list(self.board.sensors.items())
-            for name, stats in list(status.streams.items())
-        }
+        """Per-stream counters (``sensor/stream``) and the rejected-key count; rate_hz is
+        the stream's rate over the whole recording (samples over the acquisition span), not
+        the status's rate of the last second (0 once the stream has stopped)."""
+        streams: dict[str, Any] = {}
+        for sensor, status in list(self.board.sensors.items()):
+            for name, stats in list(status.streams.items()):
+                counters = stats.snapshot().to_dict()
+                first, end = self._spans.get((sensor, name), (0, 0))
+                span_s = (end - first) / 1e9
+                counters["rate_hz"] = round(counters["samples"] / span_s, 6) if span_s > 0 else 0.0
+                counters["span_s"] = span_s
+                streams[f"{sensor}/{name}"] = counters
         return {"streams": streams, "rejected_messages": self.rejected_keys}
 
 

@@ -40,6 +40,7 @@ from microforce.bus.cli import parser_for
 from microforce.bus.errors import ConfigError, FrameError, OutputError, RecordingError
 from microforce.bus.frame import decode_frame
 from microforce.bus.process import run_main
+from microforce.bus.progress import Progress
 from microforce.record.layout import FRAME_ENCODING, MCAP_MAGIC
 
 log = logging.getLogger("microforce")
@@ -121,6 +122,7 @@ class Salvager:
         self.channel_ids: dict[int, int] = {}
         self.header: Header | None = None
         self._seq: dict[str, int] = {}
+        self.progress: Progress | None = None  # bytes read, if shown
 
     def run(self) -> None:
         source = self.source
@@ -149,6 +151,8 @@ class Salvager:
                 return
             self._record(opcode, body)
             self.report.bytes_salvaged = offset
+            if self.progress is not None:
+                self.progress.set(offset)
 
     def _record(self, opcode: int, body: bytes) -> None:
         stream = ReadDataStream(BytesIO(body))
@@ -284,8 +288,9 @@ def _opcode_name(opcode: int) -> str:
         return f"opcode {opcode:#x}"
 
 
-def recover(source: Path, output: Path) -> Report:
-    """Salvage `source` into `output` (a finished recording); return what was found."""
+def recover(source: Path, output: Path, *, progress: bool = False) -> Report:
+    """Salvage `source` into `output` (a finished recording); return what was found
+    (with `progress`, the bytes read so far are shown on stderr)."""
     if source.resolve() == output.resolve():
         raise ConfigError("-o must differ from the broken file (it is read while writing)")
     report = Report()
@@ -313,7 +318,11 @@ def recover(source: Path, output: Path) -> Report:
                     profile=first.profile if first else "",
                     library=first.library if first else "microforce recover",
                 )
-                salvager.run()
+                with Progress(
+                    "recover", total=report.input_bytes, unit="B", enabled=progress
+                ) as shown:
+                    salvager.progress = shown
+                    salvager.run()
                 writer.add_metadata(
                     RECOVERED_METADATA,
                     {"source": str(source), "report": json.dumps(report.as_dict())},
@@ -360,7 +369,7 @@ def parse_args(argv: list[str] | None) -> RecoverConfig:
 
 
 def run(config: RecoverConfig) -> int:
-    report = recover(config.source, config.output)
+    report = recover(config.source, config.output, progress=True)
     if config.as_json:
         print(json.dumps(report.as_dict()))
     else:

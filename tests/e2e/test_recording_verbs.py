@@ -21,7 +21,7 @@ from microforce import record
 from microforce.bus.localrouter import free_port, port_open
 from microforce.bus.session import ZenohOptions, open_session
 from microforce.bus.watch import StatusWatch
-from microforce.record.reader import read_messages
+from microforce.record.reader import read_messages, read_metadata
 from tests.conftest import Launcher, wait_until
 
 pytestmark = pytest.mark.e2e
@@ -114,6 +114,10 @@ def test_info_counts_equal_the_exported_arrays(session: Session) -> None:
     np.testing.assert_allclose(info["duration_s"], 3.0, rtol=1e-9)
     assert info["sensors"] == ["s1"] and info["run"]["command"][:2] == ["microforce", "record"]
     assert "microforce/s1/status/acquire" in info["status"]
+    # The recorder's own stats: the rate over the file, not the last second's (0 at the end).
+    stats = json.loads(read_metadata(session.whole)["microforce.stats"]["streams"])
+    for name in STREAMS:
+        np.testing.assert_allclose(stats[f"s1/{name}"]["rate_hz"], 25000.0, rtol=1e-6)
 
 
 def test_merge_of_the_rotated_segments_equals_the_whole_recording(session: Session) -> None:
