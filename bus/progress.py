@@ -18,6 +18,7 @@ logged every `LINE_SECS`, and a last one at the end, so a long run in a log is n
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import threading
 import time
@@ -67,7 +68,8 @@ class Progress:
                 desc=what,
                 file=out,
                 mininterval=0.2,
-                dynamic_ncols=True,
+                ncols=_size(out)[0],
+                nrows=_size(out)[1],
                 leave=True,
                 unit_scale=unit in ("B", "samples"),
             )
@@ -80,7 +82,7 @@ class Progress:
         """`n` more units done."""
         self.done += n
         if self._bar is not None:
-            self._bar.update(n)
+            self._bar.update(int(n) if float(n).is_integer() else n)  # "2000/2000", not 2000.0
         elif self.enabled:
             self._maybe_line()
 
@@ -140,6 +142,16 @@ class Progress:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+def _size(out: TextIO) -> tuple[int, int]:
+    """The terminal's columns and rows (80 x 24 where it says 0, as a fresh pseudo-terminal
+    does: tqdm would then draw nothing)."""
+    try:
+        size = os.get_terminal_size(out.fileno())
+    except (OSError, ValueError):
+        return 80, 24
+    return size.columns or 80, size.lines or 24
 
 
 @contextmanager
