@@ -417,6 +417,9 @@ class Replayer:
                 break
             timeline.loops += 1
             position = self.start_ns
+        if not self.stopper.requested and not timeline.stop:
+            # The window is played to its end (the last frame starts before it, ends on it).
+            timeline.position_ns = self.progress.window_ns[1] if self.progress.window_ns else 0
         self.progress.show(timeline, final=True)
 
     def _play(self, messages: Prefetcher, last_poll: float) -> bool:

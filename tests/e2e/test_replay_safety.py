@@ -5,6 +5,7 @@ processes as live ghosts in `status`, and answers a foreign file with one line."
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -20,13 +21,17 @@ from tests.conftest import Launcher, Router, wait_until
 pytestmark = pytest.mark.e2e
 
 
-def write_session(path: Path, *, seconds: float = 2.0) -> None:
+T0_NS = 1_700_000_000_000_000_000
+
+
+def write_session(path: Path, *, seconds: float = 2.0, pace: float = 1.0) -> None:
     """A recording as the recorder writes one: adc frames of the simulated front end, force
-    frames, and the status of the recorded processes."""
-    front = FrontEnd(FrontEndConfig(seed=4), start_ns=1_700_000_000_000_000_000)
+    frames, and the status of the recorded processes. `pace` > 1: acquired faster than real
+    time (``--pace max``), so received in 1/pace of the acquisition time."""
+    front = FrontEnd(FrontEndConfig(seed=4), start_ns=T0_NS)
     with SessionWriter(path) as writer:
         for index, (adc, _truth) in enumerate(front.next_block(int(seconds * 100))):
-            log_ns = adc.t0_ns + 2_000_000
+            log_ns = T0_NS + round((adc.t0_ns - T0_NS) / pace) + 2_000_000
             writer.write_frame(
                 "microforce/s1/adc", encode_frame(adc), log_time_ns=log_ns, frame=adc
             )
@@ -119,3 +124,19 @@ def test_a_foreign_mcap_is_one_line_for_every_command(launcher: Launcher, tmp_pa
         assert result.returncode == 2, (args, result.stderr)
         assert len(lines) == 1 and "error" in lines[0], (args, result.stderr)
         assert "Traceback" not in result.stderr
+
+
+def test_a_fast_paced_recording_replays_on_its_acquisition_timeline(
+    launcher: Launcher, router: Router, tmp_path: Path
+) -> None:
+    source = tmp_path / "max.mcap"
+    write_session(source, seconds=4.0, pace=20.0)  # 4 s of data received in 0.2 s
+    result = launcher.run(
+        "replay", str(source), "--speed", "0", "--start", "1", "--end", "3",
+        "--key-prefix", "fast", "--connect", router.endpoint,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "(4.00 s, 800 frames)" in result.stderr, result.stderr
+    # Exactly the frames acquired in [1, 3) s: 200 of each stream.
+    assert "published 400 messages" in result.stderr, result.stderr
+    assert re.search(r"replay 100.0%: +3.00 s in 1.00..3.00 s", result.stderr), result.stderr
