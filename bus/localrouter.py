@@ -29,25 +29,28 @@ def port_open(port: int, host: str = "127.0.0.1") -> bool:
         return sock.connect_ex((host, port)) == 0
 
 
-def ensure_can_listen(host: str, port: int, *, flag: str) -> None:
-    """ServeError (exit 1, one line naming `flag`) unless a TCP server could listen on
-    host:port now: checked before a server that fails late or obscurely is started."""
-    if port == 0:
-        return
+def ensure_can_listen(host: str, port: int, *, port_flag: str, host_flag: str) -> None:
+    """ServeError (exit 1, one line naming the flag to change) unless a TCP server could
+    listen on host:port now: checked before a server that fails late or obscurely starts."""
     try:
         infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
     except OSError as error:
-        raise ServeError(f"cannot serve on {host}:{port}: {error.strerror or error}") from error
+        raise ServeError(
+            f"cannot serve on {host}:{port}: {error.strerror or error} (check {host_flag})"
+        ) from error
     family, kind, proto, _name, address = infos[0]
     with socket.socket(family, kind, proto) as sock:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as servers bind
         try:
             sock.bind(address)
         except OSError as error:
-            reason = "the port is in use" if error.errno == errno.EADDRINUSE else error.strerror
-            raise ServeError(
-                f"cannot serve on {host}:{port}: {reason} (give another with {flag})"
-            ) from error
+            if error.errno == errno.EADDRINUSE:
+                why = f"the port is in use (give another with {port_flag})"
+            elif error.errno == errno.EADDRNOTAVAIL:
+                why = f"this host has no such address (give another with {host_flag})"
+            else:
+                why = f"{error.strerror} (check {host_flag} and {port_flag})"
+            raise ServeError(f"cannot serve on {host}:{port}: {why}") from error
 
 
 @contextmanager

@@ -223,6 +223,11 @@ def _why_not_open(text: str, config: zenoh.Config, options: ZenohOptions) -> str
     if "address already in use" in lowered or "addrinuse" in lowered:
         where = ", ".join(listen) or "the configured listen endpoint"
         return f"cannot listen on {where}: the port is in use (give another with --listen)"
+    if "cannot assign requested address" in lowered:
+        where = ", ".join(listen) or "the configured listen endpoint"
+        return (
+            f"cannot listen on {where}: this host has no such address (give another with --listen)"
+        )
     if options.mode == "client":
         where = ", ".join(connect) or DEFAULT_ROUTER
         if _uses_security(config, options):

@@ -119,7 +119,12 @@ def start_server(config: FoxgloveConfig, context: Any) -> Any:
 
     from microforce.bus.localrouter import ensure_can_listen
 
-    ensure_can_listen(config.host, config.port, flag="--port, or --port 0 for any free one")
+    ensure_can_listen(
+        config.host,
+        config.port,
+        port_flag="--port, or --port 0 for any free one",
+        host_flag="--host",
+    )
     try:
         return foxglove.start_server(
             name="microforce",

@@ -211,7 +211,12 @@ class RerunOutput:
             from microforce.bus.localrouter import ensure_can_listen
 
             # Checked first: Rerun's server would fail on its own thread, after "serving".
-            ensure_can_listen(sinks.serve_bind, sinks.serve_port, flag="--serve-port")
+            ensure_can_listen(
+                sinks.serve_bind,
+                sinks.serve_port,
+                port_flag="--serve-port",
+                host_flag="--serve-bind",
+            )
             server = rr.GrpcServerSink(
                 sinks.serve_bind,
                 sinks.serve_port,

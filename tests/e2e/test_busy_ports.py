@@ -29,3 +29,19 @@ def test_every_server_names_its_busy_port_and_the_flag(launcher: Launcher) -> No
             assert result.returncode == 1, (args, result.stderr)
             assert "in use" in line and flag in line and str(port) in line, line
             assert "serving" not in result.stderr
+
+
+def test_an_address_not_on_this_host_is_one_line_naming_the_flag(launcher: Launcher) -> None:
+    absent = "192.0.2.1"  # TEST-NET-1: on no host; binding it fails at once, nothing is sent
+    cases = [
+        (("visualize", "--serve", "--serve-bind", absent, "--connect", "tcp/127.0.0.1:1"),
+         "--serve-bind"),
+        (("foxglove", "--host", absent, "--port", "0", "--connect", "tcp/127.0.0.1:1"),
+         "--host"),
+        (("router", "--listen", f"tcp/{absent}:{free_port()}"), "--listen"),
+    ]  # fmt: skip
+    for args, flag in cases:
+        result = launcher.run(*args)
+        [line] = result.stderr.strip().splitlines()
+        assert result.returncode == 1, (args, result.stderr)
+        assert "no such address" in line and flag in line, line
