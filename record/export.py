@@ -46,7 +46,7 @@ from microforce.record.timeline import publish_span
 
 log = logging.getLogger("microforce")
 FORMATS = {".npz": "npz", ".csv": "csv", ".mcap": "foxglove"}
-CSV_BLOCK = 65536
+CSV_BLOCK = 16384
 
 
 @dataclass(frozen=True)
