@@ -25,7 +25,7 @@ from typing import Any
 
 from microforce.bus import keys
 from microforce.bus.cli import parser_for
-from microforce.bus.errors import ConfigError, ServeError
+from microforce.bus.errors import ConfigError, RecordingError, ServeError
 from microforce.bus.intake import Intake
 from microforce.bus.node import Node
 from microforce.bus.process import run_main
@@ -164,8 +164,12 @@ class Bridge:
                 self.channels.json_channel(key).log(payload, log_time=time.time_ns())
             return
         accepted = intake.accept(payload)  # None: rejected, counted and logged
-        if accepted is not None:
+        if accepted is None:
+            return
+        try:
             self.samples_out += self.channels.log_frame(key, accepted.frame)
+        except RecordingError as error:  # its channels are not the ones its schema has
+            intake.stats.reject("channels", str(error))
 
     def _intake(self, key: str) -> Intake | None:
         try:
