@@ -301,6 +301,7 @@ def run(argv: list[str]) -> dict[str, Any]:
         }  # fmt: skip
         baseline_runs: dict[str, tuple[subprocess.Popen[bytes], Path]] = {}
         senders: list[subprocess.Popen[bytes]] = []
+        meter = CpuMeter({})
 
         def start_baseline(name: str) -> subprocess.Popen[bytes]:
             recv_net, send_net = baseline_nets[name]
@@ -362,7 +363,17 @@ def run(argv: list[str]) -> dict[str, Any]:
              "--seed", "1", *acq_net],
             "acquire",
         )  # fmt: skip
-        acquire.wait(timeout=args.secs + 120)
+        meter = CpuMeter({"acquire": acquire, "estimate": est, "router": router,
+                          "receiver": recv, **{f"baseline_{n}_sender": snd for n, snd in
+                                               zip(baseline_nets, senders, strict=False)},
+                          **{f"baseline_{n}_receiver": run[0] for n, run in
+                             baseline_runs.items() if during}})  # fmt: skip
+        started = time.monotonic()
+        while acquire.poll() is None:
+            if time.monotonic() > started + args.secs + 120:
+                raise ConfigError("bench: acquire did not end")
+            meter.sample(time.monotonic() - started)
+            time.sleep(CPU_SAMPLE_SECS)
         deadline = time.monotonic() + 30
         while (recv.poll() is None or adc_recv.poll() is None) and time.monotonic() < deadline:
             time.sleep(0.05)  # each receiver ends by itself at --count
@@ -381,6 +392,13 @@ def run(argv: list[str]) -> dict[str, Any]:
         hosts.teardown()
     if not len(rows):
         raise ConfigError("bench: no force frame was received")
+    cpu = meter.per_event_us(
+        from_secs=args.warmup_secs,
+        events_per_sec={
+            name: 1e3 / (base_interval_ms if name.startswith("baseline") else args.frame_ms)
+            for name in meter.procs
+        },
+    )
     seqs = rows[:, 0]
     steady = rows[seqs >= warm]
     p50, p99, n = _percentiles(steady[:, 1].tolist())
@@ -414,6 +432,10 @@ def run(argv: list[str]) -> dict[str, Any]:
         "goal_p99_ms": 2.0,
         "estimator_behind_max_ms": round(float(np.max(behind_ns)) / 1e6, 4),
         "hops": _hop_figures(steady),
+        # CPU (user + system, all threads) per frame of each process, from /proc, over the
+        # run after the warm-up; the baselines' per message. And the share of a core.
+        "cpu_per_frame_us": {k: v[0] for k, v in cpu.items()},
+        "cpu_cores": {k: v[1] for k, v in cpu.items()},
         "hop_paths": HOP_PATHS[args.topology],
         # The adc frames, received on ops from the router (what a recorder gets): acquire's
         # pacing and one router hop.
@@ -432,6 +454,44 @@ def run(argv: list[str]) -> dict[str, Any]:
         "direct_ratio_p50": round(p50 / dbase_p50, 2),
         "direct_ratio_p99": round(p99 / dbase_p99, 2),
     }
+
+
+CPU_SAMPLE_SECS = 0.25
+TICKS_PER_SEC = os.sysconf("SC_CLK_TCK")
+
+
+class CpuMeter:
+    """CPU time of some processes, sampled from /proc while they run."""
+
+    def __init__(self, procs: dict[str, subprocess.Popen[bytes]]) -> None:
+        self.procs = procs
+        self.samples: dict[str, list[tuple[float, float]]] = {name: [] for name in procs}
+
+    def sample(self, at_secs: float) -> None:
+        for name, proc in self.procs.items():
+            try:
+                fields = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            except (FileNotFoundError, ProcessLookupError, IndexError):
+                continue  # gone
+            # utime, stime: fields 14 and 15 of stat(5), 12 and 13 after the ')'.
+            self.samples[name].append(
+                (at_secs, (int(fields[11]) + int(fields[12])) / TICKS_PER_SEC)
+            )
+
+    def per_event_us(
+        self, *, from_secs: float, events_per_sec: dict[str, float]
+    ) -> dict[str, tuple[float | None, float | None]]:
+        """(CPU µs per event, cores) of each process between `from_secs` and its last sample."""
+        out: dict[str, tuple[float | None, float | None]] = {}
+        for name, points in self.samples.items():
+            kept = [p for p in points if p[0] >= from_secs]
+            if len(kept) < 2 or kept[-1][0] - kept[0][0] < 1.0:
+                out[name] = (None, None)
+                continue
+            secs = kept[-1][0] - kept[0][0]
+            cores = (kept[-1][1] - kept[0][1]) / secs
+            out[name] = (round(cores / events_per_sec[name] * 1e6, 1), round(cores, 3))
+        return out
 
 
 def _force_payload_size(frame_ms: float) -> int:

@@ -25,7 +25,7 @@ from microforce.bus.cli import parser_for
 from microforce.bus.control import ControlCall
 from microforce.bus.errors import ConfigError, MessageError
 from microforce.bus.frame import encode_frame
-from microforce.bus.intake import Intake
+from microforce.bus.intake import Accepted, Intake
 from microforce.bus.model import Model, load_model
 from microforce.bus.node import Node
 from microforce.bus.process import run_main
@@ -33,12 +33,15 @@ from microforce.bus.session import ZenohOptions, add_zenoh_arguments, zenoh_opti
 from microforce.bus.stamps import derived_stamps, source_put_ns
 from microforce.bus.status import SensorStatus
 from microforce.bus.window import Window
+from microforce.estimate import batch
 from microforce.estimate.core import Accumulator, Estimates, SensorEstimator, new_estimator
 from microforce.estimate.kalman import MODES
 
 log = logging.getLogger("microforce")
 PROCESS = "estimate"
 MAX_COMMAND_SAMPLES = 100_000_000
+MAX_BATCH = 64
+"""The most adc samples taken from the inbox at once (only those already there)."""
 
 
 @dataclass(frozen=True)
@@ -253,38 +256,68 @@ class LiveEstimator:
 
     # --- adc -------------------------------------------------------------------------------
     def on_sample(self, sample: zenoh.Sample) -> None:
-        """One adc sample: accepted, filtered, and its derived frames published at once
-        (each put stamped with the adc frame's put, its receipt here and its own put:
-        `bus.stamps`)."""
+        """One adc sample: accepted, filtered, and its derived frames published at once."""
+        self.on_batch([sample])
+
+    def on_batch(self, samples: list[zenoh.Sample]) -> None:
+        """The adc samples that had arrived together (usually one): each accepted by its
+        sensor's intake, each sensor's consecutive frames filtered in one pass
+        (`estimate.batch`), and every derived frame published at once, stamped with its adc
+        frame's put, the receipt here and its own put (`bus.stamps`)."""
         received_ns = time.perf_counter_ns()
         received_wall_ns = time.time_ns()
-        sensor = self._sensor_of(str(sample.key_expr))
-        if sensor is None:
-            self.rejected_keys += 1
-            return
-        one = self.sensor(sensor)
-        accepted = one.intake.accept(sample.payload.to_bytes())
-        if accepted is not None:
-            est = one.estimator
+        taken: dict[str, list[tuple[Accepted, int]]] = {}
+        for sample in samples:
+            sensor = self._sensor_of(str(sample.key_expr))
+            if sensor is None:
+                self.rejected_keys += 1
+                continue
+            accepted = self.sensor(sensor).intake.accept(sample.payload.to_bytes())
+            if accepted is not None:
+                attachment = sample.attachment
+                source_ns = source_put_ns(None if attachment is None else attachment.to_bytes())
+                taken.setdefault(sensor, []).append((accepted, source_ns))
+        for sensor, frames in taken.items():
+            self._filter(self.sensors[sensor], frames, received_ns, received_wall_ns)
+        self.busy_secs += (time.perf_counter_ns() - received_ns) * 1e-9
+
+    def _filter(
+        self,
+        one: _Sensor,
+        frames: list[tuple[Accepted, int]],
+        received_ns: int,
+        received_wall_ns: int,
+    ) -> None:
+        est = one.estimator
+        source = {id(accepted): ns for accepted, ns in frames}
+        for run in batch.runs([accepted for accepted, _ in frames]):
             steady = est.runner.converged  # latency figures leave out the start-up phase
-            result = est.process(accepted)
+            first = run[0]
+            result = est.process(batch.merged(run))
             if result.reset and est.frames > 1:
                 log.warning(
                     "%s: filter restarted at seq %d (%s before)",
-                    sensor,
-                    accepted.frame.seq,
-                    accepted.continuity.link.value,
+                    one.intake.sensor,
+                    first.frame.seq,
+                    first.continuity.link.value,
                 )
-            attachment = sample.attachment
-            source_ns = source_put_ns(None if attachment is None else attachment.to_bytes())
-            self.publish(one, result, source_ns=source_ns, received_ns=received_wall_ns)
-            if steady:
-                frame = accepted.frame
-                self.latency_s.add((time.perf_counter_ns() - received_ns) * 1e-9)
-                self.lag_s.add((time.time_ns() - frame.t0_ns - frame.duration_ns) * 1e-9)
-            if est.has_pending:
-                self.finish_commands(est)
-        self.busy_secs += (time.perf_counter_ns() - received_ns) * 1e-9
+            deflections = batch.split(result.deflection, run)
+            forces = batch.split(result.force, run) if result.force is not None else None
+            for index, accepted in enumerate(run):
+                estimates = Estimates(
+                    deflections[index],
+                    None if forces is None else forces[index],
+                    reset=result.reset and index == 0,
+                )
+                self.publish(
+                    one, estimates, source_ns=source[id(accepted)], received_ns=received_wall_ns
+                )
+                if steady:
+                    frame = accepted.frame
+                    self.latency_s.add((time.perf_counter_ns() - received_ns) * 1e-9)
+                    self.lag_s.add((time.time_ns() - frame.t0_ns - frame.duration_ns) * 1e-9)
+        if est.has_pending:
+            self.finish_commands(est)
 
     def publish(
         self, one: _Sensor, result: Estimates, *, source_ns: int = 0, received_ns: int = 0
@@ -389,8 +422,8 @@ def run_live(config: EstimateConfig) -> int:
             config.mode,
             live.model.name,
         )
-        for sample in inbox:
-            live.on_sample(sample)
+        for samples in inbox.batches(MAX_BATCH):
+            live.on_batch(samples)
         live.refresh_info()
     return 0
 
