@@ -5,12 +5,13 @@ from __future__ import annotations
 import os
 import re
 import signal
+import subprocess
 from pathlib import Path
 
 import pytest
 
 from microforce.record.reader import read_messages
-from tests.conftest import Launcher, wait_until
+from tests.conftest import PYTHON, ROOT, Launcher, wait_until
 
 pytestmark = pytest.mark.e2e
 
@@ -63,3 +64,31 @@ def test_up_direct_topology_links_acquire_and_estimate_and_records_every_frame(
         seqs.setdefault(message.key.rsplit("/", 1)[1], []).append(message.frame().seq)
     for stream in ("adc", "truth", "deflection", "force"):
         assert seqs.get(stream) == list(range(2000)), (stream, len(seqs.get(stream, [])))
+
+
+def test_the_docs_controller_gets_force_frames_straight_from_the_estimator_with_their_hops(
+    launcher: Launcher,
+) -> None:
+    # docs/examples/force_controller.py, linked to the estimator `up --topology direct`
+    # names, handles 200 frames on its main thread and splits each one's latency.
+    up = launcher.start("up", "--topology", "direct", "--no-viz", "--seed", "1",
+                        "--frame-ms", "1")  # fmt: skip
+    found = wait_until(
+        lambda: re.search(r"linked on (tcp/127\.0\.0\.1:\d+)", up.stderr()), 60, "up's endpoint"
+    )
+    example = ROOT / "docs" / "examples" / "force_controller.py"
+    result = subprocess.run(
+        [PYTHON, str(example), "--connect", found[1], "--count", "200", "--timeout-secs", "60"],
+        capture_output=True, text=True, timeout=120, cwd=ROOT,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    header, *rows = result.stdout.splitlines()
+    assert header.split()[:4] == ["seq", "force_mN", "command_V", "beyond_frame_ms"]
+    assert len(rows) == 200
+    seqs = [int(row.split()[0]) for row in rows]
+    assert seqs == list(range(seqs[0], seqs[0] + 200))  # consecutive: nothing lost
+    for row in rows:
+        cells = row.split()
+        assert all(cell != "-" for cell in cells[3:]), row  # every hop split by the stamps
+        assert float(cells[3]) > 0
+    assert up.stop(signal.SIGTERM, timeout_secs=30) == 0, up.stderr()
