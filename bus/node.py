@@ -53,6 +53,8 @@ from microforce.bus.status import StatusBoard, StatusPublisher
 
 log = logging.getLogger("microforce")
 
+JOIN_SECS = 5.0
+"""How long a closing node waits for each of its threads (they end with the session)."""
 TICK_SECS = 0.2
 """The longest a receive loop waits without looking at its timers and a stop request."""
 STATUS_FLUSH_SECS = 2.0
@@ -98,6 +100,7 @@ class Node:
         self._calls: list[ControlCall] = []
         self._published_data = False
         self._ticker: threading.Thread | None = None
+        self._forwarders: list[threading.Thread] = []
         self._closing = threading.Event()
 
     # --- lifecycle -------------------------------------------------------------------------
@@ -144,7 +147,32 @@ class Node:
                 )
         finally:
             self._stack.close()
+            # Every thread of ours that waits in Zenoh ends once the session is closed; they
+            # are joined before the interpreter finalizes (a thread still inside Zenoh then
+            # is killed mid-call, and the process aborts: "FATAL: exception not rethrown").
+            for thread in (self._ticker, *self._forwarders):
+                if thread is not None:
+                    thread.join(timeout=JOIN_SECS)
             self.stopper.restore()
+
+    def forward(
+        self, name: str, receive: Callable[[], Any], deliver: Callable[[Any], None]
+    ) -> None:
+        """A thread that hands each item `receive()` returns to `deliver` (on that thread),
+        until `receive` raises ZError (its channel closed with the session or the query);
+        joined when the node closes."""
+
+        def run() -> None:
+            while True:
+                try:
+                    item = receive()
+                except zenoh.ZError:
+                    return
+                deliver(item)
+
+        thread = threading.Thread(target=run, name=f"{self.process} {name}", daemon=True)
+        self._forwarders.append(thread)
+        thread.start()
 
     @property
     def session(self) -> zenoh.Session:
@@ -188,10 +216,12 @@ class Node:
     def serve(self, key_expr: str, on_query: Callable[[zenoh.Query], None]) -> None:
         """A queryable whose queries `on_query` answers on the main thread."""
 
-        def forward(query: zenoh.Query) -> None:
-            self.post(lambda: on_query(query))
-
-        self.session.declare_queryable(key_expr, zenoh.handlers.Callback(forward))
+        queryable = self.session.declare_queryable(key_expr, zenoh.handlers.FifoChannel(64))
+        self.forward(
+            f"queries {key_expr}",
+            queryable.recv,
+            lambda query: self.post(lambda: on_query(query)),
+        )
 
     def serve_control(self, sensor: str, on_call: Callable[[ControlCall], None]) -> None:
         """Take commands for `sensor` ('*': every sensor) on this process's control key.
@@ -218,10 +248,10 @@ class Node:
         """Query `selector` without waiting; each reply is handed to `on_reply` on the main
         thread as it comes."""
 
-        def forward(reply: zenoh.Reply) -> None:
-            self.post(lambda: on_reply(reply))
-
-        self.session.get(selector, zenoh.handlers.Callback(forward), timeout=timeout_secs)
+        replies = self.session.get(selector, zenoh.handlers.FifoChannel(256), timeout=timeout_secs)
+        self.forward(
+            f"replies {selector}", replies.recv, lambda reply: self.post(lambda: on_reply(reply))
+        )
 
     # --- work on the main thread -----------------------------------------------------------
     def post(self, work: Callable[[], None]) -> None:
@@ -310,7 +340,7 @@ class Inbox:
         a full inbox blocks it, which slows BLOCK publishers), for subscriptions whose
         latency does not matter."""
 
-        def forward(sample: zenoh.Sample) -> None:
+        def hand_over(sample: zenoh.Sample) -> None:
             while not self._closed.is_set():
                 try:
                     self._extra.put(sample, timeout=0.1)
@@ -320,9 +350,9 @@ class Inbox:
             if self._waiting:
                 self.wake()
 
-        self._others.append(
-            self._session.declare_subscriber(key_expr, zenoh.handlers.Callback(forward))
-        )
+        sub = self._session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(self.depth))
+        self._others.append(sub)
+        self._node.forward(f"samples {key_expr}", sub.recv, hand_over)
 
     def wake(self) -> None:
         """End the main thread's wait in ``recv()`` (from another thread; no-op otherwise).
@@ -397,12 +427,13 @@ class Inbox:
             yield self._extra.get_nowait()
 
     def close(self) -> None:
-        """Stop receiving (undeclare the subscriptions); what is still queued is dropped."""
+        """Stop receiving: undeclare the main subscription (the main thread is no longer in
+        its ``recv()``); the forwarded ones end with the session (undeclaring a
+        subscription a thread is waiting on fails). What is still queued is dropped."""
         if self._closed.is_set():
             return
         self._closed.set()
-        for sub in (self._sub, *self._others):
-            try:
-                sub.undeclare()
-            except zenoh.ZError as error:
-                log.warning("undeclaring %s: %s", self.key_expr, error)
+        try:
+            self._sub.undeclare()
+        except zenoh.ZError as error:
+            log.warning("undeclaring %s: %s", self.key_expr, error)

@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -23,6 +24,7 @@ from microforce.bus.errors import MessageError, NoAnswerError
 from microforce.bus.messages import Status
 
 log = logging.getLogger("microforce")
+WAKE_MARK = b"microforce-status-watch-close"
 _T = TypeVar("_T")
 
 
@@ -34,9 +36,22 @@ class StatusWatch:
         self._changed = threading.Condition(self._lock)
         self._latest: dict[tuple[str, str, str, int], Status] = {}
         self.malformed = 0
-        self._sub = session.declare_subscriber(
-            key_expr or keys.status_key("*", "*"), zenoh.handlers.Callback(self._on_sample)
-        )
+        self._session = session
+        self._key_expr = key_expr or keys.status_key("*", "*")
+        self._closed = threading.Event()
+        self._sub = session.declare_subscriber(self._key_expr, zenoh.handlers.FifoChannel(4096))
+        self._thread = threading.Thread(target=self._receive, name="status watch", daemon=True)
+        self._thread.start()
+
+    def _receive(self) -> None:
+        while True:
+            try:
+                sample = self._sub.recv()
+            except zenoh.ZError:  # the session closed
+                return
+            if self._closed.is_set():
+                return
+            self._on_sample(sample)
 
     def __enter__(self) -> StatusWatch:
         return self
@@ -107,7 +122,14 @@ class StatusWatch:
                 self._changed.wait(min(remaining, 0.1))
 
     def close(self) -> None:
-        try:
-            self._sub.undeclare()
-        except zenoh.ZError as error:
-            log.warning("undeclaring the status watch: %s", error)
+        """Stop watching: end the receiving thread (a local put wakes it), then undeclare
+        (undeclaring a subscription a thread waits on fails)."""
+        self._closed.set()
+        with contextlib.suppress(zenoh.ZError):  # a closed session has ended the thread
+            keys.put_wake(self._session, keys.wake_key(self._key_expr), WAKE_MARK)
+        self._thread.join(timeout=5)
+        if not self._thread.is_alive():
+            try:
+                self._sub.undeclare()
+            except zenoh.ZError as error:
+                log.warning("undeclaring the status watch: %s", error)
