@@ -18,9 +18,10 @@ still open, the final status (``finished``, ``stopped`` or ``failed``), a flush 
 tail of the data and that status reach the router), then the session.
 
 `Inbox` is the one receive loop. Its main subscription is received on the process's main
-thread, blocking in the FIFO's ``recv()`` with no thread hop between the network and the
-code that handles a sample (a derived frame is published by the thread that received its
-input). Everything else that must run on the main thread (queries, commands, replies to our
+thread, blocking in the FIFO's ``recv()``: the one hand-over between the network and the
+code that handles a sample is that FIFO, from Zenoh's receiving thread to this one, with no
+queue, timer or poll of ours in between (a derived frame is published by the thread that
+received its input; docs/latency.md measures what each hop costs). Everything else that must run on the main thread (queries, commands, replies to our
 own queries, timers, a stop request) wakes that ``recv()`` with an empty sample put on a key
 of the subscription and marked by its attachment, with ``SESSION_LOCAL`` destination: it
 never leaves this session and is never handed to the loop. A ticker wakes it at least every
