@@ -113,12 +113,7 @@ class Hosts:
             open(self.logs / f"{name}.out", "wb") as out,
             open(self.logs / f"{name}.err", "wb") as err,
         ):
-            # Each in its own session, as `launch` and `up` start them (and systemd, a
-            # cgroup each): under Linux's autogroup scheduling a session shares the CPU
-            # with the machine as one, and one session for all would throttle them together.
-            proc = subprocess.Popen(
-                argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, start_new_session=True
-            )
+            proc = subprocess.Popen(argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL)
         self.procs.append(proc)
         return proc
 
