@@ -7,7 +7,7 @@ No other module spells a key expression: they all call the functions here.
 | microforce/<s>/adc                    | frame v_in_v, v_out_v| reliable, BLOCK, data_high |
 | microforce/<s>/truth                  | frame deflection_m, force_n | reliable, BLOCK     |
 | microforce/<s>/deflection             | frame deflection_m, sigma_m | reliable, BLOCK     |
-| microforce/<s>/force                  | frame force_n, sigma_n      | reliable, BLOCK     |
+| microforce/<s>/force                  | frame force_n, sigma_n      | reliable, BLOCK, data_high |
 | microforce/<s>/status/<process>       | JSON status, ~1 Hz   | reliable, DROP (newest wins)|
 | microforce/<s>/model                  | JSON (queryable)     |                            |
 | microforce/<s>/control/<process>      | queryable: commands  |                            |
@@ -16,6 +16,8 @@ No other module spells a key expression: they all call the functions here.
 | @/*/router                            | the routers' admin space (get) | background priority |
 | @/<zid>/peer                          | a linked peer's admin space (get) | background priority |
 | microforce/_bench/<name>              | benchmark probes     | reliable, BLOCK, data_high |
+
+adc and force are also express (sent at once, never batched: see ADC below).
 
 Sensor ids starting with '_' are reserved: ``microforce/_proc`` holds the liveliness tokens,
 ``_wake`` the inboxes' local wake-ups, ``_bench`` the benchmarks' probes.
@@ -43,9 +45,12 @@ class Stream:
     congestion_control: zenoh.CongestionControl
     priority: zenoh.Priority
     reliability: zenoh.Reliability
+    express: bool = False
 
 
-def _data_stream(name: str, *channels: str, priority: zenoh.Priority) -> Stream:
+def _data_stream(
+    name: str, *channels: str, priority: zenoh.Priority, express: bool = False
+) -> Stream:
     # Loss on these paths matters: BLOCK slows the publisher instead of dropping silently.
     return Stream(
         name,
@@ -53,13 +58,17 @@ def _data_stream(name: str, *channels: str, priority: zenoh.Priority) -> Stream:
         zenoh.CongestionControl.BLOCK,
         priority,
         zenoh.Reliability.RELIABLE,
+        express,
     )
 
 
-ADC = _data_stream("adc", "v_in_v", "v_out_v", priority=zenoh.Priority.DATA_HIGH)
+# The live path's two streams are express: sent at once, never held back to be batched with
+# what follows (on a loaded machine Zenoh batches when its sending thread runs late; the
+# direct topology's force p99 was 11-15 ms with it, 19-26 ms without: docs/latency.md).
+ADC = _data_stream("adc", "v_in_v", "v_out_v", priority=zenoh.Priority.DATA_HIGH, express=True)
 TRUTH = _data_stream("truth", "deflection_m", "force_n", priority=zenoh.Priority.DATA)
 DEFLECTION = _data_stream("deflection", "deflection_m", "sigma_m", priority=zenoh.Priority.DATA)
-FORCE = _data_stream("force", "force_n", "sigma_n", priority=zenoh.Priority.DATA_HIGH)
+FORCE = _data_stream("force", "force_n", "sigma_n", priority=zenoh.Priority.DATA_HIGH, express=True)
 
 STREAMS: dict[str, Stream] = {s.name: s for s in (ADC, TRUTH, DEFLECTION, FORCE)}
 
@@ -253,4 +262,5 @@ def declare_stream_publisher(
         congestion_control=stream.congestion_control,
         priority=stream.priority,
         reliability=stream.reliability,
+        express=stream.express,
     )

@@ -21,10 +21,11 @@ tail of the data and that status reach the router), then the session.
 thread, blocking in the FIFO's ``recv()``: the one hand-over between the network and the
 code that handles a sample is that FIFO, from Zenoh's receiving thread to this one, with no
 queue, timer or poll of ours in between (a derived frame is published by the thread that
-received its input; docs/latency.md measures what each hop costs). Everything else that must run on the main thread (queries, commands, replies to our
-own queries, timers, a stop request) wakes that ``recv()`` with an empty sample put on a key
-of the subscription and marked by its attachment, with ``SESSION_LOCAL`` destination: it
-never leaves this session and is never handed to the loop. A ticker wakes it at least every
+received its input; docs/latency.md measures what each hop costs). Everything else that
+must run on the main thread (queries, commands, replies to our own queries, timers, a stop
+request) wakes that ``recv()`` with an empty sample put on a key of the subscription and
+marked by its attachment, with ``SESSION_LOCAL`` destination: it never leaves this session
+and is never handed to the loop. A ticker wakes it at least every
 `TICK_SECS`, so every wait is bounded and Ctrl-C is honoured, without spinning. A stop ends
 the iteration after the samples already received have been handed over: nothing received is
 dropped by a stop.
