@@ -193,7 +193,7 @@ def parse_args(argv: list[str] | None) -> AcquireConfig:
 def run(config: AcquireConfig) -> int:
     fe_config = config.front_end
     with Node("acquire", config.zenoh, sensors=[fe_config.sensor]) as node:
-        adc_pub = node.publisher(fe_config.sensor, keys.ADC)
+        adc_pub = node.publisher(fe_config.sensor, keys.ADC, express=True)  # the live path
         truth_pub = node.publisher(fe_config.sensor, keys.TRUTH)
         sensor = node.board.sensor(fe_config.sensor)
         adc_stats = sensor.stream("adc", "out")

@@ -17,7 +17,8 @@ No other module spells a key expression: they all call the functions here.
 | @/<zid>/peer                          | a linked peer's admin space (get) | background priority |
 | microforce/_bench/<name>              | benchmark probes     | reliable, BLOCK, data_high |
 
-adc and force are also express (sent at once, never batched: see ADC below).
+A publisher on the live path of one sensor (acquire's adc, the estimator's force for one
+sensor) is also express (`declare_stream_publisher(..., express=True)`): see there.
 
 Sensor ids starting with '_' are reserved: ``microforce/_proc`` holds the liveliness tokens,
 ``_wake`` the inboxes' local wake-ups, ``_bench`` the benchmarks' probes.
@@ -45,12 +46,9 @@ class Stream:
     congestion_control: zenoh.CongestionControl
     priority: zenoh.Priority
     reliability: zenoh.Reliability
-    express: bool = False
 
 
-def _data_stream(
-    name: str, *channels: str, priority: zenoh.Priority, express: bool = False
-) -> Stream:
+def _data_stream(name: str, *channels: str, priority: zenoh.Priority) -> Stream:
     # Loss on these paths matters: BLOCK slows the publisher instead of dropping silently.
     return Stream(
         name,
@@ -58,17 +56,13 @@ def _data_stream(
         zenoh.CongestionControl.BLOCK,
         priority,
         zenoh.Reliability.RELIABLE,
-        express,
     )
 
 
-# The live path's two streams are express: sent at once, never held back to be batched with
-# what follows (on a loaded machine Zenoh batches when its sending thread runs late; the
-# direct topology's force p99 was 11-15 ms with it, 19-26 ms without: docs/latency.md).
-ADC = _data_stream("adc", "v_in_v", "v_out_v", priority=zenoh.Priority.DATA_HIGH, express=True)
+ADC = _data_stream("adc", "v_in_v", "v_out_v", priority=zenoh.Priority.DATA_HIGH)
 TRUTH = _data_stream("truth", "deflection_m", "force_n", priority=zenoh.Priority.DATA)
 DEFLECTION = _data_stream("deflection", "deflection_m", "sigma_m", priority=zenoh.Priority.DATA)
-FORCE = _data_stream("force", "force_n", "sigma_n", priority=zenoh.Priority.DATA_HIGH, express=True)
+FORCE = _data_stream("force", "force_n", "sigma_n", priority=zenoh.Priority.DATA_HIGH)
 
 STREAMS: dict[str, Stream] = {s.name: s for s in (ADC, TRUTH, DEFLECTION, FORCE)}
 
@@ -251,9 +245,21 @@ def _token(text: str) -> str:
 
 
 def declare_stream_publisher(
-    session: zenoh.Session, sensor: str, stream: Stream, *, key_prefix: str = ""
+    session: zenoh.Session,
+    sensor: str,
+    stream: Stream,
+    *,
+    key_prefix: str = "",
+    express: bool = False,
 ) -> zenoh.Publisher:
-    """A publisher for one stream of one sensor, with the stream's QoS and encoding."""
+    """A publisher for one stream of one sensor, with the stream's QoS and encoding.
+
+    `express`: each put is sent at once, never held back to be batched with what follows.
+    On a loaded machine Zenoh batches when its sending thread runs late: the direct
+    topology's force p99 was 11-15 ms with acquire's adc and the estimator's force express,
+    19-26 ms without (docs/latency.md). But a publisher of many streams loses throughput
+    (`bench recorder`, 400 streams: 2.0 M samples/s express, 3.5 M batched), so only the
+    live path of one sensor asks for it."""
     from microforce.bus.frame import ENCODING
 
     return session.declare_publisher(
@@ -262,5 +268,5 @@ def declare_stream_publisher(
         congestion_control=stream.congestion_control,
         priority=stream.priority,
         reliability=stream.reliability,
-        express=stream.express,
+        express=express,
     )

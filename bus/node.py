@@ -193,13 +193,16 @@ class Node:
 
     # --- declarations ----------------------------------------------------------------------
     def publisher(
-        self, sensor: str, stream: keys.Stream, *, key_prefix: str = ""
+        self, sensor: str, stream: keys.Stream, *, key_prefix: str = "", express: bool = False
     ) -> zenoh.Publisher:
-        """A data publisher with the stream's QoS; the node flushes its tail at close.
-        (Never undeclared before the session closes: the undeclaration would overtake frames
-        still queued for a slow subscriber, and the router would drop them.)"""
+        """A data publisher with the stream's QoS (`express`: the live path of one sensor,
+        see `keys.declare_stream_publisher`); the node flushes its tail at close. (Never
+        undeclared before the session closes: the undeclaration would overtake frames still
+        queued for a slow subscriber, and the router would drop them.)"""
         self._published_data = True
-        return keys.declare_stream_publisher(self.session, sensor, stream, key_prefix=key_prefix)
+        return keys.declare_stream_publisher(
+            self.session, sensor, stream, key_prefix=key_prefix, express=express
+        )
 
     def declared_data(self) -> None:
         """This node publishes data through publishers of its own making: flush it at close."""

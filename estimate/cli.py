@@ -205,7 +205,12 @@ class LiveEstimator:
                 intake=est.intake(status.stream("adc", "in")),
                 estimator=est,
                 deflection=self.node.publisher(sensor, keys.DEFLECTION),
-                force=self.node.publisher(sensor, keys.FORCE) if force else None,
+                # One sensor: a control loop's, express; '*' (a fleet): throughput first.
+                force=(
+                    self.node.publisher(sensor, keys.FORCE, express=self.config.sensor != "*")
+                    if force
+                    else None
+                ),
                 status=status,
             )
             status.stream("deflection", "out")
