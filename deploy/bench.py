@@ -65,6 +65,8 @@ TOPOLOGIES = ("router", "direct")
 HOPS = ("pacing", "to_estimator", "estimator", "to_consumer")
 MISSING = -(1 << 62)  # a hop the receiver could not split (a frame without stamps)
 BASELINE_MIN_INTERVAL_MS = 1.0
+READY_SECS = 60.0
+"""How long a helper may take to start (and link) on a loaded machine."""
 
 
 class Hosts:
@@ -313,7 +315,7 @@ def run(argv: list[str]) -> dict[str, Any]:
                  str(n_base), "--secs", str(args.secs + 120), *recv_net],
                 f"baseline-{name}-receive",
             )  # fmt: skip
-            hosts.wait_for(f"baseline-{name}-receive", "ready", recv, 20)
+            hosts.wait_for(f"baseline-{name}-receive", "ready", recv, READY_SECS)
             baseline_runs[name] = (recv, out)
             return hosts.start(
                 "daq",
@@ -344,7 +346,7 @@ def run(argv: list[str]) -> dict[str, Any]:
              str(n_frames), *recv_net],
             "pipeline-receive",
         )  # fmt: skip
-        hosts.wait_for("pipeline-receive", "ready", recv, 20)
+        hosts.wait_for("pipeline-receive", "ready", recv, READY_SECS)
         adc_out = hosts.logs / "adc.txt"
         adc_recv = hosts.start(
             "ops",
@@ -353,7 +355,7 @@ def run(argv: list[str]) -> dict[str, Any]:
              str(n_frames), *connect],
             "adc-receive",
         )  # fmt: skip
-        hosts.wait_for("adc-receive", "ready", adc_recv, 20)
+        hosts.wait_for("adc-receive", "ready", adc_recv, READY_SECS)
         _wait_status(hosts, netns, connect, "estimate")
         if during:
             senders = [start_baseline(name) for name in baseline_nets]
@@ -559,7 +561,7 @@ def _helper(argv: list[str]) -> int:
         if args.mode == "peer" and args.connect:
             # A controller linked to the estimator: ready once the link is up, so that its
             # subscription is known there before the first frame.
-            deadline = time.monotonic() + 20
+            deadline = time.monotonic() + READY_SECS - 10
             while not list(session.info.peers_zid()) and time.monotonic() < deadline:
                 time.sleep(0.02)
         sub = session.declare_subscriber(args.key, zenoh.handlers.FifoChannel(65536))
