@@ -308,10 +308,18 @@ class Node:
             inbox.wake()
 
     def _tick(self) -> None:
+        signalled = None  # the due time the main thread was last woken for
         while not self._closing.is_set():
-            wait = min(TICK_SECS, max(0.0, self._next_due - time.monotonic()))
-            if self._closing.wait(wait):
+            due = self._next_due
+            # A due time already signalled is the main thread's to run (it may be busy, or
+            # not scheduled yet): wake it again only a tick later. Waking it at once, again
+            # and again, spun this thread, filled the inbox with wake-ups and held the GIL
+            # from the main thread for whole switch intervals (5 ms late adc frames).
+            wait = TICK_SECS if due == signalled else max(0.0, due - time.monotonic())
+            if self._closing.wait(min(TICK_SECS, wait)):
                 return
+            if time.monotonic() >= self._next_due:
+                signalled = self._next_due
             for inbox in self._inboxes:
                 inbox.wake()
 
