@@ -21,6 +21,7 @@ from microforce.bus.errors import (
 from microforce.bus.frame import (
     ENCODING,
     FLAG_CLIPPED,
+    FLAG_FORCE_STEP,
     FLAG_REPLAYED,
     Frame,
     decode_frame,
@@ -30,6 +31,7 @@ from microforce.bus.frame import (
 __all__ = [
     "ENCODING",
     "FLAG_CLIPPED",
+    "FLAG_FORCE_STEP",
     "FLAG_REPLAYED",
     "ConfigError",
     "Frame",

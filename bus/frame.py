@@ -51,6 +51,10 @@ FLAG_CLIPPED = 0x0001
 """At least one sample of this frame sat on an ADC rail: the values there are not the signal."""
 FLAG_REPLAYED = 0x0002
 """The frame was republished from a recording, not acquired live."""
+FLAG_FORCE_STEP = 0x0004
+"""A force frame: the estimator detected a step of the tip force whose onset lies in this
+frame (or, when the frame holding the onset had already been published, before it: this is
+the first force frame published after the detection)."""
 
 NAME_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
 SENSOR_PATTERN = re.compile(r"[A-Za-z0-9-][A-Za-z0-9_-]{0,63}")

@@ -171,6 +171,8 @@ class Intake:
         self.reject_clipped = reject_clipped
         self.require_finite = require_finite
         self.tracker = ContinuityTracker()
+        self.rejection: tuple[str, str] | None = None
+        """(reason, detail) of the last frame rejected (for a caller that reports it)."""
 
     def accept(self, payload: bytes | bytearray | memoryview) -> Accepted | None:
         """Decode and accept one payload; None if it was rejected (counted and logged)."""
@@ -178,20 +180,21 @@ class Intake:
             frame = decode_frame(payload)
         except FrameError as error:
             self.stats.reject("malformed", str(error))
+            self.rejection = ("malformed", str(error))
             return None
         return self.accept_frame(frame)
 
     def accept_frame(self, frame: Frame) -> Accepted | None:
         """Accept an already decoded frame (offline readers); None if it was rejected."""
         if frame.sensor != self.sensor:
-            self.stats.reject(
-                "sensor",
-                f"seq {frame.seq}: a frame of sensor {frame.sensor!r} on {self.sensor}'s key",
-            )
+            detail = f"seq {frame.seq}: a frame of sensor {frame.sensor!r} on {self.sensor}'s key"
+            self.stats.reject("sensor", detail)
+            self.rejection = ("sensor", detail)
             return None
         problem = self.problem(frame)
         if problem is not None:
             reason, detail = problem
+            self.rejection = (reason, f"seq {frame.seq}: {detail}")
             self.stats.reject(reason, f"seq {frame.seq}: {detail}")
             self.stats.skip(frame.seq)
             self.tracker.skip(frame)

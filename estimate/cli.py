@@ -26,8 +26,8 @@ import zenoh
 
 from microforce.bus import keys
 from microforce.bus.cli import parser_for
-from microforce.bus.errors import ConfigError, FrameError
-from microforce.bus.frame import decode_frame, encode_frame
+from microforce.bus.errors import ConfigError
+from microforce.bus.frame import encode_frame
 from microforce.bus.model import Model, load_model
 from microforce.bus.process import Stopper, liveliness_token, run_main
 from microforce.bus.session import (
@@ -38,12 +38,15 @@ from microforce.bus.session import (
     zenoh_options_from_args,
 )
 from microforce.bus.status import SensorStatus, StatusBoard, StatusPublisher
+from microforce.estimate.adapt import AdaptSettings
 from microforce.estimate.core import Estimates, SensorEstimator, new_estimator
-from microforce.estimate.kalman import MODES
+from microforce.estimate.design import MODES
+from microforce.estimate.pipeline import DEFAULT_FORCE_MODEL, FORCE_MODELS
 
 log = logging.getLogger("microforce")
 PROCESS = "estimate"
 MAX_COMMAND_SAMPLES = 100_000_000
+MAX_LAG_MS = 1000.0
 LATENCY_WINDOW = 10_000
 WAKE_INTERVAL_SECS = 0.2
 WAKE_SENSOR = "estimate-wakeup"  # '*' mode: a sensor id for the local wake-up key
@@ -62,6 +65,10 @@ class EstimateConfig:
     input_path: Path | None = None
     output_path: Path | None = None
     block: int = 50
+    lag_ms: float = 0.0
+    force_model: str | None = None  # None: the default (DEFAULT_FORCE_MODEL) in force mode
+    adapt: AdaptSettings | None = None
+    as_json: bool = False
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
     status_interval_secs: float = 1.0
 
@@ -81,10 +88,44 @@ class EstimateConfig:
             raise ConfigError("--output must differ from --input")
         if not 1 <= self.block <= 4096:
             raise ConfigError("--block must be 1..4096 samples")
+        if not (math.isfinite(self.lag_ms) and 0 <= self.lag_ms <= MAX_LAG_MS):
+            raise ConfigError(f"--lag-ms must be 0..{MAX_LAG_MS:g} ms, got {self.lag_ms!r}")
+        if self.force_model is not None:
+            if self.force_model not in FORCE_MODELS:
+                raise ConfigError(
+                    f"--force-model must be one of {', '.join(FORCE_MODELS)}, "
+                    f"got {self.force_model!r}"
+                )
+            if self.mode != "force":
+                raise ConfigError("--force-model needs force mode (--estimator-mode force)")
+        if self.smoother:
+            if self.lag_ms:
+                raise ConfigError("--smoother uses the whole recording: drop --lag-ms")
+            if self.force_model not in (None, "random-walk"):
+                raise ConfigError(
+                    "--smoother smooths the random-walk (or deflection) filter: "
+                    "drop --force-model or use --force-model random-walk"
+                )
+            if self.adapt is not None:
+                raise ConfigError("--smoother and --adapt do not go together")
+        if self.as_json and self.input_path is None:
+            raise ConfigError("--json is offline only: it needs --input and --output")
 
     @property
     def offline(self) -> bool:
         return self.input_path is not None
+
+    @property
+    def effective_force_model(self) -> str:
+        """The force model in use (force mode): the one asked for, else the default; with
+        --smoother, the random-walk filter it smooths."""
+        if self.smoother:
+            return "random-walk"
+        return self.force_model or DEFAULT_FORCE_MODEL
+
+    def lag_samples(self, period_s: float) -> int:
+        """--lag-ms in samples of the model's period (rounded)."""
+        return round(self.lag_ms * 1e-3 / period_s)
 
 
 def parse_args(argv: list[str] | None) -> EstimateConfig:
@@ -130,6 +171,47 @@ def parse_args(argv: list[str] | None) -> EstimateConfig:
     parser.add_argument(
         "--block", type=int, default=50, help="steady-state sub-block length, samples"
     )
+    parser.add_argument(
+        "--lag-ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="fixed-lag smoothing: each sample's estimate uses the samples up to MS ms after "
+        "it (its frame is published once they have arrived); 0 = causal (default)",
+    )
+    parser.add_argument(
+        "--force-model",
+        choices=FORCE_MODELS,
+        default=None,
+        help=f"force mode's model of the tip force (default {DEFAULT_FORCE_MODEL}: a mixture "
+        "of a step detector and smooth models; piecewise: constant with detected steps; "
+        "random-walk: the classic one, fastest; smooth: an integrated random walk)",
+    )
+    parser.add_argument(
+        "--adapt",
+        action="store_true",
+        help="re-identify the plant (ARMAX) and the measurement noise from the data, when "
+        "the input excites it, and swap the new model in without a reset",
+    )
+    parser.add_argument(
+        "--adapt-window",
+        type=float,
+        default=AdaptSettings.window_s,
+        metavar="SECS",
+        help=f"--adapt: seconds of data per fit (default {AdaptSettings.window_s:g})",
+    )
+    parser.add_argument(
+        "--adapt-every",
+        type=float,
+        default=AdaptSettings.period_s,
+        metavar="SECS",
+        help=f"--adapt: seconds between fits (default {AdaptSettings.period_s:g})",
+    )
+    parser.add_argument(
+        "--json",
+        action="store_true",
+        help="offline: print one JSON object (per sensor: model_check, force_steps, ...)",
+    )
     add_zenoh_arguments(parser)
     args = parser.parse_args(_estimator_mode_synonym(argv))
     if args.model is not None:
@@ -143,6 +225,10 @@ def parse_args(argv: list[str] | None) -> EstimateConfig:
         input_path=args.input,
         output_path=args.output,
         block=args.block,
+        lag_ms=args.lag_ms,
+        force_model=args.force_model,
+        adapt=AdaptSettings(args.adapt_window, args.adapt_every) if args.adapt else None,
+        as_json=args.json,
         zenoh=zenoh_options_from_args(args),
     )
 
@@ -260,12 +346,17 @@ class LiveEstimator:
     def estimator(self, sensor: str) -> SensorEstimator:
         found = self.estimators.get(sensor)
         if found is None:
+            config = self.config
             found = new_estimator(
                 sensor,
                 self.model,
-                self.config.mode,
-                random_walk_n2_per_sample=self.config.random_walk_n2_per_sample,
-                block=self.config.block,
+                config.mode,
+                random_walk_n2_per_sample=config.random_walk_n2_per_sample,
+                block=config.block,
+                lag_samples=config.lag_samples(self.model.period_s),
+                force_model=config.effective_force_model,
+                stats=self.status(sensor).streams["adc"],
+                adapt=config.adapt,
             )
             self.estimators[sensor] = found
             defl = keys.declare_stream_publisher(self.session, sensor, keys.DEFLECTION)
@@ -275,7 +366,6 @@ class LiveEstimator:
                 else None
             )
             self.publishers[sensor] = (defl, force)
-            self.status(sensor)
             log.info(
                 "sensor %s: %s mode, model %s, start-up %d samples time-varying",
                 sensor,
@@ -330,33 +420,29 @@ class LiveEstimator:
             log.error("rejected a sample on %s: %s", key, error)
             return
         est = self.estimator(sensor)
-        stats = self.board.sensor(sensor).streams["adc"]
-        try:
-            frame = decode_frame(payload)
-        except FrameError as error:
-            stats.reject("malformed", str(error))
-            est.invalidate()
-            return
-        stats.observe(frame.seq, frame.n_samples)
-        if frame.sensor != sensor:
-            stats.reject("sensor", f"seq {frame.seq}: frame of sensor {frame.sensor!r} on {key}")
-            est.invalidate()
-            return
-        steady = est.runner.converged  # latency figures leave out the start-up phase
-        result = est.process(frame)
-        if not isinstance(result, Estimates):
-            stats.reject(result.reason, result.detail)
+        steady = est.converged  # latency figures leave out the start-up phase
+        result = est.accept(payload)  # decoded, checked, placed and counted by its intake
+        if result is None:
             return
         if result.reset and est.frames > 1:
             log.warning(
-                "%s: filter reset at seq %d (gap or rejected frame before)", sensor, frame.seq
+                "%s: filter restarted (a long gap, a restarted stream or a clock step)", sensor
             )
-        self.publish(sensor, result)
-        if steady:
+        for estimates in result.estimates:
+            self.publish(sensor, estimates)
+        if steady and result.estimates:
+            last = result.estimates[-1].deflection
             self.latency.add((time.perf_counter_ns() - received_ns) * 1e-9)
-            self.lag.add((time.time_ns() - frame.t0_ns - frame.duration_ns) * 1e-9)
+            self.lag.add((time.time_ns() - last.t0_ns - last.duration_ns) * 1e-9)
         if est.has_pending:
             self.finish_commands(est)
+
+    def flush_estimators(self) -> None:
+        """Publish what every estimator still holds (a lag's last frames) and stop them."""
+        for sensor, est in self.estimators.items():
+            for estimates in est.flush().estimates:
+                self.publish(sensor, estimates)
+            est.close()
 
     def publish(self, sensor: str, result: Estimates) -> None:
         defl_pub, force_pub = self.publishers[sensor]
@@ -552,6 +638,7 @@ def run_live(config: EstimateConfig) -> int:
                 # session.close() back (the receiving task blocks on it).
                 adc.undeclare()
                 board.state = "stopped"
+                live.flush_estimators()
                 live.cancel_all()
                 live.refresh_info()
                 if live.published_frames:
@@ -568,14 +655,19 @@ def run(config: EstimateConfig) -> int:
 
         assert config.input_path is not None and config.output_path is not None
         model: Model | None = load_model(config.model_path) if config.model_path else None
-        reestimate(
+        summary = reestimate(
             config.input_path,
             config.output_path,
             model=model,
             mode=config.mode,
             smoother=config.smoother,
             random_walk_n2_per_sample=config.random_walk_n2_per_sample,
+            force_model=config.effective_force_model,
+            lag_ms=config.lag_ms,
+            adapt=config.adapt,
         )
+        if config.as_json:
+            print(json.dumps({"sensors": summary.sensors}, allow_nan=False))
         return 0
     return run_live(config)
 

@@ -1,27 +1,28 @@
 """The estimator's pure core: adc frames in, deflection and force frames out, per sensor.
 
-No Zenoh here: `SensorEstimator.process(frame)` validates one adc frame, runs the filter over
-it and returns the derived frames (or the reason it was rejected), so it is tested with plain
-lists of frames. The live shell (estimate/cli.py) and the offline re-estimation
-(estimate/recording.py) both use it.
+No Zenoh here: `SensorEstimator.process(frame)` takes one adc frame through the sensor's
+`bus.intake.Intake` (the one set of checks and the one continuity rule every consumer uses),
+feeds its samples to the sensor's `Pipeline` (estimate/pipeline.py) and returns a `Batch`:
+the derived frames of every adc frame whose estimates are now complete (with a fixed lag of
+L samples, an adc frame's derived frames come out once the L samples after its last one have
+arrived: with frames of N samples, after ⌈L/N⌉ more frames), or the reason it was rejected.
+The live shell (estimate/cli.py) and the offline re-estimation (estimate/recording.py) both
+use it, so they agree exactly.
 
-Continuity (documented in docs/estimator.md): the filter state is carried from one frame to
-the next only when the new frame is the very next one, by seq and by time. After a seq gap,
-a seq going back, a time jump or a rejected frame, the next accepted frame *resets* the
-filter: it restarts from the plant's equilibrium under that frame's first input, with the
-start-up prior P0 and the time-varying gains. The inputs during the missing samples are
-unknown, so propagating across them would be a guess; a reset is honest and its σ says so.
-
-Rejected (counted by reason, logged, and the process goes on): ``channels`` (no v_in_v /
-v_out_v), ``clipped`` (FLAG_CLIPPED: a sample sat on an ADC rail, the values there are not
-the signal), ``period`` (sample period does not match the model), ``non_finite`` (NaN or
-inf samples). The shell adds ``malformed`` (undecodable payload) and ``sensor`` (the frame's
-sensor differs from its key's).
+Continuity (docs/estimator.md): by seq, with t0 jitter below half a frame tolerated
+(`bus.intake.Continuity`). A gap (frames lost, or rejected: ``channels``, ``clipped``,
+``period``, ``non_finite``, ``time``) of up to `pipeline.MAX_BRIDGE_S` is *bridged*: what is
+held is released with the look-ahead there is, then the state is predicted through the
+missing samples (the input held at its last value, its recent variance added to the process
+noise) and the filter carries on, time-varying from the covariance that left, so its σ
+shows the gap. A longer gap, a seq going back (the publisher restarted) or a clock step
+restarts the filter from the prior.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
@@ -29,13 +30,17 @@ import numpy as np
 import numpy.typing as npt
 
 from microforce.bus import keys
-from microforce.bus.frame import FLAG_CLIPPED, Frame
+from microforce.bus.frame import FLAG_FORCE_STEP, Frame
+from microforce.bus.intake import Continuity, Intake, Link
 from microforce.bus.model import Model
-from microforce.estimate.kalman import Design, KalmanRunner, design
+from microforce.bus.status import StreamStats
+from microforce.estimate.adapt import Adapter, AdaptSettings
+from microforce.estimate.design import Design, innovation_terms
+from microforce.estimate.pipeline import Pipeline, Released, Settings
 
 FloatArray = npt.NDArray[np.float64]
 PERIOD_TOL_NS = 0.5
-_add = np.add.reduce
+ADC_CHANNELS = ("v_in_v", "v_out_v")
 
 
 @dataclass(frozen=True)
@@ -52,7 +57,16 @@ class Estimates:
 
     deflection: Frame
     force: Frame | None
+
+
+@dataclass(frozen=True)
+class Batch:
+    """What one accepted adc frame released: the derived frames now complete (oldest
+    first, possibly none with a lag), and how the frame followed the previous one."""
+
+    estimates: tuple[Estimates, ...]
     reset: bool  # the filter was (re)started at this frame
+    bridged_samples: int = 0  # a gap of this many samples was bridged just before it
 
 
 @dataclass
@@ -78,114 +92,222 @@ class Accumulator:
 
 
 @dataclass
+class _Queued:
+    frame: Frame
+    start: int  # the pipeline's index of its first sample
+
+
+@dataclass
 class SensorEstimator:
-    """The estimator of one sensor: its design, filter state, offsets and counters."""
+    """The estimator of one sensor: its intake, pipeline, pending frames, offset, commands."""
 
     sensor: str
-    design: Design
-    block: int = 50
-    resets: int = 0
+    model_in: Model
+    settings: Settings = field(default_factory=Settings)
+    stats: StreamStats | None = None
+    adapt: AdaptSettings | None = None
+    adapt_in_line: bool = False  # offline: fits run where they are due (reproducible)
     frames: int = 0
-    runner: KalmanRunner = field(init=False)
+    pipeline: Pipeline = field(init=False)
+    intake: Intake = field(init=False)
     offset_n: float = field(init=False)
-    _period_ns: float = field(default=0.0, init=False)
-    _period_tol_ns: float = field(default=0.0, init=False)
-    _last_seq: int | None = field(default=None, init=False)
-    _next_t0_ns: int | None = field(default=None, init=False)
+    _queue: deque[_Queued] = field(default_factory=deque, init=False)
+    _values: FloatArray = field(init=False)
+    _sigmas: FloatArray = field(init=False)
+    _buffer_start: int = field(default=0, init=False)
+    _step_onsets: list[int] = field(default_factory=list, init=False)
     _pending: list[Accumulator] = field(default_factory=list, init=False)
+    _last_u: FloatArray | None = field(default=None, init=False)
+    adapter: Adapter | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         keys.check_sensor(self.sensor)
-        self._period_ns = self.design.model.period_s * 1e9
-        self._period_tol_ns = max(PERIOD_TOL_NS, 1e-6 * self._period_ns)
-        self.runner = KalmanRunner(self.design, block=self.block)
-        self.offset_n = self.design.model.offset_n
+        self.pipeline = Pipeline(self.model_in, self.settings, label=self.sensor)
+        stats = self.stats or StreamStats("adc", "in", sensor=self.sensor)
+        self.intake = Intake(
+            stats,
+            sensor=self.sensor,
+            require=ADC_CHANNELS,
+            period_ns=self.model_in.period_s * 1e9,
+            period_tol_ns=PERIOD_TOL_NS,
+            reject_clipped=True,
+            require_finite=True,
+        )
+        self.offset_n = self.model_in.offset_n
+        if self.adapt is not None:
+            self.adapter = Adapter(self.adapt, rate_hz=self.model_in.rate_hz, label=self.sensor)
+        q = self.pipeline.q
+        self._values = np.zeros((0, q))
+        self._sigmas = np.zeros((0, q))
+
+    @property
+    def design(self) -> Design:
+        """The primary filter's design (its model, R, mode)."""
+        return self.pipeline.primary_design
 
     @property
     def mode(self) -> str:
         return self.design.mode
 
+    @property
+    def resets(self) -> int:
+        return self.pipeline.resets
+
+    @property
+    def converged(self) -> bool:
+        return self.pipeline.converged
+
     def model(self) -> Model:
-        """The model in use: the design's, with the current force offset and R."""
-        return self.design.model.with_values(offset_n=self.offset_n)
+        """The model in use: the pipeline's, with the current force offset and R."""
+        return self.pipeline.model.with_values(offset_n=self.offset_n)
 
     # --- the data path ---------------------------------------------------------------------
-    def check(self, frame: Frame) -> Rejection | None:
-        """Why `frame` cannot be filtered, or None if it can."""
-        channels = frame.channels
-        if "v_in_v" not in channels or "v_out_v" not in channels:
-            missing = [c for c in ("v_in_v", "v_out_v") if c not in channels]
-            return Rejection(
-                "channels",
-                f"seq {frame.seq}: no {' or '.join(missing)} channel "
-                f"(has {', '.join(frame.channels)})",
-            )
-        if frame.flags & FLAG_CLIPPED:
-            return Rejection(
-                "clipped",
-                f"seq {frame.seq}: FLAG_CLIPPED: an ADC input sat on a rail; not filtered",
-            )
-        expected_ns = self._period_ns
-        if abs(frame.period_ns - expected_ns) > self._period_tol_ns:
-            return Rejection(
-                "period",
-                f"seq {frame.seq}: sample period {frame.period_ns} ns does not match the "
-                f"model's {expected_ns:g} ns ({self.design.model.name})",
-            )
-        v_in, v_out = channels["v_in_v"], channels["v_out_v"]
-        # A sum is finite when every sample is (or it overflowed: then look closer).
-        if not math.isfinite(float(_add(v_in)) + float(_add(v_out))):
-            for name, values in (("v_in_v", v_in), ("v_out_v", v_out)):
-                bad = int(np.count_nonzero(~np.isfinite(values)))
-                if bad:
-                    return Rejection(
-                        "non_finite", f"seq {frame.seq}: {bad} NaN/inf sample(s) in {name}"
-                    )
-        return None
+    def accept(self, payload: bytes | bytearray | memoryview) -> Batch | None:
+        """Decode, check and filter one adc payload; None if rejected (counted, logged)."""
+        accepted = self.intake.accept(payload)
+        if accepted is None:
+            self._rejected()
+            return None
+        return self._filter(accepted.frame, accepted.continuity)
 
-    def invalidate(self) -> None:
-        """A frame was lost or rejected: the next accepted frame restarts the filter."""
-        self._last_seq = None
-        self._next_t0_ns = None
+    def process(self, frame: Frame, continuity: Continuity | None = None) -> Batch | Rejection:
+        """Check and filter one adc frame (its continuity placed by the intake unless the
+        caller's intake already did); a rejected frame is counted and its samples missing."""
+        if continuity is None:
+            accepted = self.intake.accept_frame(frame)
+            if accepted is None:
+                self._rejected()
+                reason, detail = self.intake.rejection or ("malformed", "rejected")
+                return Rejection(reason, detail)
+            continuity = accepted.continuity
+        return self._filter(frame, continuity)
 
-    def process(self, frame: Frame) -> Estimates | Rejection:
-        """Filter one adc frame; a rejected frame leaves the state to be reset."""
-        rejection = self.check(frame)
-        if rejection is not None:
-            self.invalidate()
-            return rejection
-        reset = (
-            self._last_seq is None
-            or frame.seq != self._last_seq + 1
-            or frame.t0_ns != self._next_t0_ns
-        )
-        if reset:
-            if self.runner.x_prior is not None:
-                self.resets += 1
-            self.runner.reset()
-        self._last_seq = frame.seq
-        self._next_t0_ns = frame.t0_ns + frame.n_samples * frame.period_ns
+    def _rejected(self) -> None:
+        """A frame was rejected: its samples count as missing before the next one (the
+        intake's continuity says so), so there is nothing to do here."""
+
+    def _filter(self, frame: Frame, continuity: Continuity) -> Batch:
+        p = self.pipeline
+        resets_before = p.resets
+        link = continuity.link
+        estimates: list[Estimates] = []
+        bridged = 0
+        if link is not Link.NEXT:
+            if link is Link.GAP and self._last_u is not None:
+                last = self._last_u
+                drained = p.bridge(
+                    continuity.missing_samples,
+                    u_hold=float(last[-1]),
+                    input_var_v2=float(np.var(last)) if last.size > 1 else 0.0,
+                )
+                if p.resets == resets_before:
+                    bridged = continuity.missing_samples
+            else:
+                drained = p.reset()
+            self._feed_commands(drained)
+            estimates += self._collect(drained)
+            # Everything held has been released; the next estimates start after the gap.
+            self._queue.clear()
+            self._buffer_start = p.out_index
+            self._values = self._values[:0]
+            self._sigmas = self._sigmas[:0]
+        reset = link not in (Link.NEXT, Link.GAP) or p.resets > resets_before
         self.frames += 1
         u = np.ascontiguousarray(frame.channels["v_in_v"], dtype=np.float64)
         z = self.design.measurement_m(frame.channels["v_out_v"])
-        out = self.runner.process(u, z)
+        self._queue.append(_Queued(frame, p.index))
+        released = p.push(u, z)
+        self._last_u = u
+        self._feed_commands(released)
+        estimates += self._collect(released)
+        if self.adapter is not None:
+            if link is not Link.NEXT:
+                self.adapter.clear()
+            swapped = self.adapter.feed_and_poll(self, frame, wait=self.adapt_in_line)
+            if swapped is not None:
+                estimates += swapped.estimates
+        return Batch(tuple(estimates), reset, bridged)
+
+    def close(self) -> None:
+        """Stop the adaptation worker, if any (the estimator is stopping)."""
+        if self.adapter is not None:
+            self.adapter.close()
+
+    def flush(self) -> Batch:
+        """Release every held estimate (the stream ended, or the process stops)."""
+        released = self.pipeline.drain()
+        self._feed_commands(released)
+        return Batch(self._collect(released), False)
+
+    def _collect(self, released: Released) -> tuple[Estimates, ...]:
+        """Append released estimates; build the derived frames of every queued adc frame
+        now covered."""
+        if released.count:
+            if self._values.shape[0] == 0:
+                self._buffer_start = released.start
+            else:
+                assert released.start == self._buffer_start + self._values.shape[0]
+            self._values = np.concatenate([self._values, released.values])
+            self._sigmas = np.concatenate([self._sigmas, released.sigmas])
+        self._step_onsets += released.steps
+        out: list[Estimates] = []
+        while self._queue:
+            head = self._queue[0]
+            n = head.frame.n_samples
+            lo = head.start - self._buffer_start
+            if lo < 0:  # lost in a reset before it was released: nothing to publish
+                self._queue.popleft()
+                continue
+            if lo + n > self._values.shape[0]:
+                break
+            self._queue.popleft()
+            out.append(self._estimates(head, slice(lo, lo + n)))
+        # Drop what every remaining frame is past.
+        first = self._queue[0].start - self._buffer_start if self._queue else self._values.shape[0]
+        if first > 0:
+            self._values = self._values[first:]
+            self._sigmas = self._sigmas[first:]
+            self._buffer_start += first
+        return tuple(out)
+
+    def _estimates(self, queued: _Queued, part: slice) -> Estimates:
+        frame = queued.frame
+        values = self._values[part]
+        sigmas = self._sigmas[part]
         deflection = derived_frame(
-            frame, {"deflection_m": out.values[:, 0], "sigma_m": out.sigmas[:, 0]}
+            frame,
+            {
+                "deflection_m": np.ascontiguousarray(values[:, 0]),
+                "sigma_m": np.ascontiguousarray(sigmas[:, 0]),
+            },
         )
         force = None
-        if self.design.C_force is not None:
-            raw_force = out.values[:, 1]
-            for acc in self._pending:
-                if acc.command == "tare":
-                    acc.add(raw_force)
-            tared = raw_force - self.offset_n if self.offset_n else raw_force
-            force = derived_frame(frame, {"force_n": tared, "sigma_n": out.sigmas[:, 1]})
-        for acc in self._pending:
-            if acc.command == "characterize":
-                acc.add(np.asarray(out.innovation_m) ** 2)
-        return Estimates(deflection, force, reset)
+        if self.pipeline.q > 1:
+            raw = values[:, 1]
+            tared = raw - self.offset_n if self.offset_n else raw.copy()
+            end = queued.start + frame.n_samples
+            flags = 0
+            if self._step_onsets and min(self._step_onsets) < end:
+                flags = FLAG_FORCE_STEP
+                self._step_onsets = [s for s in self._step_onsets if s >= end]
+            force = derived_frame(
+                frame,
+                {"force_n": tared, "sigma_n": np.ascontiguousarray(sigmas[:, 1])},
+                flags=flags,
+            )
+        return Estimates(deflection, force)
 
     # --- commands --------------------------------------------------------------------------
+    def _feed_commands(self, released: Released) -> None:
+        if not self._pending:
+            return
+        innovations = self.pipeline.last_check_innovations
+        for acc in self._pending:
+            if acc.command == "tare" and self.pipeline.q > 1 and released.count:
+                acc.add(released.values[:, 1])
+            elif acc.command == "characterize" and innovations.size:
+                acc.add(innovations**2)
+
     def start(self, command: str, samples: int, token: object = None) -> Accumulator:
         """Begin a tare or characterize over the next `samples` samples."""
         acc = Accumulator(command, samples, token=token)
@@ -206,15 +328,16 @@ class SensorEstimator:
         if acc.command == "tare":
             self.offset_n = acc.total / acc.count
             return {"ok": True, "offset_n": self.offset_n, "samples": acc.count}
-        # characterize: E[ν²] = H P⁻ Hᵀ + R in steady state, so R = mean(ν²) - H P⁻ Hᵀ.
-        d = self.design
+        # characterize: E[ν²] = α R + β for the filter the innovations came from (see
+        # design.innovation_terms: unbiased in force mode too, the force held constant).
+        d = self.pipeline.check_design
         innovation_var = acc.total / acc.count
-        predicted = float((d.H @ d.P_prior @ d.H.T)[0, 0])
-        r_new = innovation_var - predicted
+        alpha, beta = innovation_terms(d)
+        r_new = (innovation_var - beta) / alpha
         if not (math.isfinite(r_new) and r_new > 0):
             return {"ok": False, "error": f"innovation variance {innovation_var:g} m² too small"}
-        previous = d.R
-        self.apply_design(d.with_measurement_var(r_new))
+        previous = self.pipeline.model.measurement_var_m2
+        self.apply_model(self.pipeline.model.with_values(measurement_var_m2=r_new))
         return {
             "ok": True,
             "measurement_noise_var_m2": r_new,
@@ -223,19 +346,15 @@ class SensorEstimator:
             "samples": acc.count,
         }
 
-    def apply_design(self, new: Design) -> None:
-        """Swap in another design of the same states without a reset: the state estimate is
-        kept and the new steady-state gain applies at once (`characterize`)."""
-        x_prior, converged = self.runner.x_prior, self.runner.k
-        self.design = new
-        self.runner = KalmanRunner(new, block=self.block)
-        if x_prior is not None:
-            self.runner.x_prior = x_prior
-            self.runner.k = max(converged, len(new.schedule.K))
+    def apply_model(self, model: Model) -> Batch:
+        """Swap in another model without a reset: each filter's state is carried over into
+        the new design's coordinates (`Pipeline.swap`)."""
+        released = self.pipeline.swap(model)
+        return Batch(self._collect(released), False)
 
     def reset(self) -> None:
         """The `reset` command: restart the filter at the next frame."""
-        self.invalidate()
+        self.intake.restart()
 
     def cancel_pending(self) -> list[Accumulator]:
         pending, self._pending = self._pending, []
@@ -243,23 +362,24 @@ class SensorEstimator:
 
     def info(self) -> dict[str, object]:
         d = self.design
+        p = self.pipeline
+        steady = d.steady_sigmas()
         return {
             "mode": d.mode,
-            "model": d.model.name,
-            "resets": self.resets,
-            "converged": self.runner.converged,
+            "model": p.model.name,
+            "converged": p.converged,
             "offset_n": self.offset_n,
             "measurement_noise_var_m2": d.R,
-            "random_walk_n2_per_sample": d.random_walk_n2_per_sample
-            if d.C_force is not None
-            else None,
-            "steady_sigma_m": float(d.steady_sigmas()[0]),
-            "steady_sigma_n": float(d.steady_sigmas()[1]) if d.C_force is not None else None,
+            "random_walk_n2_per_sample": d.force.q if d.force is not None else None,
+            "steady_sigma_m": float(steady[0]),
+            "steady_sigma_n": float(steady[1]) if d.C_force is not None else None,
             "startup_samples": len(d.schedule.K),
+            **p.info(),
+            **(self.adapter.info() if self.adapter is not None else {}),
         }
 
 
-def derived_frame(adc: Frame, channels: dict[str, FloatArray]) -> Frame:
+def derived_frame(adc: Frame, channels: dict[str, FloatArray], *, flags: int = 0) -> Frame:
     """A derived frame carrying the seq and times of the adc frame it comes from.
 
     Every field but the channels comes from `adc`, already validated, and the channels are
@@ -274,7 +394,7 @@ def derived_frame(adc: Frame, channels: dict[str, FloatArray]) -> Frame:
     put(frame, "t0_ns", adc.t0_ns)
     put(frame, "period_ns", adc.period_ns)
     put(frame, "channels", MappingProxyType(channels))
-    put(frame, "flags", 0)
+    put(frame, "flags", flags)
     put(frame, "n_samples", adc.n_samples)
     return frame
 
@@ -286,7 +406,17 @@ def new_estimator(
     *,
     random_walk_n2_per_sample: float | None = None,
     block: int = 50,
+    lag_samples: int = 0,
+    force_model: str | None = None,
+    stats: StreamStats | None = None,
+    adapt: AdaptSettings | None = None,
 ) -> SensorEstimator:
-    """A sensor's estimator for `model` in `mode` (the design is shared between sensors)."""
-    d = design(model, mode, random_walk_n2_per_sample=random_walk_n2_per_sample)
-    return SensorEstimator(sensor, d, block=block)
+    """A sensor's estimator for `model` in `mode` (designs are shared between sensors)."""
+    settings = Settings(
+        mode=mode,
+        force_model=force_model or Settings.force_model,
+        lag_samples=lag_samples,
+        random_walk_n2_per_sample=random_walk_n2_per_sample,
+        block=block,
+    )
+    return SensorEstimator(sensor, model, settings, stats=stats, adapt=adapt)

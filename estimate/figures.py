@@ -29,7 +29,7 @@ from scipy import signal
 from microforce.acquire.frontend import FrontEnd, FrontEndConfig
 from microforce.acquire.profiles import Profile, parse_profile
 from microforce.bus.model import Model, paper_model
-from microforce.estimate.kalman import design
+from microforce.estimate.design import design
 from microforce.estimate.offline import estimate_arrays
 
 FloatArray = npt.NDArray[np.float64]

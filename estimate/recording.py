@@ -2,18 +2,19 @@
 
 Every message of the input is copied unchanged, except the derived channels
 (``microforce/<s>/deflection`` and ``.../force`` of every sensor with an adc stream), which are
-recomputed from the adc frames with the chosen model, mode and tuning (optionally smoothed).
-Each sensor's adc stream is cut into runs of consecutive accepted frames (by seq and time);
-each run is estimated as one piece by `estimate_arrays`, so a gap or a rejected frame
-restarts the filter exactly as the live estimator does. A derived frame carries the seq and
-times of its adc frame and is logged at the adc frame's log time.
+recomputed from the adc frames with the chosen model, mode and tuning. Each sensor's adc
+frames go, in order, through the live estimator's core (`SensorEstimator`: the same intake,
+continuity, gap bridging, lag, force model and model check), so the output is what the live
+estimator would have published. With the smoother, each sensor's stream is cut into runs at
+every discontinuity (the intake's continuity rule) and each run is smoothed as one piece by
+`estimate_arrays`. A derived frame carries the seq and times of its adc frame and is logged
+at the adc frame's log time (with a lag, the time of the adc frame that completed it).
 """
 
 from __future__ import annotations
 
 import json
 import logging
-from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,10 +24,14 @@ import numpy as np
 from microforce.bus import keys
 from microforce.bus.errors import ConfigError, ModelError, RecordingError
 from microforce.bus.frame import Frame, decode_frame, encode_frame
+from microforce.bus.intake import Intake, Link
 from microforce.bus.model import Model, model_from_json, paper_model
-from microforce.estimate.core import Rejection, SensorEstimator, derived_frame
-from microforce.estimate.kalman import design
+from microforce.bus.status import StreamStats
+from microforce.estimate.adapt import AdaptSettings
+from microforce.estimate.core import ADC_CHANNELS, Batch, Rejection, SensorEstimator, derived_frame
+from microforce.estimate.design import design
 from microforce.estimate.offline import estimate_arrays
+from microforce.estimate.pipeline import DEFAULT_FORCE_MODEL, Settings
 from microforce.record.mcapio import (
     MODEL_METADATA_PREFIX,
     RecordedMessage,
@@ -73,6 +78,9 @@ def reestimate(
     mode: str = "force",
     smoother: bool = False,
     random_walk_n2_per_sample: float | None = None,
+    force_model: str | None = None,
+    lag_ms: float = 0.0,
+    adapt: AdaptSettings | None = None,
 ) -> Summary:
     """Re-estimate `input_path` into `output_path` (see the module docstring)."""
     messages = list(read_messages(input_path))  # whole file first: a bad one writes nothing
@@ -97,16 +105,21 @@ def reestimate(
     models: dict[str, Model] = {}
     for sensor, frames in adc_by_sensor.items():
         used = _model_for(sensor, metadata, model)
-        models[sensor] = used
-        frames.sort(key=lambda pair: pair[0].log_time_ns)
-        derived, facts = _estimate_sensor(
-            sensor,
-            frames,
-            used,
+        settings = Settings(
             mode=mode,
-            smoother=smoother,
+            force_model=force_model or DEFAULT_FORCE_MODEL,
+            lag_samples=round(lag_ms * 1e-3 / used.period_s),
             random_walk_n2_per_sample=random_walk_n2_per_sample,
         )
+        frames.sort(key=lambda pair: pair[0].log_time_ns)
+        if smoother:
+            derived, facts = _smooth_sensor(
+                sensor, frames, used, mode=mode, random_walk_n2_per_sample=random_walk_n2_per_sample
+            )
+            models[sensor] = used
+        else:
+            derived, facts, final = _estimate_sensor(sensor, frames, used, settings, adapt)
+            models[sensor] = final
         summary.sensors[sensor] = facts
         for log_time_ns, frame in derived:
             key = keys.stream_key(sensor, "force" if "force_n" in frame.channels else "deflection")
@@ -123,6 +136,9 @@ def reestimate(
             {
                 "input": str(input_path),
                 "mode": mode,
+                "force_model": (force_model or DEFAULT_FORCE_MODEL) if mode == "force" else None,
+                "lag_ms": lag_ms,
+                "adapt": adapt is not None,
                 "smoother": smoother,
                 "random_walk_n2_per_sample": random_walk_n2_per_sample,
                 "sensors": summary.sensors,
@@ -156,43 +172,79 @@ def _estimate_sensor(
     sensor: str,
     frames: list[tuple[RecordedMessage, Frame]],
     model: Model,
+    settings: Settings,
+    adapt: AdaptSettings | None,
+) -> tuple[list[tuple[int, Frame]], dict[str, Any], Model]:
+    """The live estimator's core over the recorded frames, in order."""
+    stats = StreamStats("adc", "in", sensor=sensor)
+    est = SensorEstimator(sensor, model, settings, stats=stats, adapt=adapt, adapt_in_line=True)
+    derived: list[tuple[int, Frame]] = []
+    accepted = 0
+
+    def keep(batch: Batch, log_time_ns: int) -> None:
+        for estimates in batch.estimates:
+            derived.append((log_time_ns, estimates.deflection))
+            if estimates.force is not None:
+                derived.append((log_time_ns, estimates.force))
+
+    last_time = 0
+    for message, frame in frames:
+        result = est.process(frame)
+        last_time = message.log_time_ns
+        if isinstance(result, Rejection):
+            continue
+        accepted += 1
+        keep(result, message.log_time_ns)
+    keep(est.flush(), last_time)
+    est.close()
+    if frames and accepted == 0:
+        reasons = ", ".join(f"{k}: {v}" for k, v in stats.rejected_reasons.items())
+        raise RecordingError(f"{sensor}: every adc frame was rejected ({reasons})")
+    info = est.info()
+    facts = {
+        "adc_frames": len(frames),
+        "rejected": dict(stats.rejected_reasons),
+        "gaps": stats.gaps,
+        "resets": est.resets,
+        "bridged_gaps": info["bridged_gaps"],
+        "model": est.pipeline.model.name,
+        "model_check": est.pipeline.check.run_result(),
+        "force_steps": est.pipeline.force_steps,
+        "fallback_episodes": est.pipeline.fallback_episodes,
+        "adaptations": est.adapter.swaps if est.adapter is not None else 0,
+    }
+    return derived, facts, est.model()
+
+
+def _smooth_sensor(
+    sensor: str,
+    frames: list[tuple[RecordedMessage, Frame]],
+    model: Model,
     *,
     mode: str,
-    smoother: bool,
     random_walk_n2_per_sample: float | None,
 ) -> tuple[list[tuple[int, Frame]], dict[str, Any]]:
+    """Each run of contiguous accepted frames (the intake's rule), RTS-smoothed."""
+    stats = StreamStats("adc", "in", sensor=sensor)
+    intake = Intake(
+        stats,
+        sensor=sensor,
+        require=ADC_CHANNELS,
+        period_ns=model.period_s * 1e9,
+        reject_clipped=True,
+        require_finite=True,
+    )
     d = design(model, mode, random_walk_n2_per_sample=random_walk_n2_per_sample)
-    checker = SensorEstimator(sensor, d)
-    rejected: Counter[str] = Counter()
     runs: list[_Run] = []
-    current: _Run | None = None
-    last: Frame | None = None
     for message, frame in frames:
-        problem = checker.check(frame)
-        if problem is None and frame.sensor != sensor:
-            problem = Rejection(
-                "sensor", f"seq {frame.seq}: frame of sensor {frame.sensor!r} on {sensor}"
-            )
-        if problem is not None:
-            rejected[problem.reason] += 1
-            log.error("%s/adc: rejected frame: %s", sensor, problem.detail)
-            current = None
-            last = None
+        accepted = intake.accept_frame(frame)
+        if accepted is None:
             continue
-        contiguous = (
-            last is not None
-            and current is not None
-            and frame.seq == last.seq + 1
-            and frame.t0_ns == last.t0_ns + last.n_samples * last.period_ns
-        )
-        if not contiguous:
-            current = _Run()
-            runs.append(current)
-        assert current is not None
-        current.frames.append((message, frame))
-        last = frame
+        if accepted.continuity.link is not Link.NEXT or not runs:
+            runs.append(_Run())
+        runs[-1].frames.append((message, frame))
     if frames and not runs:
-        reasons = ", ".join(f"{k}: {v}" for k, v in rejected.items())
+        reasons = ", ".join(f"{k}: {v}" for k, v in stats.rejected_reasons.items())
         raise RecordingError(f"{sensor}: every adc frame was rejected ({reasons})")
     derived: list[tuple[int, Frame]] = []
     for run in runs:
@@ -203,7 +255,7 @@ def _estimate_sensor(
             u,
             v,
             mode=mode,
-            smoother=smoother,
+            smoother=True,
             random_walk_n2_per_sample=random_walk_n2_per_sample,
         )
         start = 0
@@ -235,7 +287,7 @@ def _estimate_sensor(
     facts = {
         "adc_frames": len(frames),
         "runs": len(runs),
-        "rejected": dict(rejected),
+        "rejected": dict(stats.rejected_reasons),
         "model": model.name,
     }
     return derived, facts

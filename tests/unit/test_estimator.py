@@ -12,9 +12,11 @@ from scipy import signal
 
 from microforce.acquire.profiles import Profile
 from microforce.bus.model import paper_model
+from microforce.estimate.blocklti import BlockLti
+from microforce.estimate.design import Design, design
 from microforce.estimate.figures import simulate
-from microforce.estimate.kalman import BlockLti, Design, KalmanRunner, design
 from microforce.estimate.offline import estimate_arrays
+from microforce.estimate.runner import KalmanRunner
 
 pytestmark = pytest.mark.unit
 FloatArray = npt.NDArray[np.float64]
@@ -117,7 +119,9 @@ def test_matched_simulation_error_variance_is_within_10_percent_of_riccati(mode:
         else "zero"
     )
     sim = simulate(seconds, force=force, seed=5)
-    est = estimate_arrays(model, sim["v_in_v"], sim["v_out_v"], mode=mode)
+    est = estimate_arrays(
+        model, sim["v_in_v"], sim["v_out_v"], mode=mode, force_model="random-walk"
+    )
     settled = slice(len(d.schedule.K) + 25_000, None)
     err_m = est["deflection_m"][settled] - sim["deflection_m"][settled]
     ratio_m = np.mean(err_m**2) / d.riccati_deflection_var_m2()
@@ -168,7 +172,7 @@ def butterworth_errors(
     return float(np.std(err[static])), float(np.sqrt(np.mean(err[after] ** 2)))
 
 
-def test_force_mode_beats_every_butterworth_and_the_smoother_beats_both() -> None:
+def test_random_walk_force_beats_every_butterworth_and_the_smoother_beats_both() -> None:
     model = paper_model()
     step_s = 0.5
     sim = simulate(0.7, force=f"step:1e-3@{step_s}", seed=4)
@@ -177,7 +181,9 @@ def test_force_mode_beats_every_butterworth_and_the_smoother_beats_both() -> Non
     truth = sim["force_n"]
     results = {}
     for smoother in (False, True):
-        est = estimate_arrays(model, sim["v_in_v"], sim["v_out_v"], smoother=smoother)
+        est = estimate_arrays(
+            model, sim["v_in_v"], sim["v_out_v"], smoother=smoother, force_model="random-walk"
+        )
         err = est["force_n"] - truth
         results[smoother] = (float(np.std(err[static])), float(np.sqrt(np.mean(err[after] ** 2))))
     kalman_static, kalman_rms = results[False]

@@ -1,0 +1,257 @@
+"""`--adapt`: re-identify the plant and re-characterise the noise from the estimator's own data.
+
+The estimator keeps the last `AdaptSettings.window_s` seconds of its input u = v_in_v and
+measurement z (bounded ring buffers, cleared at every discontinuity). Every
+`AdaptSettings.period_s` seconds, if the input excited the plant over that window (it moved:
+`noise.input_moves`, and its steps or sweep reached the resonance: `excites`), it fits the
+cantilever again with the paper's ARMAX orders (na = 4, nb = 3, nk = 1, nc = 4; the gauge
+chain's low-pass taken as known from the model, as `identify --gauge-lowpass known` does) and
+re-characterises the measurement noise from the fit's residuals. A fit that is unstable,
+poor (`MIN_FIT_PERCENT`) or implausibly far from the model in use (`MAX_CHANGE`) is refused
+and logged. An accepted one is swapped in at a frame boundary (`SensorEstimator.apply_model`:
+each filter's state carried into the new design's coordinates, no reset).
+
+The fit runs off the live data path: in a worker process (one at a time; a job is a copy of
+the window, so memory stays bounded), polled once per frame. Offline (`estimate --input
+--adapt`) it runs in line at the frame where it is due, so a re-estimated recording is
+reproducible (live, the swap comes a fit's duration later).
+
+What adaptation cannot fix: k1, the force calibration. The fit sees the voltage path k2·G
+only; an error of k1 (or of volts_per_m) is invisible without a force reference (calibrated
+weights), and so is anything the input does not excite (a constant input identifies nothing:
+no fit is tried).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import multiprocessing
+from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+
+from microforce.bus.errors import ConfigError, MicroforceError
+from microforce.bus.frame import Frame
+from microforce.bus.model import model_from_json
+from microforce.estimate.noise import input_moves
+
+if TYPE_CHECKING:
+    from microforce.estimate.core import Batch, SensorEstimator
+
+log = logging.getLogger("microforce")
+FloatArray = npt.NDArray[np.float64]
+MIN_FIT_PERCENT = 80.0
+MAX_CHANGE = 0.3
+"""A fit whose resonance or static gain is more than 30 % from the model in use is refused."""
+MAX_ITERATIONS = 30
+
+
+@dataclass(frozen=True)
+class AdaptSettings:
+    """When and from how much data the plant is re-identified."""
+
+    window_s: float = 4.0
+    period_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.window_s) and 0.5 <= self.window_s <= 60.0):
+            raise ConfigError("the adaptation window must be 0.5..60 s")
+        if not (math.isfinite(self.period_s) and self.period_s >= self.window_s / 4):
+            raise ConfigError("the adaptation period must be at least a quarter of its window")
+
+
+def excites(u: FloatArray, rate_hz: float, resonance_hz: float) -> bool:
+    """Whether the input moved enough, fast enough, to identify the resonance: it moves
+    (`input_moves`) and at least 1 % of its power lies above a third of the resonance."""
+    if u.size < 1000 or not input_moves(u):
+        return False
+    x = u - np.mean(u)
+    power = np.abs(np.fft.rfft(x)) ** 2
+    freqs = np.fft.rfftfreq(x.size, 1.0 / rate_hz)
+    total = float(np.sum(power[1:]))
+    return total > 0 and float(np.sum(power[freqs > resonance_hz / 3])) >= 0.01 * total
+
+
+def identify_job(u: FloatArray, z: FloatArray, base_json: str) -> tuple[str | None, dict[str, Any]]:
+    """Fit the cantilever and the noise on (u, z) against the model `base_json`: the new
+    model as JSON (or None, refused) and what was found. Runs in a worker process."""
+    from microforce.estimate.sysid import Orders, identify, prefilter_lowpass, to_model
+
+    base = model_from_json(base_json, source="the model in use")
+    facts: dict[str, Any] = {"samples": int(u.size)}
+    x = u
+    if base.lowpass_hz > 0:
+        x = prefilter_lowpass(u, base.lowpass_pole)
+    try:
+        fit = identify(
+            x, z, Orders(), period_s=base.period_s, method="armax", max_iterations=MAX_ITERATIONS
+        )
+    except (MicroforceError, ValueError, np.linalg.LinAlgError) as error:
+        facts["refused"] = f"the fit failed: {error}"
+        return None, facts
+    resonance = fit.resonance()
+    facts |= {
+        "fit_percent": round(fit.fit_percent, 3),
+        "static_gain_m_per_v": fit.static_gain,
+        "resonance_hz": None if resonance is None else resonance.frequency_hz,
+        "damping_ratio": None if resonance is None else resonance.damping_ratio,
+    }
+    old_res = base.resonance()
+    problems = []
+    if not fit.stable:
+        problems.append("unstable")
+    if fit.fit_percent < MIN_FIT_PERCENT:
+        problems.append(f"fit {fit.fit_percent:.1f} % < {MIN_FIT_PERCENT:g} %")
+    if resonance is None or abs(resonance.frequency_hz / old_res.frequency_hz - 1) > MAX_CHANGE:
+        problems.append("resonance implausibly far from the model's")
+    gain_ratio = fit.static_gain / base.static_gain_m_per_v
+    if not (1 - MAX_CHANGE <= gain_ratio <= 1 + MAX_CHANGE):
+        problems.append(f"static gain ×{gain_ratio:.3f} of the model's")
+    if problems:
+        facts["refused"] = "; ".join(problems)
+        return None, facts
+    skip = fit.skip + 200
+    r_new = float(np.var(fit.residuals[skip:]))
+    if not (0.2 * base.measurement_var_m2 <= r_new <= 5 * base.measurement_var_m2):
+        r_new = base.measurement_var_m2  # the residuals are not the measurement noise here
+        facts["measurement_noise_kept"] = True
+    facts["measurement_noise_var_m2"] = r_new
+    model = to_model(
+        fit,
+        base.with_values(measurement_var_m2=r_new),
+        lowpass_hz=base.lowpass_hz,
+        description=f"adapted on line from {u.size} samples ({base.name})",
+    )
+    # The fitted output offset includes whatever constant force was on the tip: keep the
+    # model's offsets (tare sets those).
+    model = model.with_values(
+        offset_v=base.offset_v, offset_n=base.offset_n, name=f"{base.name.split('+')[0]}+adapted"
+    )
+    return model.to_json(), facts
+
+
+class Adapter:
+    """The adaptation of one sensor's estimator (see the module docstring)."""
+
+    def __init__(self, settings: AdaptSettings, *, rate_hz: float, label: str = "") -> None:
+        self.settings = settings
+        self.rate_hz = rate_hz
+        self.label = label
+        size = round(settings.window_s * rate_hz)
+        self._u = np.zeros(size)
+        self._z = np.zeros(size)
+        self._filled = 0
+        self._head = 0  # where the next sample goes
+        self._since = 0  # samples since the last attempt
+        self._future: Future[tuple[str | None, dict[str, Any]]] | None = None
+        self._executor: ProcessPoolExecutor | None = None
+        self.swaps = 0
+        self.attempts = 0
+        self.refused = 0
+        self.last: dict[str, Any] = {}
+
+    def clear(self) -> None:
+        """A discontinuity: the window starts again."""
+        self._filled = 0
+        self._head = 0
+
+    def feed(self, u: FloatArray, z: FloatArray) -> None:
+        size = self._u.size
+        n = u.size
+        if n >= size:
+            self._u[:] = u[-size:]
+            self._z[:] = z[-size:]
+            self._head, self._filled = 0, size
+        else:
+            idx = (self._head + np.arange(n)) % size
+            self._u[idx] = u
+            self._z[idx] = z
+            self._head = (self._head + n) % size
+            self._filled = min(size, self._filled + n)
+        self._since += n
+
+    def window(self) -> tuple[FloatArray, FloatArray]:
+        """The buffered samples, oldest first (copies)."""
+        size = self._u.size
+        if self._filled < size:
+            return self._u[: self._filled].copy(), self._z[: self._filled].copy()
+        order = (self._head + np.arange(size)) % size
+        return self._u[order], self._z[order]
+
+    def due(self, resonance_hz: float) -> bool:
+        if self._future is not None or self._filled < self._u.size:
+            return False
+        if self._since < round(self.settings.period_s * self.rate_hz):
+            return False
+        self._since = 0
+        u, _ = self.window()
+        return excites(u, self.rate_hz, resonance_hz)
+
+    def feed_and_poll(self, est: SensorEstimator, frame: Frame, *, wait: bool) -> Batch | None:
+        """Feed one accepted adc frame; start a fit when due; apply a finished one. With
+        `wait` the fit runs in line (offline)."""
+        u = np.asarray(frame.channels["v_in_v"], dtype=np.float64)
+        z = est.design.measurement_m(frame.channels["v_out_v"])
+        self.feed(u, z)
+        model = est.pipeline.model
+        if self.due(model.resonance().frequency_hz):
+            self.attempts += 1
+            uu, zz = self.window()
+            if wait:
+                return self._apply(est, *identify_job(uu, zz, model.to_json()))
+            self._future = self._pool().submit(identify_job, uu, zz, model.to_json())
+        if self._future is not None and self._future.done():
+            future, self._future = self._future, None
+            try:
+                result = future.result()
+            except Exception as error:
+                log.error("%s: the adaptation worker failed: %s", self.label, error)
+                return None
+            return self._apply(est, *result)
+        return None
+
+    def _apply(
+        self, est: SensorEstimator, found: str | None, facts: dict[str, Any]
+    ) -> Batch | None:
+        self.last = facts
+        if found is None:
+            self.refused += 1
+            log.warning("%s: adaptation refused: %s", self.label, facts.get("refused"))
+            return None
+        model = model_from_json(found, source="the adapted model")
+        self.swaps += 1
+        log.info(
+            "%s: adapted: resonance %.2f Hz, damping %.4f, static gain %.5g m/V, fit %.2f %%",
+            self.label,
+            facts.get("resonance_hz") or float("nan"),
+            facts.get("damping_ratio") or float("nan"),
+            facts.get("static_gain_m_per_v") or float("nan"),
+            facts.get("fit_percent") or float("nan"),
+        )
+        return est.apply_model(model.with_values(offset_n=est.offset_n))
+
+    def _pool(self) -> ProcessPoolExecutor:
+        if self._executor is None:
+            # spawn: a fork of a process holding a Zenoh session and its threads is unsafe.
+            self._executor = ProcessPoolExecutor(
+                max_workers=1, mp_context=multiprocessing.get_context("spawn")
+            )
+        return self._executor
+
+    def close(self) -> None:
+        if self._executor is not None:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+            self._executor = None
+
+    def info(self) -> dict[str, Any]:
+        return {
+            "adaptations": self.swaps,
+            "adaptation_attempts": self.attempts,
+            "adaptations_refused": self.refused,
+            "adaptation_running": self._future is not None,
+            "last_adaptation": self.last,
+        }

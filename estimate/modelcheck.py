@@ -1,0 +1,182 @@
+"""The model check: does a filter's own innovation sequence look like its model says?
+
+Under its model a steady-state Kalman filter's innovations ν are white with variance
+S = H P⁻ Hᵀ + R. On a sliding window of the last `WINDOW_S` seconds of steady-state samples
+the check computes
+
+- ``nis_ratio`` = mean(ν²) / S, the normalised innovation squared against its expected 1;
+- the autocorrelation ρ_l of ν/√S at lags 1..`LAGS` and Ljung–Box's Q = N(N+2) Σ ρ_l²/(N-l),
+  χ² with LAGS degrees of freedom if ν is white;
+
+and says ``white`` when Q is below its 1 - `ALPHA` quantile or no |ρ_l| exceeds
+`MATERIAL_RHO` (a departure too small to matter is not one), and ``ok`` when white and
+|nis_ratio - 1| ≤ `NIS_TOL`. The sums are kept per block (one dot product per lag), so the
+check costs a few numpy calls per frame.
+
+When the check fails, the σ the estimator publishes is no longer its error bar: the excess
+innovation variance the window measured, (nis_ratio - 1) S, is what the model fails to
+predict, and a filter that trusts its model leaves that much error in its estimate. So the
+published σ becomes √(σ² + (nis_ratio - 1) S c²), with c = 1 for the deflection (m per m)
+and 1/(k1 G(1)) for the force (the static force per metre of deflection), until the check
+passes again (`Pipeline` applies it). A warning is logged once per episode
+(`ModelCheck.update` returns the transition).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+from scipy import stats
+
+FloatArray = npt.NDArray[np.float64]
+WINDOW_S = 0.2
+LAGS = 10
+ALPHA = 1e-6
+NIS_TOL = 0.15
+MATERIAL_RHO = 0.05
+MIN_SAMPLES = 1000
+Q_LIMIT = float(stats.chi2.ppf(1 - ALPHA, LAGS))
+
+
+@dataclass(frozen=True)
+class CheckResult:
+    """The check over one window (or a whole run)."""
+
+    nis_ratio: float
+    white: bool
+    ok: bool
+    ljung_box_q: float
+    max_abs_autocorrelation: float
+    samples: int
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "nis_ratio": round(self.nis_ratio, 4),
+            "white": self.white,
+            "ok": self.ok,
+            "ljung_box_q": round(self.ljung_box_q, 2),
+            "max_abs_autocorrelation": round(self.max_abs_autocorrelation, 4),
+            "samples": self.samples,
+        }
+
+    @property
+    def excess(self) -> float:
+        """The innovation variance beyond the model's, in units of S (0 while it passes)."""
+        return 0.0 if self.ok else max(self.nis_ratio - 1.0, 0.0)
+
+
+def judge(sum_sq: float, sums_lag: FloatArray, count: int) -> CheckResult:
+    """The verdict from Σν²/S, Σ ν(k)ν(k-l)/S (l = 1..LAGS) over `count` samples."""
+    nis = sum_sq / count
+    rho = sums_lag / max(sum_sq, 1e-300)
+    k = np.arange(1, LAGS + 1)
+    q = float(count * (count + 2) * np.sum(rho**2 / np.maximum(count - k, 1)))
+    max_rho = float(np.max(np.abs(rho)))
+    white = q <= Q_LIMIT or max_rho <= MATERIAL_RHO
+    ok = white and abs(nis - 1.0) <= NIS_TOL
+    return CheckResult(nis, white, ok, q, max_rho, count)
+
+
+class ModelCheck:
+    """The sliding-window check of one innovation stream (see the module docstring)."""
+
+    def __init__(self, *, rate_hz: float) -> None:
+        self.window_samples = max(MIN_SAMPLES, round(WINDOW_S * rate_hz))
+        self._blocks: deque[tuple[int, float, FloatArray]] = deque()
+        self._count = 0
+        self._sum_sq = 0.0
+        self._sums = np.zeros(LAGS)
+        self._tail = np.zeros(0)  # the last LAGS normalised innovations (for lags across blocks)
+        self.result: CheckResult | None = None
+        self.failing = False
+        self.episodes = 0
+        # The whole run (offline report): every steady-state sample seen.
+        self._run_count = 0
+        self._run_sq = 0.0
+        self._run_sums = np.zeros(LAGS)
+        self.windows = 0
+        self.windows_failed = 0
+
+    def restart(self) -> None:
+        """Forget the window (after a reset or a swapped design); keep the run totals."""
+        self._blocks.clear()
+        self._count, self._sum_sq = 0, 0.0
+        self._sums = np.zeros(LAGS)
+        self._tail = np.zeros(0)
+
+    def update(self, normalised: FloatArray) -> str | None:
+        """Add steady-state innovations, each divided by its standard deviation under the
+        model (√S); return "failed" or "recovered" when the verdict changes, else None."""
+        if normalised.size == 0:
+            return None
+        e = normalised
+        ext = np.concatenate([self._tail, e])
+        t = self._tail.size
+        sums = np.empty(LAGS)
+        for lag in range(1, LAGS + 1):
+            first = max(t, lag)  # new samples only, each paired with the one `lag` before
+            pairs = ext.size - first
+            sums[lag - 1] = (
+                float(ext[first:] @ ext[first - lag : first - lag + pairs]) if pairs > 0 else 0.0
+            )
+        sq = float(e @ e)
+        self._tail = ext[-LAGS:].copy()
+        self._blocks.append((e.size, sq, sums))
+        self._count += e.size
+        self._sum_sq += sq
+        self._sums += sums
+        self._run_count += e.size
+        self._run_sq += sq
+        self._run_sums += sums
+        while self._blocks and self._count - self._blocks[0][0] >= self.window_samples:
+            n, s, ls = self._blocks.popleft()
+            self._count -= n
+            self._sum_sq -= s
+            self._sums -= ls
+        if self._count < self.window_samples:
+            return None
+        self.result = judge(self._sum_sq, self._sums, self._count)
+        self.windows += 1
+        if not self.result.ok:
+            self.windows_failed += 1
+        if not self.result.ok and not self.failing:
+            self.failing = True
+            self.episodes += 1
+            return "failed"
+        if self.result.ok and self.failing:
+            self.failing = False
+            return "recovered"
+        return None
+
+    def excess(self) -> float:
+        """(nis_ratio - 1)⁺ while the check fails, else 0 (see the module docstring)."""
+        return 0.0 if self.result is None or not self.failing else self.result.excess
+
+    def status(self) -> dict[str, object]:
+        """``model_check`` for status: the last window's verdict (ok until a window is full)."""
+        if self.result is None:
+            return {"nis_ratio": None, "white": True, "ok": True, "samples": self._count}
+        return self.result.to_dict() | {"episodes": self.episodes}
+
+    def run_result(self) -> dict[str, object]:
+        """The check for the whole run (offline): the totals, and how many windows failed.
+
+        ``ok`` for a run means no window failed; ``nis_ratio`` and ``white`` are the whole
+        run's (its Ljung-Box over every sample)."""
+        if self._run_count < MIN_SAMPLES:
+            return {"nis_ratio": None, "white": True, "ok": True, "samples": self._run_count}
+        whole = judge(self._run_sq, self._run_sums, self._run_count)
+        return {
+            "nis_ratio": round(whole.nis_ratio, 4),
+            "white": whole.white,
+            "ok": self.windows_failed == 0 and whole.ok,
+            "ljung_box_q": round(whole.ljung_box_q, 2),
+            "max_abs_autocorrelation": round(whole.max_abs_autocorrelation, 4),
+            "samples": self._run_count,
+            "windows": self.windows,
+            "windows_failed": self.windows_failed,
+            "episodes": self.episodes,
+        }

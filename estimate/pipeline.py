@@ -1,0 +1,675 @@
+"""One sensor's estimator on sample arrays: force models, fixed lag, steps, model check, gaps.
+
+A pure core (numpy in, numpy out; no frames, no Zenoh): `Pipeline.push(u, z)` takes the next
+contiguous samples and releases the estimates of those whose look-ahead is complete;
+`drain()` releases the rest (a stream's end), `bridge(G, ...)` carries the state across G
+missing samples, `reset()` restarts. `estimate.core` maps frames onto it, and the offline
+re-estimation runs the same pipeline over a recording, so live and offline agree exactly.
+
+The filters (docs/estimator.md, "Force models"):
+
+- a *primary* filter runs from every (re)start: the deflection filter, or in force mode the
+  random-walk filter (q = ``--random-walk-n2-per-sample``), time-varying until its gain has
+  converged, then steady-state;
+- then the force model's *members* take over from its state, each a steady-state filter:
+
+  - ``random-walk``: the primary itself;
+  - ``smooth``: an integrated random walk (`SMOOTH_ORDER`, `SMOOTH_Q`);
+  - ``piecewise``: the step-detecting reference filter (estimate/steps.py), and the primary
+    as its fallback;
+  - ``switch``: the step-detecting reference filter, a slow (`SLOW_Q`), a faster (`MID_Q`)
+    and a fast (`FAST_ORDER`, `FAST_Q`) integrated random walk.
+
+With several members the published estimate is their mixture, weighted by how well each
+predicted the measurements over the last `WEIGHT_WINDOW` samples (each member's innovations,
+the step filter's net of its corrections as known then), softened by `WEIGHT_TEMPERATURE` and
+re-evaluated every `WEIGHT_EVERY` samples: the mean Σ wᵢ x̂ᵢ, the variance
+Σ wᵢ (σᵢ² + (x̂ᵢ - x̂)²). The step filter's weight is forced to 0 (the *fallback*, counted and
+logged) during a voltage transient (`GUARD_STEP_V`, for `GUARD_HOLD_S`: a model error there
+would look like force steps) and an alarm cluster (`CLUSTER_STEPS` steps within
+`CLUSTER_S`, until `QUIET_S` without an alarm: the force is not piecewise constant); after
+one it is restarted from the best other member (a reseed).
+
+Every member is smoothed with the same fixed lag (estimate/lag.py), and the model check
+(estimate/modelcheck.py) watches one member's innovations: the primary in random-walk and
+piecewise mode, the fast one in switch mode, the smooth one in smooth mode.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from microforce.bus.errors import ConfigError
+from microforce.bus.model import Model
+from microforce.estimate.design import Design, ForceSpec, check_mode, design, transfer_state
+from microforce.estimate.lag import LagLine, lag_gains
+from microforce.estimate.modelcheck import ModelCheck
+from microforce.estimate.runner import FilterOutput, KalmanRunner
+from microforce.estimate.steps import REFERENCE_Q_N2, StepDetector, StepOutput
+
+log = logging.getLogger("microforce")
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+
+FORCE_MODELS = ("switch", "piecewise", "random-walk", "smooth")
+DEFAULT_FORCE_MODEL = "switch"
+SLOW_Q = 1e-17
+"""Slow integrated random walk (order 2, N²/sample³): ramps and slow drifts."""
+MID_Q = 1e-16
+"""A faster integrated random walk (order 2): small steps before they are detected."""
+FAST_ORDER = 4
+FAST_Q = 1e-20
+"""Fast: a thrice-integrated random walk (N²/sample⁷): oscillating forces."""
+SMOOTH_ORDER = 4
+SMOOTH_Q = 1e-20
+"""The ``smooth`` model alone: the fast member."""
+WEIGHT_WINDOW = 1000
+WEIGHT_TEMPERATURE = 0.25
+WEIGHT_EVERY = 25
+GUARD_STEP_V = 0.05
+"""An input change larger than this from one sample to the next is a voltage transient."""
+GUARD_HOLD_S = 0.1
+CLUSTER_STEPS = 3
+CLUSTER_S = 0.06
+QUIET_S = 0.04
+MAX_BRIDGE_S = 0.5
+"""Gaps up to this long are bridged (state predicted through them); longer ones reset."""
+
+
+@dataclass(frozen=True)
+class Settings:
+    """How one sensor is estimated (validated; built from the command line or the API)."""
+
+    mode: str = "force"
+    force_model: str = DEFAULT_FORCE_MODEL
+    lag_samples: int = 0
+    random_walk_n2_per_sample: float | None = None
+    block: int = 50
+
+    def __post_init__(self) -> None:
+        check_mode(self.mode)
+        if self.force_model not in FORCE_MODELS:
+            raise ConfigError(
+                f"force model must be one of {', '.join(FORCE_MODELS)}, got {self.force_model!r}"
+            )
+        if not 0 <= self.lag_samples <= 25_000:
+            raise ConfigError(f"the lag must be 0..25000 samples, got {self.lag_samples}")
+        q = self.random_walk_n2_per_sample
+        if q is not None and not (math.isfinite(q) and q > 0):
+            raise ConfigError(f"the force random-walk intensity must be positive, got {q!r}")
+        if not 1 <= self.block <= 4096:
+            raise ConfigError("the sub-block length must be 1..4096 samples")
+
+
+@dataclass
+class Released:
+    """Estimates released by one call: samples start .. start + count - 1 (absolute)."""
+
+    start: int
+    values: FloatArray  # (count, q): deflection (m), [force (N, before the offset)]
+    sigmas: FloatArray  # (count, q)
+    steps: list[int] = field(default_factory=list)  # onsets of steps confirmed in this call
+
+    @property
+    def count(self) -> int:
+        return int(self.values.shape[0])
+
+    @staticmethod
+    def empty(start: int, q: int) -> Released:
+        return Released(start, np.zeros((0, q)), np.zeros((0, q)))
+
+    def extend(self, other: Released) -> Released:
+        if other.count == 0 and not other.steps:
+            return self
+        if self.count == 0:
+            return Released(other.start, other.values, other.sigmas, self.steps + other.steps)
+        assert other.start == self.start + self.count, (self.start, self.count, other.start)
+        return Released(
+            self.start,
+            np.concatenate([self.values, other.values]),
+            np.concatenate([self.sigmas, other.sigmas]),
+            self.steps + other.steps,
+        )
+
+
+class Member:
+    """One steady-state filter of the force model: runner, lag line, detector, history."""
+
+    def __init__(self, name: str, d: Design, lag: int, block: int, *, steps: bool) -> None:
+        self.name = name
+        self.design = d
+        self.runner = KalmanRunner(d, block=block)
+        self.line = LagLine(lag_gains(d, d.rows, lag))
+        self.detector = StepDetector(d, lag) if steps else None
+        self.S = d.innovation_var_m2
+        self.history = np.zeros(0)  # the last WEIGHT_WINDOW innovations
+
+
+def _member_specs(settings: Settings, model: Model) -> list[tuple[str, ForceSpec | None, bool]]:
+    """(name, force model, detects steps) of each member; None: the primary itself."""
+    if settings.mode == "deflection" or settings.force_model == "random-walk":
+        return [("primary", None, False)]
+    reference = ForceSpec(1, REFERENCE_Q_N2)
+    if settings.force_model == "smooth":
+        return [("smooth", ForceSpec(SMOOTH_ORDER, SMOOTH_Q), False)]
+    if settings.force_model == "piecewise":
+        return [("steps", reference, True), ("primary", None, False)]
+    return [
+        ("steps", reference, True),
+        ("slow", ForceSpec(2, SLOW_Q), False),
+        ("mid", ForceSpec(2, MID_Q), False),
+        ("fast", ForceSpec(FAST_ORDER, FAST_Q), False),
+    ]
+
+
+class Pipeline:
+    """The estimator of one sensor over contiguous sample arrays (see the module docstring)."""
+
+    def __init__(self, model: Model, settings: Settings | None = None, *, label: str = "") -> None:
+        self.settings = settings or Settings()
+        self.label = label
+        self.model = model
+        self.lag = self.settings.lag_samples
+        self.rate_hz = model.rate_hz
+        self.check = ModelCheck(rate_hz=self.rate_hz)
+        self.fallback_episodes = 0
+        self.fallback_samples = 0
+        self.resets = 0
+        self.bridged_gaps = 0
+        self.bridged_samples = 0
+        self._build(model)
+        self.index = 0  # absolute index of the next input sample
+        self.out_index = 0  # absolute index of the next sample to release
+        self._guard_until = -1
+        self._cluster_until = -1
+        self._recent_steps: list[int] = []
+        self._last_alarm = -(10**12)
+        self._last_u: float | None = None
+        self._weights: FloatArray = np.full(len(self.members), 1.0 / len(self.members))
+        self._last_steps: StepOutput | None = None
+        self._fallback = False
+        self._reseed_due = False
+
+    # --- construction --------------------------------------------------------------------
+    def _build(self, model: Model) -> None:
+        s = self.settings
+        self.primary_design = design(
+            model, s.mode, random_walk_n2_per_sample=s.random_walk_n2_per_sample
+        )
+        primary = Member("primary", self.primary_design, self.lag, s.block, steps=False)
+        self.primary = primary
+        self.members: list[Member] = []
+        for name, spec, steps in _member_specs(s, model):
+            if spec is None:
+                self.members.append(primary)
+            else:
+                d = design(model, s.mode, force=spec)
+                self.members.append(Member(name, d, self.lag, s.block, steps=steps))
+        self.shared = self.members == [primary]
+        self.started = False
+        self.q = self.primary_design.rows.shape[0]
+        # Per metre of unexplained deflection: metres of deflection, newtons of static force.
+        g1 = model.static_gain_m_per_v / model.k2_m_per_v
+        self._row_scale = np.array([1.0, 1.0 / (model.k1_m_per_n * g1)])[: self.q]
+        names = [m.name for m in self.members]
+        self.check_member = (
+            self.members[names.index("fast")]
+            if "fast" in names
+            else (self.members[names.index("smooth")] if "smooth" in names else primary)
+        )
+        self.detector_member = next((m for m in self.members if m.detector is not None), None)
+        self.last_check_innovations = np.zeros(0)
+        """The steady-state innovations the model check saw in the last push (characterize)."""
+        self.check_design = self.check_member.design
+        self.last_innovations = np.zeros(0)
+        """The model check's filter's innovations for every sample of the last push."""
+
+    @property
+    def detector(self) -> StepDetector | None:
+        return None if self.detector_member is None else self.detector_member.detector
+
+    @property
+    def force_steps(self) -> int:
+        det = self.detector
+        return 0 if det is None else det.steps
+
+    @property
+    def converged(self) -> bool:
+        return self.started or self.primary.runner.converged
+
+    @property
+    def held(self) -> int:
+        return self.index - self.out_index
+
+    # --- the data path -------------------------------------------------------------------
+    def push(self, u: FloatArray, z: FloatArray) -> Released:
+        """Filter the next len(u) samples; release every estimate now complete."""
+        n = int(u.size)
+        released = Released.empty(self.out_index, self.q)
+        if n == 0:
+            return released
+        if not self.started:
+            out = self.primary.runner.process(u, z)
+            released = released.extend(self._release_primary(out, n))
+            if self.primary.runner.converged:
+                released = released.extend(self._hand_over())
+            self._last_u = float(u[-1])
+            return released
+        if self._reseed_due:
+            self._reseed()
+        return released.extend(self._push_members(u, z))
+
+    def _release_primary(self, out: FilterOutput, n: int) -> Released:
+        steady = np.zeros(n, dtype=bool)
+        steady[out.steady_start :] = True
+        self.check_update(self.primary, out, steady)
+        values, sigmas = self.primary.line.push(out.values, out.sigmas, out.innovation_m, steady)
+        start = self.out_index
+        self.index += n
+        self.out_index += values.shape[0]
+        return Released(start, values, self._inflate(sigmas))
+
+    def check_update(
+        self, member: Member, out: FilterOutput, steady: BoolArray, stream: FloatArray | None = None
+    ) -> None:
+        """Feed the model check (the check member's innovations, or `stream`: normalised
+        innovations the caller composed) and keep the innovations for `characterize`."""
+        if member is not self.check_member and not (member is self.primary and not self.started):
+            return
+        self.last_check_innovations = out.innovation_m[steady]
+        self.last_innovations = out.innovation_m
+        self.check_design = member.design
+        normalised = out.innovation_m[steady] / math.sqrt(member.S) if stream is None else stream
+        self._check_changed(self.check.update(normalised))
+
+    def _check_changed(self, change: str | None) -> None:
+        if change == "failed" and self.check.result is not None:
+            r = self.check.result
+            log.warning(
+                "%s: model check failed: normalised innovation ratio %.3g, %s; σ widened by "
+                "the unexplained innovation variance until it passes (the model no longer "
+                "describes the sensor: identify it again, or run with --adapt)",
+                self.label or "sensor",
+                r.nis_ratio,
+                "white" if r.white else f"coloured (Ljung-Box Q {r.ljung_box_q:.0f})",
+            )
+        elif change == "recovered":
+            log.info("%s: model check passes again", self.label or "sensor")
+
+    def _inflate(self, sigmas: FloatArray) -> FloatArray:
+        """σ with the model check's excess innovation variance added (see modelcheck)."""
+        excess = self.check.excess()
+        if excess == 0.0 or sigmas.size == 0:
+            return sigmas
+        extra = excess * self.check_design.innovation_var_m2 * self._row_scale**2
+        return np.sqrt(sigmas**2 + extra[None, :])
+
+    def _hand_over(self) -> Released:
+        """The primary has converged: the members take over from its state."""
+        self.started = True
+        if self.shared:
+            return Released.empty(self.out_index, self.q)
+        drained = self._drain_line(self.primary)
+        x = self.primary.runner.x_prior
+        assert x is not None
+        sigma_f = float(self.primary_design.steady_sigmas()[-1])
+        for m in self.members:
+            if m is self.primary:
+                continue
+            m.runner.start_converged(transfer_state(self.primary_design, m.design, x))
+            m.history = np.zeros(0)
+            if m.detector is not None:
+                m.detector.restart(self.index)
+                m.detector.reseed(self.index, sigma_f**2)
+        self.check.restart()
+        self._weights = np.full(len(self.members), 1.0 / len(self.members))
+        return drained
+
+    def _drain_line(self, member: Member) -> Released:
+        values, sigmas = member.line.drain()
+        start = self.out_index
+        self.out_index += values.shape[0]
+        return Released(start, values, self._inflate(sigmas))
+
+    def _guard(self, u: FloatArray) -> BoolArray:
+        """Samples inside a voltage transient's hold time (see `GUARD_STEP_V`)."""
+        n = u.size
+        previous = self._last_u if self._last_u is not None else float(u[0])
+        jumps = np.abs(np.diff(np.concatenate([[previous], u]))) > GUARD_STEP_V
+        hold = round(GUARD_HOLD_S * self.rate_hz)
+        ks = self.index + np.arange(n)
+        until = np.where(jumps, ks + hold, -1)
+        until = np.maximum.accumulate(np.concatenate([[self._guard_until], until]))[1:]
+        self._guard_until = int(until[-1])
+        self._last_u = float(u[-1])
+        return np.asarray(ks <= until, dtype=bool)
+
+    def _push_members(self, u: FloatArray, z: FloatArray) -> Released:
+        n = int(u.size)
+        k0 = self.index
+        outs = [m.runner.process(u, z) for m in self.members]
+        steady = np.ones(n, dtype=bool)
+        guard = self._guard(u)
+        cluster = self._cluster_mask(n)
+        steps_out: StepOutput | None = None
+        dm = self.detector_member
+        if dm is not None and dm.detector is not None:
+            i_dm = self.members.index(dm)
+            steps_out = dm.detector.process(outs[i_dm].innovation_m, quiet=guard | cluster)
+            cluster = self._cluster_events(steps_out, n, cluster)
+            self._last_steps = steps_out
+        fallback = guard | cluster
+        # The model check watches the step filter's residuals (its innovations net of the
+        # steps it found: a force step is no model error) and the fallback's innovations
+        # where it falls back; a single filter's own innovations otherwise.
+        stream = None
+        if steps_out is not None and dm is not None:
+            cm = self.check_member
+            i_cm = self.members.index(cm)
+            stream = np.where(
+                fallback,
+                outs[i_cm].innovation_m / math.sqrt(cm.S),
+                steps_out.net / math.sqrt(dm.S),
+            )
+        self.check_update(
+            self.check_member, outs[self.members.index(self.check_member)], steady, stream
+        )
+        # Release the samples whose look-ahead is complete, member by member.
+        parts = []
+        for m, out in zip(self.members, outs, strict=True):
+            values, sigmas = m.line.push(out.values, out.sigmas, out.innovation_m, steady)
+            parts.append((values, sigmas))
+        count = parts[0][0].shape[0]
+        m_abs = self.out_index + np.arange(count)
+        at = m_abs + self.lag - k0  # the sample each estimate is made after (in this block)
+        at = np.clip(at, 0, n - 1)
+        if steps_out is not None and dm is not None:
+            i_dm = self.members.index(dm)
+            assert dm.detector is not None
+            corr, corr_var = dm.detector.correction_terms(m_abs, at, steps_out, full=True)
+            values, sigmas = parts[i_dm]
+            parts[i_dm] = (values + corr, np.sqrt(sigmas**2 + corr_var))
+        weights = self._block_weights(outs, steps_out, fallback, n)[at] if count else None
+        values, sigmas = self._mix(parts, weights)
+        self._track_fallback(fallback, n)
+        self.index += n
+        start = self.out_index
+        self.out_index += count
+        confirmed = [c.onset for c in steps_out.confirmed] if steps_out is not None else []
+        return Released(start, values, self._inflate(sigmas), confirmed)
+
+    def _mix(
+        self, parts: list[tuple[FloatArray, FloatArray]], weights: FloatArray | None
+    ) -> tuple[FloatArray, FloatArray]:
+        if len(parts) == 1 or weights is None:
+            return parts[0]
+        V = np.stack([p[0] for p in parts])  # (M, count, q)
+        Sg = np.stack([p[1] for p in parts])
+        w = weights.T[:, :, None]  # (M, count, 1)
+        mean = np.sum(w * V, axis=0)
+        var = np.sum(w * (Sg**2 + (V - mean[None]) ** 2), axis=0)
+        return mean, np.sqrt(var)
+
+    # --- weights ------------------------------------------------------------------------
+    def _block_weights(
+        self,
+        outs: list[FilterOutput],
+        steps_out: StepOutput | None,
+        fallback: BoolArray,
+        n: int,
+    ) -> FloatArray:
+        """The members' weights after each sample of the block, (n, M)."""
+        M = len(self.members)
+        if M == 1:
+            return np.ones((n, 1))
+        if self.settings.force_model == "piecewise":
+            # The step filter, or the random-walk one while it falls back: no mixture.
+            hard = np.zeros((n, M))
+            hard[:, 0] = ~fallback
+            hard[:, 1] = fallback
+            self._weights = hard[-1].copy()
+            return hard
+        w = WEIGHT_WINDOW
+        # Evaluated after every WEIGHT_EVERY-th sample (absolute: the same whatever the
+        # frames), so a recording re-estimated in other pieces gives the same weights.
+        first = (-(self.index + 1)) % WEIGHT_EVERY
+        evals = np.arange(first, n, WEIGHT_EVERY)
+        if evals.size == 0:
+            return np.tile(self._weights, (n, 1))
+        LL = np.empty((evals.size, M))
+        for i, (m, out) in enumerate(zip(self.members, outs, strict=True)):
+            history = np.concatenate([m.history, out.innovation_m])
+            offset = history.size - n  # index in history of the block's first sample
+            if m.detector is not None and steps_out is not None:
+                sums = np.zeros(evals.size)
+                for e_i, e in enumerate(evals.tolist()):
+                    if fallback[e]:
+                        continue  # its weight is 0 there anyway
+                    first_i = max(0, offset + e + 1 - w)
+                    samples = self.index + (np.arange(first_i, offset + e + 1) - offset)
+                    fit = m.detector.innovation_fit(samples, int(e), steps_out)
+                    r = history[first_i : offset + e + 1] - fit
+                    sums[e_i] = float(r @ r)
+                counts = np.minimum(offset + evals + 1, w)
+            else:
+                cs = np.concatenate([[0.0], np.cumsum(history**2)])
+                hi = offset + evals + 1
+                lo = np.maximum(hi - w, 0)
+                sums = cs[hi] - cs[lo]
+                counts = hi - lo
+            LL[:, i] = -0.5 * (sums / m.S + counts * math.log(m.S))
+            m.history = history[-w:].copy()
+        if self.detector_member is not None:
+            i_dm = self.members.index(self.detector_member)
+            LL[fallback[evals], i_dm] = -np.inf
+        LL *= WEIGHT_TEMPERATURE
+        LL -= LL.max(axis=1, keepdims=True)
+        W = np.exp(LL)
+        W /= W.sum(axis=1, keepdims=True)
+        # Each sample gets the weights of the last evaluation at or before it (before this
+        # block's first one: the previous block's last).
+        last = np.searchsorted(evals, np.arange(n), side="right") - 1
+        per_sample = np.where(last[:, None] >= 0, W[np.maximum(last, 0)], self._weights[None, :])
+        self._weights = W[-1].copy()
+        return np.asarray(per_sample, dtype=np.float64)
+
+    # --- guards -------------------------------------------------------------------------
+    def _cluster_mask(self, n: int) -> BoolArray:
+        ks = self.index + np.arange(n)
+        return np.asarray(ks <= self._cluster_until, dtype=bool)
+
+    def _cluster_events(self, out: StepOutput, n: int, mask: BoolArray) -> BoolArray:
+        """Update the cluster state with this block's alarms and confirmations."""
+        cluster_len = round(CLUSTER_S * self.rate_hz)
+        quiet = round(QUIET_S * self.rate_hz)
+        ks = self.index + np.arange(n)
+        mask = mask.copy()
+        for alarm in out.alarms:
+            self._last_alarm = alarm
+            if self._cluster_until >= alarm:  # an alarm inside a cluster extends it
+                self._cluster_until = alarm + quiet
+                mask |= (ks >= alarm) & (ks <= self._cluster_until)
+        for c in out.confirmed:
+            self._recent_steps = [s for s in self._recent_steps if c.created - s < cluster_len]
+            self._recent_steps.append(c.created)
+            if len(self._recent_steps) >= CLUSTER_STEPS:
+                self._cluster_until = max(self._cluster_until, c.created + quiet)
+                mask |= (ks >= c.created) & (ks <= self._cluster_until)
+        return mask
+
+    def _track_fallback(self, fallback: BoolArray, n: int) -> None:
+        if self.detector_member is None:
+            return
+        active = bool(fallback[-1])
+        self.fallback_samples += int(np.count_nonzero(fallback))
+        if np.any(fallback) and not self._fallback:
+            self._fallback = True
+            self.fallback_episodes += 1
+            log.info(
+                "%s: force steps not detected for now (%s): the estimate falls back to the "
+                "%s filter",
+                self.label or "sensor",
+                "voltage transient" if self._guard_until >= self.index else "alarm cluster",
+                "random-walk" if self.settings.force_model == "piecewise" else "smooth",
+            )
+        if self._fallback and not active:
+            self._fallback = False
+            self._reseed_due = True
+
+    def _reseed(self) -> None:
+        """After a fallback: restart the step filter from the best other member's state."""
+        self._reseed_due = False
+        dm = self.detector_member
+        if dm is None or dm.detector is None:
+            return
+        others = [i for i, m in enumerate(self.members) if m is not dm]
+        best = max(others, key=lambda i: self._weights[i])
+        source = self.members[best]
+        x = source.runner.x_prior
+        assert x is not None
+        dm.runner.start_converged(transfer_state(source.design, dm.design, x))
+        sigma_f = float(source.design.steady_sigmas()[-1])
+        dm.detector.reseed(self.index, sigma_f**2)
+        dm.history = np.zeros(0)
+
+    # --- gaps, resets, swaps ---------------------------------------------------------------
+    def drain(self) -> Released:
+        """Release every held estimate with the look-ahead there is (a stream's end)."""
+        if not self.started or self.shared:
+            return self._drain_line(self.primary) if not self.started else self._drain_shared()
+        parts = [m.line.drain() for m in self.members]
+        count = parts[0][0].shape[0]
+        if count == 0:
+            return Released.empty(self.out_index, self.q)
+        m_abs = self.out_index + np.arange(count)
+        dm = self.detector_member
+        if dm is not None and dm.detector is not None and self._last_steps is not None:
+            i_dm = self.members.index(dm)
+            last = self._last_steps
+            at = np.full(count, last.residual.size - 1)
+            corr, corr_var = dm.detector.correction_terms(m_abs, at, last, full=False)
+            # The drained samples are released at their posterior (no lag) plus corrections:
+            # the step filter's smoothed signature does not apply to a shorter look-ahead.
+            values, sigmas = parts[i_dm]
+            parts[i_dm] = (values + corr, np.sqrt(sigmas**2 + corr_var))
+        weights = np.tile(self._weights, (count, 1))
+        values, sigmas = self._mix(parts, weights)
+        start = self.out_index
+        self.out_index += count
+        return Released(start, values, self._inflate(sigmas))
+
+    def _drain_shared(self) -> Released:
+        return self._drain_line(self.primary)
+
+    def bridge(self, missing: int, *, u_hold: float, input_var_v2: float) -> Released:
+        """Carry the state across `missing` lost samples (or reset if it is too long)."""
+        released = self.drain()
+        if missing > round(MAX_BRIDGE_S * self.rate_hz) or self.primary.runner.x_prior is None:
+            return released.extend(self._restart(missing))
+        if self.started and not self.shared:
+            best = int(np.argmax(self._weights))
+            source = self.members[best]
+            x = source.runner.x_prior
+            assert x is not None
+            self.primary.runner.start_converged(
+                transfer_state(source.design, self.primary_design, x)
+            )
+        self.primary.runner.bridge(missing, u_hold=u_hold, input_var_v2=input_var_v2)
+        self.started = False
+        self.bridged_gaps += 1
+        self.bridged_samples += missing
+        self._skip(missing)
+        return released
+
+    def reset(self, missing: int = 0) -> Released:
+        """Release what is held, then restart from the prior (the `reset` command, a long
+        gap, a rejected frame's samples when `missing` > 0)."""
+        return self.drain().extend(self._restart(missing))
+
+    def _restart(self, missing: int) -> Released:
+        if self.primary.runner.x_prior is not None:
+            self.resets += 1
+        self.primary.runner.reset()
+        self.started = False
+        self._skip(missing)
+        return Released.empty(self.out_index, self.q)
+
+    def _skip(self, missing: int) -> None:
+        self.index += missing
+        self.out_index = self.index
+        self._last_u = None
+        self._guard_until = -1
+        self._cluster_until = -1
+        self._recent_steps = []
+        self._fallback = False
+        self._reseed_due = False
+        self.check.restart()
+        for m in self.members:
+            m.history = np.zeros(0)
+            if m.detector is not None:
+                m.detector.restart(self.index)
+
+    def swap(self, model: Model) -> Released:
+        """Use `model` from the next sample on, the state carried over (characterize, --adapt).
+
+        What is held is released first (with the look-ahead there is: the new design's lag
+        taps do not apply to the old one's innovations); each filter's state is then
+        transferred into the new design's coordinates (`design.transfer_state`), so the
+        estimates carry on from where they were."""
+        released = self.drain()
+        old_members = self.members
+        old_primary = self.primary
+        started = self.started
+        self.model = model
+        self._build(model)
+        self.started = started
+        for new_m, old_m in zip(self.members, old_members, strict=True):
+            x = old_m.runner.x_prior
+            if x is None:
+                continue
+            x_new = transfer_state(old_m.design, new_m.design, x)
+            if old_m.runner.converged:
+                new_m.runner.start_converged(x_new)
+            else:
+                new_m.runner.x_prior = x_new
+                new_m.runner.k = old_m.runner.k
+        if not self.shared:
+            x = old_primary.runner.x_prior
+            if x is not None:
+                x_new = transfer_state(old_primary.design, self.primary_design, x)
+                if old_primary.runner.converged:
+                    self.primary.runner.start_converged(x_new)
+                else:
+                    self.primary.runner.x_prior = x_new
+                    self.primary.runner.k = old_primary.runner.k
+        for m in self.members:
+            if m.detector is not None:
+                m.detector.restart(self.index)
+                m.detector.reseed(self.index, float(m.design.steady_sigmas()[-1]) ** 2 * 4)
+        self.check.restart()
+        return released
+
+    # --- facts ----------------------------------------------------------------------------
+    def info(self) -> dict[str, object]:
+        """What status reports about this estimator."""
+        facts: dict[str, object] = {
+            "force_model": self.settings.force_model if self.settings.mode == "force" else None,
+            "lag_samples": self.lag,
+            "model_check": self.check.status(),
+            "force_steps": self.force_steps,
+            "resets": self.resets,
+            "bridged_gaps": self.bridged_gaps,
+            "bridged_samples": self.bridged_samples,
+        }
+        if len(self.members) > 1:
+            facts["fallback"] = self._fallback
+            facts["fallback_episodes"] = self.fallback_episodes
+            facts["weights"] = {
+                m.name: round(float(w), 4) for m, w in zip(self.members, self._weights, strict=True)
+            }
+        return facts

@@ -1,0 +1,562 @@
+"""Force steps: a Willsky–Jones generalized-likelihood-ratio detector on a slow reference filter.
+
+The piecewise-constant force model runs a steady-state filter whose force barely moves (a
+random walk of intensity `REFERENCE_Q_N2`: its static noise is near the least-squares bound)
+and watches its innovations for steps. A force step of size b at sample j adds a known
+signature to everything that filter computes (its gain is constant, so the signature depends
+only on the age k - j)::
+
+    innovation  ν(k) = ν₀(k) + b ρ(k-j)            ρ(a) = H Fᵃ g,  F = A (I - K H)
+    posterior   x(k|k) = x - e₀(k) - b φ(k-j)       φ(a) = (I - K H) Fᵃ g
+    smoothed    x(k|k+L) = ...     - b φ_L(k-j)     φ_L(d) = φ(d) - Σᵢ Wᵢ ρ(d+i),  d ≥ -L
+
+(g: a unit step of the force state, in the filter's coordinates; Wᵢ the fixed-lag taps). For
+each candidate onset j in the last `WINDOW` samples the detector keeps
+C(k, j) = Σ_{i=j..k} ρ(i-j) ν(i) / S, with I(a) = Σ_{i≤a} ρ(i)² / S:
+
+    b̂(k, j) = C / I (least squares, exact given j),   T(k, j) = C² / I  (χ²₁ if no step)
+
+An alarm is raised when max_j T > `THRESHOLD`; the onset is then refined (the argmax over
+±`REFINE` samples, as more samples come in) for `CONFIRM` samples (at least the lag), after
+which the step is confirmed and kept as a *correction*: the estimate from then on is the
+reference filter's plus φ(k - ĵ) b̂(k), with b̂ refined by every further sample. That is the
+reference filter restarted from the refined onset with the force's prior opened, in closed
+form (the signatures are the restart's effect), so no per-sample Python runs. An older
+correction is frozen (its b̂ kept) when a newer one is confirmed; a correction is dropped
+once its signatures have died out (`SIGNATURE_SAMPLES`). A *reseed* is a correction at a
+chosen sample with a prior on b (after the filter was started from another filter's state).
+
+Everything runs per block with numpy; an alarm or a confirmation inside a block splits it
+there (a few numpy calls more), never into single samples.
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass, field
+from typing import TypeVar
+
+import numpy as np
+import numpy.typing as npt
+
+from microforce.estimate.design import Design
+from microforce.estimate.lag import lag_gains
+
+FloatArray = npt.NDArray[np.float64]
+ArrayOrFloat = TypeVar("ArrayOrFloat", float, FloatArray)
+BoolArray = npt.NDArray[np.bool_]
+
+REFERENCE_Q_N2 = 1e-15
+"""The reference filter's force random walk (N²/sample): slow, so static noise ≈ 2 µN."""
+WINDOW = 500
+"""Candidate onsets: the last WINDOW samples (20 ms at 25 kHz)."""
+STRIDE = 4
+"""Alarms are looked for on onsets every STRIDE samples (the cost is ∝ WINDOW / STRIDE per
+sample); the onset is then refined sample by sample."""
+THRESHOLD = 30.0
+"""A step is detected when T crosses THRESHOLD (χ²₁; about 1 false step per 100 s of noise
+at 25 kHz)."""
+TRACK_THRESHOLD = 16.0
+"""An alarm (a candidate followed and refined) starts when max T > TRACK_THRESHOLD; it
+becomes a step if T then crosses THRESHOLD, and is dropped if T falls below
+REVOKE_THRESHOLD or MAX_PENDING samples pass first."""
+REVOKE_THRESHOLD = 8.0
+MAX_PENDING = 250
+PUBLISH_MID = 24.0
+PUBLISH_WIDTH = 2.0
+"""While followed, the candidate's b̂ is published × 1/(1 + exp(-(T - PUBLISH_MID) /
+PUBLISH_WIDTH)): its probability of being a step, roughly (T = 16: 0.02, 30: 0.95)."""
+CONFIRM = 50
+"""Samples after an alarm during which the onset is refined (at least the lag)."""
+REFINE = 10
+"""The onset is refined within ±REFINE samples of the alarm's."""
+MIN_AGE = 6
+"""Onsets younger than this are not tested: the force reaches the measurement after 2 samples
+and a b̂ from fewer samples is too wild (a chance alarm there would publish it)."""
+REFINE_MIN_AGE = 12
+"""The onset published while an alarm is refined is at least this old: an alarm can come
+from a younger onset, but a b̂ fitted on so few samples is too wild to publish."""
+SHRINK = 10.0
+"""b̂ of a detected step is published as b̂ T/(T + SHRINK): a step found by crossing a
+threshold is, near it, one whose noise pushed it up (its raw b̂ is biased away from 0); the
+factor fades as evidence grows (T = 30: ×0.75, T = 1000: ×0.99)."""
+SIGNATURE_TOL = 1e-3
+"""A correction is dropped once its signatures are below this fraction of their peak."""
+MAX_CORRECTIONS = 8
+
+
+@dataclass(frozen=True, eq=False)
+class Signatures:
+    """The data-independent responses of one design (and lag) to a unit force step."""
+
+    rho: FloatArray  # (A,): innovation signature ρ(a) (m per N)
+    info: FloatArray  # (A,): I(a) = Σ_{i≤a} ρ(i)² / S
+    post: FloatArray  # (A, q): φ(a) on the output rows (posterior)
+    smooth: FloatArray  # (A + L, q): φ_L(d) for d = -L..A-1, index d + L
+    lag: int
+    S: float
+
+    @property
+    def length(self) -> int:
+        return int(self.rho.size)
+
+
+_SIGNATURES: weakref.WeakKeyDictionary[Design, dict[int, Signatures]] = weakref.WeakKeyDictionary()
+
+
+def signatures(d: Design, lag: int) -> Signatures:
+    """ρ, I, φ and φ_L of `d` (force mode) for a lag of `lag` samples (cached)."""
+    per_design = _SIGNATURES.setdefault(d, {})
+    found = per_design.get(lag)
+    if found is not None:
+        return found
+    assert d.C_force is not None
+    n = d.n
+    I_KH = np.eye(n) - np.outer(d.K, d.H[0])
+    F = d.A @ I_KH
+    unit = np.zeros(n)
+    unit[d.n_plant] = 1.0
+    g = d.T @ unit
+    rows = d.rows
+    # Iterate until the signatures have died out (the reference filter has absorbed it).
+    chunk = 4096
+    rho_parts: list[FloatArray] = []
+    post_parts: list[FloatArray] = []
+    x = g.copy()
+    peak = 0.0
+    for _ in range(64):
+        block = np.empty((chunk, n))
+        for i in range(chunk):
+            block[i] = x
+            x = F @ x
+        rho_parts.append(block @ d.H[0])
+        post_parts.append(block @ (rows @ I_KH).T)
+        peak = max(peak, float(np.max(np.abs(post_parts[-1][:, 1]))))
+        if np.max(np.abs(post_parts[-1][-256:, 1])) < SIGNATURE_TOL * peak:
+            break
+    rho = np.concatenate(rho_parts)
+    post = np.concatenate(post_parts)
+    last = int(np.nonzero(np.abs(post[:, 1]) >= SIGNATURE_TOL * peak)[0][-1]) + 1
+    rho, post = rho[:last], post[:last]
+    S = d.innovation_var_m2
+    info = np.cumsum(rho**2) / S
+    smooth = np.zeros((last + lag, rows.shape[0]))
+    smooth[lag:] = post
+    if lag:
+        taps = lag_gains(d, rows, lag).taps  # (L, q)
+        padded = np.concatenate([np.zeros(lag), rho, np.zeros(lag)])
+        for r in range(rows.shape[0]):
+            # Σ_{i=1..L} taps[i-1] ρ(d+i), d = -L..A-1 → padded index d + L + i
+            smooth[:, r] -= np.correlate(padded[1:], taps[:, r], mode="valid")[: last + lag]
+    found = Signatures(rho=rho, info=info, post=post, smooth=smooth, lag=lag, S=S)
+    per_design[lag] = found
+    return found
+
+
+def publish_gain(T: FloatArray) -> FloatArray:
+    """How much of a followed candidate's b̂ is published (see `PUBLISH_MID`)."""
+    return np.asarray(1.0 / (1.0 + np.exp(-(T - PUBLISH_MID) / PUBLISH_WIDTH)), dtype=np.float64)
+
+
+def shrink(C: ArrayOrFloat, info: ArrayOrFloat, detected: bool) -> ArrayOrFloat:
+    """b̂ = C / I, shrunk by T/(T + SHRINK) for a detected step (see `SHRINK`)."""
+    if not detected:
+        return C / info
+    return C * C * C / (info * (C * C + SHRINK * info))
+
+
+@dataclass
+class Correction:
+    """A confirmed step (or a reseed): its onset, the sums for b̂, or b̂ once frozen."""
+
+    onset: int
+    created: int  # the sample at which it was confirmed (or reseeded)
+    C: float = 0.0  # Σ ρ(i - j) ν'(i) / S over the samples seen
+    prior_info: float = 0.0  # 1/σ² of a prior on b (a reseed), 0 for a detected step
+    frozen_b: float | None = None
+    frozen_var: float = 0.0
+    frozen_at: int = -1  # from this sample on, b̂ is frozen_b
+    detected: bool = True
+
+
+@dataclass
+class Pending:
+    """An alarm being followed: its sample, its onset, the refined onset, and when (if) its
+    statistic crossed the threshold."""
+
+    alarm: int
+    alarm_onset: int
+    onset: int
+    detected: int | None = None
+
+
+@dataclass
+class StepOutput:
+    """Per-sample results of one block (arrays indexed from the block's first sample)."""
+
+    start: int  # absolute index of the block's first sample
+    residual: FloatArray  # ν minus the corrections' predictions: what the detector tests
+    net: FloatArray  # that minus the pending alarm's prediction too: the model's innovations
+    live_onset: npt.NDArray[np.int64]  # onset of the correction live after each sample, -1
+    b_live: FloatArray  # its b̂ after that sample
+    var_live: FloatArray
+    pend_onset: npt.NDArray[np.int64]  # onset of the pending alarm after each sample, -1
+    b_pend: FloatArray
+    var_pend: FloatArray
+    alarms: list[int] = field(default_factory=list)  # absolute samples of alarms
+    confirmed: list[Correction] = field(default_factory=list)
+
+
+class StepDetector:
+    """The GLR step detector and its corrections, for one reference filter and lag."""
+
+    def __init__(self, d: Design, lag: int, *, threshold: float = THRESHOLD) -> None:
+        self.sig = signatures(d, lag)
+        self.lag = lag
+        self.threshold = threshold
+        self.confirm = max(CONFIRM, lag)
+        self.k = 0  # absolute index of the next sample
+        self.min_onset = 0
+        self._carry: dict[int, float] = {}  # C(k-1, j) of the coarse onsets j still in reach
+        self._refine: dict[int, float] = {}  # C(k-1, j) of a pending alarm's onsets
+        self._history = np.zeros(0)  # the last WINDOW + REFINE residuals, up to sample k-1
+        self._pend_prev: tuple[int, float] = (-1, 0.0)  # the pending onset and b̂ last sample
+        self.corrections: list[Correction] = []
+        self.pending: Pending | None = None
+        self.steps = 0
+        self.revoked = 0
+        self._tables: dict[int, tuple[FloatArray, FloatArray]] = {}
+        self._table_n = 0
+
+    # --- corrections -------------------------------------------------------------------
+    def live(self) -> Correction | None:
+        for c in reversed(self.corrections):
+            if c.frozen_b is None:
+                return c
+        return None
+
+    def b_hat(self, c: Correction, k: int) -> tuple[float, float]:
+        """b̂ and its variance for correction c with the samples up to k (absolute)."""
+        if c.frozen_b is not None:
+            return c.frozen_b, c.frozen_var
+        age = min(k - c.onset, self.sig.length - 1)
+        info = (float(self.sig.info[age]) if age >= 0 else 0.0) + c.prior_info
+        if info <= 0:
+            return 0.0, float("inf")
+        return shrink(c.C, info, c.detected), 1.0 / info
+
+    def _freeze_live(self, at: int) -> None:
+        for c in self.corrections:
+            if c.frozen_b is None:
+                c.frozen_b, c.frozen_var = self.b_hat(c, at - 1)
+                c.frozen_at = at
+
+    def reseed(self, onset: int, prior_var_n2: float) -> None:
+        """Start a correction at `onset` (the next sample) with a prior N(0, prior_var) on b:
+        the reference filter was (re)started there from another estimate that good."""
+        self._freeze_live(onset)
+        self.corrections.append(
+            Correction(
+                onset=onset,
+                created=onset,
+                prior_info=1.0 / max(prior_var_n2, 1e-30),
+                detected=False,
+            )
+        )
+        self.pending = None
+        self._carry = {}
+        self._refine = {}
+        self.min_onset = onset + 1
+
+    def restart(self, at: int) -> None:
+        """Forget everything (a reset, a gap, a swapped design): the next sample is `at`."""
+        self.k = at
+        self.min_onset = at
+        self._carry = {}
+        self._refine = {}
+        self._history = np.zeros(0)
+        self.corrections = []
+        self.pending = None
+
+    def _trim(self) -> None:
+        A = self.sig.length
+        self.corrections = [c for c in self.corrections if self.k - c.onset < A]
+        while len(self.corrections) > MAX_CORRECTIONS:
+            self.corrections.pop(0)
+
+    # --- the block path ----------------------------------------------------------------
+    def _table(self, phase: int, n: int) -> tuple[FloatArray, FloatArray]:
+        """ρ(age)/S and 1/I(age) for the coarse onsets (every STRIDE samples, the first
+        `phase` samples after k0 - WINDOW) against samples k0 .. k0+n-1: data-independent,
+        built once per phase for the longest n seen and sliced."""
+        found = self._tables.get(phase)
+        if found is None or self._table_n < n:
+            size = max(n, self._table_n, 256)
+            if size > self._table_n:
+                self._tables = {}
+                self._table_n = size
+            sig = self.sig
+            onsets = np.arange(-WINDOW + phase, size, STRIDE)
+            ages = np.arange(size)[None, :] - onsets[:, None]
+            clipped = np.clip(ages, 0, sig.length - 1)
+            inside = (ages >= 0) & (ages < sig.length)
+            rho = np.where(inside, sig.rho[clipped] / sig.S, 0.0)
+            valid = (ages >= MIN_AGE) & (ages < min(WINDOW, sig.length))
+            inv_info = np.where(valid, 1.0 / np.maximum(sig.info[clipped], 1e-300), 0.0)
+            found = (np.ascontiguousarray(rho), np.ascontiguousarray(inv_info))
+            self._tables[phase] = found
+        rho, inv_info = found
+        rows = -(-(WINDOW - phase + n) // STRIDE)  # coarse onsets up to k0 + n - 1
+        return rho[:rows, :n], inv_info[:rows, :n]
+
+    def _refine_sums(self, onsets: npt.NDArray[np.int64], residual: FloatArray) -> FloatArray:
+        """C(k, j) for onsets j (absolute) against the samples k0 .. k0+n-1 of `residual`,
+        starting from the carried sums (or, for an onset new to the set, from the residual
+        history): (len(onsets), n)."""
+        sig = self.sig
+        k0 = self.k
+        n = residual.size
+        ages = (k0 + np.arange(n))[None, :] - onsets[:, None]
+        inside = (ages >= 0) & (ages < sig.length)
+        rho = np.where(inside, sig.rho[np.clip(ages, 0, sig.length - 1)] / sig.S, 0.0)
+        C = np.cumsum(rho * residual[None, :], axis=1)
+        h = self._history
+        for r, j in enumerate(onsets):
+            start = self._refine.get(int(j))
+            if start is None:  # Σ over the history from j to k0 - 1
+                first = int(j) - (k0 - h.size)
+                if first < h.size:
+                    seg = h[max(first, 0) :]
+                    a = np.arange(max(first, 0), h.size) - first
+                    ok = (a >= 0) & (a < sig.length)
+                    start = (
+                        float(
+                            np.sum(np.where(ok, sig.rho[np.clip(a, 0, sig.length - 1)], 0.0) * seg)
+                        )
+                        / sig.S
+                    )
+                else:
+                    start = 0.0
+            C[r] += start
+        return C
+
+    def process(self, nu: FloatArray, *, quiet: BoolArray | None = None) -> StepOutput:
+        """Run the detector over the innovations ν of the next len(ν) samples.
+
+        `quiet` marks samples where no alarm may be raised (a voltage transient, a fallback):
+        the statistics still run, so an alarm raised before such a stretch is confirmed.
+        """
+        self._trim()
+        N = nu.size
+        out = StepOutput(
+            start=self.k,
+            residual=np.empty(N),
+            net=np.empty(N),
+            live_onset=np.full(N, -1, dtype=np.int64),
+            b_live=np.zeros(N),
+            var_live=np.zeros(N),
+            pend_onset=np.full(N, -1, dtype=np.int64),
+            b_pend=np.zeros(N),
+            var_pend=np.zeros(N),
+        )
+        start = 0
+        while start < N:
+            start = self._segment(nu, start, quiet, out)
+        return out
+
+    def _segment(
+        self, nu_block: FloatArray, start: int, quiet: BoolArray | None, out: StepOutput
+    ) -> int:
+        """Process samples from `start` until the block's end or the next event (an alarm, a
+        confirmation); return where to continue."""
+        sig = self.sig
+        S = sig.S
+        k0 = self.k
+        nu = nu_block[start:]
+        n = nu.size
+        ks = k0 + np.arange(n)
+        # ν' = ν minus the frozen corrections; the live one's b̂ is fitted on ν'.
+        nu_net = nu.copy()
+        for c in self.corrections:
+            if c.frozen_b is not None:
+                ages = ks - c.onset
+                ok = (ages >= 0) & (ages < sig.length)
+                nu_net[ok] -= sig.rho[ages[ok]] * c.frozen_b
+        residual = nu_net.copy()
+        live = self.live()
+        C_live: FloatArray | None = None
+        if live is not None:
+            ages = ks - live.onset
+            inside = (ages >= 0) & (ages < sig.length)
+            rho_l = np.where(inside, sig.rho[np.clip(ages, 0, sig.length - 1)], 0.0)
+            C_live = live.C + np.cumsum(rho_l * nu_net) / S
+            info = sig.info[np.clip(ages, 0, sig.length - 1)] + live.prior_info
+            info = np.maximum(info, 1e-300)
+            b_live = shrink(C_live, info, live.detected)
+            b_before = np.concatenate([[self.b_hat(live, k0 - 1)[0]], b_live[:-1]])
+            residual -= rho_l * b_before
+        # Candidate statistics for the coarse onsets in the window, on the residuals.
+        phase = (-(k0 - WINDOW)) % STRIDE
+        first_onset = k0 - WINDOW + phase
+        rho_t, inv_info = self._table(phase, n)
+        onset_abs = first_onset + STRIDE * np.arange(rho_t.shape[0])
+        C = np.cumsum(rho_t * residual[None, :], axis=1)
+        carried = np.array([self._carry.get(int(j), 0.0) for j in onset_abs])
+        C += carried[:, None]
+        T = C * C * inv_info
+        T[onset_abs < self.min_onset] = 0.0
+        end = n
+        event: tuple[str, int, int] | None = None
+        p = self.pending
+        if p is None:
+            hits = T.max(axis=0) > TRACK_THRESHOLD
+            if quiet is not None:
+                hits &= ~quiet[start : start + n]
+            if np.any(hits):
+                i = int(np.argmax(hits))
+                end = i + 1
+                event = ("alarm", i, int(onset_abs[int(np.argmax(T[:, i]))]))
+        else:
+            # The pending alarm's onset, refined sample by sample: the best among onsets
+            # within ±REFINE of the alarm's that are old enough by then.
+            lo = max(p.alarm_onset - REFINE, self.min_onset)
+            hi = max(min(p.alarm_onset + REFINE, k0 + n - 1), lo)
+            onsets_r = np.arange(lo, hi + 1)
+            C_r = self._refine_sums(onsets_r, residual)
+            ages_r = ks[None, :] - onsets_r[:, None]
+            info_r = sig.info[np.clip(ages_r, 0, sig.length - 1)]
+            T_r = np.where(ages_r >= REFINE_MIN_AGE, C_r * C_r / np.maximum(info_r, 1e-300), -1.0)
+            pick = np.argmax(T_r, axis=0)
+            Tp = T_r[pick, np.arange(n)]
+            crossed = Tp >= self.threshold
+            if p.detected is None and np.any(crossed):
+                p.detected = k0 + int(np.argmax(crossed))
+            detected_by = np.zeros(n, dtype=bool) if p.detected is None else ks >= p.detected
+            confirm = detected_by & (ks >= p.alarm + self.confirm)
+            revoke = (~detected_by) & ((Tp < REVOKE_THRESHOLD) | (ks >= p.alarm + MAX_PENDING))
+            if np.any(confirm | revoke):
+                i = int(np.argmax(confirm | revoke))
+                end = i + 1
+                event = ("confirm" if confirm[i] else "revoke", i, -1)
+            idx = np.arange(end)
+            onsets = onsets_r[pick[:end]]
+            info_p = np.maximum(info_r[pick[:end], idx], 1e-300)
+            b_p = C_r[pick[:end], idx] / info_p
+            gain = publish_gain(Tp[:end])
+            out.pend_onset[start : start + end] = onsets
+            out.b_pend[start : start + end] = gain * b_p
+            # What the pending alarm predicted for each sample, from the one before it.
+            on_prev = np.concatenate([[self._pend_prev[0]], onsets[:-1]])
+            b_prev = np.concatenate([[self._pend_prev[1]], (gain * b_p)[:-1]])
+            ages_prev = ks[:end] - on_prev
+            ok_prev = (on_prev >= 0) & (ages_prev >= 0) & (ages_prev < sig.length)
+            predicted = np.where(ok_prev, sig.rho[np.clip(ages_prev, 0, sig.length - 1)], 0.0)
+            out.net[start : start + end] = residual[:end] - predicted * b_prev
+            self._pend_prev = (int(onsets[-1]), float(gain[-1] * b_p[-1]))
+            out.var_pend[start : start + end] = gain / info_p + gain * (1 - gain) * b_p**2
+            p.onset = int(onsets[-1])
+            self._refine = {int(j): float(C_r[r, end - 1]) for r, j in enumerate(onsets_r)}
+        # Per-sample records up to `end`.
+        span = slice(start, start + end)
+        out.residual[span] = residual[:end]
+        if p is None:
+            out.net[span] = residual[:end]
+            self._pend_prev = (-1, 0.0)
+        if live is not None and C_live is not None:
+            out.live_onset[span] = live.onset
+            out.b_live[span] = b_live[:end]
+            out.var_live[span] = 1.0 / info[:end]
+        # Carry the sums (and the residuals) to the sample after the segment.
+        keep = onset_abs >= k0 + end - WINDOW
+        self._carry = {
+            int(j): float(c) for j, c in zip(onset_abs[keep], C[keep, end - 1], strict=True)
+        }
+        self._history = np.concatenate([self._history, residual[:end]])[-(WINDOW + REFINE) :]
+        if live is not None and C_live is not None:
+            live.C = float(C_live[end - 1])
+        self.k = k0 + end
+        if event is not None:
+            kind, i, onset = event
+            if kind == "alarm":
+                self.pending = Pending(alarm=k0 + i, alarm_onset=onset, onset=onset)
+                self._refine = {}
+                out.alarms.append(k0 + i)
+            elif kind == "confirm":
+                out.confirmed.append(self._confirm())
+            else:
+                self.pending = None  # not a step after all: nothing is kept
+                self._refine = {}
+                self.revoked += 1
+        return start + end
+
+    def _confirm(self) -> Correction:
+        """The pending alarm becomes the live correction (from the next sample on); the
+        previous live one is frozen; the candidate sums start again after its onset."""
+        assert self.pending is not None
+        onset = self.pending.onset
+        C_on = self._refine.get(onset, 0.0)
+        self._freeze_live(self.k)
+        correction = Correction(onset=onset, created=self.k, C=C_on)
+        self.corrections.append(correction)
+        self.pending = None
+        self._carry = {}
+        self._refine = {}
+        self.min_onset = onset + 1
+        self.steps += 1
+        return correction
+
+    def correction_terms(
+        self, m: npt.NDArray[np.int64], at: npt.NDArray[np.int64], out: StepOutput, *, full: bool
+    ) -> tuple[FloatArray, FloatArray]:
+        """The corrections' contribution to the estimates of samples m (absolute), each with
+        what was known after sample `at` (index into `out`, the block that covered it):
+        (len(m), q) values and variances. `full`: the estimates are smoothed with the whole
+        lag (φ_L); else they are the posterior (φ, at a drain)."""
+        sig = self.sig
+        q = sig.post.shape[1]
+        values = np.zeros((m.size, q))
+        var = np.zeros((m.size, q))
+        if m.size == 0:
+            return values, var
+        table, offset = (sig.smooth, sig.lag) if full else (sig.post, 0)
+        at_abs = out.start + at
+
+        def add(onsets: npt.NDArray[np.int64], b: FloatArray, bv: FloatArray) -> None:
+            d = m - onsets + offset
+            ok = (onsets >= 0) & (d >= 0) & (d < table.shape[0])
+            if np.any(ok):
+                phi = table[d[ok]]
+                values[ok] += phi * b[ok, None]
+                var[ok] += phi * phi * bv[ok, None]
+
+        for c in self.corrections:
+            if c.frozen_b is not None:
+                frozen = at_abs >= c.frozen_at
+                onsets = np.where(frozen, c.onset, -1)
+                add(onsets, np.full(m.size, c.frozen_b), np.full(m.size, c.frozen_var))
+        add(out.live_onset[at], out.b_live[at], out.var_live[at])
+        add(out.pend_onset[at], out.b_pend[at], out.var_pend[at])
+        return values, var
+
+    def innovation_fit(
+        self, samples: npt.NDArray[np.int64], at: int, out: StepOutput
+    ) -> FloatArray:
+        """Σ over the corrections known after sample `at` (index into `out`) of ρ(i - j) b̂:
+        what they predict in the innovations of samples i (absolute)."""
+        sig = self.sig
+        fit = np.zeros(samples.size)
+        at_abs = out.start + at
+
+        def add(onset: int, b: float) -> None:
+            if onset < 0:
+                return
+            ages = samples - onset
+            ok = (ages >= 0) & (ages < sig.length)
+            fit[ok] += sig.rho[ages[ok]] * b
+
+        for c in self.corrections:
+            if c.frozen_b is not None and at_abs >= c.frozen_at:
+                add(c.onset, c.frozen_b)
+        add(int(out.live_onset[at]), float(out.b_live[at]))
+        add(int(out.pend_onset[at]), float(out.b_pend[at]))
+        return fit
