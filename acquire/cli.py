@@ -146,6 +146,14 @@ def add_scenario_arguments(parser: argparse.ArgumentParser) -> None:
         default=1.0,
         help="simulated plant's damping ratio / the model's (default 1)",
     )
+    group.add_argument(
+        "--clock-jitter-ns",
+        type=int,
+        default=0,
+        metavar="N",
+        help="stamp each frame's t0 with a measured clock: its ideal value ± up to N ns "
+        "(uniform; default 0 = the ideal clock)",
+    )
     group.add_argument("--vout-adc-bits", type=int, default=16)
     group.add_argument("--vout-range-v", type=float, default=10.0, help="v_out ADC: ±range")
     group.add_argument("--vin-adc-bits", type=int, default=24)
@@ -175,6 +183,7 @@ def front_end_from_args(args: argparse.Namespace) -> FrontEndConfig:
         damping_factor=args.mismatch_damping,
         vout_adc=Adc(args.vout_adc_bits, args.vout_range_v),
         vin_adc=Adc(args.vin_adc_bits, args.vin_range_v),
+        clock_jitter_ns=args.clock_jitter_ns,
     )
 
 

@@ -12,6 +12,9 @@
   It is put on the V reading, which is where the estimator sees it and where `characterize`
   can measure it on a recording with no input.
 - Both ADCs quantise and clip for real; a frame with a sample on a rail carries FLAG_CLIPPED.
+- ``clock_jitter_ns`` stamps each frame's t0 with a measured clock instead of the ideal one:
+  the ideal t0 plus a uniform error in ±clock_jitter_ns (its own random stream, so the
+  samples are those of a run without jitter).
 """
 
 from __future__ import annotations
@@ -81,6 +84,7 @@ class FrontEndConfig:
     damping_factor: float = 1.0
     vout_adc: Adc = Adc(16, 10.0)
     vin_adc: Adc = Adc(24, 20.0)  # behind a 1:2 divider: the paper's 15 V step fits
+    clock_jitter_ns: int = 0  # t0 stamped by a measured clock: ± this much (0 = ideal)
 
     def __post_init__(self) -> None:
         check_sensor(self.sensor)
@@ -96,6 +100,8 @@ class FrontEndConfig:
         nyquist = 0.5 / self.model.period_s
         if not 0 <= self.measurement_noise_corner_hz < nyquist:
             raise ConfigError(f"noise corner must be 0 (white) or below {nyquist:g} Hz")
+        if not 0 <= self.clock_jitter_ns <= 10**9:
+            raise ConfigError(f"clock jitter must be 0..1e9 ns, got {self.clock_jitter_ns!r}")
 
     @property
     def plant(self) -> Model:
@@ -133,9 +139,10 @@ class FrontEnd:
         corner = config.measurement_noise_corner_hz
         self._color = math.exp(-2 * math.pi * corner * self._period_s) if corner > 0 else 0.0
         self._z_color = np.zeros(1)
-        meas_seed, input_seed = np.random.SeedSequence(config.seed).spawn(2)
+        meas_seed, input_seed, clock_seed = np.random.SeedSequence(config.seed).spawn(3)
         self._rng_meas = np.random.default_rng(meas_seed)
         self._rng_input = np.random.default_rng(input_seed)
+        self._rng_clock = np.random.default_rng(clock_seed)
         self.clipped_frames = 0
 
     @property
@@ -194,6 +201,9 @@ class FrontEnd:
             if flags:
                 self.clipped_frames += 1
             t0_ns = self.start_ns + (k0 + i * frame_n) * self.period_ns
+            if self.config.clock_jitter_ns:
+                jitter = self.config.clock_jitter_ns
+                t0_ns += int(self._rng_clock.integers(-jitter, jitter, endpoint=True))
             adc = Frame(
                 sensor=self.config.sensor,
                 seq=self.seq,

@@ -53,6 +53,7 @@ SCENARIO_FLAGS = (
     "vout_range_v",
     "vin_adc_bits",
     "vin_range_v",
+    "clock_jitter_ns",
 )
 
 

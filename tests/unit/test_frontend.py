@@ -162,3 +162,21 @@ def test_blocks_are_bit_identical_to_frame_by_frame() -> None:
         for f1, f2 in ((a1, a2), (t1, t2)):
             for name in f1.channels:
                 assert np.array_equal(f1.channels[name], f2.channels[name])
+
+
+def test_clock_jitter_moves_only_the_stamps_within_its_bound() -> None:
+    """--clock-jitter-ns stamps t0 with a measured clock; the samples stay those of the
+    ideal run (the jitter has its own random stream)."""
+    ideal = FrontEnd(FrontEndConfig(seed=4))
+    jittered = FrontEnd(FrontEndConfig(seed=4, clock_jitter_ns=20_000))
+    errors = []
+    for _ in range(50):
+        (a, ta), (b, tb) = ideal.next_frames(), jittered.next_frames()
+        for x, y in ((a, b), (ta, tb)):
+            assert x.seq == y.seq
+            for name in x.channels:
+                assert np.array_equal(x.channels[name], y.channels[name])
+        assert tb.t0_ns == b.t0_ns
+        errors.append(b.t0_ns - a.t0_ns)
+    assert max(abs(e) for e in errors) <= 20_000
+    assert len(set(errors)) > 40  # it really jitters
