@@ -6,11 +6,14 @@ volts_per_m (the offset is fitted) against the actuator voltage u = v_in_v, fits
 nk = 1: numerator degree 3 over degree 4, a zero at z = 0), reports the fit and writes a model
 file the estimator loads. See docs/calibration.md.
 
-By default the identified G is V → *measured* deflection, so it already contains the gauge
-chain's low-pass: the model is written with gauge.lowpass_hz = 0, as the paper's was.
-``--gauge-lowpass known`` instead takes the base model's low-pass as known, identifies the
-cantilever alone (the input is prefiltered by the low-pass) and keeps lowpass_hz, so that the
-estimator estimates δ itself rather than its low-passed reading.
+By default (``--gauge-lowpass auto``) a base model with a gauge low-pass has it taken as
+known (``known``): the cantilever alone is identified (the input is prefiltered by the
+low-pass, which commutes with G) and lowpass_hz is kept, so the estimator estimates δ itself
+rather than its low-passed reading (24.5 µN RMS error during the ringing after the paper's
+step, against 670 µN with ``include``; docs/calibration.md). ``include`` identifies V →
+*measured* deflection, so G contains the chain's low-pass and the model is written with
+gauge.lowpass_hz = 0, as the paper's was; ``auto`` does that when the base model has no
+low-pass.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ from microforce.estimate.sysid import (
 )
 
 log = logging.getLogger("microforce")
-LOWPASS_CHOICES = ("include", "known")
+LOWPASS_CHOICES = ("auto", "include", "known")
 
 
 @dataclass(frozen=True)
@@ -50,7 +53,7 @@ class IdentifyConfig:
     base_model: Path | None = None
     method: str = "armax"
     orders: Orders = field(default_factory=Orders)
-    gauge_lowpass: str = "include"
+    gauge_lowpass: str = "auto"
     start_s: float = 0.0
     duration_s: float | None = None
     max_iterations: int = 50
@@ -100,9 +103,10 @@ def parse_args(argv: list[str] | None) -> IdentifyConfig:
     parser.add_argument(
         "--gauge-lowpass",
         choices=LOWPASS_CHOICES,
-        default="include",
-        help="include: G contains the chain's low-pass (model lowpass_hz = 0, default); "
-        "known: the base model's low-pass is known, G is the cantilever alone",
+        default="auto",
+        help="known: the base model's low-pass is known, G is the cantilever alone; "
+        "include: G contains the chain's low-pass (model lowpass_hz = 0); auto (default): "
+        "known if the base model has a low-pass, else include",
     )
     parser.add_argument("--start", type=float, default=0.0, metavar="SECS", help="window start")
     parser.add_argument(
@@ -214,7 +218,10 @@ def run_identification(config: IdentifyConfig) -> Identification:
         )
     y = session.v_out_v / base.volts_per_m
     lowpass_hz = 0.0
-    if config.gauge_lowpass == "known":
+    treatment = config.gauge_lowpass
+    if treatment == "auto":
+        treatment = "known" if base.lowpass_hz > 0 else "include"
+    if treatment == "known":
         if base.lowpass_hz == 0:
             raise ConfigError("--gauge-lowpass known: the base model has no low-pass (0 Hz)")
         lowpass_hz = base.lowpass_hz
@@ -237,7 +244,7 @@ def run_identification(config: IdentifyConfig) -> Identification:
     o = config.orders
     what = (
         "V -> measured deflection, including the gauge chain's low-pass (lowpass_hz = 0)"
-        if config.gauge_lowpass == "include"
+        if treatment == "include"
         else f"V -> deflection, the gauge chain's {lowpass_hz:g} Hz low-pass taken as known"
     )
     description = (
@@ -246,7 +253,7 @@ def run_identification(config: IdentifyConfig) -> Identification:
         f"{fit.fit_percent:.2f} %; G is {what}; other fields from {base.name}"
     )
     model = to_model(fit, base, lowpass_hz=lowpass_hz, description=description)
-    return Identification(fit, model, session, config.gauge_lowpass, config.alpha)
+    return Identification(fit, model, session, treatment, config.alpha)
 
 
 def _summary(result: Identification, output: Path | None) -> str:

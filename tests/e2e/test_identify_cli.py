@@ -89,7 +89,8 @@ def test_identify_a_recorded_15v_step_and_write_a_model(
     assert len(found["poles"]) == 4
     model = load_model(model_file)
     assert_allclose(model.resonance().frequency_hz, found["resonance_hz"], rtol=1e-9)
-    assert model.lowpass_hz == 0
+    # The default keeps the base model's gauge low-pass as known: G is the cantilever alone.
+    assert found["gauge_lowpass"] == "known" and model.lowpass_hz == 3100.0
 
     # The estimator loads it (its own offline command) and meets the paper's figures.
     estimated = tmp_path / "estimated.mcap"

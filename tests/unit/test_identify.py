@@ -76,7 +76,7 @@ def first_peak_and_frequency(x: np.ndarray, step_index: int, rate_hz: float) -> 
 def test_armax_on_a_15v_step_recovers_resonance_within_1_percent_and_gain_within_2(
     paper_step: Path,
 ) -> None:
-    result = run_identification(IdentifyConfig(recording=paper_step))
+    result = run_identification(IdentifyConfig(recording=paper_step, gauge_lowpass="include"))
     truth = paper_model()
     resonance = result.fit.resonance()
     assert resonance is not None
@@ -129,6 +129,9 @@ def test_the_identified_model_meets_the_paper_figures_in_the_estimator(
 
 
 def test_a_known_gauge_lowpass_leaves_the_cantilever_alone_in_g(paper_step: Path) -> None:
+    """Known is the default for a base model with a low-pass (the paper's has 3100 Hz)."""
+    default = run_identification(IdentifyConfig(recording=paper_step))
+    assert default.gauge_lowpass == "known" and default.model.lowpass_hz == 3100.0
     result = run_identification(IdentifyConfig(recording=paper_step, gauge_lowpass="known"))
     truth = paper_model()
     assert result.model.lowpass_hz == truth.lowpass_hz
