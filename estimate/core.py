@@ -353,8 +353,9 @@ class SensorEstimator:
         return Batch(self._collect(released), False)
 
     def reset(self) -> None:
-        """The `reset` command: restart the filter at the next frame."""
-        self.intake.restart()
+        """The `reset` command: restart the filter at the next frame (the stream's counters
+        go on: a frame lost after this is still a gap)."""
+        self.intake.tracker.reset()
 
     def cancel_pending(self) -> list[Accumulator]:
         pending, self._pending = self._pending, []

@@ -21,7 +21,6 @@ on the one-step prediction errors::
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -32,7 +31,8 @@ import numpy.typing as npt
 from scipy import signal, stats
 
 from microforce.bus.errors import ConfigError, RecordingError
-from microforce.bus.frame import FLAG_CLIPPED
+from microforce.bus.frame import FLAG_CLIPPED, Frame
+from microforce.bus.intake import ContinuityTracker, Link
 from microforce.bus.keys import parse_key
 from microforce.bus.model import Matrix, Model, Resonance, canonical_state_space, dominant_resonance
 
@@ -529,23 +529,29 @@ class SessionArrays:
 
 
 def _concatenate(
-    frames: list[tuple[int, int, int, int, dict[str, FloatArray]]], key: str, path: Path
+    frames: list[Frame], key: str, path: Path
 ) -> tuple[int, int, dict[str, FloatArray], int]:
-    frames.sort(key=lambda item: item[0])
-    seqs = [f[0] for f in frames]
-    for previous, current in itertools.pairwise(seqs):
-        if current != previous + 1:
+    """The frames of one stream, in seq order, as contiguous arrays: every frame must follow
+    the one before (`bus.intake.ContinuityTracker`: by seq, t0 jitter below half a frame
+    tolerated), since a gap would splice samples that are not neighbours."""
+    frames.sort(key=lambda frame: frame.seq)
+    tracker = ContinuityTracker()
+    for previous, frame in zip([None, *frames[:-1]], frames, strict=True):
+        link = tracker.place(frame).link
+        if link not in (Link.FIRST, Link.NEXT):
+            assert previous is not None
+            what = "a gap" if link is Link.GAP else f"a discontinuity ({link.value})"
             raise RecordingError(
-                f"{path}: {key} has a gap (frame {previous} then {current}); "
+                f"{path}: {key} has {what} (frame {previous.seq} then {frame.seq}); "
                 "identification and characterisation need contiguous samples"
             )
-    periods = {f[2] for f in frames}
+    periods = {f.period_ns for f in frames}
     if len(periods) != 1:
         raise RecordingError(f"{path}: {key} changes its sample period {sorted(periods)}")
-    names = frames[0][4].keys()
-    channels = {name: np.concatenate([f[4][name] for f in frames]) for name in names}
-    clipped = sum(1 for f in frames if f[3] & FLAG_CLIPPED)
-    return frames[0][1], periods.pop(), channels, clipped
+    names = frames[0].channels.keys()
+    channels = {name: np.concatenate([f.channels[name] for f in frames]) for name in names}
+    clipped = sum(1 for f in frames if f.flags & FLAG_CLIPPED)
+    return frames[0].t0_ns, periods.pop(), channels, clipped
 
 
 def read_session(path: str | Path, sensor: str | None = None) -> SessionArrays:
@@ -553,7 +559,7 @@ def read_session(path: str | Path, sensor: str | None = None) -> SessionArrays:
     from microforce.record.mcapio import read_messages
 
     path = Path(path)
-    streams: dict[tuple[str, str], list[tuple[int, int, int, int, dict[str, FloatArray]]]] = {}
+    streams: dict[tuple[str, str], list[Frame]] = {}
     for message in read_messages(path, frames_only=True):
         try:
             info = parse_key(message.key)
@@ -563,10 +569,7 @@ def read_session(path: str | Path, sensor: str | None = None) -> SessionArrays:
             continue
         if sensor is not None and info.sensor != sensor:
             continue
-        frame = message.frame()
-        streams.setdefault((info.sensor, info.kind), []).append(
-            (frame.seq, frame.t0_ns, frame.period_ns, frame.flags, dict(frame.channels))
-        )
+        streams.setdefault((info.sensor, info.kind), []).append(message.frame())
     sensors = sorted({s for s, kind in streams if kind == "adc"})
     if not sensors:
         which = f"sensor {sensor!r}" if sensor else "any sensor"

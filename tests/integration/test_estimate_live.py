@@ -165,6 +165,8 @@ def test_two_sensors_bad_frames_rejected_counted_good_ones_flow_and_queries_answ
                 final.get(s, {}).get("streams", {}).get("adc", {}).get("last_seq") == last
                 for s, last in (("s1", fronts["s1"].seq - 1), ("s2", 29))
             )
+            # info is refreshed twice a second: wait for the one after the last frame
+            ok = ok and final["s2"].get("info", {}).get("bridged_gaps", 0) >= 5
             return final if ok else None
 
         final: dict[str, dict[str, Any]] = {}
@@ -183,5 +185,10 @@ def test_two_sensors_bad_frames_rejected_counted_good_ones_flow_and_queries_answ
         extra = fronts["s1"].seq - 30 if sensor == "s1" else 0
         assert final[sensor]["streams"]["force"]["frames"] == len(good[sensor]) + extra
     assert final["s2"]["streams"]["adc"]["gaps"] >= 1
-    assert final["s2"]["info"]["resets"] >= 5
+    # The lost frame and the four rejected ones are short gaps: bridged, never a restart.
+    info = final["s2"]["info"]
+    assert info["bridged_gaps"] == 5 and info["resets"] == 0
+    # Status per sensor carries the model check and the force steps.
+    assert set(info["model_check"]) >= {"nis_ratio", "white", "ok"}
+    assert isinstance(info["force_steps"], int)
     assert proc.stop() == 0, proc.stderr()
