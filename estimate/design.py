@@ -51,9 +51,13 @@ MAX_ORDER = len(FORCE_KINDS)
 SWITCH_TOL = 1e-12
 """Relative distance ‖K(k) - K∞‖/‖K∞‖ below which the time-varying gain counts as converged
 (raised to `FLOOR_FACTOR` × the design's own rounding floor where that is coarser)."""
-FLOOR_FACTOR = 100.0
-MAX_SCHEDULE = 200_000
-POLISH_STEPS = 20_000
+FLOOR_FACTOR = 10.0
+ROUNDING_FLOOR = 1e-15
+DOUBLING_STEPS = 64
+MAX_SCHEDULE = 50_000
+"""The time-varying phase is at most this long (2 s at 25 kHz): a slower design switches to
+its steady state there, however close its gain then is (`Schedule.switch_error`)."""
+POLISH_STEPS = 8
 PRIOR_INPUT_V = 10.0
 """Prior on the state at start-up: the spread a white actuator voltage of this RMS would give."""
 PRIOR_FORCE_N = 0.1
@@ -110,6 +114,7 @@ class Schedule:
 
     K: FloatArray  # (M, n)
     P_post: FloatArray  # (M, n, n)
+    switch_error: float = 0.0  # ‖K(M) - K∞‖ / ‖K∞‖ where it switches
 
 
 @dataclass(frozen=True, eq=False)
@@ -268,65 +273,69 @@ def joseph_update(P: FloatArray, H: FloatArray, R: float) -> tuple[FloatArray, F
 def steady_state_prior(
     A: FloatArray, H: FloatArray, Q: FloatArray, R: float
 ) -> tuple[FloatArray, float]:
-    """The fixed point of the Riccati recursion, polished to the recursion's own rounding, and
-    that rounding floor (the relative size of the last polishing step of K).
+    """The fixed point of the Riccati recursion P = A P Aᵀ - A P Hᵀ (H P Hᵀ + R)⁻¹ H P Aᵀ + Q,
+    and the relative change of K one more step of the filter's own recursion makes there
+    (its rounding floor).
 
-    scipy's DARE solver is only good to ~1e-8 relative on this badly scaled plant, so its
-    solution is iterated with the filter's own recursion until it stops moving: the gain the
-    time-varying filter converges to is then the steady-state gain, to that floor. For a
-    slow force model (small q) the recursion itself converges slowly: the iteration then
-    stops where one more step no longer improves it, and the floor says how far that is.
+    Solved by the structure-preserving doubling algorithm (each step doubles the horizon of
+    the recursion: a slow force model whose filter needs 10⁶ samples to converge takes ~20
+    steps), which holds this badly scaled plant's gain to ~1e-16 where scipy's DARE solver
+    holds it to ~1e-8 and plain iteration is too slow for small q (a fixed criterion at the
+    rounding floor made such designs fail at random: issue 12).
     """
-    try:
-        P = linalg.solve_discrete_are(A.T, H.T, Q, np.array([[R]]))
-    except (ValueError, np.linalg.LinAlgError) as error:
-        raise ModelError(f"no steady-state Kalman filter for this model: {error}") from error
-    P = 0.5 * (P + P.T)
-    K_prev = np.zeros(A.shape[0])
-    best = math.inf
-    stalled = 0
-    change = math.inf
+    n = A.shape[0]
+    # The dual of the control-form doubling: A_k → Aᵀ, G_0 = Hᵀ R⁻¹ H, H_0 = Q.
+    Ak = A.T.copy()
+    Gk = H.T @ H / R
+    Xk = Q.copy()
+    for _ in range(DOUBLING_STEPS):
+        W = np.eye(n) + Gk @ Xk
+        V = np.linalg.solve(W, Ak)
+        G_next = Gk + Ak @ np.linalg.solve(W, Gk) @ Ak.T
+        X_next = Xk + Ak.T @ Xk @ V
+        Ak = Ak @ V
+        done = np.linalg.norm(X_next - Xk) <= 1e-16 * np.linalg.norm(X_next)
+        Gk, Xk = 0.5 * (G_next + G_next.T), 0.5 * (X_next + X_next.T)
+        if done:
+            break
+    if not np.all(np.isfinite(Xk)):
+        raise ModelError(
+            "no steady-state Kalman filter for this model (the Riccati doubling diverged)"
+        )
+    # A few steps of the filter's own recursion: where it stops moving is its floor.
+    P = Xk
+    K_prev, _ = joseph_update(P, H, R)
+    floor = ROUNDING_FLOOR
     for _ in range(POLISH_STEPS):
         K, P_post = joseph_update(P, H, R)
         P = A @ P_post @ A.T + Q
-        change = float(np.linalg.norm(K - K_prev) / np.linalg.norm(K))
+        floor = max(floor, float(np.linalg.norm(K - K_prev) / np.linalg.norm(K)))
         K_prev = K
-        if change <= 1e-15:
-            break
-        # Rounding, not convergence, once a step no longer shrinks the change.
-        if change < 0.999 * best:
-            best, stalled = change, 0
-        else:
-            stalled += 1
-            if stalled >= 50:
-                break
-    return np.asarray(P, dtype=np.float64), float(min(change, best))
+    return np.asarray(0.5 * (P + P.T), dtype=np.float64), floor
 
 
 def gain_schedule(d: Design, P_start: FloatArray) -> Schedule:
     """Gains and covariances of the time-varying filter from the prior P_start until
-    K(k) ≈ K∞ (`Design.switch_tol`)."""
+    K(k) ≈ K∞ (`Design.switch_tol`), or MAX_SCHEDULE samples for a design that slow."""
     P = np.array(P_start, dtype=np.float64)
     K_norm = float(np.linalg.norm(d.K))
     tol = d.switch_tol * K_norm
     gains: list[FloatArray] = []
     posts: list[FloatArray] = []
+    error = 0.0
     for _ in range(MAX_SCHEDULE):
         K, P_post = joseph_update(P, d.H, d.R)
-        if np.linalg.norm(K - d.K) <= tol:
+        error = float(np.linalg.norm(K - d.K))
+        if error <= tol:
             break
         gains.append(K)
         posts.append(P_post)
         P = d.A @ P_post @ d.A.T + d.Q  # filterpy's predict: P = F P Fᵀ + Q
-    else:
-        raise ModelError(
-            f"the Kalman gain did not converge within {MAX_SCHEDULE} samples "
-            "(a force model this slow cannot restart from a wide prior)"
-        )
     n = d.n
     return Schedule(
         K=np.array(gains).reshape(-1, n),
         P_post=np.array(posts).reshape(-1, n, n),
+        switch_error=error / K_norm,
     )
 
 

@@ -262,3 +262,25 @@ def test_estimate_arrays_returns_one_value_per_sample_and_validates() -> None:
         estimate_arrays(paper_model(), sim["v_in_v"], bad)
     with pytest.raises(ValueError, match="positive"):
         estimate_arrays(paper_model(), sim["v_in_v"], sim["v_out_v"], random_walk_n2_per_sample=0)
+
+
+@pytest.mark.parametrize("q_n2", [3e-14, 1e-14, 5e-15, 1e-16])
+def test_a_small_random_walk_intensity_builds_and_switches_without_a_seam(q_n2: float) -> None:
+    """Slow designs used to fail at random (the switch criterion sat at the rounding floor);
+    now their steady state comes from the Riccati doubling, and a schedule longer than
+    MAX_SCHEDULE switches there, with the gain within its stated error."""
+    d = design(paper_model(), "force", random_walk_n2_per_sample=q_n2)
+    schedule = d.schedule
+    assert len(schedule.K) <= 50_000
+    # q = 1e-16 would need ~10⁶ samples to converge from P0: it switches at 2 s, 3 % away.
+    assert schedule.switch_error < (0.05 if q_n2 < 1e-15 else 1e-6)
+    # One more step of the recursion from the steady state moves K by rounding only.
+    assert d.gain_floor < 1e-13
+    # Across the switch the output has no seam: the step there is like its neighbours'.
+    M = len(schedule.K)
+    n = M + 500
+    sim = simulate(n * TS + 0.1, seed=3)
+    u, z = sim["v_in_v"][:n], d.measurement_m(sim["v_out_v"][:n])
+    out = run_in_frames(d, u, z, 250)
+    steps = np.abs(np.diff(out[M - 50 : M + 50, 0]))
+    assert steps[49] < 5 * np.median(steps) + 1e-12
