@@ -18,6 +18,7 @@ from microforce.bus.process import run_main
 BENCHMARKS: dict[str, str] = {
     "acquire": "microforce.acquire.bench",
     "estimator": "microforce.estimate.bench",
+    "accuracy": "microforce.estimate.bench_accuracy",
     "recorder": "microforce.record.bench",
     "replay": "microforce.record.bench_replay",
     "visualize": "microforce.visualize.bench",

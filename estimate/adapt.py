@@ -79,6 +79,8 @@ def excites(u: FloatArray, rate_hz: float, resonance_hz: float) -> bool:
 def identify_job(u: FloatArray, z: FloatArray, base_json: str) -> tuple[str | None, dict[str, Any]]:
     """Fit the cantilever and the noise on (u, z) against the model `base_json`: the new
     model as JSON (or None, refused) and what was found. Runs in a worker process."""
+    from microforce.estimate.design import design, innovation_terms
+    from microforce.estimate.runner import KalmanRunner
     from microforce.estimate.sysid import Orders, identify, prefilter_lowpass, to_model
 
     base = model_from_json(base_json, source="the model in use")
@@ -114,11 +116,26 @@ def identify_job(u: FloatArray, z: FloatArray, base_json: str) -> tuple[str | No
     if problems:
         facts["refused"] = "; ".join(problems)
         return None, facts
-    skip = fit.skip + 200
-    r_new = float(np.var(fit.residuals[skip:]))
+    # The measurement noise: the new model's own filter over the window, its innovations
+    # read without bias (design.innovation_terms), twice (α depends a little on R).
+    r_new = base.measurement_var_m2
+    settle = min(u.size // 4, round(0.25 / base.period_s))
+    for _ in range(2):
+        trial = to_model(
+            fit,
+            base.with_values(measurement_var_m2=r_new),
+            lowpass_hz=base.lowpass_hz,
+            description="",
+        )
+        d = design(trial, "deflection")
+        runner = KalmanRunner(d)
+        runner.start_converged(d.initial_state(float(u[0])))
+        innovations = runner.process(u, z - fit.offset).innovation_m[settle:]
+        alpha, beta = innovation_terms(d)
+        r_new = (float(np.mean(innovations**2)) - beta) / alpha
     if not (0.2 * base.measurement_var_m2 <= r_new <= 5 * base.measurement_var_m2):
-        r_new = base.measurement_var_m2  # the residuals are not the measurement noise here
-        facts["measurement_noise_kept"] = True
+        facts["measurement_noise_refused"] = r_new
+        r_new = base.measurement_var_m2  # implausible: keep the model's
     facts["measurement_noise_var_m2"] = r_new
     model = to_model(
         fit,

@@ -9,16 +9,18 @@ the check computes
   χ² with LAGS degrees of freedom if ν is white;
 
 and says ``white`` when Q is below its 1 - `ALPHA` quantile or no |ρ_l| exceeds
-`MATERIAL_RHO` (a departure too small to matter is not one), and ``ok`` when white and
-|nis_ratio - 1| ≤ `NIS_TOL`. The sums are kept per block (one dot product per lag), so the
-check costs a few numpy calls per frame.
+`MATERIAL_RHO` (a departure too small to matter is not one: the random-walk filter's own
+innovations on a constant force, which its model does not describe exactly, have |ρ_1| up to
+~0.067), and ``ok`` when white and |nis_ratio - 1| ≤ `NIS_TOL`. A failing window starts an
+*episode*, which ends only after `RECOVER_S` of passing windows. The sums are kept per block
+(one dot product per lag), so the check costs a few numpy calls per frame.
 
-When the check fails, the σ the estimator publishes is no longer its error bar: the excess
-innovation variance the window measured, (nis_ratio - 1) S, is what the model fails to
-predict, and a filter that trusts its model leaves that much error in its estimate. So the
-published σ becomes √(σ² + (nis_ratio - 1) S c²), with c = 1 for the deflection (m per m)
-and 1/(k1 G(1)) for the force (the static force per metre of deflection), until the check
-passes again (`Pipeline` applies it). A warning is logged once per episode
+During an episode, the σ the estimator publishes is no longer its error bar: the excess
+innovation variance measured, (nis_ratio - 1) S, is what the model fails to predict, and a
+filter that trusts its model leaves that much error in its estimate. So the published σ
+becomes √(σ² + e S c²), e the largest excess of the episode's windows, c = 1 for the
+deflection (m per m) and 1/(k1 G(1)) for the force (the static force per metre of
+deflection), until the episode ends (`Pipeline` applies it). A warning is logged once per episode
 (`ModelCheck.update` returns the transition).
 """
 
@@ -36,7 +38,10 @@ WINDOW_S = 0.2
 LAGS = 10
 ALPHA = 1e-6
 NIS_TOL = 0.15
-MATERIAL_RHO = 0.05
+MATERIAL_RHO = 0.08
+RECOVER_S = 1.0
+"""An episode ends after this long of windows that pass (a model error shows most in
+transients, while the bias it leaves lasts)."""
 MIN_SAMPLES = 1000
 Q_LIMIT = float(stats.chi2.ppf(1 - ALPHA, LAGS))
 
@@ -93,6 +98,9 @@ class ModelCheck:
         self.result: CheckResult | None = None
         self.failing = False
         self.episodes = 0
+        self.recover_samples = round(RECOVER_S * rate_hz)
+        self._passing_for = 0  # samples of passing windows in the current episode
+        self._peak_excess = 0.0
         # The whole run (offline report): every steady-state sample seen.
         self._run_count = 0
         self._run_sq = 0.0
@@ -142,18 +150,25 @@ class ModelCheck:
         self.windows += 1
         if not self.result.ok:
             self.windows_failed += 1
-        if not self.result.ok and not self.failing:
-            self.failing = True
-            self.episodes += 1
-            return "failed"
-        if self.result.ok and self.failing:
-            self.failing = False
-            return "recovered"
+            self._passing_for = 0
+            self._peak_excess = max(self._peak_excess, self.result.excess)
+            if not self.failing:
+                self.failing = True
+                self.episodes += 1
+                return "failed"
+            return None
+        if self.failing:
+            self._passing_for += e.size
+            if self._passing_for >= self.recover_samples:
+                self.failing = False
+                self._peak_excess = 0.0
+                return "recovered"
         return None
 
     def excess(self) -> float:
-        """(nis_ratio - 1)⁺ while the check fails, else 0 (see the module docstring)."""
-        return 0.0 if self.result is None or not self.failing else self.result.excess
+        """The largest (nis_ratio - 1)⁺ of the episode while there is one, else 0 (see the
+        module docstring)."""
+        return self._peak_excess if self.failing else 0.0
 
     def status(self) -> dict[str, object]:
         """``model_check`` for status: the last window's verdict (ok until a window is full)."""

@@ -33,6 +33,7 @@ there (a few numpy calls more), never into single samples.
 from __future__ import annotations
 
 import weakref
+from collections import deque
 from dataclasses import dataclass, field
 from typing import TypeVar
 
@@ -177,6 +178,7 @@ class Correction:
     frozen_var: float = 0.0
     frozen_at: int = -1  # from this sample on, b̂ is frozen_b
     detected: bool = True
+    detected_at: int = -1  # the sample at which its statistic crossed THRESHOLD
 
 
 @dataclass
@@ -225,6 +227,8 @@ class StepDetector:
         self.pending: Pending | None = None
         self.steps = 0
         self.revoked = 0
+        self.found: deque[tuple[int, int]] = deque(maxlen=64)
+        """(onset, detected_at) of the latest confirmed steps."""
         self._tables: dict[int, tuple[FloatArray, FloatArray]] = {}
         self._table_n = 0
 
@@ -494,9 +498,11 @@ class StepDetector:
         previous live one is frozen; the candidate sums start again after its onset."""
         assert self.pending is not None
         onset = self.pending.onset
+        detected_at = self.pending.detected if self.pending.detected is not None else self.k
         C_on = self._refine.get(onset, 0.0)
         self._freeze_live(self.k)
-        correction = Correction(onset=onset, created=self.k, C=C_on)
+        correction = Correction(onset=onset, created=self.k, C=C_on, detected_at=detected_at)
+        self.found.append((onset, detected_at))
         self.corrections.append(correction)
         self.pending = None
         self._carry = {}
