@@ -3,10 +3,14 @@
 Figures (units in the names; baselines measured in the same run, these machines are shared):
 
 - ``samples_per_s``: the frame path (`SensorEstimator.process` on 250-sample adc frames,
-  steady state: validation, filter, derived frames), against ``baseline_samples_per_s``, a
-  per-sample filterpy predict/update loop on the same data; ``ratio`` (goal >= 200).
+  steady state: validation, filter, fixed lag, derived frames) with ``--force-model
+  random-walk --lag-ms 2``, against ``baseline_samples_per_s``, a per-sample filterpy
+  predict/update loop on the same data; ``ratio`` (goal >= 200). ``by_model``: the same for
+  each force model and lag (`CONFIGS`); ``piecewise_samples_per_s`` and
+  ``switch_samples_per_s`` (the default) with the 2 ms lag.
 - ``startup_samples_per_s``: the time-varying start-up phase (per sample, precomputed gains).
-- ``sensors_sustained``: the largest N of 25 kHz sensors for which one estimator process,
+- ``sensors_sustained`` (with `TRIAL_FORCE_MODEL` and a 2 ms lag): the largest N of 25 kHz
+  sensors for which one estimator process,
   fed in real time through a router by one publisher process emitting N sensors' adc frames,
   handled every frame (the last seq of every sensor in its status within DRAIN_LIMIT_S of the
   publisher's end) with a median data lag (publication minus acquisition of the frame's last
@@ -37,6 +41,8 @@ from microforce.bus.process import stop_child
 FRAME = 250
 LAG_LIMIT_MS = 100.0
 DRAIN_LIMIT_S = 2.0  # one status period (1 s) for the last seq to show, plus 1 s of backlog
+TRIAL_FORCE_MODEL = "random-walk"
+"""The Zenoh trials run the fastest force model with a 2 ms lag: their figure is capacity."""
 
 
 def _frames(seconds: float, *, sensor: str = "s1", seed: int = 1) -> list[Any]:
@@ -54,10 +60,21 @@ def _frames(seconds: float, *, sensor: str = "s1", seed: int = 1) -> list[Any]:
     return [front.next_frames()[0] for _ in range(round(seconds / (FRAME * 4e-5)))]
 
 
-def frame_path(seconds: float, baseline_samples: int, rounds: int = 5) -> dict[str, float]:
-    """The frame path's rate against filterpy's per-sample loop, same data, same design.
+CONFIGS: dict[str, dict[str, Any]] = {
+    "random_walk_lag2ms": {"force_model": "random-walk", "lag_samples": 50},
+    "random_walk": {"force_model": "random-walk", "lag_samples": 0},
+    "piecewise_lag2ms": {"force_model": "piecewise", "lag_samples": 50},
+    "switch_lag2ms": {"force_model": "switch", "lag_samples": 50},
+    "switch": {"force_model": "switch", "lag_samples": 0},
+}
+"""The frame path's configurations; the first is the headline figure (``samples_per_s``)."""
 
-    Both are timed in `rounds` alternating rounds and the best round of each is kept: on a
+
+def frame_path(seconds: float, baseline_samples: int, rounds: int = 5) -> dict[str, Any]:
+    """The frame path's rate, per force model and lag, against filterpy's per-sample loop on
+    the same data and design (the random-walk filter).
+
+    All are timed in `rounds` alternating rounds and the best round of each is kept: on a
     shared machine the minimum is the figure least disturbed by other processes.
     """
     from filterpy.kalman import KalmanFilter
@@ -66,17 +83,23 @@ def frame_path(seconds: float, baseline_samples: int, rounds: int = 5) -> dict[s
     from microforce.estimate.core import new_estimator
 
     frames = _frames(seconds)
-    first = new_estimator("s1", paper_model(), "force")
+    first = new_estimator("s1", paper_model(), "force", force_model="random-walk")
     startup = len(first.design.schedule.K)
     warm = -(-startup // FRAME) + 1
     for frame in frames[:warm]:  # builds the design's shared tables once
         first.process(frame)
-    est = new_estimator("s1", paper_model(), "force")  # a sensor (re)starting: time it
+    est = new_estimator("s1", paper_model(), "force", force_model="random-walk")
     t = time.perf_counter()
-    for frame in frames[:warm]:
+    for frame in frames[:warm]:  # a sensor (re)starting: time it
         est.process(frame)
     startup_s = time.perf_counter() - t
-    steady = frames[warm:]
+    estimators = {}
+    for name, options in CONFIGS.items():
+        e = new_estimator("s1", paper_model(), "force", **options)
+        for frame in frames[: warm + 20]:  # past the start-up and the hand-over
+            e.process(frame)
+        estimators[name] = e
+    steady = frames[warm + 20 :]
 
     d = est.design
     u = np.concatenate([f.channels["v_in_v"] for f in frames])[:baseline_samples]
@@ -88,27 +111,45 @@ def frame_path(seconds: float, baseline_samples: int, rounds: int = 5) -> dict[s
     out = np.empty((u.size, rows.shape[0]))
     per_frame = max(1, len(steady) // rounds)
     per_loop = max(1, u.size // rounds)
-    ours_s, theirs_s = [], []
+    ours_s: dict[str, list[float]] = {name: [] for name in CONFIGS}
+    theirs_s = []
     for r in range(rounds):
-        t = time.perf_counter()
-        for frame in steady[r * per_frame : (r + 1) * per_frame]:
-            est.process(frame)
-        ours_s.append((time.perf_counter() - t) / (per_frame * FRAME))
+        for name, e in estimators.items():
+            t = time.perf_counter()
+            for frame in steady[r * per_frame : (r + 1) * per_frame]:
+                e.process(frame)
+            ours_s[name].append((time.perf_counter() - t) / (per_frame * FRAME))
         t = time.perf_counter()
         for k in range(r * per_loop, (r + 1) * per_loop):
             kf.update(z[k])
             out[k] = rows @ kf.x[:, 0]
             kf.predict(u=u[k])
         theirs_s.append((time.perf_counter() - t) / per_loop)
-    rate, baseline = 1.0 / min(ours_s), 1.0 / min(theirs_s)
+    baseline = 1.0 / min(theirs_s)
+    by_model = {
+        name: {
+            "samples_per_s": round(1.0 / min(times)),
+            "ratio": round(baseline * min(times) ** -1 / baseline**2 * baseline, 1),
+            "us_per_sample": round(1e6 * min(times), 4),
+            "median_ratio": round(float(np.median(theirs_s) / np.median(times)), 1),
+        }
+        for name, times in ours_s.items()
+    }
+    for figures in by_model.values():
+        figures["ratio"] = round(figures["samples_per_s"] / baseline, 1)
+    head = by_model[next(iter(CONFIGS))]
     return {
-        "samples_per_s": round(rate),
+        "samples_per_s": head["samples_per_s"],
         "baseline_samples_per_s": round(baseline),
-        "ratio": round(rate / baseline, 1),
-        "us_per_sample": round(1e6 / rate, 4),
+        "ratio": head["ratio"],
+        "us_per_sample": head["us_per_sample"],
         "baseline_us_per_sample": round(1e6 / baseline, 2),
-        "median_ratio": round(float(np.median(theirs_s) / np.median(ours_s)), 1),
+        "median_ratio": head["median_ratio"],
+        "headline": f"{next(iter(CONFIGS))} (--force-model random-walk --lag-ms 2)",
         "frame_samples": FRAME,
+        "by_model": by_model,
+        "piecewise_samples_per_s": by_model["piecewise_lag2ms"]["samples_per_s"],
+        "switch_samples_per_s": by_model["switch_lag2ms"]["samples_per_s"],
         "startup_samples_per_s": round(warm * FRAME / startup_s),
         "startup_samples": startup,
     }
@@ -194,7 +235,20 @@ def trial(endpoint: str, sensors: int, seconds: float) -> dict[str, Any]:
 
     python = sys.executable
     est = subprocess.Popen(
-        [python, "-m", "microforce", "estimate", "--sensor", "*", "--connect", endpoint],
+        [
+            python,
+            "-m",
+            "microforce",
+            "estimate",
+            "--sensor",
+            "*",
+            "--connect",
+            endpoint,
+            "--force-model",
+            TRIAL_FORCE_MODEL,
+            "--lag-ms",
+            "2",
+        ],  # fmt: skip
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
@@ -294,6 +348,7 @@ def through_zenoh(seconds: float, max_sensors: int) -> dict[str, Any]:
         router.wait(timeout=10)
     return {
         "sensors_sustained": best,
+        "sensors_sustained_with": f"--force-model {TRIAL_FORCE_MODEL} --lag-ms 2",
         "sensors_goal": 50,
         "lag_p50_limit_ms": LAG_LIMIT_MS,
         "drain_limit_s": DRAIN_LIMIT_S,

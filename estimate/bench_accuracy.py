@@ -13,8 +13,9 @@ examples use other ones. Sections (``--only NAME``, repeatable):
   2nd-order Butterworth of the raw force z/(k1 G(1)) with its cut-off scanned per scenario
   and seed (`CUTOFFS_HZ`), and the same whose output may be advanced by up to 2 ms (cut-off
   and advance both tuned); the offline RTS smoother; and, for the steps, the least-squares
-  estimate that knows the model *and the onset* (the step filter's correction with the true
-  onset: what onset detection costs is the difference).
+  estimate with 2 ms of look-ahead that knows the model, the force before the step *and the
+  onset* (the step filter's correction from the true onset: what detecting the step and
+  its onset costs is the difference).
 - ``piecewise``: ``--force-model piecewise`` on a constant force (static noise std, and
   the least-squares bound 245 µN/√N for the same N), the detection delay of the 1 mN steps
   above, and false steps on F = 0 over ``--false-seconds`` (default 100 s) with V = 0,
@@ -197,11 +198,11 @@ def section_scenarios(seeds: list[int]) -> dict[str, Any]:
             row["butterworth_advanced_cutoff_hz"] = advanced["cutoff_hz"]
             row["butterworth_advanced_ms"] = advanced["advance_samples"] / fs * 1e3
             if kind.startswith("step"):
+                # With 2 ms of look-ahead only: causally, b̂ from the first samples after a
+                # known onset is as wild as its 1/I says (that is what detection avoids).
                 onset = int(np.argmax(truth != 0))
-                z = smooth["measured_m"]
-                for L, tag in ((0, "lag0"), (lag, "lag2ms")):
-                    oracle = oracle_step(model, sim["v_in_v"], z, onset, L)
-                    row[f"known_onset_ls_{tag}"] = _rms(oracle, truth, window)
+                oracle = oracle_step(model, sim["v_in_v"], smooth["measured_m"], onset, lag)
+                row["known_onset_ls_lag2ms"] = _rms(oracle, truth, window)
             rows.append(row)
         mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
         report: dict[str, Any] = {

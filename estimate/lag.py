@@ -98,6 +98,7 @@ class LagLine:
         self._sigmas = np.zeros((0, q))
         self._innovations = np.zeros(0)
         self._steady = np.zeros(0, dtype=bool)
+        self._tiles: dict[tuple[int, int], FloatArray] = {}
 
     @property
     def held(self) -> int:
@@ -126,6 +127,40 @@ class LagLine:
         self._innovations = all_nu[count:].copy()
         self._steady = all_steady[count:].copy()
         return values, sig
+
+    def push_steady(
+        self, rows: FloatArray, innovations: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """`push` for steady-state samples only: the fast path (a few numpy calls, the σ a
+        shared read-only array)."""
+        L = self.gains.lag
+        n = innovations.size
+        if L == 0 and self.held == 0:
+            return rows, self._sigma_tile(n, 0)
+        if not self._steady.all() or self.held + n <= L:
+            return self.push(rows, self._sigma_tile(n, 0), innovations, np.ones(n, dtype=bool))
+        all_nu = np.concatenate([self._innovations, innovations])
+        count = all_nu.size - L
+        all_rows = np.concatenate([self._rows, rows])
+        values = all_rows[:count] + fir(all_nu, self.gains.taps, count)
+        self._rows = all_rows[count:]
+        self._innovations = all_nu[count:]
+        if self._sigmas.shape[0] != L:
+            self._sigmas = np.asarray(self._sigma_tile(L, 0))
+            self._steady = np.ones(L, dtype=bool)
+        return values, self._sigma_tile(count, L)
+
+    def _sigma_tile(self, n: int, lag: int) -> FloatArray:
+        """The steady σ of every row for n samples with `lag` samples of look-ahead (a shared
+        read-only array)."""
+        key = (n, lag)
+        found = self._tiles.get(key)
+        if found is None:
+            found = np.tile(self.gains.sigmas[lag], (n, 1))
+            found.flags.writeable = False
+            if len(self._tiles) < 16:
+                self._tiles[key] = found
+        return found
 
     def drain(self) -> tuple[FloatArray, FloatArray]:
         """Release every held sample with the look-ahead there is (a stream's end, a gap)."""

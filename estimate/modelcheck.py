@@ -39,6 +39,8 @@ LAGS = 10
 ALPHA = 1e-6
 NIS_TOL = 0.15
 MATERIAL_RHO = 0.08
+JUDGE_EVERY_S = 0.04
+"""The window is judged at most every 40 ms of samples (its sums are kept every block)."""
 RECOVER_S = 1.0
 """An episode ends after this long of windows that pass (a model error shows most in
 transients, while the bias it leaves lasts)."""
@@ -99,6 +101,9 @@ class ModelCheck:
         self.failing = False
         self.episodes = 0
         self.recover_samples = round(RECOVER_S * rate_hz)
+        self.judge_every = max(1, round(JUDGE_EVERY_S * rate_hz))
+        self._pending = np.empty(2 * self.judge_every)  # innovations not folded in yet
+        self._pending_n = 0
         self._passing_for = 0  # samples of passing windows in the current episode
         self._peak_excess = 0.0
         # The whole run (offline report): every steady-state sample seen.
@@ -111,25 +116,49 @@ class ModelCheck:
     def restart(self) -> None:
         """Forget the window (after a reset or a swapped design); keep the run totals."""
         self._blocks.clear()
+        self._pending_n = 0
         self._count, self._sum_sq = 0, 0.0
         self._sums = np.zeros(LAGS)
         self._tail = np.zeros(0)
 
     def update(self, normalised: FloatArray) -> str | None:
         """Add steady-state innovations, each divided by its standard deviation under the
-        model (√S); return "failed" or "recovered" when the verdict changes, else None."""
-        if normalised.size == 0:
+        model (√S); return "failed" or "recovered" when the verdict changes, else None.
+
+        They are gathered until `judge_every` samples have come (one copy per call), then
+        folded into the window's sums and judged."""
+        n = normalised.size
+        if n == 0:
             return None
-        e = normalised
-        ext = np.concatenate([self._tail, e])
+        if self._pending_n + n > self._pending.size:
+            self._pending = np.concatenate([self._pending[: self._pending_n], normalised])
+            self._pending_n = self._pending.size
+        else:
+            self._pending[self._pending_n : self._pending_n + n] = normalised
+            self._pending_n += n
+        if self._pending_n < self.judge_every:
+            return None
+        e = self._pending[: self._pending_n].copy()
+        self._pending = np.empty(2 * self.judge_every)
+        self._pending_n = 0
+        return self._fold(e)
+
+    def _fold(self, e: FloatArray) -> str | None:
         t = self._tail.size
-        sums = np.empty(LAGS)
-        for lag in range(1, LAGS + 1):
-            first = max(t, lag)  # new samples only, each paired with the one `lag` before
-            pairs = ext.size - first
-            sums[lag - 1] = (
-                float(ext[first:] @ ext[first - lag : first - lag + pairs]) if pairs > 0 else 0.0
-            )
+        ext = np.concatenate([self._tail, e])
+        if t == LAGS and e.size >= LAGS:
+            # corr[j] = Σ_i e(i) ext(i + j): the lag is t - j, so lags 1..LAGS are j = t-1..0.
+            sums = np.correlate(ext, e, mode="valid")[LAGS - 1 :: -1][:LAGS].copy()
+        else:
+            sums = np.empty(LAGS)
+            for lag in range(1, LAGS + 1):
+                first = max(t, lag)  # new samples only, each paired with the one `lag` before
+                pairs = ext.size - first
+                sums[lag - 1] = (
+                    float(ext[first:] @ ext[first - lag : first - lag + pairs])
+                    if pairs > 0
+                    else 0.0
+                )
         sq = float(e @ e)
         self._tail = ext[-LAGS:].copy()
         self._blocks.append((e.size, sq, sums))
@@ -140,12 +169,13 @@ class ModelCheck:
         self._run_sq += sq
         self._run_sums += sums
         while self._blocks and self._count - self._blocks[0][0] >= self.window_samples:
-            n, s, ls = self._blocks.popleft()
+            n, s_sq, lag_sums = self._blocks.popleft()
             self._count -= n
-            self._sum_sq -= s
-            self._sums -= ls
+            self._sum_sq -= s_sq
+            self._sums -= lag_sums
         if self._count < self.window_samples:
             return None
+        judged = e.size
         self.result = judge(self._sum_sq, self._sums, self._count)
         self.windows += 1
         if not self.result.ok:
@@ -158,7 +188,7 @@ class ModelCheck:
                 return "failed"
             return None
         if self.failing:
-            self._passing_for += e.size
+            self._passing_for += judged
             if self._passing_for >= self.recover_samples:
                 self.failing = False
                 self._peak_excess = 0.0

@@ -349,7 +349,24 @@ class Pipeline:
         self._last_u = float(u[-1])
         return np.asarray(ks <= until, dtype=bool)
 
+    def _push_single(self, u: FloatArray, z: FloatArray) -> Released:
+        """One filter (random-walk, smooth, deflection): no guards, no weights, no mixture."""
+        m = self.members[0]
+        out = m.runner.process(u, z)
+        n = int(u.size)
+        self.last_check_innovations = self.last_innovations = out.innovation_m
+        self.check_design = m.design
+        self._check_changed(self.check.update(out.innovation_m * (1.0 / math.sqrt(m.S))))
+        values, sigmas = m.line.push_steady(out.values, out.innovation_m)
+        self._last_u = float(u[-1])
+        self.index += n
+        start = self.out_index
+        self.out_index += values.shape[0]
+        return Released(start, values, self._inflate(sigmas))
+
     def _push_members(self, u: FloatArray, z: FloatArray) -> Released:
+        if len(self.members) == 1:
+            return self._push_single(u, z)
         n = int(u.size)
         k0 = self.index
         outs = [m.runner.process(u, z) for m in self.members]
