@@ -42,6 +42,8 @@ FRAME = 250
 LAG_LIMIT_MS = 100.0
 DRAIN_LIMIT_S = 2.0  # one status period (1 s) for the last seq to show, plus 1 s of backlog
 TRIAL_FORCE_MODEL = "random-walk"
+ESTIMATE = [sys.executable, "-m", "microforce", "estimate", "--force-model", TRIAL_FORCE_MODEL]
+ESTIMATE += ["--lag-ms", "2"]
 """The Zenoh trials run the fastest force model with a 2 ms lag: their figure is capacity."""
 
 
@@ -235,20 +237,7 @@ def trial(endpoint: str, sensors: int, seconds: float) -> dict[str, Any]:
 
     python = sys.executable
     est = subprocess.Popen(
-        [
-            python,
-            "-m",
-            "microforce",
-            "estimate",
-            "--sensor",
-            "*",
-            "--connect",
-            endpoint,
-            "--force-model",
-            TRIAL_FORCE_MODEL,
-            "--lag-ms",
-            "2",
-        ],  # fmt: skip
+        [*ESTIMATE, "--sensor", "*", "--connect", endpoint],
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,

@@ -189,6 +189,7 @@ class Pending:
     alarm: int
     alarm_onset: int
     onset: int
+    candidates: npt.NDArray[np.int64]  # the onsets its posterior spreads over
     detected: int | None = None
 
 
@@ -202,8 +203,9 @@ class StepOutput:
     live_onset: npt.NDArray[np.int64]  # onset of the correction live after each sample, -1
     b_live: FloatArray  # its b̂ after that sample
     var_live: FloatArray
-    pend_onset: npt.NDArray[np.int64]  # onset of the pending alarm after each sample, -1
-    b_pend: FloatArray
+    pend_onset: npt.NDArray[np.int64]  # the pending alarm's most likely onset, -1 if none
+    pend_candidates: npt.NDArray[np.int64]  # (N, 2 REFINE + 1): its candidate onsets, -1
+    pend_wb: FloatArray  # (N, 2 REFINE + 1): each candidate's published share of b̂
     var_pend: FloatArray
     alarms: list[int] = field(default_factory=list)  # absolute samples of alarms
     confirmed: list[Correction] = field(default_factory=list)
@@ -222,7 +224,7 @@ class StepDetector:
         self._carry: dict[int, float] = {}  # C(k-1, j) of the coarse onsets j still in reach
         self._refine: dict[int, float] = {}  # C(k-1, j) of a pending alarm's onsets
         self._history = np.zeros(0)  # the last WINDOW + REFINE residuals, up to sample k-1
-        self._pend_prev: tuple[int, float] = (-1, 0.0)  # the pending onset and b̂ last sample
+        self._pend_prev = np.zeros(2 * REFINE + 1)  # the pending candidates' shares, last sample
         self.corrections: list[Correction] = []
         self.pending: Pending | None = None
         self.steps = 0
@@ -360,7 +362,8 @@ class StepDetector:
             b_live=np.zeros(N),
             var_live=np.zeros(N),
             pend_onset=np.full(N, -1, dtype=np.int64),
-            b_pend=np.zeros(N),
+            pend_candidates=np.full((N, 2 * REFINE + 1), -1, dtype=np.int64),
+            pend_wb=np.zeros((N, 2 * REFINE + 1)),
             var_pend=np.zeros(N),
         )
         start = 0
@@ -421,15 +424,16 @@ class StepDetector:
                 end = i + 1
                 event = ("alarm", i, int(onset_abs[int(np.argmax(T[:, i]))]))
         else:
-            # The pending alarm's onset, refined sample by sample: the best among onsets
-            # within ±REFINE of the alarm's that are old enough by then.
-            lo = max(p.alarm_onset - REFINE, self.min_onset)
-            hi = max(min(p.alarm_onset + REFINE, k0 + n - 1), lo)
-            onsets_r = np.arange(lo, hi + 1)
+            # The pending alarm's onset, sample by sample: a posterior over the onsets within
+            # ±REFINE of the alarm's that are old enough by then (∝ exp(T/2)); its most
+            # likely one decides detection and confirmation, the estimate uses them all (an
+            # onset one sample off costs ~28 µN over 50 ms; the mixture hedges).
+            onsets_r = p.candidates
             C_r = self._refine_sums(onsets_r, residual)
             ages_r = ks[None, :] - onsets_r[:, None]
-            info_r = sig.info[np.clip(ages_r, 0, sig.length - 1)]
-            T_r = np.where(ages_r >= REFINE_MIN_AGE, C_r * C_r / np.maximum(info_r, 1e-300), -1.0)
+            info_r = np.maximum(sig.info[np.clip(ages_r, 0, sig.length - 1)], 1e-300)
+            usable = (ages_r >= REFINE_MIN_AGE) & (onsets_r[:, None] >= self.min_onset)
+            T_r = np.where(usable, C_r * C_r / info_r, -1.0)
             pick = np.argmax(T_r, axis=0)
             Tp = T_r[pick, np.arange(n)]
             crossed = Tp >= self.threshold
@@ -442,30 +446,34 @@ class StepDetector:
                 i = int(np.argmax(confirm | revoke))
                 end = i + 1
                 event = ("confirm" if confirm[i] else "revoke", i, -1)
-            idx = np.arange(end)
-            onsets = onsets_r[pick[:end]]
-            info_p = np.maximum(info_r[pick[:end], idx], 1e-300)
-            b_p = C_r[pick[:end], idx] / info_p
+            log_w = np.where(usable[:, :end], 0.5 * (T_r[:, :end] - Tp[None, :end]), -np.inf)
+            w = np.exp(log_w)
+            w /= np.maximum(w.sum(axis=0, keepdims=True), 1e-300)  # (R, end)
+            b_r = C_r[:, :end] / info_r[:, :end]
             gain = publish_gain(Tp[:end])
-            out.pend_onset[start : start + end] = onsets
-            out.b_pend[start : start + end] = gain * b_p
+            wb = (w * b_r * gain[None, :]).T  # (end, R)
+            mean_b = wb.sum(axis=1)
+            second = (gain[None, :] * w * (1.0 / info_r[:, :end] + b_r**2)).sum(axis=0)
+            span = slice(start, start + end)
+            out.pend_onset[span] = onsets_r[pick[:end]]
+            out.pend_candidates[span] = onsets_r[None, :]
+            out.pend_wb[span] = wb
+            out.var_pend[span] = np.maximum(second - mean_b**2, 0.0)
             # What the pending alarm predicted for each sample, from the one before it.
-            on_prev = np.concatenate([[self._pend_prev[0]], onsets[:-1]])
-            b_prev = np.concatenate([[self._pend_prev[1]], (gain * b_p)[:-1]])
-            ages_prev = ks[:end] - on_prev
-            ok_prev = (on_prev >= 0) & (ages_prev >= 0) & (ages_prev < sig.length)
-            predicted = np.where(ok_prev, sig.rho[np.clip(ages_prev, 0, sig.length - 1)], 0.0)
-            out.net[start : start + end] = residual[:end] - predicted * b_prev
-            self._pend_prev = (int(onsets[-1]), float(gain[-1] * b_p[-1]))
-            out.var_pend[start : start + end] = gain / info_p + gain * (1 - gain) * b_p**2
-            p.onset = int(onsets[-1])
+            ages_now = ks[:end, None] - onsets_r[None, :]  # (end, R)
+            inside = (ages_now >= 0) & (ages_now < sig.length)
+            rho_now = np.where(inside, sig.rho[np.clip(ages_now, 0, sig.length - 1)], 0.0)
+            wb_prev = np.vstack([self._pend_prev[None, :], wb[:-1]])
+            out.net[span] = residual[:end] - np.sum(rho_now * wb_prev, axis=1)
+            self._pend_prev = wb[-1].copy()
+            p.onset = int(onsets_r[pick[end - 1]])
             self._refine = {int(j): float(C_r[r, end - 1]) for r, j in enumerate(onsets_r)}
         # Per-sample records up to `end`.
         span = slice(start, start + end)
         out.residual[span] = residual[:end]
         if p is None:
             out.net[span] = residual[:end]
-            self._pend_prev = (-1, 0.0)
+            self._pend_prev = np.zeros(2 * REFINE + 1)
         if live is not None and C_live is not None:
             out.live_onset[span] = live.onset
             out.b_live[span] = b_live[:end]
@@ -482,8 +490,12 @@ class StepDetector:
         if event is not None:
             kind, i, onset = event
             if kind == "alarm":
-                self.pending = Pending(alarm=k0 + i, alarm_onset=onset, onset=onset)
+                candidates = np.arange(onset - REFINE, onset + REFINE + 1)
+                self.pending = Pending(
+                    alarm=k0 + i, alarm_onset=onset, onset=onset, candidates=candidates
+                )
                 self._refine = {}
+                self._pend_prev = np.zeros(2 * REFINE + 1)
                 out.alarms.append(k0 + i)
             elif kind == "confirm":
                 out.confirmed.append(self._confirm())
@@ -541,7 +553,14 @@ class StepDetector:
                 onsets = np.where(frozen, c.onset, -1)
                 add(onsets, np.full(m.size, c.frozen_b), np.full(m.size, c.frozen_var))
         add(out.live_onset[at], out.b_live[at], out.var_live[at])
-        add(out.pend_onset[at], out.b_pend[at], out.var_pend[at])
+        # The pending alarm: every candidate onset with its share (variance at the likeliest).
+        cand = out.pend_candidates[at]  # (count, R)
+        d = m[:, None] - cand + offset
+        ok = (cand >= 0) & (d >= 0) & (d < table.shape[0])
+        if np.any(ok):
+            phi = np.where(ok[:, :, None], table[np.clip(d, 0, table.shape[0] - 1)], 0.0)
+            values += np.einsum("crq,cr->cq", phi, out.pend_wb[at])
+        add(out.pend_onset[at], np.zeros(m.size), out.var_pend[at])
         return values, var
 
     def innovation_fit(
@@ -564,5 +583,7 @@ class StepDetector:
             if c.frozen_b is not None and at_abs >= c.frozen_at:
                 add(c.onset, c.frozen_b)
         add(int(out.live_onset[at]), float(out.b_live[at]))
-        add(int(out.pend_onset[at]), float(out.b_pend[at]))
+        for onset, share in zip(out.pend_candidates[at], out.pend_wb[at], strict=True):
+            if share != 0.0:
+                add(int(onset), float(share))
         return fit

@@ -4,6 +4,7 @@ estimator inside `microforce up`."""
 
 from __future__ import annotations
 
+import json
 import signal
 import time
 from pathlib import Path
@@ -15,7 +16,7 @@ from numpy.testing import assert_allclose
 from microforce.acquire.frontend import FrontEnd, FrontEndConfig
 from microforce.acquire.profiles import parse_profile
 from microforce.bus import keys
-from microforce.bus.frame import Frame, encode_frame
+from microforce.bus.frame import FLAG_FORCE_STEP, Frame, encode_frame
 from microforce.bus.model import model_from_json, paper_model
 from microforce.estimate.offline import estimate_arrays
 from microforce.record.mcapio import SessionWriter, read_messages, read_metadata
@@ -95,6 +96,33 @@ def test_offline_copies_everything_and_replaces_the_derived_channels(
     assert metadata["microforce.estimate"]["smoother"] == ("true" if smoother else "false")
 
 
+@pytest.mark.parametrize("force_model", ["switch", "piecewise"])
+def test_offline_json_reports_the_model_check_and_the_force_steps(
+    launcher: Launcher, tmp_path: Path, force_model: str
+) -> None:
+    """--json prints one object with each sensor's model check and force steps; the frames
+    are the live estimator's (the same core), lag included."""
+    source, target = tmp_path / "in.mcap", tmp_path / "out.mcap"
+    adc = write_recording(source)  # a 15 V step at 0.05 s, a 1 mN step at 0.2 s
+    result = launcher.run(
+        "estimate", "--input", str(source), "--output", str(target), "--json",
+        "--force-model", force_model, "--lag-ms", "2", timeout_secs=120,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    s1 = report["sensors"]["s1"]
+    check = s1["model_check"]
+    assert set(check) >= {"nis_ratio", "white", "ok"}
+    assert check["ok"] is True and abs(check["nis_ratio"] - 1) < 0.15
+    assert s1["force_steps"] == 1  # the 1 mN step; the 15 V step is no force step
+    forces = [m.frame() for m in read_messages(target) if m.key == keys.stream_key("s1", "force")]
+    assert [f.seq for f in forces] == [f.seq for f in adc]
+    flagged = [f.seq for f in forces if f.flags & FLAG_FORCE_STEP]
+    assert flagged == [20]  # the frame holding the onset (sample 5000)
+    metadata = read_metadata(target)["microforce.estimate"]
+    assert metadata["force_model"] == force_model and metadata["lag_ms"] == "2.0"
+
+
 def test_offline_deflection_mode_writes_no_force_channel(
     launcher: Launcher, tmp_path: Path
 ) -> None:
@@ -131,6 +159,22 @@ def test_a_truncated_recording_is_a_one_line_error(launcher: Launcher, tmp_path:
         (["--random-walk-n2-per-sample", "-1"], "must be positive"),
         (["--sensor", "a/b"], "invalid sensor id"),
         (["--connect", "nowhere"], "invalid endpoint"),
+        (["--lag-ms", "-1"], "--lag-ms must be 0..1000"),
+        (["--lag-ms", "5000"], "--lag-ms must be 0..1000"),
+        (["--lag-ms", "nan"], "--lag-ms must be 0..1000"),
+        (["--force-model", "kalman"], "invalid choice"),
+        (["--force-model", "piecewise", "--mode", "deflection"], "needs force mode"),
+        (
+            ["--input", "a.mcap", "--output", "b.mcap", "--smoother", "--lag-ms", "2"],
+            "drop --lag-ms",
+        ),
+        (
+            ["--input", "a.mcap", "--output", "b.mcap", "--smoother", "--force-model", "switch"],
+            "random-walk",
+        ),
+        (["--input", "a.mcap", "--output", "b.mcap", "--smoother", "--adapt"], "do not go"),
+        (["--json"], "offline only"),
+        (["--adapt", "--adapt-window", "0.1"], "adaptation window"),
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(

@@ -41,6 +41,7 @@ def test_router_exits_zero_within_two_seconds_of_a_signal(launcher: Launcher, si
         (["acquire", "--frame-ms", "0.01"], "--frame-ms"),
         (["acquire", "--pace", "fast"], "invalid choice"),
         (["acquire", "--duration", "-1"], "--duration"),
+        (["acquire", "--clock-jitter-ns", "-5"], "clock jitter must be"),
         (["acquire", "--model", "/nonexistent/model.toml"], "cannot read model file"),
         (["acquire", "--connect", "nowhere"], "invalid endpoint"),
         (["acquire", "--zenoh-config", "/nonexistent.json5"], "no such file"),
