@@ -11,9 +11,14 @@ this prints the measured values (about 15 s):
 - ``riccati``: measured steady-state error variance / the Riccati prediction on a 40 s
   matched simulation, both modes (force mode with a random-walk force of the model's
   intensity);
-- ``force_step``: an unknown 1 mN force step, default tuning: static noise and RMS error over
-  the 50 ms after the step for force mode, the RTS smoother, the best 2nd-order Butterworth
-  low-pass of δ/k1 (over 60 cut-offs, 30 Hz to 5 kHz) and the one as quiet as the filter.
+- ``force_step``: an unknown 1 mN force step, the random-walk force model's default tuning:
+  static noise and RMS error over the 50 ms after the step for it, the RTS smoother, the best
+  2nd-order Butterworth low-pass of δ/k1 (over 60 cut-offs, 30 Hz to 5 kHz) and the one as
+  quiet as the filter;
+- ``force_modes``: the paper's 15 V step (seed 2) in force mode with each force model, lag 0
+  and 2 ms: static noise of δ̂ against the raw measurement's (ratio), and of F̂.
+
+The accuracy against tuned alternatives on held-out scenarios is `microforce bench accuracy`.
 """
 
 from __future__ import annotations
@@ -109,7 +114,9 @@ def riccati_ratios(model: Model, seconds: float = 40.0) -> dict[str, float]:
         if mode == "force":
             force = random_walk_force(seconds, model.random_walk_n2_per_sample, 9, model.period_s)
         sim = simulate(seconds, force=force, seed=5, model=model)
-        est = estimate_arrays(model, sim["v_in_v"], sim["v_out_v"], mode=mode)
+        est = estimate_arrays(
+            model, sim["v_in_v"], sim["v_out_v"], mode=mode, force_model="random-walk"
+        )
         settled = slice(len(d.schedule.K) + 25_000, None)
         err_m = est["deflection_m"][settled] - sim["deflection_m"][settled]
         out[f"{mode}_deflection_ratio"] = float(np.mean(err_m**2) / d.riccati_deflection_var_m2())
@@ -134,7 +141,9 @@ def force_step(model: Model) -> dict[str, Any]:
 
     result: dict[str, Any] = {}
     for name, smoother in (("kalman", False), ("smoother", True)):
-        est = estimate_arrays(model, sim["v_in_v"], sim["v_out_v"], smoother=smoother)
+        est = estimate_arrays(
+            model, sim["v_in_v"], sim["v_out_v"], smoother=smoother, force_model="random-walk"
+        )
         noise, rms = errors(est["force_n"])
         result[name] = {"static_noise_n": noise, "rms_error_50ms_n": rms}
     raw = est["measured_m"] / model.k1_m_per_n
@@ -165,12 +174,32 @@ def force_step(model: Model) -> dict[str, Any]:
     return result
 
 
+def force_modes(model: Model) -> dict[str, Any]:
+    sim = simulate(0.4, voltage="step:15@0.05", seed=2, model=model)
+    truth = sim["deflection_m"]
+    static = np.arange(truth.size) * model.period_s > 0.3
+    out: dict[str, Any] = {}
+    for force_model in ("switch", "piecewise", "random-walk", "smooth"):
+        for lag in (0, 50):
+            est = estimate_arrays(
+                model, sim["v_in_v"], sim["v_out_v"], force_model=force_model, lag_samples=lag
+            )
+            raw = float(np.std(est["measured_m"][static] - truth[static]))
+            filtered = float(np.std(est["deflection_m"][static] - truth[static]))
+            out[f"{force_model}_lag{lag}"] = {
+                "deflection_noise_reduction": raw / filtered,
+                "force_static_noise_n": float(np.std(est["force_n"][static])),
+            }
+    return out
+
+
 def figures(model: Model | None = None) -> dict[str, Any]:
     model = model or paper_model()
     return {
         "paper": paper_scenario(model),
         "riccati": riccati_ratios(model),
         "force_step": force_step(model),
+        "force_modes": force_modes(model),
     }
 
 
