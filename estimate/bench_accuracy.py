@@ -282,7 +282,7 @@ def _run_core(
     for frame in _frames(sim, model):
         if drop is not None and drop(frame.seq):
             continue
-        result = est.process(frame)
+        result = est.process_frame(frame)
         assert isinstance(result, Batch)
         keep(result)
         if watch is not None:
@@ -428,7 +428,7 @@ def section_adapt() -> dict[str, Any]:
         )
         values: dict[int, FloatArray] = {}
         for frame in _frames(sim, model):
-            result = est.process(frame)
+            result = est.process_frame(frame)
             assert isinstance(result, Batch)
             for e in result.estimates:
                 values[e.deflection.seq] = e.deflection.channels["deflection_m"]
@@ -475,7 +475,9 @@ def section_gaps(seeds: list[int]) -> dict[str, Any]:
             values += [e.force.channels["force_n"] for e in est.flush().estimates if e.force]
             runs.append(np.concatenate(values))
             if jitter:
-                resets.append(est.resets + est.intake.stats.clock_steps + est.intake.stats.gaps)
+                resets.append(
+                    est.resets + est.own_intake.stats.clock_steps + est.own_intake.stats.gaps
+                )
         diffs.append(float(np.max(np.abs(runs[0] - runs[1]))))
     out["clock_jitter_20us"] = {
         "resets_clock_steps_gaps": resets,

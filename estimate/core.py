@@ -1,13 +1,16 @@
 """The estimator's pure core: adc frames in, deflection and force frames out, per sensor.
 
-No Zenoh here: `SensorEstimator.process(frame)` takes one adc frame through the sensor's
-`bus.intake.Intake` (the one set of checks and the one continuity rule every consumer uses),
-feeds its samples to the sensor's `Pipeline` (estimate/pipeline.py) and returns a `Batch`:
+No Zenoh here: a sensor's adc frames go through an intake (`SensorEstimator.intake(stats)`,
+a `bus.intake.Intake`: the one set of checks and the one continuity rule every consumer uses;
+a frame it cannot filter is rejected there under its reason), then `SensorEstimator.process`
+feeds each accepted frame's samples to the sensor's `Pipeline` (estimate/pipeline.py) and
+returns a `Batch`:
 the derived frames of every adc frame whose estimates are now complete (with a fixed lag of
 L samples, an adc frame's derived frames come out once the L samples after its last one have
 arrived: with frames of N samples, after ⌈L/N⌉ more frames), or the reason it was rejected.
 The live shell (estimate/cli.py) and the offline re-estimation (estimate/recording.py) both
-use it, so they agree exactly.
+use it, so they agree exactly. `process_frame(frame)` does both steps with an intake of the
+estimator's own (tests, the offline re-estimation, the benches).
 
 Continuity (docs/estimator.md): by seq, with t0 jitter below half a frame tolerated
 (`bus.intake.Continuity`). A gap (frames lost, or rejected: ``channels``, ``clipped``,
@@ -31,7 +34,7 @@ import numpy.typing as npt
 
 from microforce.bus import keys
 from microforce.bus.frame import FLAG_FORCE_STEP, Frame
-from microforce.bus.intake import Continuity, Intake, Link
+from microforce.bus.intake import Accepted, Continuity, Intake, Link
 from microforce.bus.model import Model
 from microforce.bus.status import StreamStats
 from microforce.estimate.adapt import Adapter, AdaptSettings
@@ -104,13 +107,13 @@ class SensorEstimator:
     sensor: str
     model_in: Model
     settings: Settings = field(default_factory=Settings)
-    stats: StreamStats | None = None
     adapt: AdaptSettings | None = None
     adapt_in_line: bool = False  # offline: fits run where they are due (reproducible)
     frames: int = 0
     pipeline: Pipeline = field(init=False)
-    intake: Intake = field(init=False)
+    own_intake: Intake = field(init=False)
     offset_n: float = field(init=False)
+    _restart: bool = field(default=False, init=False)
     _queue: deque[_Queued] = field(default_factory=deque, init=False)
     _values: FloatArray = field(init=False)
     _sigmas: FloatArray = field(init=False)
@@ -123,16 +126,7 @@ class SensorEstimator:
     def __post_init__(self) -> None:
         keys.check_sensor(self.sensor)
         self.pipeline = Pipeline(self.model_in, self.settings, label=self.sensor)
-        stats = self.stats or StreamStats("adc", "in", sensor=self.sensor)
-        self.intake = Intake(
-            stats,
-            sensor=self.sensor,
-            require=ADC_CHANNELS,
-            period_ns=self.model_in.period_s * 1e9,
-            period_tol_ns=PERIOD_TOL_NS,
-            reject_clipped=True,
-            require_finite=True,
-        )
+        self.own_intake = self.intake(StreamStats("adc", "in", sensor=self.sensor))
         self.offset_n = self.model_in.offset_n
         if self.adapt is not None:
             self.adapter = Adapter(self.adapt, rate_hz=self.model_in.rate_hz, label=self.sensor)
@@ -162,29 +156,42 @@ class SensorEstimator:
         return self.pipeline.model.with_values(offset_n=self.offset_n)
 
     # --- the data path ---------------------------------------------------------------------
-    def accept(self, payload: bytes | bytearray | memoryview) -> Batch | None:
-        """Decode, check and filter one adc payload; None if rejected (counted, logged)."""
-        accepted = self.intake.accept(payload)
+    def intake(self, stats: StreamStats) -> Intake:
+        """An intake of this sensor's adc stream counting into `stats`: the frames this
+        estimator can filter (both channels, the model's period, not clipped, finite);
+        every other is rejected and counted under its reason (`bus.intake.REASONS`)."""
+        return Intake(
+            stats,
+            sensor=self.sensor,
+            require=ADC_CHANNELS,
+            period_ns=self.model_in.period_s * 1e9,
+            period_tol_ns=PERIOD_TOL_NS,
+            reject_clipped=True,
+            require_finite=True,
+        )
+
+    def process(self, accepted: Accepted) -> Batch:
+        """Filter one frame an intake accepted, as it follows the last one."""
+        continuity = accepted.continuity
+        if self._restart:
+            self._restart = False
+            continuity = Continuity(Link.FIRST)
+        return self._filter(accepted.frame, continuity)
+
+    def process_frame(self, frame: Frame) -> Batch | Rejection:
+        """Check (with the estimator's own intake) and filter one adc frame; a rejected frame
+        is counted there and its samples are missing before the next."""
+        accepted = self.own_intake.accept_frame(frame)
         if accepted is None:
-            self._rejected()
-            return None
-        return self._filter(accepted.frame, accepted.continuity)
+            reason, detail = self.own_intake.rejection or ("malformed", "rejected")
+            return Rejection(reason, detail)
+        return self.process(accepted)
 
-    def process(self, frame: Frame, continuity: Continuity | None = None) -> Batch | Rejection:
-        """Check and filter one adc frame (its continuity placed by the intake unless the
-        caller's intake already did); a rejected frame is counted and its samples missing."""
-        if continuity is None:
-            accepted = self.intake.accept_frame(frame)
-            if accepted is None:
-                self._rejected()
-                reason, detail = self.intake.rejection or ("malformed", "rejected")
-                return Rejection(reason, detail)
-            continuity = accepted.continuity
-        return self._filter(frame, continuity)
-
-    def _rejected(self) -> None:
-        """A frame was rejected: its samples count as missing before the next one (the
-        intake's continuity says so), so there is nothing to do here."""
+    def accept(self, payload: bytes | bytearray | memoryview) -> Batch | None:
+        """Decode, check and filter one adc payload with the estimator's own intake; None if
+        rejected (counted, logged)."""
+        accepted = self.own_intake.accept(payload)
+        return None if accepted is None else self.process(accepted)
 
     def _filter(self, frame: Frame, continuity: Continuity) -> Batch:
         p = self.pipeline
@@ -355,7 +362,7 @@ class SensorEstimator:
     def reset(self) -> None:
         """The `reset` command: restart the filter at the next frame (the stream's counters
         go on: a frame lost after this is still a gap)."""
-        self.intake.tracker.reset()
+        self._restart = True
 
     def cancel_pending(self) -> list[Accumulator]:
         pending, self._pending = self._pending, []
@@ -409,7 +416,6 @@ def new_estimator(
     block: int = 50,
     lag_samples: int = 0,
     force_model: str | None = None,
-    stats: StreamStats | None = None,
     adapt: AdaptSettings | None = None,
 ) -> SensorEstimator:
     """A sensor's estimator for `model` in `mode` (designs are shared between sensors)."""
@@ -420,4 +426,4 @@ def new_estimator(
         random_walk_n2_per_sample=random_walk_n2_per_sample,
         block=block,
     )
-    return SensorEstimator(sensor, model, settings, stats=stats, adapt=adapt)
+    return SensorEstimator(sensor, model, settings, adapt=adapt)

@@ -22,23 +22,20 @@ from typing import Any
 import numpy as np
 
 from microforce.bus import keys
-from microforce.bus.errors import ConfigError, ModelError, RecordingError
+from microforce.bus.errors import ConfigError, RecordingError
 from microforce.bus.frame import Frame, decode_frame, encode_frame
 from microforce.bus.intake import Intake, Link
-from microforce.bus.model import Model, model_from_json, paper_model
+from microforce.bus.model import Model, paper_model
 from microforce.bus.status import StreamStats
 from microforce.estimate.adapt import AdaptSettings
 from microforce.estimate.core import ADC_CHANNELS, Batch, Rejection, SensorEstimator, derived_frame
 from microforce.estimate.design import design
 from microforce.estimate.offline import estimate_arrays
 from microforce.estimate.pipeline import DEFAULT_FORCE_MODEL, Settings
-from microforce.record.mcapio import (
-    MODEL_METADATA_PREFIX,
-    RecordedMessage,
-    SessionWriter,
-    read_messages,
-    read_metadata,
-)
+from microforce.record.layout import MODEL_METADATA_PREFIX
+from microforce.record.models import Metadata, recorded_model
+from microforce.record.reader import RecordedMessage, read_messages, read_metadata
+from microforce.record.writer import SessionWriter
 
 log = logging.getLogger("microforce")
 DERIVED = (keys.DEFLECTION.name, keys.FORCE.name)
@@ -58,16 +55,15 @@ class Summary:
     written_frames: int = 0
 
 
-def _model_for(sensor: str, metadata: dict[str, dict[str, str]], model: Model | None) -> Model:
+def _model_for(sensor: str, metadata: Metadata, model: Model | None, source: Path) -> Model:
+    """--model if given, else the model recorded for `sensor`, else the paper's (said)."""
     if model is not None:
         return model
-    record = metadata.get(MODEL_METADATA_PREFIX + sensor)
-    if record and "json" in record:
-        try:
-            return model_from_json(record["json"], source=f"recording model of {sensor}")
-        except ModelError as error:
-            log.warning("%s: recorded model unusable (%s); using the paper's", sensor, error)
-    return paper_model()
+    found = recorded_model(metadata, sensor, source=source)
+    if found is None:
+        log.warning("%s: no usable model recorded for %s; using the paper's", source, sensor)
+        return paper_model()
+    return found
 
 
 def reestimate(
@@ -104,7 +100,7 @@ def reestimate(
         out.append((message.log_time_ns, order, message.key, message.payload, None))
     models: dict[str, Model] = {}
     for sensor, frames in adc_by_sensor.items():
-        used = _model_for(sensor, metadata, model)
+        used = _model_for(sensor, metadata, model, input_path)
         settings = Settings(
             mode=mode,
             force_model=force_model or DEFAULT_FORCE_MODEL,
@@ -176,8 +172,8 @@ def _estimate_sensor(
     adapt: AdaptSettings | None,
 ) -> tuple[list[tuple[int, Frame]], dict[str, Any], Model]:
     """The live estimator's core over the recorded frames, in order."""
-    stats = StreamStats("adc", "in", sensor=sensor)
-    est = SensorEstimator(sensor, model, settings, stats=stats, adapt=adapt, adapt_in_line=True)
+    est = SensorEstimator(sensor, model, settings, adapt=adapt, adapt_in_line=True)
+    stats = est.own_intake.stats
     derived: list[tuple[int, Frame]] = []
     accepted = 0
 
@@ -189,7 +185,7 @@ def _estimate_sensor(
 
     last_time = 0
     for message, frame in frames:
-        result = est.process(frame)
+        result = est.process_frame(frame)
         last_time = message.log_time_ns
         if isinstance(result, Rejection):
             continue

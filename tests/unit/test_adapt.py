@@ -71,7 +71,7 @@ def test_the_worker_process_fits_off_the_data_path_and_the_swap_keeps_the_estima
         while swapped_at is None:
             assert time.monotonic() < deadline, est.adapter.info()
             frame, _truth = front.next_frames()
-            result = est.process(frame)
+            result = est.process_frame(frame)
             assert isinstance(result, Batch)
             deflection += [e.deflection.channels["deflection_m"] for e in result.estimates]
             if est.adapter.swaps:
@@ -79,7 +79,7 @@ def test_the_worker_process_fits_off_the_data_path_and_the_swap_keeps_the_estima
             elif est.adapter.info()["adaptation_running"]:
                 time.sleep(0.01)  # a frame's worth: the data keep coming while it fits
         for _ in range(5):
-            result = est.process(front.next_frames()[0])
+            result = est.process_frame(front.next_frames()[0])
             assert isinstance(result, Batch)
             deflection += [e.deflection.channels["deflection_m"] for e in result.estimates]
         assert est.resets == 0

@@ -14,7 +14,8 @@ from microforce.acquire.frontend import FrontEnd, FrontEndConfig
 from microforce.acquire.profiles import parse_profile
 from microforce.bus.frame import FLAG_CLIPPED, FLAG_FORCE_STEP, Frame, decode_frame, encode_frame
 from microforce.bus.model import paper_model
-from microforce.estimate.core import Batch, Rejection, new_estimator
+from microforce.bus.status import StatusBoard, StreamStats
+from microforce.estimate.core import Batch, Rejection, SensorEstimator, new_estimator
 from microforce.estimate.offline import estimate_arrays
 
 pytestmark = pytest.mark.unit
@@ -36,6 +37,35 @@ def frames(
     )
     front = FrontEnd(config)
     return [front.next_frames()[0] for _ in range(n)]
+
+
+class Feeder:
+    """A sensor's adc frames through an intake of its own stats, then the estimator: what
+    the live shell does."""
+
+    def __init__(self, est: SensorEstimator) -> None:
+        self.est = est
+        self.stats: StreamStats = StatusBoard("test").sensor("s1").stream("adc", "in")
+        self.intake = est.intake(self.stats)
+
+    def process(self, frame: Frame) -> Batch | None:
+        accepted = self.intake.accept_frame(frame)
+        return None if accepted is None else self.est.process(accepted)
+
+
+def test_through_the_shells_intake_bad_frames_are_counted_and_good_ones_bridged() -> None:
+    est = new_estimator("s1", paper_model(), "force", force_model="random-walk")
+    feed = Feeder(est)
+    good = frames(6)
+    stream = [good[0], replace(good[1], flags=FLAG_CLIPPED), good[2], good[4], good[5]]
+    results = [feed.process(frame) for frame in stream]
+    assert feed.stats.rejected_reasons == {"clipped": 1} and feed.stats.lost_frames == 1
+    batches = [b for b in results if b is not None]
+    assert [e.deflection.seq for b in batches for e in b.estimates] == [0, 2, 4, 5]
+    assert [b.bridged_samples for b in batches] == [0, 250, 250, 0]
+    est.reset()  # the control command: the next frame restarts, the counters go on
+    restarted = feed.process(frames(7)[6])
+    assert restarted is not None and restarted.reset and feed.stats.gaps == 1
 
 
 def test_every_bad_frame_is_rejected_with_its_reason_and_good_ones_keep_flowing() -> None:
@@ -61,7 +91,7 @@ def test_every_bad_frame_is_rejected_with_its_reason_and_good_ones_keep_flowing(
         replace(good[10], channels={"v_out_v": good[10].channels["v_out_v"]}),
         good[11],
     ]
-    results = [est.process(frame) for frame in stream]
+    results = [est.process_frame(frame) for frame in stream]
     reasons = [r.reason for r in results if isinstance(r, Rejection)]
     assert reasons == ["non_finite", "non_finite", "clipped", "period", "channels"]
     batches = [r for r in results if isinstance(r, Batch)]
@@ -71,7 +101,7 @@ def test_every_bad_frame_is_rejected_with_its_reason_and_good_ones_keep_flowing(
     assert [b.reset for b in batches] == [True] + [False] * 6
     assert [b.bridged_samples for b in batches] == [0, 0, 250, 250, 250, 250, 250]
     assert est.resets == 0 and est.pipeline.bridged_gaps == 5
-    assert est.intake.stats.rejected == 5
+    assert est.own_intake.stats.rejected == 5
     for b in batches:
         for e in b.estimates:
             assert e.force is not None
@@ -93,15 +123,15 @@ def test_a_long_gap_or_a_seq_going_back_restarts_and_jitter_does_not() -> None:
     jittered = [  # a measured clock: each t0 off by a third of a frame, either way
         replace(f, t0_ns=f.t0_ns + half + (half // 3) * (1 if f.seq % 2 else -1)) for f in good[:10]
     ]
-    out = [est.process(f) for f in jittered]
+    out = [est.process_frame(f) for f in jittered]
     assert all(isinstance(b, Batch) for b in out)
     assert [b.reset for b in out if isinstance(b, Batch)] == [True] + [False] * 9
     # 0.6 s missing: longer than the 0.5 s bridged, so a restart.
-    restarted = est.process(replace(good[10 + 60], t0_ns=good[70].t0_ns + half))
+    restarted = est.process_frame(replace(good[10 + 60], t0_ns=good[70].t0_ns + half))
     assert isinstance(restarted, Batch) and restarted.reset and restarted.bridged_samples == 0
-    back = est.process(replace(good[3], t0_ns=good[3].t0_ns + half))
+    back = est.process_frame(replace(good[3], t0_ns=good[3].t0_ns + half))
     assert isinstance(back, Batch) and back.reset
-    step = est.process(replace(good[4], t0_ns=good[4].t0_ns + 2 * half))  # the clock stepped
+    step = est.process_frame(replace(good[4], t0_ns=good[4].t0_ns + 2 * half))  # the clock stepped
     assert isinstance(step, Batch) and step.reset
     assert est.resets == 3
 
@@ -114,7 +144,7 @@ def test_the_frame_path_equals_estimate_arrays_for_every_force_model_and_lag() -
     for force_model in ("random-walk", "switch"):
         for lag in (0, 50):
             est = new_estimator("s1", model, "force", force_model=force_model, lag_samples=lag)
-            got = [e for f in stream for e in _batch(est.process(f)).estimates]
+            got = [e for f in stream for e in _batch(est.process_frame(f)).estimates]
             got += est.flush().estimates
             assert [e.deflection.seq for e in got] == [f.seq for f in stream]
             expected = estimate_arrays(model, u, v, force_model=force_model, lag_samples=lag)
@@ -137,7 +167,9 @@ def test_a_lag_holds_each_frame_until_its_look_ahead_has_arrived(
     stream = frames(12, frame_samples=frame_samples)
     released: list[tuple[int, int]] = []
     for frame in stream:
-        released += [(frame.seq, e.deflection.seq) for e in _batch(est.process(frame)).estimates]
+        released += [
+            (frame.seq, e.deflection.seq) for e in _batch(est.process_frame(frame)).estimates
+        ]
     assert all(arrived - seq == delay_frames for arrived, seq in released)
     tail = [e.deflection.seq for e in est.flush().estimates]
     assert [s for _, s in released] + tail == list(range(12))
@@ -149,7 +181,7 @@ def test_a_detected_step_flags_the_force_frame_holding_its_onset() -> None:
     flagged = [
         e.force.seq
         for f in stream
-        for e in _batch(est.process(f)).estimates
+        for e in _batch(est.process_frame(f)).estimates
         if e.force is not None and e.force.flags & FLAG_FORCE_STEP
     ]
     assert flagged == [20]
@@ -160,12 +192,12 @@ def test_tare_averages_the_next_samples_and_subtracts_them() -> None:
     est = new_estimator("s1", paper_model(), "force")
     stream = frames(60, force="step:2e-3@0")
     for frame in stream[:20]:
-        est.process(frame)
+        est.process_frame(frame)
     est.start("tare", 5000)
     outputs = []
     replies = []
     for frame in stream[20:]:
-        for e in _batch(est.process(frame)).estimates:
+        for e in _batch(est.process_frame(frame)).estimates:
             assert e.force is not None
             outputs.append(e.force.channels["force_n"])
         replies += est.finished()
@@ -188,12 +220,12 @@ def test_characterize_re_estimates_the_measurement_noise_unbiased_and_applies_it
     est = new_estimator("s1", model, mode, force_model=force_model)
     stream = frames(240, noise_scale=1.2, seed=3)  # the sensor got noisier than its model says
     for frame in stream[:60]:  # past the start-up (deflection mode's is 47 frames)
-        est.process(frame)
+        est.process_frame(frame)
     est.start("characterize", 160 * 250)
     replies = []
     deflection = []
     for frame in stream[60:]:
-        for e in _batch(est.process(frame)).estimates:
+        for e in _batch(est.process_frame(frame)).estimates:
             deflection.append(e.deflection.channels["deflection_m"])
         replies += est.finished()
     reply = replies[0][1]
@@ -213,7 +245,7 @@ def test_characterize_re_estimates_the_measurement_noise_unbiased_and_applies_it
 def test_derived_frames_equal_validated_frames() -> None:
     est = new_estimator("s1", paper_model(), "force")
     for frame in frames(8):
-        for result in _batch(est.process(frame)).estimates:
+        for result in _batch(est.process_frame(frame)).estimates:
             assert result.force is not None
             for derived in (result.deflection, result.force):
                 again = decode_frame(encode_frame(derived))
