@@ -99,6 +99,7 @@ class LagLine:
         self._innovations = np.zeros(0)
         self._steady = np.zeros(0, dtype=bool)
         self._tiles: dict[tuple[int, int], FloatArray] = {}
+        self._all_steady = False  # every held sample steady-state (the fast path's test)
 
     @property
     def held(self) -> int:
@@ -126,6 +127,7 @@ class LagLine:
         self._sigmas = all_sig[count:].copy()
         self._innovations = all_nu[count:].copy()
         self._steady = all_steady[count:].copy()
+        self._all_steady = bool(self._steady.all())
         return values, sig
 
     def push_steady(
@@ -137,7 +139,9 @@ class LagLine:
         n = innovations.size
         if L == 0 and self.held == 0:
             return rows, self._sigma_tile(n, 0)
-        if not self._steady.all() or self.held + n <= L:
+        if not self._all_steady:
+            self._all_steady = bool(self._steady.all())
+        if not self._all_steady or self.held + n <= L:
             return self.push(rows, self._sigma_tile(n, 0), innovations, np.ones(n, dtype=bool))
         all_nu = np.concatenate([self._innovations, innovations])
         count = all_nu.size - L
@@ -173,6 +177,7 @@ class LagLine:
         self._sigmas = np.zeros((0, q))
         self._innovations = np.zeros(0)
         self._steady = np.zeros(0, dtype=bool)
+        self._all_steady = False
         return values, sigmas
 
     def _release(

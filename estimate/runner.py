@@ -150,7 +150,11 @@ class KalmanRunner:
 
     @property
     def converged(self) -> bool:
-        return self.x_prior is not None and (self._steady or self.k >= len(self.schedule.K))
+        if self.x_prior is None:
+            return False
+        if not self._steady and self.k >= len(self.schedule.K):
+            self._steady = True  # from now on without looking the schedule up
+        return self._steady
 
     def reset(self) -> None:
         """Forget the state: the next sample restarts the filter from the prior P0."""
