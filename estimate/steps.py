@@ -16,7 +16,8 @@ C(k, j) = Σ_{i=j..k} ρ(i-j) ν(i) / S, with I(a) = Σ_{i≤a} ρ(i)² / S:
 
     b̂(k, j) = C / I (least squares, exact given j),   T(k, j) = C² / I  (χ²₁ if no step)
 
-An alarm is raised when max_j T > `THRESHOLD`; the onset is then refined (the argmax over
+An alarm is raised when max_j T > `TRACK_THRESHOLD`; it is a step once T crosses `THRESHOLD`;
+the onset is then refined (the argmax over
 ±`REFINE` samples, as more samples come in) for `CONFIRM` samples (at least the lag), after
 which the step is confirmed and kept as a *correction*: the estimate from then on is the
 reference filter's plus φ(k - ĵ) b̂(k), with b̂ refined by every further sample. That is the
@@ -54,9 +55,10 @@ WINDOW = 500
 STRIDE = 4
 """Alarms are looked for on onsets every STRIDE samples (the cost is ∝ WINDOW / STRIDE per
 sample); the onset is then refined sample by sample."""
-THRESHOLD = 30.0
-"""A step is detected when T crosses THRESHOLD (χ²₁; about 1 false step per 100 s of noise
-at 25 kHz)."""
+THRESHOLD = 34.0
+"""A step is detected when T crosses THRESHOLD (χ²₁). At 30, F = 0 under 15 V steps twice a
+second gave 2 false steps in 300 s (each restart after a voltage transient is a new chance);
+at 34, none in 300 s (`microforce bench accuracy --only piecewise`)."""
 TRACK_THRESHOLD = 16.0
 """An alarm (a candidate followed and refined) starts when max T > TRACK_THRESHOLD; it
 becomes a step if T then crosses THRESHOLD, and is dropped if T falls below
