@@ -19,7 +19,7 @@ examples use other ones. Sections (``--only NAME``, repeatable):
 - ``piecewise``: ``--force-model piecewise`` on a constant force (static noise std, and
   the least-squares bound 245 µN/√N for the same N), the detection delay of the 1 mN steps
   above, and false steps on F = 0 over ``--false-seconds`` (default 100 s) with V = 0,
-  with 15 V steps (a 7.5 V square wave at 2 Hz) and with a 5 V PRBS.
+  with 15 V steps (a 7.5 V square wave at 2 Hz; three such runs) and with a 5 V PRBS.
 - ``model_check``: ok on matched data (5 seeds: F = 0; a 1 mN step; a 15 V step; a PRBS),
   per force model and in deflection mode; on plants with resonance × 1.02, damping × 1.5
   and gain × 1.05 under a PRBS (and a 15 V step): when the check first fails, and the ratio
@@ -316,17 +316,21 @@ def section_piecewise(seeds: list[int], false_seconds: float) -> dict[str, Any]:
         delays.append((found[0] - onset) / fs * 1e3 if found else math.inf)
     out["step_1mN_detection_ms"] = [round(d, 3) for d in delays]
     out["step_1mN_detection_max_ms"] = round(max(delays), 3)
-    # False steps on F = 0.
+    # False steps on F = 0 (three runs with 15 V steps: each restart after a transient is a
+    # fresh chance of a false alarm).
     false: dict[str, Any] = {}
-    for i, voltage in enumerate(("zero", "square:7.5:2", "prbs:5")):
-        sim = _simulate(model, false_seconds, voltage=voltage, seed=500 + i)
-        est, _got = _run_core(sim, model, force_model="piecewise")
-        steps = est.pipeline.force_steps
+    for voltage, runs in (("zero", 1), ("square:7.5:2", 3), ("prbs:5", 1)):
+        steps = fallbacks = 0
+        for i in range(runs):
+            sim = _simulate(model, false_seconds, voltage=voltage, seed=600 + i)
+            est, _got = _run_core(sim, model, force_model="piecewise")
+            steps += est.pipeline.force_steps
+            fallbacks += est.pipeline.fallback_episodes
         false[voltage] = {
-            "seconds": false_seconds,
+            "seconds": false_seconds * runs,
             "false_steps": steps,
-            "per_100_s": round(steps * 100.0 / false_seconds, 3),
-            "fallback_episodes": est.pipeline.fallback_episodes,
+            "per_100_s": round(steps * 100.0 / (false_seconds * runs), 3),
+            "fallback_episodes": fallbacks,
         }
     out["false_steps"] = false
     return out
