@@ -297,14 +297,24 @@ def section_piecewise(seeds: list[int], false_seconds: float) -> dict[str, Any]:
     out: dict[str, Any] = {}
     # Static noise on a constant force (0.5 mN from the start), after 1 s.
     stds = []
+    window_stds = []
+    short = round(0.4 * fs)
     for seed in seeds[:3]:
         sim = _simulate(model, 4.0, force="step:5e-4@0", seed=seed)
         est = estimate_arrays(model, sim["v_in_v"], sim["v_out_v"], force_model="piecewise")
         err = est["force_n"][round(1.0 * fs) :] - sim["force_n"][round(1.0 * fs) :]
         stds.append(float(np.std(err)))
+        window_stds += [
+            float(np.std(err[i : i + short])) for i in range(0, err.size - short, short)
+        ]
     out["static_noise_std_uN"] = round(float(np.mean(stds)) * 1e6, 2)
     out["static_noise_goal_uN"] = 4.0
     out["static_window_s"] = 3.0
+    out["static_noise_std_0.4s_windows_uN"] = round(float(np.mean(window_stds)) * 1e6, 2)
+    # An unknown constant known from N samples: σ_meas / √N, σ_meas = √R / (k1 G(1)).
+    g1 = model.static_gain_m_per_v / model.k2_m_per_v
+    sigma_n = math.sqrt(model.measurement_var_m2) / (model.k1_m_per_n * g1)
+    out["least_squares_bound_0.4s_uN"] = round(sigma_n / math.sqrt(short) * 1e6, 2)
     # Detection delay of the 1 mN steps.
     delays = []
     for seed in seeds:
