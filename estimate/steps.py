@@ -86,6 +86,8 @@ factor fades as evidence grows (T = 30: ×0.75, T = 1000: ×0.99)."""
 SIGNATURE_TOL = 1e-3
 """A correction is dropped once its signatures are below this fraction of their peak."""
 MAX_CORRECTIONS = 8
+MAX_SEGMENT = 1024
+"""Longer frames are taken this many samples at a time (the candidate table is ∝ its square)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -381,7 +383,7 @@ class StepDetector:
         sig = self.sig
         S = sig.S
         k0 = self.k
-        nu = nu_block[start:]
+        nu = nu_block[start : start + MAX_SEGMENT]  # bounded tables, whatever the frame
         n = nu.size
         ks = k0 + np.arange(n)
         # ν' = ν minus the frozen corrections; the live one's b̂ is fitted on ν'.

@@ -248,3 +248,17 @@ def test_a_design_swap_carries_the_state_over() -> None:
     for rows_old, rows_new in ((old.C_defl, adapted.C_defl), (old.C_force, adapted.C_force)):
         assert rows_old is not None and rows_new is not None
         assert_allclose(rows_new @ x_new, rows_old @ x, rtol=0.01)
+
+
+def test_a_frame_of_a_second_goes_through_the_step_detector_in_bounded_pieces() -> None:
+    """One 25 000-sample push (a 1 s frame): the detector works through it in 1024-sample
+    segments (its candidate table is ∝ the segment's square), and still finds the step."""
+    model = paper_model()
+    sim = simulate(1.2, force="step:1e-3@0.7", seed=41)
+    p = Pipeline(model, Settings(force_model="piecewise"))
+    z = sim["v_out_v"] / model.volts_per_m
+    p.push(sim["v_in_v"][:5000], z[:5000])  # past the start-up
+    released = p.push(sim["v_in_v"][5000:], z[5000:])
+    assert released.count == z.size - 5000
+    assert p.force_steps == 1
+    assert max(t[0].size for t in p.detector._tables.values()) <= 2048 * 1280  # type: ignore[union-attr]
