@@ -27,8 +27,8 @@ from __future__ import annotations
 import logging
 import math
 import multiprocessing
-from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass
+from multiprocessing.connection import Connection
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -164,8 +164,8 @@ class Adapter:
         self._filled = 0
         self._head = 0  # where the next sample goes
         self._since = 0  # samples since the last attempt
-        self._future: Future[tuple[str | None, dict[str, Any]]] | None = None
-        self._executor: ProcessPoolExecutor | None = None
+        self._worker: _Worker | None = None
+        self._running = False
         self.swaps = 0
         self.attempts = 0
         self.refused = 0
@@ -200,7 +200,7 @@ class Adapter:
         return self._u[order], self._z[order]
 
     def due(self, resonance_hz: float) -> bool:
-        if self._future is not None or self._filled < self._u.size:
+        if self._running or self._filled < self._u.size:
             return False
         if self._since < round(self.settings.period_s * self.rate_hz):
             return False
@@ -220,13 +220,17 @@ class Adapter:
             uu, zz = self.window()
             if wait:
                 return self._apply(est, *identify_job(uu, zz, model.to_json()))
-            self._future = self._pool().submit(identify_job, uu, zz, model.to_json())
-        if self._future is not None and self._future.done():
-            future, self._future = self._future, None
-            try:
-                result = future.result()
-            except Exception as error:
-                log.error("%s: the adaptation worker failed: %s", self.label, error)
+            if self._worker is None:
+                self._worker = _Worker()
+            self._worker.submit(uu, zz, model.to_json())
+            self._running = True
+        if self._running and self._worker is not None:
+            result = self._worker.poll()
+            if result is None:
+                return None
+            self._running = False
+            if isinstance(result, str):
+                log.error("%s: the adaptation worker failed: %s", self.label, result)
                 return None
             return self._apply(est, *result)
         return None
@@ -251,24 +255,68 @@ class Adapter:
         )
         return est.apply_model(model.with_values(offset_n=est.offset_n))
 
-    def _pool(self) -> ProcessPoolExecutor:
-        if self._executor is None:
-            # spawn: a fork of a process holding a Zenoh session and its threads is unsafe.
-            self._executor = ProcessPoolExecutor(
-                max_workers=1, mp_context=multiprocessing.get_context("spawn")
-            )
-        return self._executor
-
     def close(self) -> None:
-        if self._executor is not None:
-            self._executor.shutdown(wait=False, cancel_futures=True)
-            self._executor = None
+        """Stop the worker (a fit in progress is abandoned: the estimator is stopping)."""
+        if self._worker is not None:
+            self._worker.stop()
+            self._worker = None
+            self._running = False
 
     def info(self) -> dict[str, Any]:
         return {
             "adaptations": self.swaps,
             "adaptation_attempts": self.attempts,
             "adaptations_refused": self.refused,
-            "adaptation_running": self._future is not None,
+            "adaptation_running": self._running,
             "last_adaptation": self.last,
         }
+
+
+class _Worker:
+    """One worker process running `identify_job`s sent over a pipe, one at a time.
+
+    Spawned, not forked (a fork of a process holding a Zenoh session and its threads is
+    unsafe), and a daemon, so it never outlives the estimator; `stop` ends it at once, a fit
+    in progress included (a stopping estimator does not wait for it)."""
+
+    def __init__(self) -> None:
+        context = multiprocessing.get_context("spawn")
+        self._conn, child = context.Pipe()
+        self._process = context.Process(
+            target=_serve, args=(child,), name="microforce-adapt", daemon=True
+        )
+        self._process.start()
+        child.close()
+
+    def submit(self, u: FloatArray, z: FloatArray, base_json: str) -> None:
+        self._conn.send((u, z, base_json))
+
+    def poll(self) -> tuple[str | None, dict[str, Any]] | str | None:
+        """The finished job's result, its error as a string, or None while it runs."""
+        if not self._conn.poll():
+            if not self._process.is_alive():
+                return "the worker process died"
+            return None
+        try:
+            result: tuple[str | None, dict[str, Any]] | str = self._conn.recv()
+        except (EOFError, OSError) as error:
+            return f"the worker's pipe broke: {error}"
+        return result
+
+    def stop(self) -> None:
+        self._process.terminate()
+        self._process.join(timeout=5)
+        self._conn.close()
+
+
+def _serve(conn: Connection) -> None:
+    """The worker process's loop: a job in, its result (or its error) out, until EOF."""
+    while True:
+        try:
+            u, z, base_json = conn.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            conn.send(identify_job(u, z, base_json))
+        except Exception as error:
+            conn.send(f"{type(error).__name__}: {error}")
