@@ -115,8 +115,7 @@ class SensorEstimator:
     offset_n: float = field(init=False)
     _restart: bool = field(default=False, init=False)
     _queue: deque[_Queued] = field(default_factory=deque, init=False)
-    _values: FloatArray = field(init=False)
-    _sigmas: FloatArray = field(init=False)
+    _chunks: deque[tuple[int, FloatArray, FloatArray]] = field(default_factory=deque, init=False)
     _buffer_start: int = field(default=0, init=False)
     _step_onsets: list[int] = field(default_factory=list, init=False)
     _pending: list[Accumulator] = field(default_factory=list, init=False)
@@ -130,9 +129,6 @@ class SensorEstimator:
         self.offset_n = self.model_in.offset_n
         if self.adapt is not None:
             self.adapter = Adapter(self.adapt, rate_hz=self.model_in.rate_hz, label=self.sensor)
-        q = self.pipeline.q
-        self._values = np.zeros((0, q))
-        self._sigmas = np.zeros((0, q))
 
     @property
     def design(self) -> Design:
@@ -215,9 +211,8 @@ class SensorEstimator:
             estimates += self._collect(drained)
             # Everything held has been released; the next estimates start after the gap.
             self._queue.clear()
+            self._chunks.clear()
             self._buffer_start = p.out_index
-            self._values = self._values[:0]
-            self._sigmas = self._sigmas[:0]
         reset = link not in (Link.NEXT, Link.GAP) or p.resets > resets_before
         self.frames += 1
         u = np.ascontiguousarray(frame.channels["v_in_v"], dtype=np.float64)
@@ -247,40 +242,66 @@ class SensorEstimator:
         return Batch(self._collect(released), False)
 
     def _collect(self, released: Released) -> tuple[Estimates, ...]:
-        """Append released estimates; build the derived frames of every queued adc frame
-        now covered."""
+        """Keep released estimates; build the derived frames of every queued adc frame now
+        covered. The released pieces are kept as they came (no copy while a frame is made of
+        one piece, as without a lag)."""
         if released.count:
-            if self._values.shape[0] == 0:
+            end = self._buffer_start + sum(v.shape[0] for _s, v, _g in self._chunks)
+            if not self._chunks:
                 self._buffer_start = released.start
             else:
-                assert released.start == self._buffer_start + self._values.shape[0]
-            self._values = np.concatenate([self._values, released.values])
-            self._sigmas = np.concatenate([self._sigmas, released.sigmas])
+                assert released.start == end, (released.start, end)
+            self._chunks.append((released.start, released.values, released.sigmas))
         self._step_onsets += released.steps
         out: list[Estimates] = []
         while self._queue:
             head = self._queue[0]
             n = head.frame.n_samples
-            lo = head.start - self._buffer_start
-            if lo < 0:  # lost in a reset before it was released: nothing to publish
+            if head.start < self._buffer_start:  # lost in a reset before it was released
                 self._queue.popleft()
                 continue
-            if lo + n > self._values.shape[0]:
+            piece = self._take(head.start, n)
+            if piece is None:
                 break
             self._queue.popleft()
-            out.append(self._estimates(head, slice(lo, lo + n)))
-        # Drop what every remaining frame is past.
-        first = self._queue[0].start - self._buffer_start if self._queue else self._values.shape[0]
-        if first > 0:
-            self._values = self._values[first:]
-            self._sigmas = self._sigmas[first:]
-            self._buffer_start += first
+            out.append(self._estimates(head, *piece))
+        # Drop the pieces every remaining frame is past.
+        keep_from = self._queue[0].start if self._queue else None
+        while self._chunks:
+            start, values, _sig = self._chunks[0]
+            if keep_from is not None and start + values.shape[0] > keep_from:
+                break
+            self._chunks.popleft()
+            self._buffer_start = start + values.shape[0]
         return tuple(out)
 
-    def _estimates(self, queued: _Queued, part: slice) -> Estimates:
+    def _take(self, start: int, n: int) -> tuple[FloatArray, FloatArray] | None:
+        """The estimates of samples start .. start+n-1 from the kept pieces, or None if they
+        are not all in yet."""
+        values: list[FloatArray] = []
+        sigmas: list[FloatArray] = []
+        need = n
+        at = start
+        for c_start, c_values, c_sigmas in self._chunks:
+            c_end = c_start + c_values.shape[0]
+            if c_end <= at:
+                continue
+            lo = at - c_start
+            hi = min(c_values.shape[0], lo + need)
+            values.append(c_values[lo:hi])
+            sigmas.append(c_sigmas[lo:hi])
+            need -= hi - lo
+            at += hi - lo
+            if need == 0:
+                break
+        if need:
+            return None
+        if len(values) == 1:
+            return values[0], sigmas[0]
+        return np.concatenate(values), np.concatenate(sigmas)
+
+    def _estimates(self, queued: _Queued, values: FloatArray, sigmas: FloatArray) -> Estimates:
         frame = queued.frame
-        values = self._values[part]
-        sigmas = self._sigmas[part]
         deflection = derived_frame(
             frame,
             {
