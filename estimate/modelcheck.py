@@ -121,20 +121,21 @@ class ModelCheck:
         self._sums = np.zeros(LAGS)
         self._tail = np.zeros(0)
 
-    def update(self, normalised: FloatArray) -> str | None:
-        """Add steady-state innovations, each divided by its standard deviation under the
-        model (√S); return "failed" or "recovered" when the verdict changes, else None.
+    def update(self, normalised: FloatArray, scale: float = 1.0) -> str | None:
+        """Add steady-state innovations × `scale` (so that each is divided by its standard
+        deviation under the model, √S); return "failed" or "recovered" when the verdict
+        changes, else None.
 
-        They are gathered until `judge_every` samples have come (one copy per call), then
-        folded into the window's sums and judged."""
+        They are gathered until `judge_every` samples have come (one multiply into a buffer
+        per call), then folded into the window's sums and judged."""
         n = normalised.size
         if n == 0:
             return None
         if self._pending_n + n > self._pending.size:
-            self._pending = np.concatenate([self._pending[: self._pending_n], normalised])
+            self._pending = np.concatenate([self._pending[: self._pending_n], normalised * scale])
             self._pending_n = self._pending.size
         else:
-            self._pending[self._pending_n : self._pending_n + n] = normalised
+            np.multiply(normalised, scale, out=self._pending[self._pending_n : self._pending_n + n])
             self._pending_n += n
         if self._pending_n < self.judge_every:
             return None

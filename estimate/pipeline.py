@@ -356,7 +356,7 @@ class Pipeline:
         n = int(u.size)
         self.last_check_innovations = self.last_innovations = out.innovation_m
         self.check_design = m.design
-        self._check_changed(self.check.update(out.innovation_m * (1.0 / math.sqrt(m.S))))
+        self._check_changed(self.check.update(out.innovation_m, 1.0 / math.sqrt(m.S)))
         values, sigmas = m.line.push_steady(out.values, out.innovation_m)
         self._last_u = float(u[-1])
         self.index += n
