@@ -16,6 +16,7 @@ single-threaded, so the message after the last one of a segment is the first of 
 
 from __future__ import annotations
 
+import glob
 import logging
 import time
 from dataclasses import dataclass
@@ -133,6 +134,26 @@ class SegmentedWriter:
         self._finish_current()
 
 
+def existing_recordings(base: Path) -> list[Path]:
+    """The files a recording to `base` would replace: the base and its rotated segments
+    (empty files hold nothing to lose and are not counted)."""
+    found = [base] if base.is_file() and base.stat().st_size > 0 else []
+    pattern = f"{glob.escape(base.stem)}-[0-9][0-9][0-9]{glob.escape(base.suffix)}"
+    found += sorted(p for p in base.parent.glob(pattern) if p.stat().st_size > 0)
+    return found
+
+
+def refuse_existing(base: Path, *, flag: str = "-o") -> None:
+    """ConfigError (exit 2) if recording to `base` would replace a file (give --overwrite)."""
+    found = existing_recordings(base)
+    if found:
+        more = f" (and {len(found) - 1} more segment(s))" if len(found) > 1 else ""
+        raise ConfigError(
+            f"{flag} {base}: {found[0]} exists{more}; give --overwrite to replace it, "
+            "or another name"
+        )
+
+
 def keep_unfinished(path: Path) -> Path | None:
     """A finished recording at `path` is overwritten, as ``-o`` does; an unfinished one (its
     writer died: a restarted service would otherwise truncate the only copy before anyone
@@ -166,6 +187,9 @@ class Recorder:
         self.new_sensors: list[str] = []  # sensors seen for the first time, for the shell
         self._seen_sensors: set[str] = set()
         self._routes: dict[str, tuple[str, Intake | None]] = {}
+        # per stream (sensor, name): [first acquisition time, end of the last frame], for
+        # the stats' rate over the whole file
+        self._spans: dict[tuple[str, str], list[int]] = {}
         writer.stats_provider = self.stats
 
     def _route(self, key: str) -> tuple[str, Intake | None]:
@@ -199,9 +223,14 @@ class Recorder:
             accepted = intake.accept(payload)
             if accepted is None:
                 return False
-            self.writer.current.write_frame(
-                key, payload, log_time_ns=log_time_ns, frame=accepted.frame
-            )
+            frame = accepted.frame
+            self.writer.current.write_frame(key, payload, log_time_ns=log_time_ns, frame=frame)
+            span = self._spans.get((intake.sensor, intake.stats.name))
+            end = frame.t0_ns + frame.duration_ns
+            if span is None:
+                self._spans[(intake.sensor, intake.stats.name)] = [frame.t0_ns, end]
+            else:
+                span[1] = max(span[1], end)
             return True
         if kind == "status":
             try:
@@ -220,12 +249,18 @@ class Recorder:
             log.error("rejected a message on %s: %s (%d so far)", key, why, self.rejected_keys)
 
     def stats(self) -> dict[str, Any]:
-        """Per-stream counters (``sensor/stream``) and the rejected-key count."""
-        streams = {
-            f"{sensor}/{name}": stats.snapshot().to_dict()
-            for sensor, status in list(self.board.sensors.items())
-            for name, stats in list(status.streams.items())
-        }
+        """Per-stream counters (``sensor/stream``) and the rejected-key count; rate_hz is
+        the stream's rate over the whole recording (samples over the acquisition span), not
+        the status's rate of the last second (0 once the stream has stopped)."""
+        streams: dict[str, Any] = {}
+        for sensor, status in list(self.board.sensors.items()):
+            for name, stats in list(status.streams.items()):
+                counters = stats.snapshot().to_dict()
+                first, end = self._spans.get((sensor, name), (0, 0))
+                span_s = (end - first) / 1e9
+                counters["rate_hz"] = round(counters["samples"] / span_s, 6) if span_s > 0 else 0.0
+                counters["span_s"] = span_s
+                streams[f"{sensor}/{name}"] = counters
         return {"streams": streams, "rejected_messages": self.rejected_keys}
 
 
