@@ -1,7 +1,9 @@
-"""`microforce acquire`: the simulated ADC front end of one sensor, in a thin Zenoh shell.
+"""`microforce acquire`: the ADC front end of one sensor (simulated, a file or a serial
+board), in a thin Zenoh shell.
 
-The core (`acquire.frontend.FrontEnd`) yields (adc, truth) frames; this shell paces them on a
-monotonic clock (or as fast as possible), publishes them with BLOCK/reliable QoS and reports
+The source (`acquire.source`: the simulator's `FrontEnd`, `FileSource`, `SerialSource`) yields
+adc frames (and truth, simulated); this shell paces them on a monotonic clock (or as fast as
+possible; a serial board paces itself), publishes them with BLOCK/reliable QoS and reports
 status about once a second.
 """
 
@@ -16,12 +18,18 @@ from pathlib import Path
 
 import numpy as np
 
-from microforce.acquire.frontend import NOISE_SHAPES, Adc, FrontEnd, FrontEndConfig
+from microforce.acquire.frontend import NOISE_SHAPES, Adc, FrontEndConfig
+from microforce.acquire.options import (
+    SourceSpec,
+    add_source_arguments,
+    open_source,
+    source_from_args,
+)
 from microforce.acquire.profiles import parse_profile
 from microforce.bus import keys
 from microforce.bus.cli import parser_for
 from microforce.bus.errors import ConfigError
-from microforce.bus.frame import encode_frame
+from microforce.bus.frame import Frame, encode_frame
 from microforce.bus.model import load_model
 from microforce.bus.process import Stopper, liveliness_token, run_main
 from microforce.bus.session import (
@@ -41,6 +49,7 @@ MAX_PACE_SAMPLES = 2500
 @dataclass(frozen=True)
 class AcquireConfig:
     front_end: FrontEndConfig = field(default_factory=FrontEndConfig)
+    source: SourceSpec = field(default_factory=SourceSpec)
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
     duration_secs: float | None = None
     pace: str = "realtime"
@@ -181,10 +190,12 @@ def front_end_from_args(args: argparse.Namespace) -> FrontEndConfig:
 def parse_args(argv: list[str] | None) -> AcquireConfig:
     parser = parser_for("acquire", __doc__.splitlines()[0] if __doc__ else "")
     add_scenario_arguments(parser)
+    add_source_arguments(parser)
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
     return AcquireConfig(
         front_end=front_end_from_args(args),
+        source=source_from_args(parser, args),
         zenoh=zenoh_options_from_args(args),
         duration_secs=args.duration,
         pace=args.pace,
@@ -221,65 +232,79 @@ def run(config: AcquireConfig) -> int:
     board = StatusBoard("acquire")
     sensor = board.sensor(fe_config.sensor)
     adc_stats = sensor.stream("adc", "out")
-    truth_stats = sensor.stream("truth", "out")
     lateness = LatenessStats(config.frame_secs)
+    # The file or port opens before the session: a bad one is a one-line usage error.
+    source = open_source(
+        config.source,
+        fe_config,
+        n_frames=config.n_frames,
+        duration_secs=config.duration_secs,
+        start_ns=time.time_ns(),
+    )
+    truth_stats = sensor.stream("truth", "out") if source.publishes_truth else None
 
     def refresh_info() -> None:
         sensor.info.update(
-            pace=config.pace,
+            pace=config.pace if source.paced else "board",
             frame_samples=fe_config.frame_samples,
             late_frames=lateness.late_frames,
             lateness_p50_ms=round(lateness.percentile_ms(50), 3),
             lateness_p99_ms=round(lateness.percentile_ms(99), 3),
-            clipped_frames=front.clipped_frames,
-            voltage=fe_config.voltage.spec,
-            force=fe_config.force.spec,
+            **source.info(),
         )
 
     try:
         with open_session(config.zenoh) as session, liveliness_token(session, "acquire"):
             adc_pub = keys.declare_stream_publisher(session, fe_config.sensor, keys.ADC)
-            truth_pub = keys.declare_stream_publisher(session, fe_config.sensor, keys.TRUTH)
-            front = FrontEnd(fe_config, start_ns=time.time_ns())
+            truth_pub = (
+                keys.declare_stream_publisher(session, fe_config.sensor, keys.TRUTH)
+                if source.publishes_truth
+                else None
+            )
             refresh_info()
             board.state = "running"
             log.info(
-                "sensor %s: %d-sample frames at %.0f Hz, pace %s, %s",
+                "sensor %s: %s source, %d-sample frames at %.0f Hz, pace %s, %s",
                 fe_config.sensor,
+                config.source.kind,
                 fe_config.frame_samples,
                 1 / fe_config.model.period_s,
-                config.pace,
+                config.pace if source.paced else "set by the board",
                 f"{config.duration_secs} s" if config.duration_secs else "until stopped",
             )
+
+            def publish(adc: Frame, truth: Frame | None) -> None:
+                adc_pub.put(encode_frame(adc))
+                adc_stats.observe(adc.seq, adc.n_samples)
+                if truth is not None and truth_pub is not None and truth_stats is not None:
+                    truth_pub.put(encode_frame(truth))
+                    truth_stats.observe(truth.seq, truth.n_samples)
+
             with StatusPublisher(
                 session, board, interval_secs=config.status_interval_secs, on_tick=refresh_info
             ) as status:
                 start = time.monotonic()
                 # One origin for the sensor clock and the pacing: frame k's last sample is
                 # then due exactly when it is published (else t0 ran ms ahead of it).
-                front.start_ns = time.time_ns()
-                total = config.n_frames
-                # At --pace max, simulate ~0.1 s of samples per pass (the same samples, less
+                start_ns = time.time_ns()
+                source.begin(start_ns)
+                # At --pace max, produce ~0.1 s of samples per pass (the same samples, less
                 # per-call overhead); in real time, one frame per deadline.
-                per_pass = (
-                    1
-                    if config.pace == "realtime"
-                    else max(1, MAX_PACE_SAMPLES // fe_config.frame_samples)
-                )
-                while (total is None or front.seq < total) and not stopper.requested:
-                    count = per_pass if total is None else min(per_pass, total - front.seq)
-                    for adc, truth in front.next_block(count):
-                        if config.pace == "realtime":
-                            deadline = start + (adc.seq + 1) * config.frame_secs
+                realtime = source.paced and config.pace == "realtime"
+                per_pass = 1 if realtime else max(1, MAX_PACE_SAMPLES // fe_config.frame_samples)
+                while not source.finished and not stopper.requested:
+                    for adc, truth in source.next_block(per_pass):
+                        if realtime:
+                            due_ns = adc.t0_ns + adc.duration_ns - start_ns
+                            deadline = start + due_ns * 1e-9
                             if not stopper.sleep(deadline - time.monotonic()):
                                 break
                             lateness.add(time.monotonic() - deadline)
-                        elif stopper.requested:
+                        elif stopper.requested and source.paced:
                             break
-                        adc_pub.put(encode_frame(adc))
-                        truth_pub.put(encode_frame(truth))
-                        adc_stats.observe(adc.seq, adc.n_samples)
-                        truth_stats.observe(truth.seq, truth.n_samples)
+                        publish(adc, truth)
+                for adc, truth in source.finish():
+                    publish(adc, truth)
                 board.state = "finished" if not stopper.requested else "stopped"
                 refresh_info()
                 flush(session)
@@ -294,7 +319,10 @@ def run(config: AcquireConfig) -> int:
                 lateness.late_frames,
             )
     finally:
+        source.close()
         stopper.restore()
+    if source.failure is not None:
+        raise ConfigError(source.failure)
     return 0
 
 
