@@ -11,7 +11,8 @@ source without hardware::
     microforce acquire --source serial --port /tmp/mf-board --protocol binary \\
         --scale v_in=2.384185791015625e-06 --scale v_out=0.00030517578125
 
-Faults, each at a time on the board's clock (seconds since its first sample), repeatable:
+Faults, each at a time on the board's clock (seconds after a host first opened the port),
+repeatable:
 ``--jump T:N`` drops N samples at T (an overrun: the counter jumps by N), ``--corrupt T``
 flips a byte of the packet (or a digit of the line) holding the sample at T, ``--unplug
 T:SECS`` closes the pty at T, removes the link, and re-creates both SECS later (the board
@@ -281,9 +282,11 @@ class Board:
         rate = 1 / config.front_end.model.period_s
         per_sample = 8 + 14 / config.packet_samples if config.protocol == "binary" else 20
         self.buffer_bytes = max(4096, round(config.buffer_ms * 1e-3 * rate * per_sample))
-        self.jumps = sorted((config.sample(t), n) for t, n in config.jumps)
-        self.corrupts = sorted(config.sample(t) for t in config.corrupts)
-        self.unplugs = sorted((config.sample(t), secs) for t, secs in config.unplugs)
+        # Faults are placed when a host first opens the port (their times count from then).
+        self.jumps: list[tuple[int, int]] = []
+        self.corrupts: list[int] = []
+        self.unplugs: list[tuple[int, float]] = []
+        self.faults_placed = False
         self.connected = False
 
     def _bytes(self, start: int, stop: int) -> list[tuple[int, int, bytes]]:
@@ -304,8 +307,12 @@ class Board:
                 out.append((start + i, 1, data))
             return out
         rail_in, rail_out = _rails(v_in, V_IN_ADC), _rails(v_out, V_OUT_ADC)
-        for a in range(0, stop - start, step):
-            b = min(a + step, stop - start)
+        # Packets end where a --jump starts or ends, so a jump drops exactly its samples.
+        edges = set(range(0, stop - start, step))
+        for k, m in self.jumps:
+            edges.update(e - start for e in (k, k + m) if start < e < stop)
+        bounds = sorted(edges)
+        for a, b in zip(bounds, [*bounds[1:], stop - start], strict=True):
             status = (STATUS_V_IN_RAIL if rail_in[a:b].any() else 0) | (
                 STATUS_V_OUT_RAIL if rail_out[a:b].any() else 0
             )
@@ -356,8 +363,6 @@ class Board:
             v_out_volts_per_count=V_OUT_VOLTS_PER_COUNT,
         )
         emit("open", link=str(config.link), pty=pty.name)
-        for k, m in self.jumps:
-            emit("jump", sample=k, samples=m)
         try:
             while not stopper.requested and (total is None or self.next_sample < total):
                 # Samples acquired by now, in whole packets (all of them at the end).
@@ -397,6 +402,21 @@ class Board:
                 sample=self.next_sample,
                 counter=(self.next_sample + self.counter_base) % (1 << 32),
             )
+            if connected and not self.faults_placed:
+                self._place_faults()
+
+    def _place_faults(self) -> None:
+        config, here = self.config, self.next_sample
+        self.faults_placed = True
+        self.jumps = sorted((here + config.sample(t), n) for t, n in config.jumps)
+        self.corrupts = sorted(here + config.sample(t) for t in config.corrupts)
+        self.unplugs = sorted((here + config.sample(t), secs) for t, secs in config.unplugs)
+        for k, m in self.jumps:
+            emit("jump", sample=k, samples=m)
+        for k in self.corrupts:
+            emit("corrupt_planned", sample=k)
+        for k, secs in self.unplugs:
+            emit("unplug_planned", sample=k, secs=secs)
 
     def _drain(self, pty: Pty, stopper: Stopper) -> None:
         """Let the host read what is queued before the pty closes (bounded: 5 s)."""

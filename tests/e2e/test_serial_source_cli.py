@@ -1,0 +1,264 @@
+"""`microforce acquire --source serial` as a real command, reading the board simulator through
+a real pseudo-terminal: every sample arrives exactly, on the board's clock; faults on the
+wire are counted exactly; an unplugged port comes back by itself with the outage in status."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+from numpy.testing import assert_allclose, assert_array_equal
+
+from microforce.acquire.board_sim import V_IN_ADC, V_OUT_ADC
+from microforce.acquire.frontend import FrontEnd, FrontEndConfig
+from microforce.bus import keys
+from microforce.bus.frame import Frame, decode_frame
+from microforce.bus.session import ZenohOptions, open_session
+from microforce.bus.status import decode_status
+from tests.conftest import ROOT, Launcher, Router, wait_until
+
+pytestmark = pytest.mark.e2e
+P = 40_000
+SCALE = [
+    "--scale", f"v_in={V_IN_ADC.step_v!r}", "--scale", f"v_out={V_OUT_ADC.step_v!r}",
+]  # fmt: skip
+
+
+@dataclass
+class Board:
+    """The board simulator as a subprocess, its JSON events read back from its stdout."""
+
+    popen: subprocess.Popen[bytes]
+    stdout: Path
+    stderr: Path
+    link: Path
+
+    def events(self, kind: str | None = None) -> list[dict[str, Any]]:
+        lines = self.stdout.read_text().splitlines()
+        events = [json.loads(line) for line in lines if line.startswith("{")]
+        return [e for e in events if kind is None or e["event"] == kind]
+
+    def stop(self) -> int:
+        if self.popen.poll() is None:
+            self.popen.send_signal(signal.SIGTERM)
+            try:
+                self.popen.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait(timeout=5)
+                pytest.fail("board_sim did not stop within 15 s of SIGTERM")
+        return int(self.popen.returncode)
+
+
+@pytest.fixture
+def board_sim(tmp_path: Path) -> Iterator[Any]:
+    started: list[Board] = []
+
+    def start(*args: str) -> Board:
+        link = tmp_path / f"board{len(started)}"
+        out, err = tmp_path / f"board{len(started)}.out", tmp_path / f"board{len(started)}.err"
+        with open(out, "wb") as out_f, open(err, "wb") as err_f:
+            popen = subprocess.Popen(
+                [sys.executable, "-m", "microforce.acquire.board_sim", "--link", str(link), *args],
+                stdout=out_f,
+                stderr=err_f,
+                stdin=subprocess.DEVNULL,
+                cwd=ROOT,
+            )
+        board = Board(popen, out, err, link)
+        started.append(board)
+        wait_until(lambda: board.events("open") or popen.poll() is not None, 20, "the board's pty")
+        assert popen.poll() is None, err.read_text()
+        return board
+
+    yield start
+    for board in started:
+        board.stop()
+
+
+class Listener:
+    """adc frames and acquire's status, from a real subscription through the router."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self._adc = session.declare_subscriber(
+            keys.stream_key("s1", keys.ADC), zenoh.handlers.FifoChannel(1 << 15)
+        )
+        self._status = session.declare_subscriber(
+            keys.status_key("s1", "acquire"), zenoh.handlers.FifoChannel(1024)
+        )
+        self.frames: list[Frame] = []
+        self.statuses: list[dict[str, Any]] = []
+
+    def poll(self) -> None:
+        sample = self._adc.try_recv()
+        while sample is not None:
+            self.frames.append(decode_frame(sample.payload.to_bytes()))
+            sample = self._adc.try_recv()
+        sample = self._status.try_recv()
+        while sample is not None:
+            self.statuses.append(decode_status(sample.payload.to_bytes()))
+            sample = self._status.try_recv()
+
+    def final(self) -> dict[str, Any]:
+        return self.statuses[-1] if self.statuses else {}
+
+
+def acquire_serial(
+    launcher: Launcher,
+    router: Router,
+    board: Board,
+    *args: str,
+    secs: float,
+    during: Any = None,
+) -> Listener:
+    """Run `acquire --source serial` on the board for `secs` of samples; collect everything."""
+    with open_session(ZenohOptions(mode="client", connect=(router.endpoint,))) as session:
+        listener = Listener(session)
+        acquire = launcher.start(
+            "acquire", "--source", "serial", "--port", str(board.link), "--duration", str(secs),
+            *args, "--connect", router.endpoint,
+        )  # fmt: skip
+
+        def done() -> bool:
+            listener.poll()
+            if during is not None:
+                during(listener)
+            return acquire.popen.poll() is not None and listener.final().get("state") in (
+                "finished",
+                "stopped",
+            )
+
+        wait_until(done, secs + 90, "acquire to finish and report")
+        assert acquire.wait(10) == 0, acquire.stderr()
+        listener.poll()
+    return listener
+
+
+def board_samples(seed: int, first: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The simulated board's volts for samples first..first+n-1 (the same seeded sensor)."""
+    front = FrontEnd(FrontEndConfig(seed=seed, vin_adc=V_IN_ADC, vout_adc=V_OUT_ADC))
+    frames = front.next_block((first + n) // 250 + 1)
+    v_in = np.concatenate([a.channels["v_in_v"] for a, _ in frames])[first : first + n]
+    v_out = np.concatenate([a.channels["v_out_v"] for a, _ in frames])[first : first + n]
+    return v_in, v_out
+
+
+def first_sample(frames: list[Frame], seed: int, board: Board) -> int:
+    """The board's number of the first sample acquired: found by its values."""
+    connected = board.events("connected")[0]["sample"]
+    v_in, _ = board_samples(seed, connected, 5000)
+    head = frames[0].channels["v_in_v"][:50]
+    for shift in range(0, 5000 - 50):
+        if np.array_equal(v_in[shift : shift + 50], head):
+            return int(connected + shift)
+    pytest.fail("the first frame's samples are not the board's")
+
+
+def test_binary_protocol_every_sample_exactly_on_the_boards_clock(
+    launcher: Launcher, router: Router, board_sim: Any
+) -> None:
+    """6 s at 25 kHz: 0 lost, the volts are the simulator's bit for bit (counts × the ADC
+    step), seq consecutive, t0 exactly one period per sample with no drift, stamped no
+    earlier than the board took the sample."""
+    board = board_sim("--protocol", "binary", "--seed", "40")
+    listener = acquire_serial(launcher, router, board, *SCALE, secs=6.0)
+    frames, final = listener.frames, listener.final()
+    assert [f.seq for f in frames] == list(range(600))
+    assert sum(f.n_samples for f in frames) == 150_000
+    first = first_sample(frames, 40, board)
+    v_in, v_out = board_samples(40, first, 150_000)
+    assert_array_equal(np.concatenate([f.channels["v_in_v"] for f in frames]), v_in)
+    assert_array_equal(np.concatenate([f.channels["v_out_v"] for f in frames]), v_out)
+    t0 = np.array([f.t0_ns for f in frames])
+    assert_array_equal(np.diff(t0), 250 * P)
+    taken = board.events("start")[0]["t0_ns"] + (first + 250 * np.arange(600)) * P
+    offset = t0 - taken
+    assert offset.max() - offset.min() == 0  # no drift at all over the run
+    assert 0 <= offset[0] < 50_000_000  # late by the link's least latency, never early
+    info = final["info"]
+    assert info["lost_samples"] == 0 and info["rejected"] == 0 and info["clock_steps"] == 0
+    assert final["streams"]["adc"]["gaps"] == 0
+
+
+def test_line_protocol_in_volts_at_the_full_25_khz_loses_nothing(
+    launcher: Launcher, router: Router, board_sim: Any
+) -> None:
+    """About 500 kB/s of text for 5 s: 0 lost, 0 rejected, the volts to the printed decimals."""
+    board = board_sim("--protocol", "line", "--seed", "41")
+    listener = acquire_serial(launcher, router, board, "--protocol", "line", secs=5.0)
+    frames, info = listener.frames, listener.final()["info"]
+    assert [f.seq for f in frames] == list(range(500))
+    assert_array_equal(np.diff([f.t0_ns for f in frames]), 250 * P)
+    connected = board.events("connected")[0]["sample"]
+    v_in, v_out = board_samples(41, connected, 200_000)
+    got = np.concatenate([f.channels["v_out_v"] for f in frames])
+    shift = int(np.argmin([np.abs(v_out[s : s + 200] - got[:200]).max() for s in range(5000)]))
+    assert_allclose(got, v_out[shift : shift + 125_000], atol=5.1e-7, rtol=0)
+    got_in = np.concatenate([f.channels["v_in_v"] for f in frames])
+    assert_allclose(got_in, v_in[shift : shift + 125_000], atol=5.1e-7, rtol=0)
+    assert info["lost_samples"] == 0 and info["rejected"] == 0 and info["lines"] >= 125_000
+
+
+def test_a_counter_jump_is_an_exact_gap_and_corrupt_packets_exact_rejects(
+    launcher: Launcher, router: Router, board_sim: Any
+) -> None:
+    """The board drops 37 samples at 2 s and spoils three packets later: acquire counts a
+    37-sample gap, 3 rejects and their 75 samples lost, and frames keep flowing after."""
+    board = board_sim(
+        "--protocol", "binary", "--seed", "42", "--jump", "2:37",
+        "--corrupt", "3", "--corrupt", "3.5", "--corrupt", "4",
+    )  # fmt: skip
+    listener = acquire_serial(launcher, router, board, *SCALE, secs=7.0)
+    frames, final = listener.frames, listener.final()
+    info = final["info"]
+    spoiled = board.events("corrupt")
+    assert len(spoiled) == 3
+    assert info["rejected"] == 3 and info["rejected_reasons"] == {"crc": 3}
+    assert info["lost_samples"] == 37 + 3 * 25
+    assert info["sample_gaps"] == 4
+    assert final["streams"]["adc"]["gaps"] == 4
+    t0 = np.array([f.t0_ns for f in frames])
+    n = np.array([f.n_samples for f in frames])
+    holes = (t0[1:] - (t0[:-1] + n[:-1] * P)) // P
+    assert sorted(holes[holes > 0].tolist()) == [25, 25, 25, 37]
+    last_fault = board.events("corrupt")[-1]["sample"]
+    assert frames[-1].t0_ns - frames[0].t0_ns > (last_fault - spoiled[0]["sample"] + 25_000) * P
+
+
+def test_an_unplugged_port_is_reopened_by_itself_with_the_outage_in_status(
+    launcher: Launcher, router: Router, board_sim: Any
+) -> None:
+    """The pty vanishes for 1.5 s: status says `lost` meanwhile, acquisition resumes on its
+    own, and the board's counter makes the outage an exact gap."""
+    board = board_sim("--protocol", "binary", "--seed", "43", "--unplug", "4:1.5")
+    seen_lost: list[dict[str, Any]] = []
+
+    def watch(listener: Listener) -> None:
+        if listener.statuses and listener.statuses[-1]["info"].get("port_state") == "lost":
+            seen_lost.append(listener.statuses[-1])
+
+    listener = acquire_serial(launcher, router, board, *SCALE, secs=8.0, during=watch)
+    assert seen_lost, "no status said the port was lost"
+    info = listener.final()["info"]
+    assert info["port_state"] == "open" and info["outages"] == 1
+    assert 1.4 <= info["outage_s"] < 10
+    frames = listener.frames
+    t0 = np.array([f.t0_ns for f in frames])
+    n = np.array([f.n_samples for f in frames])
+    holes = (t0[1:] - (t0[:-1] + n[:-1] * P)) // P
+    (hole,) = holes[holes > 0].tolist()
+    assert hole == info["lost_samples"]  # exactly the counter's jump
+    assert 1.5 * 25_000 <= hole < 10 * 25_000
+    assert info["restarts"] == 0 and info["clock_steps"] == 0
+    assert sum(n) + hole == 200_000  # 8 s of the board's samples: read or counted lost
+    assert os.path.islink(board.link)
