@@ -36,6 +36,13 @@ def check_rate(
             f"--input {spec.path}: the file states no sample rate; pass --rate-hz "
             f"(the model expects {1e9 / period_ns:g} Hz)"
         )
+    file_period_ns = 1e9 / rate
+    if abs(file_period_ns - period_ns) > max(0.5, 1e-6 * period_ns):
+        raise ConfigError(
+            f"--input {spec.path}: sample rate {rate:g} Hz does not match the model's "
+            f"{1e9 / period_ns:g} Hz ({model_name}): resample the file, or pass --model with a "
+            f"model identified at {rate:g} Hz"
+        )
     if (
         spec.rate_hz is not None
         and file_rate_hz is not None
@@ -43,13 +50,6 @@ def check_rate(
     ):
         log.warning(
             "--rate-hz %g overrides the %g Hz that %s states", rate, file_rate_hz, spec.path.name
-        )
-    file_period_ns = 1e9 / rate
-    if abs(file_period_ns - period_ns) > max(0.5, 1e-6 * period_ns):
-        raise ConfigError(
-            f"--input {spec.path}: sample rate {rate:g} Hz does not match the model's "
-            f"{1e9 / period_ns:g} Hz ({model_name}): resample the file, or pass --model with a "
-            f"model identified at {rate:g} Hz"
         )
     return rate
 

@@ -17,6 +17,7 @@ from microforce.bus.process import run_main
 
 BENCHMARKS: dict[str, str] = {
     "acquire": "microforce.acquire.bench",
+    "serial": "microforce.acquire.bench_serial",
     "estimator": "microforce.estimate.bench",
     "recorder": "microforce.record.bench",
     "replay": "microforce.record.bench_replay",
