@@ -25,7 +25,7 @@ lint: setup
 	$(BIN)/mypy
 
 bench: setup
-	for name in acquire estimator recorder replay latency reconnect visualize; do $(BIN)/microforce bench $$name; done
+	for name in acquire serial estimator recorder replay latency reconnect visualize; do $(BIN)/microforce bench $$name; done
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache .mypy_cache .ruff_cache

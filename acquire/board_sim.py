@@ -262,6 +262,21 @@ class Pty:
         os.close(self.master)
 
 
+def nap(stopper: Stopper, seconds: float) -> None:
+    """Sleep up to `seconds`, returning within 50 ms of a stop request.
+
+    Plain time.sleep, not Stopper.sleep: a signal that lands while the main thread holds
+    threading.Event's internal lock (inside Event.wait) deadlocks the handler's Event.set(),
+    and this loop sleeps 200 times a second.
+    """
+    end = time.monotonic() + seconds
+    while not stopper.requested:
+        left = end - time.monotonic()
+        if left <= 0:
+            return
+        time.sleep(min(left, 0.05))
+
+
 def emit(event: str, **fields: Any) -> None:
     print(json.dumps({"event": event, **fields}), flush=True)
 
@@ -379,7 +394,7 @@ class Board:
                 if self.unplugs and self.next_sample >= self.unplugs[0][0]:
                     pty = self._unplug(pty, self.unplugs.pop(0)[1], stopper)
                     continue
-                stopper.sleep(min(unit * period, 0.005))
+                nap(stopper, min(unit * period, 0.005))
             self._drain(pty, stopper)
         finally:
             pty.close()
@@ -426,7 +441,7 @@ class Board:
                 self.pending = self.pending[pty.write(self.pending) :]
             elif not pty.unread():
                 return
-            stopper.sleep(0.005)
+            nap(stopper, 0.005)
 
     def _unplug(self, pty: Pty, secs: float, stopper: Stopper) -> Pty:
         emit("unplug", sample=self.next_sample, secs=secs)
@@ -434,7 +449,7 @@ class Board:
         pty.close()
         self.connected = False
         # The board keeps sampling while unplugged: those samples are never sent.
-        stopper.sleep(secs)
+        nap(stopper, secs)
         pty = Pty(self.config.link)
         if self.config.reset_counter_on_replug:
             self.counter_base = -self.next_sample

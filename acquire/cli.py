@@ -1,10 +1,9 @@
-"""`microforce acquire`: the ADC front end of one sensor (simulated, a file or a serial
-board), in a thin Zenoh shell.
+"""`microforce acquire`: the ADC front end of one sensor: simulated, a file or a serial board.
 
 The source (`acquire.source`: the simulator's `FrontEnd`, `FileSource`, `SerialSource`) yields
 adc frames (and truth, simulated); this shell paces them on a monotonic clock (or as fast as
 possible; a serial board paces itself), publishes them with BLOCK/reliable QoS and reports
-status about once a second.
+status about once a second: a thin Zenoh shell around them.
 """
 
 from __future__ import annotations
@@ -270,7 +269,11 @@ def run(config: AcquireConfig) -> int:
                 fe_config.frame_samples,
                 1 / fe_config.model.period_s,
                 config.pace if source.paced else "set by the board",
-                f"{config.duration_secs} s" if config.duration_secs else "until stopped",
+                f"{config.duration_secs} s"
+                if config.duration_secs
+                else "to the file's end"
+                if config.source.kind == "file" and not config.source.loop
+                else "until stopped",
             )
 
             def publish(adc: Frame, truth: Frame | None) -> None:

@@ -13,7 +13,7 @@ from typing import NoReturn
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "router": ("microforce.deploy.router", "a Zenoh router for hosts without zenohd"),
-    "acquire": ("microforce.acquire.cli", "the simulated ADC front end of one sensor"),
+    "acquire": ("microforce.acquire.cli", "the ADC front end of one sensor (sim, file, serial)"),
     "estimate": (
         "microforce.estimate.cli",
         "the Kalman estimator (live, or --input/--output offline)",

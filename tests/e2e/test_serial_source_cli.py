@@ -262,3 +262,17 @@ def test_an_unplugged_port_is_reopened_by_itself_with_the_outage_in_status(
     assert info["restarts"] == 0 and info["clock_steps"] == 0
     assert sum(n) + hole == 200_000  # 8 s of the board's samples: read or counted lost
     assert os.path.islink(board.link)
+
+
+def test_bench_serial_prints_one_json_object_with_nothing_lost(launcher: Launcher) -> None:
+    """A short `microforce bench serial`: the figures of the 60 s run, on 3 s."""
+    result = launcher.run(
+        "bench", "serial", "--secs", "3", "--baseline-secs", "1", timeout_secs=120
+    )
+    assert result.returncode == 0, result.stderr
+    figures = json.loads(result.stdout)
+    assert figures["name"] == "serial" and figures["samples"] == 75_000
+    assert figures["lost_samples"] == 0 and figures["reported_lost_samples"] == 0
+    assert figures["values_exact"] is True
+    assert figures["t0_drift_periods"] < 1
+    assert figures["baseline_cpu_fraction"] > 0 and figures["acquire_cpu_fraction"] > 0

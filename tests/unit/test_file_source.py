@@ -246,3 +246,21 @@ def test_a_rate_that_is_not_the_models_is_refused_naming_both(tmp_path: Path) ->
         np.savez(tmp_path / "bare.npz", v_in_v=np.zeros(10), v_out_v=np.zeros(10))
         source(tmp_path / "bare.npz")
     assert source(path, rate_hz=25_000.0).rate_hz == 25_000.0  # --rate-hz overrides the file
+
+
+def test_a_file_damaged_mid_way_publishes_what_precedes_and_says_why(tmp_path: Path) -> None:
+    """A compressed NPZ with a byte flipped in the middle of its deflate stream opens fine
+    and fails mid-read: the frames before the damage come out, then the source ends with a
+    one-line reason (the shell exits 2 with it after flushing)."""
+    rng = np.random.default_rng(13)
+    path = tmp_path / "damaged.npz"
+    np.savez_compressed(path, v_in_v=rng.normal(size=400_000), v_out_v=rng.normal(size=400_000))
+    data = bytearray(path.read_bytes())
+    data[len(data) // 4] ^= 0xFF  # inside the first member's compressed data
+    path.write_bytes(bytes(data))
+    src = source(path, rate_hz=25_000.0)
+    frames = drain(src, per_call=40)
+    assert src.finished and src.failure is not None
+    assert src.failure.startswith(f"--input {path}: read failed: ")
+    assert "\n" not in src.failure
+    assert 0 < sum(f.n_samples for f in frames) < 400_000
