@@ -122,8 +122,11 @@ class FixedClock:
 
 SETTLE_NS = 250_000_000
 """How long a serial run's first arrivals are watched before its anchor is fixed."""
-WINDOW_NS = 1_000_000_000
-"""The window over which the lower envelope of the residuals is tracked."""
+WINDOW_NS = 10_000_000_000
+"""The window over which the lower envelope of late residuals must stay beyond the tolerance
+before the origin moves (long: a crystal's drift is slow, a loaded host's delays are not)."""
+SUBWINDOW_NS = WINDOW_NS // 10
+"""The envelope is kept as the minimum of each second of the window (a rolling window)."""
 LATE_LIMIT_NS = 2_000_000_000
 """A jump whose samples would have been read more than this late is a restart, not a gap."""
 
@@ -141,11 +144,12 @@ class DisciplinedClock:
     latency, never early.
 
     Afterwards the residual ``r = a - stamp(i)`` of every read is watched: a read that arrived
-    more than ``tolerance_ns`` before its stamp (r < -tolerance), or a whole ``WINDOW_NS`` in
-    which every read was more than ``tolerance_ns`` late (the board's crystal runs slow
-    against the host's, or the host's clock was stepped), re-anchors the origin by that
-    residual: a *clock step*, counted, after which the frames' t0 jumps by the step while
-    their seq goes on (the estimator restarts its filter on it).
+    more than ``tolerance_ns`` before its stamp (r < -tolerance: impossible unless the origin
+    is late), or a whole ``WINDOW_NS`` in which every read was more than ``tolerance_ns``
+    late (the board's crystal runs slow against the host's, or the host's clock was
+    stepped), re-anchors the origin by that residual: a *clock step*, counted, after which
+    the frames' t0 jumps by the step while their seq goes on (the estimator restarts its
+    filter on it).
     """
 
     period_ns: int
@@ -156,6 +160,7 @@ class DisciplinedClock:
     _settle_until_ns: int | None = None
     _window_start_ns: int | None = None
     _window_min_ns: int | None = None
+    _minima_ns: deque[int] = field(default_factory=lambda: deque(maxlen=WINDOW_NS // SUBWINDOW_NS))
     _residuals_ns: deque[int] = field(default_factory=lambda: deque(maxlen=4096))
     _first_origin_ns: int | None = None
     _stepped_ns: int = 0
@@ -171,6 +176,7 @@ class DisciplinedClock:
         self._settle_until_ns = None
         self._window_start_ns = None
         self._window_min_ns = None
+        self._minima_ns.clear()
 
     def _bound(self, last_index: int, arrival_ns: int) -> int:
         return arrival_ns - (last_index - self.run_index) * self.period_ns
@@ -200,10 +206,13 @@ class DisciplinedClock:
             self._window_start_ns, self._window_min_ns = arrival_ns, residual
         else:
             self._window_min_ns = min(self._window_min_ns, residual)
-        if arrival_ns - self._window_start_ns >= WINDOW_NS:
-            if self._window_min_ns > self.tolerance_ns:
-                self._step(self._window_min_ns)
+        if arrival_ns - self._window_start_ns >= SUBWINDOW_NS:
+            latest = self._window_min_ns
+            self._minima_ns.append(latest)
             self._window_start_ns, self._window_min_ns = arrival_ns, None
+            full = len(self._minima_ns) == self._minima_ns.maxlen
+            if full and min(self._minima_ns) > self.tolerance_ns:
+                self._step(latest)  # late for a whole window: move to the current lateness
 
     def _step(self, residual_ns: int) -> None:
         assert self.origin_ns is not None
@@ -211,6 +220,7 @@ class DisciplinedClock:
         self._stepped_ns += residual_ns
         self.steps += 1
         self._window_start_ns, self._window_min_ns = None, None
+        self._minima_ns.clear()
 
     def gap_is_plausible(self, last_index: int, arrival_ns: int | None) -> bool:
         if arrival_ns is None or self.origin_ns is None:

@@ -12,7 +12,9 @@ Figures:
 - ``t0_drift_ns``: how much the offset between each frame's t0 and the instant the board
   took that frame's first sample (from the board's own start time and sample number) varies
   over the run (max - min); ``t0_drift_periods`` in sample periods (goal: < 1);
-  ``t0_offset_ns``: that offset at the start (the link's least latency).
+  ``t0_offset_ns``: that offset at the start (the link's least latency). t0 moves only by
+  counted clock steps (``clock_steps``, ``clock_stepped_us``), e.g. when a starved host
+  anchored the clock late and a later read proves it.
 - Timing baseline, same run: ``arrival_jitter_p99_us``, the spread (p99 - min) of the host's
   arrival times against the stamps, i.e. what stamping by arrival would have jittered;
   ``ratio`` = t0 jitter (max - min offset) / that spread.
@@ -222,6 +224,7 @@ def figures(
         "t0_drift_ns": drift,
         "t0_drift_periods": drift / PERIOD_NS,
         "clock_steps": info.get("clock_steps"),
+        "clock_stepped_us": info.get("clock_stepped_us"),
         "arrival_jitter_p99_us": round(spread_us, 3),
         "ratio": round(drift / 1e3 / spread_us, 6) if spread_us else None,
     }

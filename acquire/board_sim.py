@@ -246,7 +246,7 @@ class Pty:
         finally:
             os.close(fd)
 
-    def write(self, data: bytes) -> int:
+    def write(self, data: bytes | bytearray) -> int:
         try:
             return os.write(self.master, data)
         except BlockingIOError:
@@ -293,7 +293,7 @@ class Board:
         self.unsent = 0  # sampled while no host listened (or the port was unplugged)
         self.overrun = 0  # dropped because the host did not read fast enough
         self.dropped = 0  # --jump
-        self.pending = b""
+        self.pending = bytearray()
         rate = 1 / config.front_end.model.period_s
         per_sample = 8 + 14 / config.packet_samples if config.protocol == "binary" else 20
         self.buffer_bytes = max(4096, round(config.buffer_ms * 1e-3 * rate * per_sample))
@@ -357,8 +357,7 @@ class Board:
             self.pending += data
             self.sent += n
         if self.pending:
-            written = pty.write(self.pending)
-            self.pending = self.pending[written:]
+            del self.pending[: pty.write(self.pending)]
 
     def run(self, stopper: Stopper) -> None:
         config = self.config
@@ -411,7 +410,7 @@ class Board:
         connected = pty.host_connected()
         if connected != self.connected:
             self.connected = connected
-            self.pending = b""
+            self.pending.clear()
             emit(
                 "connected" if connected else "disconnected",
                 sample=self.next_sample,
@@ -438,14 +437,14 @@ class Board:
         end = time.monotonic() + 5.0
         while time.monotonic() < end and pty.host_connected() and not stopper.requested:
             if self.pending:
-                self.pending = self.pending[pty.write(self.pending) :]
+                del self.pending[: pty.write(self.pending)]
             elif not pty.unread():
                 return
             nap(stopper, 0.005)
 
     def _unplug(self, pty: Pty, secs: float, stopper: Stopper) -> Pty:
         emit("unplug", sample=self.next_sample, secs=secs)
-        self.pending = b""
+        self.pending.clear()
         pty.close()
         self.connected = False
         # The board keeps sampling while unplugged: those samples are never sent.

@@ -106,6 +106,7 @@ class SerialSource:
         self.outages = 0
         self.outage_secs_total = 0.0
         self.reopen_attempts = 0
+        self.backlogged_reads = 0
         self._lost_at: float | None = None
         self._next_attempt = 0.0
         self._backoff = REOPEN_FIRST_SECS
@@ -196,8 +197,17 @@ class SerialSource:
             return [(frame, None) for frame in self._lose(error)]
         if not data:
             return []
-        arrival_ns = time.time_ns()
+        arrival_ns: int | None = time.time_ns()
         self._last_data = time.monotonic()
+        try:
+            behind = self._port.in_waiting > 0
+        except self._errors:
+            behind = False  # the next read reports the port's loss
+        if behind:
+            # Bytes still queued: this read returned old data, whose arrival time says how
+            # late we are, not when the board sent it. Only caught-up reads time the clock.
+            arrival_ns = None
+            self.backlogged_reads += 1
         chunks = self._cap(self.decoder.feed(data))
         frames = self.assembler.push(chunks, arrival_ns)
         if self._done:
@@ -253,6 +263,7 @@ class SerialSource:
             "outage_s": round(self.outage_secs_total + current, 3),
             "current_outage_s": round(current, 3),
             "reopen_attempts": self.reopen_attempts,
+            "backlogged_reads": self.backlogged_reads,
             "silent_s": round(now - self._last_data, 3) if self._last_data is not None else None,
             "packets" if self.spec.protocol == "binary" else "lines": stats.units,
             "rejected": stats.rejects,

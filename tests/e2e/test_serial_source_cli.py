@@ -5,7 +5,6 @@ wire are counted exactly; an unplugged port comes back by itself with the outage
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -48,6 +47,12 @@ class Board:
         events = [json.loads(line) for line in lines if line.startswith("{")]
         return [e for e in events if kind is None or e["event"] == kind]
 
+    def overran(self) -> int:
+        """Stop the board; the samples it dropped because the host did not read in time."""
+        assert self.stop() == 0, self.stderr.read_text()
+        (stop,) = self.events("stop")
+        return int(stop["overrun"])
+
     def stop(self) -> int:
         if self.popen.poll() is None:
             self.popen.send_signal(signal.SIGTERM)
@@ -69,7 +74,12 @@ def board_sim(tmp_path: Path) -> Iterator[Any]:
         out, err = tmp_path / f"board{len(started)}.out", tmp_path / f"board{len(started)}.err"
         with open(out, "wb") as out_f, open(err, "wb") as err_f:
             popen = subprocess.Popen(
-                [sys.executable, "-m", "microforce.acquire.board_sim", "--link", str(link), *args],
+                [
+                    *(sys.executable, "-m", "microforce.acquire.board_sim", "--link", str(link)),
+                    # A board that buffers 20 s: a starved host on a loaded machine catches
+                    # up instead of losing samples to an overrun (checked: overran()).
+                    *("--buffer-ms", "20000", *args),
+                ],
                 stdout=out_f,
                 stderr=err_f,
                 stdin=subprocess.DEVNULL,
@@ -153,40 +163,69 @@ def board_samples(seed: int, first: int, n: int) -> tuple[np.ndarray, np.ndarray
     return v_in, v_out
 
 
-def first_sample(frames: list[Frame], seed: int, board: Board) -> int:
-    """The board's number of the first sample acquired: found by its values."""
-    connected = board.events("connected")[0]["sample"]
-    v_in, _ = board_samples(seed, connected, 5000)
-    head = frames[0].channels["v_in_v"][:50]
-    for shift in range(0, 5000 - 50):
-        if np.array_equal(v_in[shift : shift + 50], head):
-            return int(connected + shift)
-    pytest.fail("the first frame's samples are not the board's")
+def frame_starts(frames: list[Frame], seed: int, board: Board) -> np.ndarray:
+    """Each frame's first sample number on the board, found by its exact values (binary
+    protocol; the board stopped), so gaps are measured without trusting any clock."""
+    total = board.events("stop")[0]["samples"]
+    v_in, v_out = board_samples(seed, 0, total)
+    key = 8
+
+    def head(a: np.ndarray, b: np.ndarray) -> bytes:
+        # + 0.0: the simulator's -0.0 arrives as a count of 0, i.e. +0.0 (equal, other bytes).
+        return (a[:key] + 0.0).tobytes() + (b[:key] + 0.0).tobytes()
+
+    where = {head(v_in[k:], v_out[k:]): k for k in range(total - key)}
+    starts: list[int] = []
+    for frame in frames:
+        if frame.n_samples >= key:
+            found = where.get(head(frame.channels["v_in_v"], frame.channels["v_out_v"]))
+            assert found is not None, f"frame {frame.seq} holds samples the board never took"
+            starts.append(found)
+        else:  # a short frame before a gap follows its predecessor
+            starts.append(starts[-1] + frames[len(starts) - 1].n_samples)
+    for frame, start in zip(frames, starts, strict=True):
+        assert_array_equal(frame.channels["v_in_v"], v_in[start : start + frame.n_samples])
+        assert_array_equal(frame.channels["v_out_v"], v_out[start : start + frame.n_samples])
+    return np.array(starts)
+
+
+def holes_of(frames: list[Frame], starts: np.ndarray) -> list[int]:
+    """The board's samples missing between consecutive frames."""
+    n = np.array([f.n_samples for f in frames])
+    holes = starts[1:] - (starts[:-1] + n[:-1])
+    assert np.all(holes >= 0)
+    return sorted(holes[holes > 0].tolist())
+
+
+def check_clock(frames: list[Frame], starts: np.ndarray, board: Board, info: dict) -> None:
+    """No drift: the offset of each frame's t0 from the instant the board took its first
+    sample changes only by counted clock steps (none unless a starved host anchored the clock
+    late and a later read proved it), and t0 is never early."""
+    taken = board.events("start")[0]["t0_ns"] + starts * P
+    offset = np.array([f.t0_ns for f in frames]) - taken
+    changes = np.diff(offset)[np.diff(offset) != 0]
+    assert len(changes) <= info["clock_steps"]
+    assert offset[-1] - offset[0] == round(info["clock_stepped_us"] * 1000)
+    assert np.all(offset >= 0) and offset[-1] < 50_000_000  # late by the link's latency
 
 
 def test_binary_protocol_every_sample_exactly_on_the_boards_clock(
     launcher: Launcher, router: Router, board_sim: Any
 ) -> None:
     """6 s at 25 kHz: 0 lost, the volts are the simulator's bit for bit (counts × the ADC
-    step), seq consecutive, t0 exactly one period per sample with no drift, stamped no
-    earlier than the board took the sample."""
+    step), seq consecutive, t0 exactly one period per sample with no drift (only counted
+    steps), stamped no earlier than the board took the sample."""
     board = board_sim("--protocol", "binary", "--seed", "40")
     listener = acquire_serial(launcher, router, board, *SCALE, secs=6.0)
     frames, final = listener.frames, listener.final()
+    info = final["info"]
+    assert board.overran() == 0, "the host was starved for 20 s"
     assert [f.seq for f in frames] == list(range(600))
     assert sum(f.n_samples for f in frames) == 150_000
-    first = first_sample(frames, 40, board)
-    v_in, v_out = board_samples(40, first, 150_000)
-    assert_array_equal(np.concatenate([f.channels["v_in_v"] for f in frames]), v_in)
-    assert_array_equal(np.concatenate([f.channels["v_out_v"] for f in frames]), v_out)
-    t0 = np.array([f.t0_ns for f in frames])
-    assert_array_equal(np.diff(t0), 250 * P)
-    taken = board.events("start")[0]["t0_ns"] + (first + 250 * np.arange(600)) * P
-    offset = t0 - taken
-    assert offset.max() - offset.min() == 0  # no drift at all over the run
-    assert 0 <= offset[0] < 50_000_000  # late by the link's least latency, never early
-    info = final["info"]
-    assert info["lost_samples"] == 0 and info["rejected"] == 0 and info["clock_steps"] == 0
+    starts = frame_starts(frames, 40, board)  # every value the board's, bit for bit
+    assert_array_equal(np.diff(starts), 250)  # consecutive: nothing lost
+    check_clock(frames, starts, board, info)
+    assert info["lost_samples"] == 0 and info["rejected"] == 0
     assert final["streams"]["adc"]["gaps"] == 0
 
 
@@ -197,8 +236,10 @@ def test_line_protocol_in_volts_at_the_full_25_khz_loses_nothing(
     board = board_sim("--protocol", "line", "--seed", "41")
     listener = acquire_serial(launcher, router, board, "--protocol", "line", secs=5.0)
     frames, info = listener.frames, listener.final()["info"]
+    assert board.overran() == 0, "the host was starved for 20 s"
     assert [f.seq for f in frames] == list(range(500))
-    assert_array_equal(np.diff([f.t0_ns for f in frames]), 250 * P)
+    steps = np.diff([f.t0_ns for f in frames]) != 250 * P
+    assert np.count_nonzero(steps) <= info["clock_steps"]  # contiguous but for counted steps
     connected = board.events("connected")[0]["sample"]
     v_in, v_out = board_samples(41, connected, 200_000)
     got = np.concatenate([f.channels["v_out_v"] for f in frames])
@@ -221,18 +262,18 @@ def test_a_counter_jump_is_an_exact_gap_and_corrupt_packets_exact_rejects(
     listener = acquire_serial(launcher, router, board, *SCALE, secs=7.0)
     frames, final = listener.frames, listener.final()
     info = final["info"]
+    assert board.overran() == 0, "the host was starved for 20 s"
     spoiled = board.events("corrupt")
     assert len(spoiled) == 3
     assert info["rejected"] == 3 and info["rejected_reasons"] == {"crc": 3}
     assert info["lost_samples"] == 37 + 3 * 25
     assert info["sample_gaps"] == 4
     assert final["streams"]["adc"]["gaps"] == 4
-    t0 = np.array([f.t0_ns for f in frames])
-    n = np.array([f.n_samples for f in frames])
-    holes = (t0[1:] - (t0[:-1] + n[:-1] * P)) // P
-    assert sorted(holes[holes > 0].tolist()) == [25, 25, 25, 37]
-    last_fault = board.events("corrupt")[-1]["sample"]
-    assert frames[-1].t0_ns - frames[0].t0_ns > (last_fault - spoiled[0]["sample"] + 25_000) * P
+    starts = frame_starts(frames, 42, board)
+    assert holes_of(frames, starts) == [25, 25, 25, 37]
+    check_clock(frames, starts, board, info)
+    last_fault = spoiled[-1]["sample"]
+    assert starts[-1] > last_fault + 25_000  # good frames flowed on after the last fault
 
 
 def test_an_unplugged_port_is_reopened_by_itself_with_the_outage_in_status(
@@ -249,19 +290,19 @@ def test_an_unplugged_port_is_reopened_by_itself_with_the_outage_in_status(
 
     listener = acquire_serial(launcher, router, board, *SCALE, secs=8.0, during=watch)
     assert seen_lost, "no status said the port was lost"
+    assert board.overran() == 0, "the host was starved for 20 s"
+    assert len(board.events("open")) == 2  # the pty re-created behind the same link
     info = listener.final()["info"]
     assert info["port_state"] == "open" and info["outages"] == 1
     assert 1.4 <= info["outage_s"] < 10
     frames = listener.frames
-    t0 = np.array([f.t0_ns for f in frames])
-    n = np.array([f.n_samples for f in frames])
-    holes = (t0[1:] - (t0[:-1] + n[:-1] * P)) // P
-    (hole,) = holes[holes > 0].tolist()
+    starts = frame_starts(frames, 43, board)
+    (hole,) = holes_of(frames, starts)
     assert hole == info["lost_samples"]  # exactly the counter's jump
     assert 1.5 * 25_000 <= hole < 10 * 25_000
-    assert info["restarts"] == 0 and info["clock_steps"] == 0
-    assert sum(n) + hole == 200_000  # 8 s of the board's samples: read or counted lost
-    assert os.path.islink(board.link)
+    assert info["restarts"] == 0
+    check_clock(frames, starts, board, info)
+    assert sum(f.n_samples for f in frames) + hole == 200_000  # 8 s of samples: read or lost
 
 
 def test_bench_serial_prints_one_json_object_with_nothing_lost(launcher: Launcher) -> None:
@@ -274,5 +315,10 @@ def test_bench_serial_prints_one_json_object_with_nothing_lost(launcher: Launche
     assert figures["name"] == "serial" and figures["samples"] == 75_000
     assert figures["lost_samples"] == 0 and figures["reported_lost_samples"] == 0
     assert figures["values_exact"] is True
-    assert figures["t0_drift_periods"] < 1
+    # t0 moves only by counted clock steps (a host starved while the clock settled anchors
+    # it late; a later read proves it and the step corrects it).
+    if figures["clock_steps"] == 0:
+        assert figures["t0_drift_periods"] < 1
+    else:
+        assert figures["t0_drift_ns"] == abs(round(figures["clock_stepped_us"] * 1000))
     assert figures["baseline_cpu_fraction"] > 0 and figures["acquire_cpu_fraction"] > 0

@@ -202,3 +202,25 @@ def test_a_break_without_a_counter_restarts_the_run() -> None:
     asm.break_run()
     asm.push([chunk(0, 250)], START_NS + 6000 * P)
     assert asm.restarts == 1 and asm.lost_samples == 0
+
+
+def test_a_slow_board_clock_is_re_anchored_after_a_late_window() -> None:
+    """A crystal 500 ppm slow: the stamps run ahead of the arrivals; the origin moves only
+    after a whole window of reads beyond the tolerance, so the error stays within the
+    tolerance plus one window's drift (1 ms + 10 s × 500 ppm)."""
+    rng = np.random.default_rng(9)
+    clock = DisciplinedClock(P, tolerance_ns=1_000_000)
+    asm = assembler(clock)
+    frames = serial_frames(
+        asm,
+        n_samples=1_000_000,
+        read_samples=250,
+        origin_ns=START_NS,
+        rng=rng,
+        jitter_ns=200_000,
+        board_period_ns=P * (1 + 500e-6),
+    )
+    assert clock.steps >= 2
+    t0 = np.array([f.t0_ns for f in frames])
+    true = START_NS + np.arange(len(frames)) * N * P * (1 + 500e-6)
+    assert np.max(np.abs(t0 - true)) < 1_000_000 + 10 * 500e-6 * 1e9 + 1_500_000  # + 1 s, jitter
