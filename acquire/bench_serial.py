@@ -46,9 +46,9 @@ from microforce.bus import keys
 from microforce.bus.errors import ConfigError
 from microforce.bus.frame import decode_frame
 from microforce.bus.localrouter import local_router
+from microforce.bus.messages import Status
 from microforce.bus.process import Deadline, stop_child
 from microforce.bus.session import ZenohOptions, open_session
-from microforce.bus.status import decode_status
 
 RATE_HZ = 25_000
 PERIOD_NS = 40_000
@@ -161,7 +161,7 @@ def measure(endpoint: str, work: Path, protocol: str, secs: float) -> dict[str, 
             time.sleep(1.2)  # one more status period
             last: dict[str, Any] = {}
             while (message := status.try_recv()) is not None:
-                last = decode_status(message.payload.to_bytes())
+                last = Status.from_json(message.payload.to_bytes()).to_dict()
     finally:
         if acquire is not None:
             stop_child(acquire)

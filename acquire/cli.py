@@ -15,8 +15,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from microforce.acquire.frontend import NOISE_SHAPES, Adc, FrontEndConfig
 from microforce.acquire.options import (
     SourceSpec,
@@ -25,20 +23,16 @@ from microforce.acquire.options import (
     source_from_args,
 )
 from microforce.acquire.profiles import parse_profile
+from microforce.acquire.source import FrameSource
 from microforce.bus import keys
 from microforce.bus.cli import parser_for
 from microforce.bus.errors import ConfigError
 from microforce.bus.frame import Frame, encode_frame
 from microforce.bus.model import load_model
-from microforce.bus.process import Stopper, liveliness_token, run_main
-from microforce.bus.session import (
-    ZenohOptions,
-    add_zenoh_arguments,
-    flush,
-    open_session,
-    zenoh_options_from_args,
-)
-from microforce.bus.status import StatusBoard, StatusPublisher
+from microforce.bus.node import Node
+from microforce.bus.process import run_main
+from microforce.bus.session import ZenohOptions, add_zenoh_arguments, zenoh_options_from_args
+from microforce.bus.window import Window
 
 log = logging.getLogger("microforce")
 PACES = ("realtime", "max")
@@ -201,37 +195,8 @@ def parse_args(argv: list[str] | None) -> AcquireConfig:
     )
 
 
-class LatenessStats:
-    """Publication lateness against each frame's deadline, kept for percentiles."""
-
-    def __init__(self, frame_secs: float) -> None:
-        self.frame_secs = frame_secs
-        self.values_ms: list[float] = []
-        self.late_frames = 0
-
-    def add(self, lateness_s: float) -> None:
-        self.values_ms.append(lateness_s * 1e3)
-        if lateness_s > self.frame_secs:
-            self.late_frames += 1
-            if self.late_frames == 1 or self.late_frames % 100 == 0:
-                log.error(
-                    "frame published %.1f ms late (%d late so far)",
-                    lateness_s * 1e3,
-                    self.late_frames,
-                )
-
-    def percentile_ms(self, q: float) -> float:
-        recent = self.values_ms[-10000:]
-        return float(np.percentile(recent, q)) if recent else 0.0
-
-
 def run(config: AcquireConfig) -> int:
     fe_config = config.front_end
-    stopper = Stopper().install()
-    board = StatusBoard("acquire")
-    sensor = board.sensor(fe_config.sensor)
-    adc_stats = sensor.stream("adc", "out")
-    lateness = LatenessStats(config.frame_secs)
     # The file or port opens before the session: a bad one is a one-line usage error.
     source = open_source(
         config.source,
@@ -240,92 +205,101 @@ def run(config: AcquireConfig) -> int:
         duration_secs=config.duration_secs,
         start_ns=time.time_ns(),
     )
-    truth_stats = sensor.stream("truth", "out") if source.publishes_truth else None
-
-    def refresh_info() -> None:
-        sensor.info.update(
-            pace=config.pace if source.paced else "board",
-            frame_samples=fe_config.frame_samples,
-            late_frames=lateness.late_frames,
-            lateness_p50_ms=round(lateness.percentile_ms(50), 3),
-            lateness_p99_ms=round(lateness.percentile_ms(99), 3),
-            **source.info(),
-        )
-
     try:
-        with open_session(config.zenoh) as session, liveliness_token(session, "acquire"):
-            adc_pub = keys.declare_stream_publisher(session, fe_config.sensor, keys.ADC)
-            truth_pub = (
-                keys.declare_stream_publisher(session, fe_config.sensor, keys.TRUTH)
-                if source.publishes_truth
-                else None
-            )
-            refresh_info()
-            board.state = "running"
-            log.info(
-                "sensor %s: %s source, %d-sample frames at %.0f Hz, pace %s, %s",
-                fe_config.sensor,
-                config.source.kind,
-                fe_config.frame_samples,
-                1 / fe_config.model.period_s,
-                config.pace if source.paced else "set by the board",
-                f"{config.duration_secs} s"
-                if config.duration_secs
-                else "to the file's end"
-                if config.source.kind == "file" and not config.source.loop
-                else "until stopped",
-            )
-
-            def publish(adc: Frame, truth: Frame | None) -> None:
-                adc_pub.put(encode_frame(adc))
-                adc_stats.observe(adc.seq, adc.n_samples)
-                if truth is not None and truth_pub is not None and truth_stats is not None:
-                    truth_pub.put(encode_frame(truth))
-                    truth_stats.observe(truth.seq, truth.n_samples)
-
-            with StatusPublisher(
-                session, board, interval_secs=config.status_interval_secs, on_tick=refresh_info
-            ) as status:
-                start = time.monotonic()
-                # One origin for the sensor clock and the pacing: frame k's last sample is
-                # then due exactly when it is published (else t0 ran ms ahead of it).
-                start_ns = time.time_ns()
-                source.begin(start_ns)
-                # At --pace max, produce ~0.1 s of samples per pass (the same samples, less
-                # per-call overhead); in real time, one frame per deadline.
-                realtime = source.paced and config.pace == "realtime"
-                per_pass = 1 if realtime else max(1, MAX_PACE_SAMPLES // fe_config.frame_samples)
-                while not source.finished and not stopper.requested:
-                    for adc, truth in source.next_block(per_pass):
-                        if realtime:
-                            due_ns = adc.t0_ns + adc.duration_ns - start_ns
-                            deadline = start + due_ns * 1e-9
-                            if not stopper.sleep(deadline - time.monotonic()):
-                                break
-                            lateness.add(time.monotonic() - deadline)
-                        elif stopper.requested and source.paced:
-                            break
-                        publish(adc, truth)
-                for adc, truth in source.finish():
-                    publish(adc, truth)
-                board.state = "finished" if not stopper.requested else "stopped"
-                refresh_info()
-                flush(session)
-                status.close()
-                # No publisher.undeclare() here: the undeclaration travels at control priority,
-                # overtakes frames still queued for a slow subscriber, and the router then drops
-                # them (measured: 1475 of 3000 delivered). Closing the session loses nothing.
-            log.info(
-                "published %d frames (%d samples per stream), %d late",
-                adc_stats.frames,
-                adc_stats.samples,
-                lateness.late_frames,
-            )
+        return _publish(config, source)
     finally:
         source.close()
-        stopper.restore()
-    if source.failure is not None:
-        raise ConfigError(source.failure)
+
+
+def _publish(config: AcquireConfig, source: FrameSource) -> int:
+    fe_config = config.front_end
+    with Node("acquire", config.zenoh, sensors=[fe_config.sensor]) as node:
+        adc_pub = node.publisher(fe_config.sensor, keys.ADC)
+        truth_pub = node.publisher(fe_config.sensor, keys.TRUTH) if source.publishes_truth else None
+        sensor = node.board.sensor(fe_config.sensor)
+        adc_stats = sensor.stream("adc", "out")
+        truth_stats = sensor.stream("truth", "out") if source.publishes_truth else None
+        lateness_s = Window()  # publication lateness against each frame's deadline
+        late_frames = 0
+        realtime = source.paced and config.pace == "realtime"
+
+        def refresh_info() -> None:
+            late = lateness_s.summary(scale=1e3, digits=3)
+            sensor.info.update(
+                pace=config.pace if source.paced else "board",
+                frame_samples=fe_config.frame_samples,
+                late_frames=late_frames,
+                lateness_p50_ms=late["p50"],
+                lateness_p99_ms=late["p99"],
+                **source.info(),
+            )
+
+        def publish(adc: Frame, truth: Frame | None) -> None:
+            adc_pub.put(encode_frame(adc))
+            adc_stats.observe(adc.seq, adc.n_samples)
+            if truth is not None and truth_pub is not None and truth_stats is not None:
+                truth_pub.put(encode_frame(truth))
+                truth_stats.observe(truth.seq, truth.n_samples)
+
+        refresh_info()
+        node.every(config.status_interval_secs / 2, refresh_info)
+        node.running()
+        log.info(
+            "sensor %s: %s source, %d-sample frames at %.0f Hz, pace %s, %s",
+            fe_config.sensor,
+            config.source.kind,
+            fe_config.frame_samples,
+            1 / fe_config.model.period_s,
+            config.pace if source.paced else "set by the board",
+            f"{config.duration_secs} s"
+            if config.duration_secs
+            else "to the file's end"
+            if config.source.kind == "file" and not config.source.loop
+            else "until stopped",
+        )
+        start = time.monotonic()
+        # One origin for the sensor clock and the pacing: frame k's last sample is then due
+        # exactly when it is published (else t0 ran ms ahead of it).
+        start_ns = time.time_ns()
+        source.begin(start_ns)
+        # At --pace max, produce ~0.1 s of samples per pass (the same samples, less per-call
+        # overhead); in real time, one frame per deadline.
+        per_pass = 1 if realtime else max(1, MAX_PACE_SAMPLES // fe_config.frame_samples)
+        stopper = node.stopper
+        while not source.finished and not stopper.requested:
+            for adc, truth in source.next_block(per_pass):
+                if realtime:
+                    deadline = start + (adc.t0_ns + adc.duration_ns - start_ns) * 1e-9
+                    if not node.sleep(deadline - time.monotonic()):
+                        break
+                    late = time.monotonic() - deadline
+                    lateness_s.add(late)
+                    if late > config.frame_secs:
+                        late_frames += 1
+                        if late_frames == 1 or late_frames % 100 == 0:
+                            log.error(
+                                "frame published %.1f ms late (%d late so far)",
+                                late * 1e3,
+                                late_frames,
+                            )
+                elif stopper.requested and source.paced:
+                    break
+                publish(adc, truth)
+            if not realtime:
+                node.service()  # the status timer, between blocks (a board paces this loop)
+        for adc, truth in source.finish():
+            publish(adc, truth)
+        refresh_info()
+        if source.failure is not None:
+            raise ConfigError(source.failure)  # after the tail: the node flushes it, "failed"
+        if not stopper.requested:
+            node.finish()
+    log.info(
+        "published %d frames (%d samples per stream), %d late",
+        adc_stats.frames,
+        adc_stats.samples,
+        late_frames,
+    )
     return 0
 
 

@@ -47,6 +47,7 @@ class Stopper:
         self._in_wait = False
         self._event = threading.Event()
         self._previous: dict[int, object] = {}
+        self._callbacks: list[Callable[[], None]] = []
 
     def install(self) -> Stopper:
         if threading.current_thread() is threading.main_thread():
@@ -71,6 +72,12 @@ class Stopper:
             log.info("stopping (%s)", reason)
         self.requested = True
         self._event.set()
+        for callback in self._callbacks:
+            callback()
+
+    def on_request(self, callback: Callable[[], None]) -> None:
+        """Call `callback` (which must not block) whenever a stop is requested."""
+        self._callbacks.append(callback)
 
     @contextmanager
     def waiting(self) -> Iterator[None]:
@@ -101,7 +108,8 @@ def configure_logging(process: str, *, verbose: bool = False) -> None:
 
 
 def run_main(process: str, body: Callable[[], int]) -> int:
-    """Run a command body; map our errors to a one-line message and exit status 2.
+    """Run a command body; map our errors to a one-line message and their exit status
+    (2 for a usage error, 1 for a runtime failure: `microforce.bus.errors`).
 
     StopRequested and KeyboardInterrupt are a normal stop (status 0). Only this function
     catches broadly, so each error is handled exactly once.
@@ -114,7 +122,7 @@ def run_main(process: str, body: Callable[[], int]) -> int:
         return 0
     except MicroforceError as error:
         print(f"microforce {process}: error: {error}", file=sys.stderr)
-        return 2
+        return error.exit_status
     except BrokenPipeError:  # stdout closed by a pager or `head`: not our error
         return 0
 

@@ -15,9 +15,9 @@ from nptdms import ChannelObject, TdmsWriter
 from numpy.testing import assert_array_equal
 
 from microforce.bus import keys
+from microforce.bus.messages import Status
 from microforce.bus.session import ZenohOptions, open_session
-from microforce.bus.status import decode_status
-from microforce.record.mcapio import read_messages
+from microforce.record.reader import read_messages
 from tests.conftest import Launcher, Router, wait_until
 
 pytestmark = pytest.mark.e2e
@@ -39,7 +39,7 @@ class Watch:
     def __call__(self, process: str) -> dict:
         sample = self._sub.try_recv()
         while sample is not None:
-            message = decode_status(sample.payload.to_bytes())
+            message = Status.from_json(sample.payload.to_bytes()).to_dict()
             self.latest[message["process"]] = message
             sample = self._sub.try_recv()
         return self.latest.get(process, {})

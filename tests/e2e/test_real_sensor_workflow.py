@@ -17,8 +17,8 @@ from numpy.testing import assert_allclose
 
 from microforce.acquire.profiles import parse_profile
 from microforce.bus import keys
+from microforce.bus.messages import Status
 from microforce.bus.session import ZenohOptions, open_session
-from microforce.bus.status import decode_status
 from microforce.record import load
 from microforce.visualize.synthetic import read_rrd
 from tests.conftest import Launcher, Router, wait_until
@@ -100,7 +100,7 @@ class Statuses:
     def __call__(self, process: str) -> dict[str, Any]:
         sample = self._sub.try_recv()
         while sample is not None:
-            message = decode_status(sample.payload.to_bytes())
+            message = Status.from_json(sample.payload.to_bytes()).to_dict()
             self.latest[message["process"]] = message
             sample = self._sub.try_recv()
         return self.latest.get(process, {})

@@ -22,8 +22,8 @@ from microforce.acquire.board_sim import V_IN_ADC, V_OUT_ADC
 from microforce.acquire.frontend import FrontEnd, FrontEndConfig
 from microforce.bus import keys
 from microforce.bus.frame import Frame, decode_frame
+from microforce.bus.messages import Status
 from microforce.bus.session import ZenohOptions, open_session
-from microforce.bus.status import decode_status
 from tests.conftest import ROOT, Launcher, Router, wait_until
 
 pytestmark = pytest.mark.e2e
@@ -116,7 +116,7 @@ class Listener:
             sample = self._adc.try_recv()
         sample = self._status.try_recv()
         while sample is not None:
-            self.statuses.append(decode_status(sample.payload.to_bytes()))
+            self.statuses.append(Status.from_json(sample.payload.to_bytes()).to_dict())
             sample = self._status.try_recv()
 
     def final(self) -> dict[str, Any]:
