@@ -13,9 +13,11 @@ The continuity rule (`Continuity`), by seq first: a frame follows the last one w
 is the next and its t0 lies within half a frame of where the last one ended (a real front
 end stamps frames with a measured clock, so t0 jitters; a discrepancy of half a frame or more
 is a clock step, not jitter). A seq jump is a *gap*: its `missing_samples` counts the samples
-lost on the wire (frames × the last frame's length) and those of frames rejected in between,
-so a consumer can bridge a short gap or restart after a long one. A seq at or below the last
-one means the publisher restarted (or a replay looped): the stream starts afresh.
+lost on the wire (frames × the last frame's length; or, when that disagrees with t0 by half
+a frame or more, what t0 says, if that fits the frames lost: a real front end publishes the
+frame before a gap short and stamps the next one exactly) and those of frames rejected in
+between, so a consumer can bridge a short gap or restart after a long one. A seq at or below
+the last one means the publisher restarted (or a replay looped): the stream starts afresh.
 """
 
 from __future__ import annotations
@@ -100,6 +102,7 @@ class ContinuityTracker:
         self._last_seq: int | None = None  # of the last frame seen (accepted or skipped)
         self._end_ns = 0  # where the last accepted frame ended
         self._frame_samples = 0  # the last accepted frame's length
+        self._longest = 0  # the longest accepted frame's length
         self._period_ns = 0
         self._skipped_samples = 0  # lost or rejected since the last accepted frame
 
@@ -129,6 +132,15 @@ class ContinuityTracker:
             missing = self._skipped_samples + lost * self._frame_samples
             error_ns = frame.t0_ns - (self._end_ns + missing * self._period_ns)
             half_frame_ns = max(1, self._frame_samples * self._period_ns // 2)
+            if lost > 0 and abs(error_ns) >= half_frame_ns:
+                # A real front end (acquire --source file|serial) ends the frame before a gap
+                # short and stamps the next one exactly: then t0 counts what is missing, when
+                # it fits the frames the seq says were lost (1 to the longest frame each).
+                measured = round((frame.t0_ns - self._end_ns) / self._period_ns)
+                low = self._skipped_samples + lost
+                if low <= measured <= self._skipped_samples + lost * self._longest:
+                    missing = measured
+                    error_ns = frame.t0_ns - (self._end_ns + missing * self._period_ns)
             if abs(error_ns) >= half_frame_ns:
                 result = Continuity(Link.CLOCK, lost, missing, error_ns)
             elif missing == 0:
@@ -138,6 +150,7 @@ class ContinuityTracker:
         self._last_seq = frame.seq
         self._end_ns = frame.t0_ns + frame.n_samples * frame.period_ns
         self._frame_samples = frame.n_samples
+        self._longest = max(self._longest, frame.n_samples)
         self._period_ns = frame.period_ns
         self._skipped_samples = 0
         return result

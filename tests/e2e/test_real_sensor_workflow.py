@@ -125,15 +125,18 @@ def test_every_consumer_works_on_a_file_source_without_truth(
         probe = session.declare_publisher(ADC)
         wait_until(lambda: probe.matching_status.matching, 30, "subscribers of adc")
         probe.undeclare()
+        # Looped to 8 s: long enough for `status` to start and see it on a loaded machine.
         acquire = launcher.start(
-            "acquire", "--source", "file", "--input", str(source), "--pace", "realtime", *net
-        )
+            "acquire", "--source", "file", "--input", str(source), "--pace", "realtime",
+            "--loop", "--duration", "8", *net,
+        )  # fmt: skip
+        wait_until(lambda: status("acquire").get("state") == "running", 60, "acquire running")
         table = launcher.run("status", "--json", *net, timeout_secs=60)
         assert acquire.wait(60) == 0, acquire.stderr()
         for process, stream in (("estimate", "adc"), ("record", "force"), ("visualize", "force")):
             wait_until(
                 lambda p=process, s=stream: (
-                    status(p).get("streams", {}).get(s, {}).get("last_seq") == 199
+                    status(p).get("streams", {}).get(s, {}).get("last_seq") == 799
                 ),
                 60,
                 f"{process} to reach the last {stream} frame",
@@ -151,13 +154,13 @@ def test_every_consumer_works_on_a_file_source_without_truth(
         recorded.streams
     )
     assert "microforce/s1/truth" not in recorded.streams
-    assert recorded["microforce/s1/force"].n_samples == 50_000
+    assert recorded["microforce/s1/force"].n_samples == 200_000
     assert read_rrd(live_rrd).scalars["s1/force/estimated"][1].size > 0
 
     offline = tmp_path / "offline.mcap"
     result = launcher.run("estimate", "--input", str(live_mcap), "--output", str(offline))
     assert result.returncode == 0, result.stderr
-    assert load(offline)["microforce/s1/force"].n_samples == 50_000
+    assert load(offline)["microforce/s1/force"].n_samples == 200_000
     result = launcher.run("visualize", "--input", str(live_mcap), "--save", str(tmp_path / "o.rrd"))
     assert result.returncode == 0, result.stderr
     report = findings(launcher, "report", str(live_mcap), "-o", str(tmp_path / "report"))

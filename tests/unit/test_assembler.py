@@ -14,6 +14,8 @@ from microforce.acquire.assembler import (
 )
 from microforce.acquire.channels import Scaling
 from microforce.bus.frame import FLAG_CLIPPED, Frame
+from microforce.bus.intake import Intake, Link
+from microforce.bus.status import StatusBoard
 
 pytestmark = pytest.mark.unit
 P = 40_000
@@ -224,3 +226,22 @@ def test_a_slow_board_clock_is_re_anchored_after_a_late_window() -> None:
     t0 = np.array([f.t0_ns for f in frames])
     true = START_NS + np.arange(len(frames)) * N * P * (1 + 500e-6)
     assert np.max(np.abs(t0 - true)) < 1_000_000 + 10 * 500e-6 * 1e9 + 1_500_000  # + 1 s, jitter
+
+
+@pytest.mark.parametrize("missing", [37, 600, 250])
+def test_every_consumer_counts_a_real_sources_gap_exactly(missing: int) -> None:
+    """Through the consumers' intake (bus.intake), the short frame before a gap and the seq
+    skip after it make one gap of exactly the missing samples, not a clock step."""
+    asm = assembler()
+    v = np.zeros(400)
+    frames = asm.push([Chunk(0, v, v)]) + asm.push([Chunk(400 + missing, v, v)]) + asm.flush()
+    stats = StatusBoard("test").sensor("s1").stream("adc", "in")
+    take = Intake(stats, sensor="s1")
+    continuity = []
+    for frame in frames:
+        accepted = take.accept_frame(frame)
+        assert accepted is not None
+        continuity.append((accepted.continuity.link, accepted.continuity.missing_samples))
+    assert continuity.count((Link.GAP, missing)) == 1
+    assert all(link in (Link.FIRST, Link.NEXT, Link.GAP) for link, _ in continuity)
+    assert stats.gaps == 1 and stats.clock_steps == 0
