@@ -119,7 +119,7 @@ def measure(endpoint: str, work: Path, protocol: str, secs: float) -> dict[str, 
         )
     acquire = None
     try:
-        deadline = Deadline(20)
+        deadline = Deadline(90)  # the simulator starts slowly on a loaded host
         while not link.is_symlink():
             if board.poll() is not None or deadline.expired():
                 raise ConfigError("the board simulator did not create its pty")

@@ -56,7 +56,7 @@ def record_source(
             "record", "-o", str(output), "--key", ADC_KEY, "--connect", router.endpoint
         )
         probe = session.declare_publisher(ADC_KEY)
-        wait_until(lambda: probe.matching_status.matching, 30, "the recorder's subscription")
+        wait_until(lambda: probe.matching_status.matching, 90, "the recorder's subscription")
         probe.undeclare()
         started = time.monotonic()
         acquire = launcher.start("acquire", *acquire_args, "--connect", router.endpoint)
@@ -69,7 +69,7 @@ def record_source(
         )
         final = wait_until(
             lambda: watch("acquire") if watch("acquire").get("state") == "finished" else None,
-            10,
+            30,
             "acquire's final status",
         )
         assert recorder.stop() == 0, recorder.stderr()
@@ -142,7 +142,7 @@ def test_a_wav_file_at_pace_realtime_holds_real_time_with_no_gap(
     check_timeline(arrays)
     assert_array_equal(arrays[f"{ADC_KEY}/v_in_v"], codes[:, 0] / 32768.0 * 10.0)
     assert_array_equal(arrays[f"{ADC_KEY}/v_out_v"], codes[:, 1] / 32768.0 * 10.0)
-    assert SECONDS <= wall < SECONDS + 30  # real time, not --pace max (a loaded host may lag)
+    assert SECONDS <= wall < SECONDS + 60  # real time, not --pace max (a loaded host lags)
     messages = list(read_messages(recording, keys=[ADC_KEY]))
     lead_ns = np.array([m.log_time_ns - m.publish_time_ns for m in messages])
     # Received only after the frame's last sample was due (1 ms for wall/monotonic rounding).

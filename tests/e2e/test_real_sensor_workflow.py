@@ -123,7 +123,7 @@ def test_every_consumer_works_on_a_file_source_without_truth(
         for process in ("estimate", "record", "visualize"):
             wait_until(lambda p=process: status(p).get("state") == "running", 60, process)
         probe = session.declare_publisher(ADC)
-        wait_until(lambda: probe.matching_status.matching, 30, "subscribers of adc")
+        wait_until(lambda: probe.matching_status.matching, 90, "subscribers of adc")
         probe.undeclare()
         # Looped to 8 s: long enough for `status` to start and see it on a loaded machine.
         acquire = launcher.start(

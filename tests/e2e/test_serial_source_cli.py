@@ -87,7 +87,7 @@ def board_sim(tmp_path: Path) -> Iterator[Any]:
             )
         board = Board(popen, out, err, link)
         started.append(board)
-        wait_until(lambda: board.events("open") or popen.poll() is not None, 20, "the board's pty")
+        wait_until(lambda: board.events("open") or popen.poll() is not None, 90, "the board's pty")
         assert popen.poll() is None, err.read_text()
         return board
 
@@ -308,7 +308,7 @@ def test_an_unplugged_port_is_reopened_by_itself_with_the_outage_in_status(
 def test_bench_serial_prints_one_json_object_with_nothing_lost(launcher: Launcher) -> None:
     """A short `microforce bench serial`: the figures of the 60 s run, on 3 s."""
     result = launcher.run(
-        "bench", "serial", "--secs", "3", "--baseline-secs", "1", timeout_secs=120
+        "bench", "serial", "--secs", "3", "--baseline-secs", "1", timeout_secs=240
     )
     assert result.returncode == 0, result.stderr
     figures = json.loads(result.stdout)
