@@ -11,12 +11,14 @@ the outage's length, and the port is reopened with a backoff of 0.1 s doubling t
 between attempts until it returns or the process is stopped. On the binary protocol the
 board's counter then says exactly how many samples the outage cost (a gap); the line protocol
 has no counter, so the run restarts (seq skips by the frames the host clock says were lost).
-A port that cannot be opened at start is a usage error (exit 2: a wrong path, no permission).
+A port that cannot be opened at start is a usage error (exit 2: a wrong path, no permission);
+one held by another process (exclusively: a second reader would steal bytes) exits 1.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import time
 from dataclasses import dataclass
@@ -25,7 +27,7 @@ from typing import Any
 from microforce.acquire.assembler import Chunk, DisciplinedClock, FrameAssembler
 from microforce.acquire.channels import Scaling
 from microforce.acquire.serialproto import PROTOCOLS, decoder_for, packet_bytes
-from microforce.bus.errors import ConfigError
+from microforce.bus.errors import ConfigError, RunError
 from microforce.bus.frame import Frame
 
 log = logging.getLogger("microforce")
@@ -117,6 +119,9 @@ class SerialSource:
         try:
             self._port: Any = self._open()
         except self._errors as error:
+            if getattr(error, "errno", None) in (errno.EAGAIN, errno.EBUSY):
+                # The right port, held by another process: the command was right (exit 1).
+                raise RunError(f"--port {spec.port}: busy: {_reason(error)}") from None
             raise ConfigError(f"--port {spec.port}: cannot open: {_reason(error)}") from None
         self.state = "open"
         line_bps = spec.baud / 10

@@ -322,3 +322,23 @@ def test_bench_serial_prints_one_json_object_with_nothing_lost(launcher: Launche
     else:
         assert figures["t0_drift_ns"] == abs(round(figures["clock_stepped_us"] * 1000))
     assert figures["baseline_cpu_fraction"] > 0 and figures["acquire_cpu_fraction"] > 0
+
+
+def test_a_board_held_by_another_acquire_is_a_runtime_failure(
+    launcher: Launcher, router: Router, board_sim: Any
+) -> None:
+    """The second reader of a port is refused in one line with exit 1 (the first keeps it);
+    a port that does not exist is a usage error, exit 2."""
+    board = board_sim("--protocol", "binary", "--seed", "44")
+    first = launcher.start(
+        "acquire", "--source", "serial", "--port", str(board.link), "--connect", router.endpoint
+    )
+    wait_until(lambda: board.events("connected") or first.popen.poll() is not None, 90, "open")
+    assert first.popen.poll() is None, first.stderr()
+    second = launcher.run("acquire", "--source", "serial", "--port", str(board.link))
+    assert second.returncode == 1
+    [line] = second.stderr.strip().splitlines()
+    assert f"--port {board.link}: busy" in line
+    missing = launcher.run("acquire", "--source", "serial", "--port", str(board.link) + "-none")
+    assert missing.returncode == 2 and "cannot open" in missing.stderr
+    assert first.stop() == 0, first.stderr()
