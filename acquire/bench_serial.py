@@ -6,7 +6,9 @@ through a local router; this process subscribes to the adc frames for ``--secs``
 
 Figures:
 - ``lost_samples``: samples missing from the frames received (seq and t0 holes), with
-  ``reported_lost_samples`` and ``rejected`` from acquire's own status; ``values_exact``:
+  ``reported_lost_samples`` and ``rejected`` from acquire's own status, and
+  ``board_overrun_samples``, those the board dropped because the host did not read for longer
+  than its 1 s buffer (a starved host, not the pipeline); ``values_exact``:
   every received volt equals the simulator's (binary: bit for bit; line: to the printed
   decimals, ``values_max_error_v``).
 - ``t0_drift_ns``: how much the offset between each frame's t0 and the instant the board
@@ -191,6 +193,7 @@ def figures(
     holes = (t0[1:] - (t0[:-1] + n[:-1] * PERIOD_NS)) // PERIOD_NS
     got_in, got_out = np.concatenate(v_in), np.concatenate(v_out)
     start_ns = next(e["t0_ns"] for e in events if e["event"] == "start")
+    stop = next((e for e in events if e["event"] == "stop"), {})
     connected = next(e["sample"] for e in events if e["event"] == "connected")
     total = got_in.shape[0] + int(holes.sum())
     front = FrontEnd(FrontEndConfig(seed=SEED, vin_adc=V_IN_ADC, vout_adc=V_OUT_ADC))
@@ -218,6 +221,9 @@ def figures(
         "lost_samples": int(holes[holes > 0].sum()),
         "reported_lost_samples": info.get("lost_samples"),
         "rejected": info.get("rejected"),
+        # Samples the board dropped because the host did not read for longer than its buffer
+        # (a starved host, not the pipeline): part of lost_samples.
+        "board_overrun_samples": stop.get("overrun"),
         "values_exact": bool(error_v == 0.0),
         "values_max_error_v": error_v,
         "t0_offset_ns": int(offset[0]),
