@@ -5,18 +5,22 @@ at 25 kHz on a pseudo-terminal; `microforce acquire --source serial` reads it an
 through a local router; this process subscribes to the adc frames for ``--secs`` seconds.
 
 Figures:
-- ``lost_samples``: samples missing from the frames received (seq and t0 holes), with
+- ``lost_samples``: the board's samples missing between the frames received, with
   ``reported_lost_samples`` and ``rejected`` from acquire's own status, and
   ``board_overrun_samples``, those the board dropped because the host did not read for longer
   than its 1 s buffer (a starved host, not the pipeline); ``values_exact``:
-  every received volt equals the simulator's (binary: bit for bit; line: to the printed
-  decimals, ``values_max_error_v``).
+  every received volt equals what the simulator sent (binary: its volts bit for bit; line:
+  its volts through the six printed decimals), each frame located in the board's samples by
+  its values (so no clock is trusted for it); ``values_max_error_v``: the largest
+  difference (0 when exact).
 - ``t0_drift_ns``: how much the offset between each frame's t0 and the instant the board
   took that frame's first sample (from the board's own start time and sample number) varies
   over the run (max - min); ``t0_drift_periods`` in sample periods (goal: < 1);
   ``t0_offset_ns``: that offset at the start (the link's least latency). t0 moves only by
-  counted clock steps (``clock_steps``, ``clock_stepped_us``), e.g. when a starved host
-  anchored the clock late and a later read proves it.
+  counted clock steps (``clock_steps``, ``clock_stepped_us``: e.g. when a starved host
+  anchored the clock late and a later read proves it, or the simulator itself fell behind
+  its sample clock for seconds: ``board_max_lag_ms``, which a hardware-timed board never
+  does; the host then follows it as a slow crystal).
 - Timing baseline, same run: ``arrival_jitter_p99_us``, the spread (p99 - min) of the host's
   arrival times against the stamps, i.e. what stamping by arrival would have jittered;
   ``ratio`` = t0 jitter (max - min offset) / that spread.
@@ -43,7 +47,7 @@ import zenoh
 
 from microforce.acquire.board_sim import V_IN_ADC, V_OUT_ADC
 from microforce.acquire.frontend import FrontEnd, FrontEndConfig
-from microforce.acquire.serialproto import PROTOCOLS
+from microforce.acquire.serialproto import PROTOCOLS, encode_lines
 from microforce.bus import keys
 from microforce.bus.errors import ConfigError
 from microforce.bus.frame import decode_frame
@@ -55,6 +59,7 @@ from microforce.bus.session import ZenohOptions, open_session
 RATE_HZ = 25_000
 PERIOD_NS = 40_000
 SEED = 7
+DECIMALS = 6  # the board simulator's default for the line protocol
 
 
 def cpu_secs(pid: int) -> float:
@@ -171,12 +176,68 @@ def measure(endpoint: str, work: Path, protocol: str, secs: float) -> dict[str, 
         stop_child(board)
     if not frames:
         raise ConfigError("no adc frame arrived")
-    found = figures(frames=frames, v_in=v_in, v_out=v_out, events=_events(board_out), status=last)
+    found = figures(
+        frames=frames,
+        v_in=v_in,
+        v_out=v_out,
+        events=_events(board_out),
+        status=last,
+        protocol=protocol,
+    )
     return found | {
         "protocol": protocol,
         "secs": secs,
         "acquire_cpu_fraction": round(cpu_fraction, 4),
     }
+
+
+def board_values(total: int, protocol: str) -> tuple[np.ndarray, np.ndarray]:
+    """What the simulated board sent for samples 0..total-1, as the host parses it (binary:
+    its volts bit for bit; line: its volts through the printed decimals)."""
+    front = FrontEnd(FrontEndConfig(seed=SEED, vin_adc=V_IN_ADC, vout_adc=V_OUT_ADC))
+    blocks = front.next_block(total // 250 + 1)
+    sim_in = np.concatenate([a.channels["v_in_v"] for a, _ in blocks])[:total]
+    sim_out = np.concatenate([a.channels["v_out_v"] for a, _ in blocks])[:total]
+    if protocol == "line":
+        text = encode_lines(sim_in, sim_out, decimals=DECIMALS)
+        parsed = np.fromstring(text.replace(b"\n", b","), dtype=np.float64, sep=",")
+        sim_in, sim_out = parsed[0::2], parsed[1::2]
+    return sim_in + 0.0, sim_out + 0.0  # + 0.0: -0.0 is sent as a count (or text) of 0
+
+
+def locate(
+    v_in: list[np.ndarray],
+    v_out: list[np.ndarray],
+    sim_in: np.ndarray,
+    sim_out: np.ndarray,
+    first: int,
+) -> np.ndarray:
+    """Each frame's first sample number on the board, found by its values: where the last
+    one ended, else the next place its first 8 values occur (a gap)."""
+    starts = []
+    at = first
+    for frame_in, frame_out in zip(v_in, v_out, strict=True):
+        head_in, head_out = frame_in[:8] + 0.0, frame_out[:8] + 0.0
+        k = head_in.shape[0]
+        if not (
+            np.array_equal(sim_in[at : at + k], head_in)
+            and np.array_equal(sim_out[at : at + k], head_out)
+        ):
+            hits = np.flatnonzero(sim_in[at:] == head_in[0])
+            at = next(
+                (
+                    at + int(h)
+                    for h in hits
+                    if np.array_equal(sim_in[at + h : at + h + k], head_in)
+                    and np.array_equal(sim_out[at + h : at + h + k], head_out)
+                ),
+                -1,
+            )
+            if at < 0:
+                raise ConfigError("a frame holds samples the board never sent")
+        starts.append(at)
+        at += frame_in.shape[0]
+    return np.array(starts, dtype=np.int64)
 
 
 def figures(
@@ -186,27 +247,19 @@ def figures(
     v_out: list[np.ndarray],
     events: list[dict[str, Any]],
     status: dict[str, Any],
+    protocol: str,
 ) -> dict[str, Any]:
     seq = np.array([f[0] for f in frames])
     t0 = np.array([f[1] for f in frames], dtype=np.int64)
     n = np.array([f[2] for f in frames])
-    holes = (t0[1:] - (t0[:-1] + n[:-1] * PERIOD_NS)) // PERIOD_NS
-    got_in, got_out = np.concatenate(v_in), np.concatenate(v_out)
     start_ns = next(e["t0_ns"] for e in events if e["event"] == "start")
     stop = next((e for e in events if e["event"] == "stop"), {})
     connected = next(e["sample"] for e in events if e["event"] == "connected")
-    total = got_in.shape[0] + int(holes.sum())
-    front = FrontEnd(FrontEndConfig(seed=SEED, vin_adc=V_IN_ADC, vout_adc=V_OUT_ADC))
-    blocks = front.next_block((connected + total) // 250 + 40)
-    sim_in = np.concatenate([a.channels["v_in_v"] for a, _ in blocks])
-    sim_out = np.concatenate([a.channels["v_out_v"] for a, _ in blocks])
-    head = got_out[:200]
-    errors = [
-        np.abs(sim_out[connected + s : connected + s + 200] - head).max() for s in range(8000)
-    ]
-    first = connected + int(np.argmin(errors))
-    index = first + np.concatenate([[0], np.cumsum(n[:-1] + np.maximum(holes, 0))])
+    sim_in, sim_out = board_values(int(stop.get("samples", 0)) or connected + 10**7, protocol)
+    index = locate(v_in, v_out, sim_in, sim_out, connected)
+    holes = index[1:] - (index[:-1] + n[:-1])
     mask = np.concatenate([np.arange(k, k + m) for k, m in zip(index, n, strict=True)])
+    got_in, got_out = np.concatenate(v_in), np.concatenate(v_out)
     error_v = max(
         float(np.abs(got_in - sim_in[mask]).max()), float(np.abs(got_out - sim_out[mask]).max())
     )
@@ -224,6 +277,10 @@ def figures(
         # Samples the board dropped because the host did not read for longer than its buffer
         # (a starved host, not the pipeline): part of lost_samples.
         "board_overrun_samples": stop.get("overrun"),
+        # How far the simulator fell behind its own sample clock (a starved process is no
+        # hardware-timed board; beyond the clock tolerance the host follows it as a slow
+        # crystal, which shows as clock steps and drift).
+        "board_max_lag_ms": stop.get("max_lag_ms"),
         "values_exact": bool(error_v == 0.0),
         "values_max_error_v": error_v,
         "t0_offset_ns": int(offset[0]),

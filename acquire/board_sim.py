@@ -292,6 +292,7 @@ class Board:
         self.sent = 0
         self.unsent = 0  # sampled while no host listened (or the port was unplugged)
         self.overrun = 0  # dropped because the host did not read fast enough
+        self.max_lag_s = 0.0
         self.dropped = 0  # --jump
         self.pending = bytearray()
         rate = 1 / config.front_end.model.period_s
@@ -305,41 +306,41 @@ class Board:
         self.connected = False
 
     def _bytes(self, start: int, stop: int) -> list[tuple[int, int, bytes]]:
-        """(first sample, n, bytes) for samples start..stop-1, in protocol units."""
+        """(first sample, n, bytes) for samples start..stop-1, in units of up to
+        --packet-samples (a packet, or as many lines), cut where a --jump starts or ends so a
+        jump drops exactly its samples."""
         v_in, v_out = self.signal.take(start, stop)
-        out = []
-        step = self.config.packet_samples if self.config.protocol == "binary" else 1
-        corrupt = {k for k in self.corrupts if start <= k < stop}
-        if self.config.protocol == "line":
-            volts_in, volts_out = v_in * V_IN_VOLTS_PER_COUNT, v_out * V_OUT_VOLTS_PER_COUNT
-            text = encode_lines(volts_in, volts_out, decimals=self.config.decimals)
-            lines = text.split(b"\n")[:-1]
-            for i, line in enumerate(lines):
-                data = line + b"\n"
-                if start + i in corrupt:
-                    data = _spoil_line(data)
-                    emit("corrupt", sample=start + i)
-                out.append((start + i, 1, data))
-            return out
-        rail_in, rail_out = _rails(v_in, V_IN_ADC), _rails(v_out, V_OUT_ADC)
-        # Packets end where a --jump starts or ends, so a jump drops exactly its samples.
-        edges = set(range(0, stop - start, step))
+        edges = set(range(0, stop - start, self.config.packet_samples))
         for k, m in self.jumps:
             edges.update(e - start for e in (k, k + m) if start < e < stop)
         bounds = sorted(edges)
+        corrupt = [k for k in self.corrupts if start <= k < stop]
+        line = self.config.protocol == "line"
+        if line:
+            volts_in, volts_out = v_in * V_IN_VOLTS_PER_COUNT, v_out * V_OUT_VOLTS_PER_COUNT
+        else:
+            rail_in, rail_out = _rails(v_in, V_IN_ADC), _rails(v_out, V_OUT_ADC)
+        out = []
         for a, b in zip(bounds, [*bounds[1:], stop - start], strict=True):
-            status = (STATUS_V_IN_RAIL if rail_in[a:b].any() else 0) | (
-                STATUS_V_OUT_RAIL if rail_out[a:b].any() else 0
-            )
-            packet = encode_packet(
-                start + a + self.counter_base, v_in[a:b], v_out[a:b], status=status
-            )
-            if any(start + a <= k < start + b for k in corrupt):
-                flipped = bytearray(packet)
-                flipped[14] ^= 0xFF  # a sample byte: the CRC catches it
-                packet = bytes(flipped)
-                emit("corrupt", sample=start + a)
-            out.append((start + a, b - a, packet))
+            spoiled = [k - start - a for k in corrupt if start + a <= k < start + b]
+            if line:
+                data = encode_lines(volts_in[a:b], volts_out[a:b], decimals=self.config.decimals)
+                for i in spoiled:
+                    data = _spoil_line(data, i)
+                    emit("corrupt", sample=start + a + i)
+            else:
+                status = (STATUS_V_IN_RAIL if rail_in[a:b].any() else 0) | (
+                    STATUS_V_OUT_RAIL if rail_out[a:b].any() else 0
+                )
+                data = encode_packet(
+                    start + a + self.counter_base, v_in[a:b], v_out[a:b], status=status
+                )
+                if spoiled:
+                    flipped = bytearray(data)
+                    flipped[14] ^= 0xFF  # a sample byte: the CRC catches it
+                    data = bytes(flipped)
+                    emit("corrupt", sample=start + a)
+            out.append((start + a, b - a, data))
         return out
 
     def _send(self, pty: Pty, units: list[tuple[int, int, bytes]]) -> None:
@@ -381,6 +382,10 @@ class Board:
             while not stopper.requested and (total is None or self.next_sample < total):
                 # Samples acquired by now, in whole packets (all of them at the end).
                 due = math.floor((time.monotonic() - start) / period) + 1
+                # How far behind its own sample clock the simulator is (a starved process is
+                # no hardware-timed board: its bytes leave late, which the host sees as a
+                # slow crystal).
+                self.max_lag_s = max(self.max_lag_s, (due - self.next_sample) * period)
                 target = self.next_sample + (due - self.next_sample) // unit * unit
                 if total is not None and due >= total:
                     target = total
@@ -403,6 +408,7 @@ class Board:
                 sent=self.sent,
                 unsent=self.unsent,
                 overrun=self.overrun,
+                max_lag_ms=round(self.max_lag_s * 1e3, 3),
                 dropped=self.dropped,
             )
 
@@ -456,11 +462,15 @@ class Board:
         return pty
 
 
-def _spoil_line(line: bytes) -> bytes:
-    """A digit of the line replaced by 'x' (never the newline: one bad line, one lost slot)."""
+def _spoil_line(text: bytes, index: int) -> bytes:
+    """Line `index` of `text` with a digit replaced by 'x' (never a newline: one bad line,
+    one lost slot)."""
+    lines = text.split(b"\n")
+    line = lines[index]
     digits = [i for i, c in enumerate(line) if chr(c).isdigit()]
     position = digits[len(digits) // 2]
-    return line[:position] + b"x" + line[position + 1 :]
+    lines[index] = line[:position] + b"x" + line[position + 1 :]
+    return b"\n".join(lines)
 
 
 def run(config: BoardConfig) -> int:

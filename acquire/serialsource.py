@@ -205,12 +205,13 @@ class SerialSource:
         arrival_ns: int | None = time.time_ns()
         self._last_data = time.monotonic()
         try:
-            behind = self._port.in_waiting > 0
+            behind = self._port.in_waiting >= self._read_size
         except self._errors:
             behind = False  # the next read reports the port's loss
         if behind:
-            # Bytes still queued: this read returned old data, whose arrival time says how
-            # late we are, not when the board sent it. Only caught-up reads time the clock.
+            # A read's worth still queued: this read returned old data, whose arrival time
+            # says how late we are, not when the board sent it. Only reads within one read
+            # of the port's end time the clock.
             arrival_ns = None
             self.backlogged_reads += 1
         chunks = self._cap(self.decoder.feed(data))
