@@ -33,8 +33,15 @@ from microforce.bus.cli import parser_for
 from microforce.bus.errors import ConfigError, OutputError
 from microforce.bus.node import Node
 from microforce.bus.process import host_name, run_main
+from microforce.bus.progress import Progress
 from microforce.bus.session import ZenohOptions, add_zenoh_arguments, zenoh_options_from_args
-from microforce.record.recorder import Recorder, Rotation, SegmentedWriter, parse_size
+from microforce.record.recorder import (
+    Recorder,
+    Rotation,
+    SegmentedWriter,
+    parse_size,
+    refuse_existing,
+)
 
 log = logging.getLogger("microforce")
 PROCESS = "record"
@@ -124,6 +131,11 @@ def parse_args(argv: list[str] | None) -> RecordConfig:
         default=16384,
         help="messages buffered per subscription before publishers are slowed (default 16384)",
     )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing recording at -o (default: refuse, exit 2)",
+    )
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
     output: Path = args.output
@@ -133,6 +145,8 @@ def parse_args(argv: list[str] | None) -> RecordConfig:
         raise ConfigError(f"-o {output}: is a directory")
     if not output.parent.is_dir():
         raise ConfigError(f"-o {output}: directory {output.parent} does not exist")
+    if not args.overwrite:
+        refuse_existing(output)
     sensors = tuple(keys.check_sensor(sensor) for sensor in args.sensor)
     key_exprs = tuple(keys.sensor_keys(sensor) for sensor in sensors) + tuple(args.key)
     key_exprs = distinct_key_exprs(key_exprs or (keys.ALL_KEYS,))
@@ -269,13 +283,28 @@ def run(config: RecordConfig) -> int:
             for expr in others:
                 inbox.also(expr)
 
+            # Live counts on a terminal (a service's log gets the status, not a line a second).
+            counts = Progress("record", unit="msg", enabled=sys.stderr.isatty())
+
             def refresh() -> None:
+                messages = writer.messages_total + writer.current.messages_written
                 board.info.update(
                     file=str(writer.path),
                     segments=len(writer.paths),
-                    messages=writer.messages_total + writer.current.messages_written,
+                    messages=messages,
                     rejected_messages=recorder.rejected_keys,
                 )
+                if counts.is_bar:
+                    gaps = sum(
+                        stats.gaps
+                        for status in list(board.sensors.values())
+                        for stats in list(status.streams.values())
+                    )
+                    counts.note(
+                        f"{writer.path.name}, {writer.current.bytes_on_disk / 1e6:.1f} MB, "
+                        f"{gaps} gap(s), {recorder.rejected_keys} rejected"
+                    )
+                    counts.set(messages)
 
             def housekeeping() -> None:
                 if rotate_requested.is_set() or writer.due():
@@ -304,6 +333,7 @@ def run(config: RecordConfig) -> int:
                         housekeeping()
                 refresh()
             finally:
+                counts.close()
                 try:
                     writer.finish()  # also after an unexpected error: keep the file readable
                 except OutputError:
