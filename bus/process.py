@@ -61,15 +61,27 @@ class Stopper:
         self._previous.clear()
 
     def _handle(self, signum: int, _frame: FrameType | None) -> None:
-        self.request(signal.Signals(signum).name)
+        # A signal handler runs on the main thread between two bytecodes, maybe inside an
+        # Event.wait() that holds the event's lock: setting an event (or logging, or putting)
+        # from here could wait for that lock for ever. The flag is set here; the rest is done
+        # by a short-lived thread.
+        first = not self.requested
+        self.requested = True
+        if first:
+            self.signal_name = signal.Signals(signum).name
+        threading.Thread(target=self._notify, name="stop", daemon=True).start()
         if self._in_wait:
             raise StopRequested
 
+    def _notify(self) -> None:
+        self.request(self.signal_name or "signal")
+
     def request(self, reason: str = "request") -> None:
-        """Ask the process to stop (from a signal, a control query or a test)."""
-        if not self.requested:
-            self.signal_name = reason
-            log.info("stopping (%s)", reason)
+        """Ask the process to stop (from a control query, a test or `_handle`'s thread; not
+        from a signal handler itself)."""
+        if not self._event.is_set():
+            self.signal_name = self.signal_name or reason
+            log.info("stopping (%s)", self.signal_name)
         self.requested = True
         self._event.set()
         for callback in self._callbacks:
