@@ -17,6 +17,7 @@ from microforce.bus.process import run_main
 
 BENCHMARKS: dict[str, str] = {
     "acquire": "microforce.acquire.bench",
+    "serial": "microforce.acquire.bench_serial",
     "estimator": "microforce.estimate.bench",
     "accuracy": "microforce.estimate.bench_accuracy",
     "recorder": "microforce.record.bench",
