@@ -48,6 +48,8 @@ MIN_FIT_PERCENT = 80.0
 MAX_CHANGE = 0.3
 """A fit whose resonance or static gain is more than 30 % from the model in use is refused."""
 MAX_ITERATIONS = 30
+EXCITATION_SAMPLES = 8192
+"""Whether the input excites the plant is judged on the window's newest 0.33 s."""
 
 
 @dataclass(frozen=True)
@@ -205,8 +207,9 @@ class Adapter:
         if self._since < round(self.settings.period_s * self.rate_hz):
             return False
         self._since = 0
+        # The test reads the newest EXCITATION_SAMPLES only: a few hundred µs on the data path.
         u, _ = self.window()
-        return excites(u, self.rate_hz, resonance_hz)
+        return excites(u[-EXCITATION_SAMPLES:], self.rate_hz, resonance_hz)
 
     def feed_and_poll(self, est: SensorEstimator, frame: Frame, *, wait: bool) -> Batch | None:
         """Feed one accepted adc frame; start a fit when due; apply a finished one. With
