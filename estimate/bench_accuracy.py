@@ -16,6 +16,8 @@ examples use other ones. Sections (``--only NAME``, repeatable):
   estimate with 2 ms of look-ahead that knows the model, the force before the step *and the
   onset* (the step filter's correction from the true onset: what detecting the step and
   its onset costs is the difference).
+- ``lags``: the estimator's RMS error on the same scenarios at ``--lag-ms`` 0, 1, 2, 5 and
+  10 (the look-ahead each buys; 3 seeds from 111, held out of the other sections too).
 - ``piecewise``: ``--force-model piecewise`` on a constant force (static noise std, and
   the least-squares bound 245 µN/√N for the same N), the detection delay of the 1 mN steps
   above, and false steps on F = 0 over ``--false-seconds`` (default 100 s) with V = 0,
@@ -58,7 +60,8 @@ from microforce.estimate.runner import KalmanRunner
 from microforce.estimate.steps import REFERENCE_Q_N2, signatures
 
 FloatArray = npt.NDArray[np.float64]
-SECTIONS = ("scenarios", "piecewise", "model_check", "adapt", "gaps")
+SECTIONS = ("scenarios", "lags", "piecewise", "model_check", "adapt", "gaps")
+LAGS_MS = (0.0, 1.0, 2.0, 5.0, 10.0)
 KINDS = ("step_1mN", "step_100uN", "sine_50Hz", "ramp_5mN_per_s")
 CUTOFFS_HZ = np.geomspace(20, 3000, 40)
 LAG_MS = 2.0
@@ -235,6 +238,26 @@ def section_scenarios(seeds: list[int]) -> dict[str, Any]:
                 mean["estimator_lag2ms"] <= 0.5 * mean["butterworth_advanced"]
             )
         out[kind] = report
+    return out
+
+
+def section_lags(seeds: list[int]) -> dict[str, Any]:
+    model = paper_model()
+    fs = model.rate_hz
+    out: dict[str, Any] = {}
+    for kind in KINDS:
+        row: dict[str, list[float]] = {f"{lag:g}ms": [] for lag in LAGS_MS}
+        for seed in seeds:
+            profile, (a, b) = scenario(kind, seed)
+            sim = _simulate(model, SECONDS, force=profile, seed=seed)
+            window = slice(round(a * fs), round(b * fs))
+            for lag in LAGS_MS:
+                est = estimate_arrays(
+                    model, sim["v_in_v"], sim["v_out_v"], lag_samples=round(lag * 1e-3 * fs)
+                )
+                row[f"{lag:g}ms"].append(_rms(est["force_n"], sim["force_n"], window))
+        out[kind] = {k: round(float(np.mean(v)) * 1e6, 2) for k, v in row.items()}
+    out["seeds"] = seeds
     return out
 
 
@@ -532,6 +555,8 @@ def run(argv: list[str]) -> dict[str, Any]:
     for section in args.only or SECTIONS:
         if section == "scenarios":
             result[section] = section_scenarios(seeds)
+        elif section == "lags":
+            result[section] = section_lags([111, 112, 113])
         elif section == "piecewise":
             result[section] = section_piecewise(seeds, false_seconds)
         elif section == "model_check":
