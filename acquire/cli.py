@@ -1,9 +1,10 @@
-"""`microforce acquire`: the simulated ADC front end of one sensor, in a thin Zenoh shell.
+"""`microforce acquire`: the ADC front end of one sensor: simulated, a file or a serial board.
 
-The core (`acquire.frontend.FrontEnd`) yields (adc, truth) frames; this shell paces them on a
-monotonic clock (or as fast as possible), publishes them with BLOCK/reliable QoS and reports
-status about once a second. Each adc frame's put carries its put time (`bus.stamps`), from
-which consumers split a frame's latency into hops.
+The source (`acquire.source`: the simulator's `FrontEnd`, `FileSource`, `SerialSource`) yields
+adc frames (and truth, simulated); this shell paces them on a monotonic clock (or as fast as
+possible; a serial board paces itself), publishes them with BLOCK/reliable QoS and reports
+status about once a second: a thin Zenoh shell around them. Each adc frame's put carries its
+put time (`bus.stamps`), from which consumers split a frame's latency into hops.
 """
 
 from __future__ import annotations
@@ -15,12 +16,19 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from microforce.acquire.frontend import NOISE_SHAPES, Adc, FrontEnd, FrontEndConfig
+from microforce.acquire.frontend import NOISE_SHAPES, Adc, FrontEndConfig
+from microforce.acquire.options import (
+    SourceSpec,
+    add_source_arguments,
+    open_source,
+    source_from_args,
+)
 from microforce.acquire.profiles import parse_profile
+from microforce.acquire.source import FrameSource
 from microforce.bus import keys
 from microforce.bus.cli import parser_for
 from microforce.bus.errors import ConfigError
-from microforce.bus.frame import encode_frame
+from microforce.bus.frame import Frame, encode_frame
 from microforce.bus.model import load_model
 from microforce.bus.node import Node
 from microforce.bus.process import precise_timers, run_main
@@ -32,14 +40,15 @@ log = logging.getLogger("microforce")
 PACES = ("realtime", "max")
 MAX_PACE_SAMPLES = 2500
 REALTIME_AHEAD_SAMPLES = 50
-"""In real time, samples simulated per pass (2 ms at 25 kHz: ten 0.2 ms frames, one 10 ms
-frame): the per-call cost of the simulation is shared, and each frame is still made and put
-at its own deadline."""
+"""In real time, samples a paced source produces per pass (2 ms at 25 kHz: ten 0.2 ms frames,
+one 10 ms frame): the per-call cost of making them is shared, and each frame is still put at
+its own deadline."""
 
 
 @dataclass(frozen=True)
 class AcquireConfig:
     front_end: FrontEndConfig = field(default_factory=FrontEndConfig)
+    source: SourceSpec = field(default_factory=SourceSpec)
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
     duration_secs: float | None = None
     pace: str = "realtime"
@@ -145,6 +154,14 @@ def add_scenario_arguments(parser: argparse.ArgumentParser) -> None:
         default=1.0,
         help="simulated plant's damping ratio / the model's (default 1)",
     )
+    group.add_argument(
+        "--clock-jitter-ns",
+        type=int,
+        default=0,
+        metavar="N",
+        help="stamp each frame's t0 with a measured clock: its ideal value ± up to N ns "
+        "(uniform; default 0 = the ideal clock)",
+    )
     group.add_argument("--vout-adc-bits", type=int, default=16)
     group.add_argument("--vout-range-v", type=float, default=10.0, help="v_out ADC: ±range")
     group.add_argument("--vin-adc-bits", type=int, default=24)
@@ -174,16 +191,19 @@ def front_end_from_args(args: argparse.Namespace) -> FrontEndConfig:
         damping_factor=args.mismatch_damping,
         vout_adc=Adc(args.vout_adc_bits, args.vout_range_v),
         vin_adc=Adc(args.vin_adc_bits, args.vin_range_v),
+        clock_jitter_ns=args.clock_jitter_ns,
     )
 
 
 def parse_args(argv: list[str] | None) -> AcquireConfig:
     parser = parser_for("acquire", __doc__.splitlines()[0] if __doc__ else "")
     add_scenario_arguments(parser)
+    add_source_arguments(parser)
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
     return AcquireConfig(
         front_end=front_end_from_args(args),
+        source=source_from_args(parser, args),
         zenoh=zenoh_options_from_args(args),
         duration_secs=args.duration,
         pace=args.pace,
@@ -192,70 +212,101 @@ def parse_args(argv: list[str] | None) -> AcquireConfig:
 
 def run(config: AcquireConfig) -> int:
     fe_config = config.front_end
+    # The file or port opens before the session: a bad one is a one-line usage error.
+    source = open_source(
+        config.source,
+        fe_config,
+        n_frames=config.n_frames,
+        duration_secs=config.duration_secs,
+        start_ns=time.time_ns(),
+    )
+    try:
+        return _publish(config, source)
+    finally:
+        source.close()
+
+
+def _publish(config: AcquireConfig, source: FrameSource) -> int:
+    fe_config = config.front_end
     with Node("acquire", config.zenoh, sensors=[fe_config.sensor]) as node:
         adc_pub = node.publisher(fe_config.sensor, keys.ADC, express=True)  # the live path
-        truth_pub = node.publisher(fe_config.sensor, keys.TRUTH)
+        truth_pub = node.publisher(fe_config.sensor, keys.TRUTH) if source.publishes_truth else None
         sensor = node.board.sensor(fe_config.sensor)
         adc_stats = sensor.stream("adc", "out")
-        truth_stats = sensor.stream("truth", "out")
+        truth_stats = sensor.stream("truth", "out") if source.publishes_truth else None
         lateness_s = Window()  # publication lateness against each frame's deadline
         late_frames = 0
-        front = FrontEnd(fe_config, start_ns=time.time_ns())
+        realtime = source.paced and config.pace == "realtime"
 
         def refresh_info() -> None:
             late = lateness_s.summary(scale=1e3, digits=3)
             sensor.info.update(
-                pace=config.pace,
+                pace=config.pace if source.paced else "board",
                 frame_samples=fe_config.frame_samples,
                 late_frames=late_frames,
                 lateness_p50_ms=late["p50"],
                 lateness_p99_ms=late["p99"],
-                clipped_frames=front.clipped_frames,
-                voltage=fe_config.voltage.spec,
-                force=fe_config.force.spec,
+                **source.info(),
             )
+
+        def encoded(adc: Frame, truth: Frame | None) -> tuple[bytes, bytes | None]:
+            if truth is None or truth_pub is None:
+                return encode_frame(adc), None
+            return encode_frame(adc), encode_frame(truth)
+
+        def publish(adc: Frame, payloads: tuple[bytes, bytes | None], truth: Frame | None) -> None:
+            adc_payload, truth_payload = payloads
+            adc_pub.put(adc_payload, attachment=source_stamps(time.time_ns()))
+            if truth_payload is not None and truth_pub is not None and truth_stats is not None:
+                truth_pub.put(truth_payload)
+            adc_stats.observe(adc.seq, adc.n_samples)
+            if truth is not None and truth_stats is not None:
+                truth_stats.observe(truth.seq, truth.n_samples)
 
         refresh_info()
         node.every(config.status_interval_secs / 2, refresh_info)
         node.running()
         log.info(
-            "sensor %s: %d-sample frames at %.0f Hz, pace %s, %s",
+            "sensor %s: %s source, %d-sample frames at %.0f Hz, pace %s, %s",
             fe_config.sensor,
+            config.source.kind,
             fe_config.frame_samples,
             1 / fe_config.model.period_s,
-            config.pace,
-            f"{config.duration_secs} s" if config.duration_secs else "until stopped",
+            config.pace if source.paced else "set by the board",
+            f"{config.duration_secs} s"
+            if config.duration_secs
+            else "to the file's end"
+            if config.source.kind == "file" and not config.source.loop
+            else "until stopped",
         )
         start = time.monotonic()
         # One origin for the sensor clock and the pacing: frame k's last sample is then due
         # exactly when it is published (else t0 ran ms ahead of it).
-        front.start_ns = time.time_ns()
-        total = config.n_frames
-        # Simulate ~0.1 s of samples per pass at --pace max, ~2 ms in real time (the same
+        start_ns = time.time_ns()
+        source.begin(start_ns)
+        # Produce ~0.1 s of samples per pass at --pace max, ~2 ms in real time (the same
         # samples, less per-call overhead); in real time each frame still waits for its own
-        # deadline, and is made just before that wait (`iter_block`).
-        ahead = REALTIME_AHEAD_SAMPLES if config.pace == "realtime" else MAX_PACE_SAMPLES
+        # deadline (the simulator makes each just before that wait: `FrontEnd.iter_block`).
+        ahead = REALTIME_AHEAD_SAMPLES if realtime else MAX_PACE_SAMPLES
         per_pass = max(1, ahead // fe_config.frame_samples)
-        if config.pace == "realtime":
+        if realtime:
             precise_timers()  # a deadline's wait ends within ~1 µs of it, not 50 µs
         stopper = node.stopper
-        while (total is None or front.seq < total) and not stopper.requested:
-            count = per_pass if total is None else min(per_pass, total - front.seq)
-            for adc, truth in front.iter_block(count):
+        while not source.finished and not stopper.requested:
+            for adc, truth in source.next_block(per_pass):
                 # Encoded before the wait: after it, only the puts stand between the frame's
                 # deadline and its publication.
-                adc_payload, truth_payload = encode_frame(adc), encode_frame(truth)
+                payloads = encoded(adc, truth)
                 late = 0.0
-                if config.pace == "realtime":
-                    deadline = start + (adc.seq + 1) * config.frame_secs
+                if realtime:
+                    deadline = start + (adc.t0_ns + adc.duration_ns - start_ns) * 1e-9
                     if not node.sleep(deadline - time.monotonic()):
                         break
                     late = time.monotonic() - deadline
-                elif stopper.requested:
+                elif stopper.requested and source.paced:
                     break
-                adc_pub.put(adc_payload, attachment=source_stamps(time.time_ns()))
-                truth_pub.put(truth_payload)
-                if config.pace == "realtime":
+                publish(adc, payloads, truth)
+                if realtime:
                     lateness_s.add(late)
                     if late > config.frame_secs:
                         late_frames += 1
@@ -265,11 +316,15 @@ def run(config: AcquireConfig) -> int:
                                 late * 1e3,
                                 late_frames,
                             )
-                adc_stats.observe(adc.seq, adc.n_samples)
-                truth_stats.observe(truth.seq, truth.n_samples)
+            if not realtime:
+                node.service()  # the status timer, between blocks (a board paces this loop)
+        for adc, truth in source.finish():
+            publish(adc, encoded(adc, truth), truth)
+        refresh_info()
+        if source.failure is not None:
+            raise ConfigError(source.failure)  # after the tail: the node flushes it, "failed"
         if not stopper.requested:
             node.finish()
-        refresh_info()
     log.info(
         "published %d frames (%d samples per stream), %d late",
         adc_stats.frames,

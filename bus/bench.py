@@ -17,7 +17,9 @@ from microforce.bus.process import run_main
 
 BENCHMARKS: dict[str, str] = {
     "acquire": "microforce.acquire.bench",
+    "serial": "microforce.acquire.bench_serial",
     "estimator": "microforce.estimate.bench",
+    "accuracy": "microforce.estimate.bench_accuracy",
     "recorder": "microforce.record.bench",
     "replay": "microforce.record.bench_replay",
     "visualize": "microforce.visualize.bench",

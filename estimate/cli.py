@@ -15,6 +15,7 @@ import logging
 import math
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,7 +26,7 @@ from microforce.bus.cli import parser_for
 from microforce.bus.control import ControlCall
 from microforce.bus.errors import ConfigError, MessageError
 from microforce.bus.frame import encode_frame
-from microforce.bus.intake import Accepted, Intake
+from microforce.bus.intake import Intake
 from microforce.bus.model import Model, load_model
 from microforce.bus.node import Node
 from microforce.bus.process import run_main
@@ -33,15 +34,18 @@ from microforce.bus.session import ZenohOptions, add_zenoh_arguments, zenoh_opti
 from microforce.bus.stamps import derived_stamps, source_put_ns
 from microforce.bus.status import SensorStatus
 from microforce.bus.window import Window
-from microforce.estimate import batch
+from microforce.estimate.adapt import AdaptSettings
 from microforce.estimate.core import Accumulator, Estimates, SensorEstimator, new_estimator
-from microforce.estimate.kalman import MODES
+from microforce.estimate.design import MODES
+from microforce.estimate.pipeline import DEFAULT_FORCE_MODEL, FORCE_MODELS
 
 log = logging.getLogger("microforce")
 PROCESS = "estimate"
 MAX_COMMAND_SAMPLES = 100_000_000
-MAX_BATCH = 64
-"""The most adc samples taken from the inbox at once (only those already there)."""
+MAX_HELD = 10_000
+"""The most adc frames whose times are kept for their derived frames' stamps (more than a
+lag of up to 1 s holds at 0.2 ms frames)."""
+MAX_LAG_MS = 1000.0
 
 
 @dataclass(frozen=True)
@@ -56,6 +60,10 @@ class EstimateConfig:
     input_path: Path | None = None
     output_path: Path | None = None
     block: int = 50
+    lag_ms: float = 0.0
+    force_model: str | None = None  # None: the default (DEFAULT_FORCE_MODEL) in force mode
+    adapt: AdaptSettings | None = None
+    as_json: bool = False
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
     status_interval_secs: float = 1.0
 
@@ -75,10 +83,44 @@ class EstimateConfig:
             raise ConfigError("--output must differ from --input")
         if not 1 <= self.block <= 4096:
             raise ConfigError("--block must be 1..4096 samples")
+        if not (math.isfinite(self.lag_ms) and 0 <= self.lag_ms <= MAX_LAG_MS):
+            raise ConfigError(f"--lag-ms must be 0..{MAX_LAG_MS:g} ms, got {self.lag_ms!r}")
+        if self.force_model is not None:
+            if self.force_model not in FORCE_MODELS:
+                raise ConfigError(
+                    f"--force-model must be one of {', '.join(FORCE_MODELS)}, "
+                    f"got {self.force_model!r}"
+                )
+            if self.mode != "force":
+                raise ConfigError("--force-model needs force mode (--estimator-mode force)")
+        if self.smoother:
+            if self.lag_ms:
+                raise ConfigError("--smoother uses the whole recording: drop --lag-ms")
+            if self.force_model not in (None, "random-walk"):
+                raise ConfigError(
+                    "--smoother smooths the random-walk (or deflection) filter: "
+                    "drop --force-model or use --force-model random-walk"
+                )
+            if self.adapt is not None:
+                raise ConfigError("--smoother and --adapt do not go together")
+        if self.as_json and self.input_path is None:
+            raise ConfigError("--json is offline only: it needs --input and --output")
 
     @property
     def offline(self) -> bool:
         return self.input_path is not None
+
+    @property
+    def effective_force_model(self) -> str:
+        """The force model in use (force mode): the one asked for, else the default; with
+        --smoother, the random-walk filter it smooths."""
+        if self.smoother:
+            return "random-walk"
+        return self.force_model or DEFAULT_FORCE_MODEL
+
+    def lag_samples(self, period_s: float) -> int:
+        """--lag-ms in samples of the model's period (rounded)."""
+        return round(self.lag_ms * 1e-3 / period_s)
 
 
 def parse_args(argv: list[str] | None) -> EstimateConfig:
@@ -124,6 +166,47 @@ def parse_args(argv: list[str] | None) -> EstimateConfig:
     parser.add_argument(
         "--block", type=int, default=50, help="steady-state sub-block length, samples"
     )
+    parser.add_argument(
+        "--lag-ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="fixed-lag smoothing: each sample's estimate uses the samples up to MS ms after "
+        "it (its frame is published once they have arrived); 0 = causal (default)",
+    )
+    parser.add_argument(
+        "--force-model",
+        choices=FORCE_MODELS,
+        default=None,
+        help=f"force mode's model of the tip force (default {DEFAULT_FORCE_MODEL}: a mixture "
+        "of a step detector and smooth models; piecewise: constant with detected steps; "
+        "random-walk: the classic one, fastest; smooth: an integrated random walk)",
+    )
+    parser.add_argument(
+        "--adapt",
+        action="store_true",
+        help="re-identify the plant (ARMAX) and the measurement noise from the data, when "
+        "the input excites it, and swap the new model in without a reset",
+    )
+    parser.add_argument(
+        "--adapt-window",
+        type=float,
+        default=AdaptSettings.window_s,
+        metavar="SECS",
+        help=f"--adapt: seconds of data per fit (default {AdaptSettings.window_s:g})",
+    )
+    parser.add_argument(
+        "--adapt-every",
+        type=float,
+        default=AdaptSettings.period_s,
+        metavar="SECS",
+        help=f"--adapt: seconds between fits (default {AdaptSettings.period_s:g})",
+    )
+    parser.add_argument(
+        "--json",
+        action="store_true",
+        help="offline: print one JSON object (per sensor: model_check, force_steps, ...)",
+    )
     add_zenoh_arguments(parser)
     args = parser.parse_args(_estimator_mode_synonym(argv))
     if args.model is not None:
@@ -137,6 +220,10 @@ def parse_args(argv: list[str] | None) -> EstimateConfig:
         input_path=args.input,
         output_path=args.output,
         block=args.block,
+        lag_ms=args.lag_ms,
+        force_model=args.force_model,
+        adapt=AdaptSettings(args.adapt_window, args.adapt_every) if args.adapt else None,
+        as_json=args.json,
         zenoh=zenoh_options_from_args(args),
     )
 
@@ -170,6 +257,9 @@ class _Sensor:
     deflection: zenoh.Publisher
     force: zenoh.Publisher | None
     status: SensorStatus
+    # (seq, acquire's put, our receipt) of the adc frames whose estimates are not out yet
+    # (one with no lag; a lag's worth otherwise): what their derived frames' stamps carry.
+    times: deque[tuple[int, int, int]] = field(default_factory=lambda: deque(maxlen=MAX_HELD))
 
 
 class LiveEstimator:
@@ -192,12 +282,16 @@ class LiveEstimator:
     def sensor(self, sensor: str) -> _Sensor:
         found = self.sensors.get(sensor)
         if found is None:
+            config = self.config
             est = new_estimator(
                 sensor,
                 self.model,
-                self.config.mode,
-                random_walk_n2_per_sample=self.config.random_walk_n2_per_sample,
-                block=self.config.block,
+                config.mode,
+                random_walk_n2_per_sample=config.random_walk_n2_per_sample,
+                block=config.block,
+                lag_samples=config.lag_samples(self.model.period_s),
+                force_model=config.effective_force_model,
+                adapt=config.adapt,
             )
             status = self.node.board.sensor(sensor)
             force = est.design.C_force is not None
@@ -261,73 +355,52 @@ class LiveEstimator:
 
     # --- adc -------------------------------------------------------------------------------
     def on_sample(self, sample: zenoh.Sample) -> None:
-        """One adc sample: accepted, filtered, and its derived frames published at once."""
-        self.on_batch([sample])
-
-    def on_batch(self, samples: list[zenoh.Sample]) -> None:
-        """The adc samples that had arrived together (usually one): each accepted by its
-        sensor's intake, each sensor's consecutive frames filtered in one pass
-        (`estimate.batch`), and every derived frame published at once, stamped with its adc
-        frame's put, the receipt here and its own put (`bus.stamps`)."""
+        """One adc sample: accepted, filtered, and its derived frames published at once,
+        each put stamped with its adc frame's put, that frame's receipt here and its own put
+        (`bus.stamps`)."""
         received_ns = time.perf_counter_ns()
         received_wall_ns = time.time_ns()
-        taken: dict[str, list[tuple[Accepted, int]]] = {}
-        for sample in samples:
-            sensor = self._sensor_of(str(sample.key_expr))
-            if sensor is None:
-                self.rejected_keys += 1
-                continue
-            accepted = self.sensor(sensor).intake.accept(sample.payload.to_bytes())
-            if accepted is not None:
-                attachment = sample.attachment
-                source_ns = source_put_ns(None if attachment is None else attachment.to_bytes())
-                taken.setdefault(sensor, []).append((accepted, source_ns))
-        for sensor, frames in taken.items():
-            self._filter(self.sensors[sensor], frames, received_ns, received_wall_ns)
-        self.busy_secs += (time.perf_counter_ns() - received_ns) * 1e-9
-
-    def _filter(
-        self,
-        one: _Sensor,
-        frames: list[tuple[Accepted, int]],
-        received_ns: int,
-        received_wall_ns: int,
-    ) -> None:
-        est = one.estimator
-        source = {id(accepted): ns for accepted, ns in frames}
-        for run in batch.runs([accepted for accepted, _ in frames]):
-            steady = est.runner.converged  # latency figures leave out the start-up phase
-            first = run[0]
-            result = est.process(batch.merged(run))
+        sensor = self._sensor_of(str(sample.key_expr))
+        if sensor is None:
+            self.rejected_keys += 1
+            return
+        one = self.sensor(sensor)
+        accepted = one.intake.accept(sample.payload.to_bytes())
+        if accepted is not None:
+            attachment = sample.attachment
+            source_ns = source_put_ns(None if attachment is None else attachment.to_bytes())
+            one.times.append((accepted.frame.seq, source_ns, received_wall_ns))
+            est = one.estimator
+            steady = est.converged  # latency figures leave out the start-up phase
+            result = est.process(accepted)  # the frames now complete: none or more, with a lag
             if result.reset and est.frames > 1:
                 log.warning(
                     "%s: filter restarted at seq %d (%s before)",
-                    one.intake.sensor,
-                    first.frame.seq,
-                    first.continuity.link.value,
+                    sensor,
+                    accepted.frame.seq,
+                    accepted.continuity.link.value,
                 )
-            deflections = batch.split(result.deflection, run)
-            forces = batch.split(result.force, run) if result.force is not None else None
-            for index, accepted in enumerate(run):
-                estimates = Estimates(
-                    deflections[index],
-                    None if forces is None else forces[index],
-                    reset=result.reset and index == 0,
-                )
-                self.publish(
-                    one, estimates, source_ns=source[id(accepted)], received_ns=received_wall_ns
-                )
-                if steady:
-                    frame = accepted.frame
-                    self.latency_s.add((time.perf_counter_ns() - received_ns) * 1e-9)
-                    self.lag_s.add((time.time_ns() - frame.t0_ns - frame.duration_ns) * 1e-9)
-        if est.has_pending:
-            self.finish_commands(est)
+            for estimates in result.estimates:
+                self.publish(one, estimates)
+            if steady and result.estimates:
+                last = result.estimates[-1].deflection
+                self.latency_s.add((time.perf_counter_ns() - received_ns) * 1e-9)
+                self.lag_s.add((time.time_ns() - last.t0_ns - last.duration_ns) * 1e-9)
+            if est.has_pending:
+                self.finish_commands(est)
+        self.busy_secs += (time.perf_counter_ns() - received_ns) * 1e-9
 
-    def publish(
-        self, one: _Sensor, result: Estimates, *, source_ns: int = 0, received_ns: int = 0
-    ) -> None:
+    def flush(self) -> None:
+        """Publish what every estimator still holds (a lag's last frames) and stop their
+        adaptation workers: the stream ended here."""
+        for one in self.sensors.values():
+            for estimates in one.estimator.flush().estimates:
+                self.publish(one, estimates)
+            one.estimator.close()
+
+    def publish(self, one: _Sensor, result: Estimates) -> None:
         streams = one.status.streams
+        source_ns, received_ns = _times_of(one.times, result.deflection.seq)
         # Force first: it is what the instrument is for (lowest latency).
         if one.force is not None and result.force is not None:
             payload = encode_frame(result.force)
@@ -404,6 +477,16 @@ class LiveEstimator:
 _JSON = zenoh.Encoding.APPLICATION_JSON
 
 
+def _times_of(times: deque[tuple[int, int, int]], seq: int) -> tuple[int, int]:
+    """(acquire's put, our receipt) of adc frame `seq`, forgetting the frames before it;
+    (0, 0) if not known (the stamps then say so)."""
+    while times and times[0][0] < seq:
+        times.popleft()
+    if times and times[0][0] == seq:
+        return times[0][1], times[0][2]
+    return 0, 0
+
+
 def _pending(acc: Accumulator) -> ControlCall:
     assert isinstance(acc.token, ControlCall)
     return acc.token
@@ -427,8 +510,9 @@ def run_live(config: EstimateConfig) -> int:
             config.mode,
             live.model.name,
         )
-        for samples in inbox.batches(MAX_BATCH):
-            live.on_batch(samples)
+        for sample in inbox:
+            live.on_sample(sample)
+        live.flush()
         live.refresh_info()
     return 0
 
@@ -443,14 +527,19 @@ def run(config: EstimateConfig) -> int:
         model: Model | None = load_model(config.model_path) if config.model_path else None
         require_frames(config.input_path, streams=("adc",))
         with busy("estimate"):
-            reestimate(
+            summary = reestimate(
                 config.input_path,
                 config.output_path,
                 model=model,
                 mode=config.mode,
                 smoother=config.smoother,
                 random_walk_n2_per_sample=config.random_walk_n2_per_sample,
+                force_model=config.effective_force_model,
+                lag_ms=config.lag_ms,
+                adapt=config.adapt,
             )
+        if config.as_json:
+            print(json.dumps({"sensors": summary.sensors}, allow_nan=False))
         return 0
     return run_live(config)
 

@@ -1,22 +1,31 @@
 """The estimator's pure core: adc frames in, deflection and force frames out, per sensor.
 
-No Zenoh here: a sensor's adc frames go through its `intake` (`microforce.bus.intake`:
-decoded, checked, placed in the stream, counted; a frame it cannot filter is rejected there
-under its reason: ``malformed``, ``sensor``, ``time``, ``channels``, ``period``, ``clipped``,
-``non_finite``), then `SensorEstimator.process` runs the filter over each accepted frame and
-returns the derived frames, so it is tested with plain lists of frames. The live shell
-(estimate/cli.py) and the offline re-estimation (estimate/recording.py) both use it.
+No Zenoh here: a sensor's adc frames go through an intake (`SensorEstimator.intake(stats)`,
+a `bus.intake.Intake`: the one set of checks and the one continuity rule every consumer uses;
+a frame it cannot filter is rejected there under its reason), then `SensorEstimator.process`
+feeds each accepted frame's samples to the sensor's `Pipeline` (estimate/pipeline.py) and
+returns a `Batch`:
+the derived frames of every adc frame whose estimates are now complete (with a fixed lag of
+L samples, an adc frame's derived frames come out once the L samples after its last one have
+arrived: with frames of N samples, after ⌈L/N⌉ more frames), or the reason it was rejected.
+The live shell (estimate/cli.py) and the offline re-estimation (estimate/recording.py) both
+use it, so they agree exactly. `process_frame(frame)` does both steps with an intake of the
+estimator's own (tests, the offline re-estimation, the benches).
 
-Continuity (documented in docs/estimator.md): the filter state is carried from one frame to
-the next only when the intake says the new frame follows the last one. After a gap, a seq
-going back, a clock step or a rejected frame, the next accepted frame *resets* the filter:
-it restarts from the plant's equilibrium under that frame's first input, with the start-up
-prior P0 and the time-varying gains.
+Continuity (docs/estimator.md): by seq, with t0 jitter below half a frame tolerated
+(`bus.intake.Continuity`). A gap (frames lost, or rejected: ``channels``, ``clipped``,
+``period``, ``non_finite``, ``time``) of up to `pipeline.MAX_BRIDGE_S` is *bridged*: what is
+held is released with the look-ahead there is, then the state is predicted through the
+missing samples (the input held at its last value, its recent variance added to the process
+noise) and the filter carries on, time-varying from the covariance that left, so its σ
+shows the gap. A longer gap, a seq going back (the publisher restarted) or a clock step
+restarts the filter from the prior.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
@@ -24,14 +33,25 @@ import numpy as np
 import numpy.typing as npt
 
 from microforce.bus import keys
-from microforce.bus.frame import Frame
-from microforce.bus.intake import Accepted, Intake
+from microforce.bus.frame import FLAG_FORCE_STEP, Frame
+from microforce.bus.intake import Accepted, Continuity, Intake, Link
 from microforce.bus.model import Model
 from microforce.bus.status import StreamStats
-from microforce.estimate.kalman import Design, KalmanRunner, design
+from microforce.estimate.adapt import Adapter, AdaptSettings
+from microforce.estimate.design import Design, innovation_terms
+from microforce.estimate.pipeline import Pipeline, Released, Settings
 
 FloatArray = npt.NDArray[np.float64]
+PERIOD_TOL_NS = 0.5
 ADC_CHANNELS = ("v_in_v", "v_out_v")
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """Why a frame was not filtered: a reason key (counted in status) and a one-line detail."""
+
+    reason: str
+    detail: str
 
 
 @dataclass(frozen=True)
@@ -40,7 +60,16 @@ class Estimates:
 
     deflection: Frame
     force: Frame | None
+
+
+@dataclass(frozen=True)
+class Batch:
+    """What one accepted adc frame released: the derived frames now complete (oldest
+    first, possibly none with a lag), and how the frame followed the previous one."""
+
+    estimates: tuple[Estimates, ...]
     reset: bool  # the filter was (re)started at this frame
+    bridged_samples: int = 0  # a gap of this many samples was bridged just before it
 
 
 @dataclass
@@ -66,82 +95,247 @@ class Accumulator:
 
 
 @dataclass
+class _Queued:
+    frame: Frame
+    start: int  # the pipeline's index of its first sample
+
+
+@dataclass
 class SensorEstimator:
-    """The estimator of one sensor: its design, filter state, offsets and counters."""
+    """The estimator of one sensor: its intake, pipeline, pending frames, offset, commands."""
 
     sensor: str
-    design: Design
-    block: int = 50
-    resets: int = 0
+    model_in: Model
+    settings: Settings = field(default_factory=Settings)
+    adapt: AdaptSettings | None = None
+    adapt_in_line: bool = False  # offline: fits run where they are due (reproducible)
     frames: int = 0
-    runner: KalmanRunner = field(init=False)
+    pipeline: Pipeline = field(init=False)
+    own_intake: Intake = field(init=False)
     offset_n: float = field(init=False)
     _restart: bool = field(default=False, init=False)
+    _queue: deque[_Queued] = field(default_factory=deque, init=False)
+    _chunks: deque[tuple[int, FloatArray, FloatArray]] = field(default_factory=deque, init=False)
+    _buffer_start: int = field(default=0, init=False)
+    _step_onsets: list[int] = field(default_factory=list, init=False)
     _pending: list[Accumulator] = field(default_factory=list, init=False)
+    _last_u: FloatArray | None = field(default=None, init=False)
+    adapter: Adapter | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         keys.check_sensor(self.sensor)
-        self.runner = KalmanRunner(self.design, block=self.block)
-        self.offset_n = self.design.model.offset_n
+        self.pipeline = Pipeline(self.model_in, self.settings, label=self.sensor)
+        self.own_intake = self.intake(StreamStats("adc", "in", sensor=self.sensor))
+        self.offset_n = self.model_in.offset_n
+        if self.adapt is not None:
+            self.adapter = Adapter(self.adapt, rate_hz=self.model_in.rate_hz, label=self.sensor)
+
+    @property
+    def design(self) -> Design:
+        """The primary filter's design (its model, R, mode)."""
+        return self.pipeline.primary_design
 
     @property
     def mode(self) -> str:
         return self.design.mode
 
+    @property
+    def resets(self) -> int:
+        return self.pipeline.resets
+
+    @property
+    def converged(self) -> bool:
+        return self.pipeline.converged
+
     def model(self) -> Model:
-        """The model in use: the design's, with the current force offset and R."""
-        return self.design.model.with_values(offset_n=self.offset_n)
+        """The model in use: the pipeline's, with the current force offset and R."""
+        return self.pipeline.model.with_values(offset_n=self.offset_n)
 
     # --- the data path ---------------------------------------------------------------------
     def intake(self, stats: StreamStats) -> Intake:
-        """The intake of this sensor's adc stream: the frames this estimator can filter
-        (both channels, the model's period, not clipped, finite); every other is rejected
-        and counted under its reason (`microforce.bus.intake.REASONS`)."""
+        """An intake of this sensor's adc stream counting into `stats`: the frames this
+        estimator can filter (both channels, the model's period, not clipped, finite);
+        every other is rejected and counted under its reason (`bus.intake.REASONS`)."""
         return Intake(
             stats,
             sensor=self.sensor,
             require=ADC_CHANNELS,
-            period_ns=self.design.model.period_s * 1e9,
+            period_ns=self.model_in.period_s * 1e9,
+            period_tol_ns=PERIOD_TOL_NS,
             reject_clipped=True,
             require_finite=True,
         )
 
-    def reset(self) -> None:
-        """Restart the filter at the next frame (the `reset` command)."""
-        self._restart = True
-
-    def process(self, accepted: Accepted) -> Estimates:
-        """Filter one accepted adc frame. The state is carried over only from the frame
-        just before (`Continuity.follows`); after a gap, a clock step, a seq going back or
-        a reset, the filter restarts at this frame."""
-        frame = accepted.frame
-        reset = self._restart or not accepted.continuity.follows
-        if reset:
-            if self.runner.x_prior is not None:
-                self.resets += 1
-            self.runner.reset()
+    def process(self, accepted: Accepted) -> Batch:
+        """Filter one frame an intake accepted, as it follows the last one."""
+        continuity = accepted.continuity
+        if self._restart:
             self._restart = False
+            continuity = Continuity(Link.FIRST)
+        return self._filter(accepted.frame, continuity)
+
+    def process_frame(self, frame: Frame) -> Batch | Rejection:
+        """Check (with the estimator's own intake) and filter one adc frame; a rejected frame
+        is counted there and its samples are missing before the next."""
+        accepted = self.own_intake.accept_frame(frame)
+        if accepted is None:
+            reason, detail = self.own_intake.rejection or ("malformed", "rejected")
+            return Rejection(reason, detail)
+        return self.process(accepted)
+
+    def accept(self, payload: bytes | bytearray | memoryview) -> Batch | None:
+        """Decode, check and filter one adc payload with the estimator's own intake; None if
+        rejected (counted, logged)."""
+        accepted = self.own_intake.accept(payload)
+        return None if accepted is None else self.process(accepted)
+
+    def _filter(self, frame: Frame, continuity: Continuity) -> Batch:
+        p = self.pipeline
+        resets_before = p.resets
+        link = continuity.link
+        estimates: list[Estimates] = []
+        bridged = 0
+        if link is not Link.NEXT:
+            if link is Link.GAP and self._last_u is not None:
+                last = self._last_u
+                drained = p.bridge(
+                    continuity.missing_samples,
+                    u_hold=float(last[-1]),
+                    input_var_v2=float(np.var(last)) if last.size > 1 else 0.0,
+                )
+                if p.resets == resets_before:
+                    bridged = continuity.missing_samples
+            else:
+                drained = p.reset()
+            self._feed_commands(drained)
+            estimates += self._collect(drained)
+            # Everything held has been released; the next estimates start after the gap.
+            self._queue.clear()
+            self._chunks.clear()
+            self._buffer_start = p.out_index
+        reset = link not in (Link.NEXT, Link.GAP) or p.resets > resets_before
         self.frames += 1
         u = np.ascontiguousarray(frame.channels["v_in_v"], dtype=np.float64)
         z = self.design.measurement_m(frame.channels["v_out_v"])
-        out = self.runner.process(u, z)
+        self._queue.append(_Queued(frame, p.index))
+        released = p.push(u, z)
+        self._last_u = u
+        self._feed_commands(released)
+        estimates += self._collect(released)
+        if self.adapter is not None:
+            if link is not Link.NEXT:
+                self.adapter.clear()
+            swapped = self.adapter.feed_and_poll(self, frame, wait=self.adapt_in_line)
+            if swapped is not None:
+                estimates += swapped.estimates
+        return Batch(tuple(estimates), reset, bridged)
+
+    def close(self) -> None:
+        """Stop the adaptation worker, if any (the estimator is stopping)."""
+        if self.adapter is not None:
+            self.adapter.close()
+
+    def flush(self) -> Batch:
+        """Release every held estimate (the stream ended, or the process stops)."""
+        released = self.pipeline.drain()
+        self._feed_commands(released)
+        return Batch(self._collect(released), False)
+
+    def _collect(self, released: Released) -> tuple[Estimates, ...]:
+        """Keep released estimates; build the derived frames of every queued adc frame now
+        covered. The released pieces are kept as they came (no copy while a frame is made of
+        one piece, as without a lag)."""
+        if released.count:
+            end = self._buffer_start + sum(v.shape[0] for _s, v, _g in self._chunks)
+            if not self._chunks:
+                self._buffer_start = released.start
+            else:
+                assert released.start == end, (released.start, end)
+            self._chunks.append((released.start, released.values, released.sigmas))
+        self._step_onsets += released.steps
+        out: list[Estimates] = []
+        while self._queue:
+            head = self._queue[0]
+            n = head.frame.n_samples
+            if head.start < self._buffer_start:  # lost in a reset before it was released
+                self._queue.popleft()
+                continue
+            piece = self._take(head.start, n)
+            if piece is None:
+                break
+            self._queue.popleft()
+            out.append(self._estimates(head, *piece))
+        # Drop the pieces every remaining frame is past.
+        keep_from = self._queue[0].start if self._queue else None
+        while self._chunks:
+            start, values, _sig = self._chunks[0]
+            if keep_from is not None and start + values.shape[0] > keep_from:
+                break
+            self._chunks.popleft()
+            self._buffer_start = start + values.shape[0]
+        return tuple(out)
+
+    def _take(self, start: int, n: int) -> tuple[FloatArray, FloatArray] | None:
+        """The estimates of samples start .. start+n-1 from the kept pieces, or None if they
+        are not all in yet."""
+        values: list[FloatArray] = []
+        sigmas: list[FloatArray] = []
+        need = n
+        at = start
+        for c_start, c_values, c_sigmas in self._chunks:
+            c_end = c_start + c_values.shape[0]
+            if c_end <= at:
+                continue
+            lo = at - c_start
+            hi = min(c_values.shape[0], lo + need)
+            values.append(c_values[lo:hi])
+            sigmas.append(c_sigmas[lo:hi])
+            need -= hi - lo
+            at += hi - lo
+            if need == 0:
+                break
+        if need:
+            return None
+        if len(values) == 1:
+            return values[0], sigmas[0]
+        return np.concatenate(values), np.concatenate(sigmas)
+
+    def _estimates(self, queued: _Queued, values: FloatArray, sigmas: FloatArray) -> Estimates:
+        frame = queued.frame
         deflection = derived_frame(
-            frame, {"deflection_m": out.values[:, 0], "sigma_m": out.sigmas[:, 0]}
+            frame,
+            {
+                "deflection_m": np.ascontiguousarray(values[:, 0]),
+                "sigma_m": np.ascontiguousarray(sigmas[:, 0]),
+            },
         )
         force = None
-        if self.design.C_force is not None:
-            raw_force = out.values[:, 1]
-            for acc in self._pending:
-                if acc.command == "tare":
-                    acc.add(raw_force)
-            tared = raw_force - self.offset_n if self.offset_n else raw_force
-            force = derived_frame(frame, {"force_n": tared, "sigma_n": out.sigmas[:, 1]})
-        for acc in self._pending:
-            if acc.command == "characterize":
-                acc.add(np.asarray(out.innovation_m) ** 2)
-        return Estimates(deflection, force, reset)
+        if self.pipeline.q > 1:
+            raw = values[:, 1]
+            tared = raw - self.offset_n if self.offset_n else raw.copy()
+            end = queued.start + frame.n_samples
+            flags = 0
+            if self._step_onsets and min(self._step_onsets) < end:
+                flags = FLAG_FORCE_STEP
+                self._step_onsets = [s for s in self._step_onsets if s >= end]
+            force = derived_frame(
+                frame,
+                {"force_n": tared, "sigma_n": np.ascontiguousarray(sigmas[:, 1])},
+                flags=flags,
+            )
+        return Estimates(deflection, force)
 
     # --- commands --------------------------------------------------------------------------
+    def _feed_commands(self, released: Released) -> None:
+        if not self._pending:
+            return
+        innovations = self.pipeline.last_check_innovations
+        for acc in self._pending:
+            if acc.command == "tare" and self.pipeline.q > 1 and released.count:
+                acc.add(released.values[:, 1])
+            elif acc.command == "characterize" and innovations.size:
+                acc.add(innovations**2)
+
     def start(self, command: str, samples: int, token: object = None) -> Accumulator:
         """Begin a tare or characterize over the next `samples` samples."""
         acc = Accumulator(command, samples, token=token)
@@ -162,15 +356,16 @@ class SensorEstimator:
         if acc.command == "tare":
             self.offset_n = acc.total / acc.count
             return {"ok": True, "offset_n": self.offset_n, "samples": acc.count}
-        # characterize: E[ν²] = H P⁻ Hᵀ + R in steady state, so R = mean(ν²) - H P⁻ Hᵀ.
-        d = self.design
+        # characterize: E[ν²] = α R + β for the filter the innovations came from (see
+        # design.innovation_terms: unbiased in force mode too, the force held constant).
+        d = self.pipeline.check_design
         innovation_var = acc.total / acc.count
-        predicted = float((d.H @ d.P_prior @ d.H.T)[0, 0])
-        r_new = innovation_var - predicted
+        alpha, beta = innovation_terms(d)
+        r_new = (innovation_var - beta) / alpha
         if not (math.isfinite(r_new) and r_new > 0):
             return {"ok": False, "error": f"innovation variance {innovation_var:g} m² too small"}
-        previous = d.R
-        self.apply_design(d.with_measurement_var(r_new))
+        previous = self.pipeline.model.measurement_var_m2
+        self.apply_model(self.pipeline.model.with_values(measurement_var_m2=r_new))
         return {
             "ok": True,
             "measurement_noise_var_m2": r_new,
@@ -179,15 +374,16 @@ class SensorEstimator:
             "samples": acc.count,
         }
 
-    def apply_design(self, new: Design) -> None:
-        """Swap in another design of the same states without a reset: the state estimate is
-        kept and the new steady-state gain applies at once (`characterize`)."""
-        x_prior, converged = self.runner.x_prior, self.runner.k
-        self.design = new
-        self.runner = KalmanRunner(new, block=self.block)
-        if x_prior is not None:
-            self.runner.x_prior = x_prior
-            self.runner.k = max(converged, len(new.schedule.K))
+    def apply_model(self, model: Model) -> Batch:
+        """Swap in another model without a reset: each filter's state is carried over into
+        the new design's coordinates (`Pipeline.swap`)."""
+        released = self.pipeline.swap(model)
+        return Batch(self._collect(released), False)
+
+    def reset(self) -> None:
+        """The `reset` command: restart the filter at the next frame (the stream's counters
+        go on: a frame lost after this is still a gap)."""
+        self._restart = True
 
     def cancel_pending(self) -> list[Accumulator]:
         pending, self._pending = self._pending, []
@@ -195,23 +391,24 @@ class SensorEstimator:
 
     def info(self) -> dict[str, object]:
         d = self.design
+        p = self.pipeline
+        steady = d.steady_sigmas()
         return {
             "mode": d.mode,
-            "model": d.model.name,
-            "resets": self.resets,
-            "converged": self.runner.converged,
+            "model": p.model.name,
+            "converged": p.converged,
             "offset_n": self.offset_n,
             "measurement_noise_var_m2": d.R,
-            "random_walk_n2_per_sample": d.random_walk_n2_per_sample
-            if d.C_force is not None
-            else None,
-            "steady_sigma_m": float(d.steady_sigmas()[0]),
-            "steady_sigma_n": float(d.steady_sigmas()[1]) if d.C_force is not None else None,
+            "random_walk_n2_per_sample": d.force.q if d.force is not None else None,
+            "steady_sigma_m": float(steady[0]),
+            "steady_sigma_n": float(steady[1]) if d.C_force is not None else None,
             "startup_samples": len(d.schedule.K),
+            **p.info(),
+            **(self.adapter.info() if self.adapter is not None else {}),
         }
 
 
-def derived_frame(adc: Frame, channels: dict[str, FloatArray]) -> Frame:
+def derived_frame(adc: Frame, channels: dict[str, FloatArray], *, flags: int = 0) -> Frame:
     """A derived frame carrying the seq and times of the adc frame it comes from.
 
     Every field but the channels comes from `adc`, already validated, and the channels are
@@ -226,7 +423,7 @@ def derived_frame(adc: Frame, channels: dict[str, FloatArray]) -> Frame:
     put(frame, "t0_ns", adc.t0_ns)
     put(frame, "period_ns", adc.period_ns)
     put(frame, "channels", MappingProxyType(channels))
-    put(frame, "flags", 0)
+    put(frame, "flags", flags)
     put(frame, "n_samples", adc.n_samples)
     return frame
 
@@ -238,7 +435,16 @@ def new_estimator(
     *,
     random_walk_n2_per_sample: float | None = None,
     block: int = 50,
+    lag_samples: int = 0,
+    force_model: str | None = None,
+    adapt: AdaptSettings | None = None,
 ) -> SensorEstimator:
-    """A sensor's estimator for `model` in `mode` (the design is shared between sensors)."""
-    d = design(model, mode, random_walk_n2_per_sample=random_walk_n2_per_sample)
-    return SensorEstimator(sensor, d, block=block)
+    """A sensor's estimator for `model` in `mode` (designs are shared between sensors)."""
+    settings = Settings(
+        mode=mode,
+        force_model=force_model or Settings.force_model,
+        lag_samples=lag_samples,
+        random_walk_n2_per_sample=random_walk_n2_per_sample,
+        block=block,
+    )
+    return SensorEstimator(sensor, model, settings, adapt=adapt)

@@ -27,13 +27,13 @@ def adc_payloads(n_frames: int, frame_samples: int = 5) -> list[bytes]:
 
 def estimate(payloads: list[bytes], group: int) -> list[tuple[Frame, Frame]]:
     """Every payload through an intake, then filtered `group` frames per pass."""
-    est = new_estimator("s1", paper_model(), "force")
+    est = new_estimator("s1", paper_model(), "force", force_model="random-walk")
     intake = est.intake(StatusBoard("estimate").sensor("s1").stream("adc", "in"))
     out = []
     accepted = [a for a in (intake.accept(p) for p in payloads) if a is not None]
     for start in range(0, len(accepted), group):
         for run in batch.runs(accepted[start : start + group]):
-            result = est.process(batch.merged(run))
+            (result,) = est.process(batch.merged(run)).estimates
             assert result.force is not None
             out += list(zip(batch.split(result.deflection, run), batch.split(result.force, run),
                             strict=True))  # fmt: skip
@@ -59,7 +59,7 @@ def test_a_pass_over_frames_that_arrived_together_equals_frame_by_frame(group: i
 
 def test_a_gap_cuts_a_run_so_the_filter_restarts_where_it_would_have() -> None:
     payloads = adc_payloads(12)
-    est = new_estimator("s1", paper_model(), "force")
+    est = new_estimator("s1", paper_model(), "force", force_model="random-walk")
     intake = est.intake(StatusBoard("estimate").sensor("s1").stream("adc", "in"))
     kept = [intake.accept(p) for i, p in enumerate(payloads) if i not in (4, 5)]
     accepted = [a for a in kept if a is not None]
