@@ -56,6 +56,7 @@ from microforce.bus import keys
 from microforce.bus.cli import parser_for
 from microforce.bus.errors import ConfigError
 from microforce.bus.process import stop_child
+from microforce.estimate.pipeline import FORCE_MODELS
 
 SUBNET = "10.214.0"  # used only inside the namespaces this benchmark creates
 HOSTS = ("router", "daq", "compute", "ops")
@@ -217,6 +218,13 @@ def run(argv: list[str]) -> dict[str, Any]:
         "receiver linked as Zenoh peers (deploy/README.md)",
     )
     parser.add_argument(
+        "--force-model",
+        default=None,
+        choices=FORCE_MODELS,
+        help="the estimator's --force-model (default: its own default; random-walk is the "
+        "light one, docs/latency.md)",
+    )
+    parser.add_argument(
         "--baseline",
         choices=("during", "before"),
         default="during",
@@ -337,7 +345,10 @@ def run(argv: list[str]) -> dict[str, Any]:
             recv_net = ["--mode", "peer", "--connect", estimator_ep, *extra]
         else:
             est_net, acq_net, recv_net = connect, connect, connect
-        est = hosts.start("compute", [*mf, "estimate", "--sensor", "s1", *est_net], "estimate")
+        model_args = ["--force-model", args.force_model] if args.force_model else []
+        est = hosts.start(
+            "compute", [*mf, "estimate", "--sensor", "s1", *model_args, *est_net], "estimate"
+        )
         pipe_out = hosts.logs / "pipeline.txt"
         recv = hosts.start(
             "ops",
@@ -417,6 +428,7 @@ def run(argv: list[str]) -> dict[str, Any]:
     return {
         "where": "netns" if netns else "loopback",
         "topology": args.topology,
+        "force_model": args.force_model or "default",
         "baseline": args.baseline,
         "router": args.router,
         "rt_priority": args.rt_priority,

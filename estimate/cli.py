@@ -26,7 +26,7 @@ from microforce.bus.cli import parser_for
 from microforce.bus.control import ControlCall
 from microforce.bus.errors import ConfigError, MessageError
 from microforce.bus.frame import encode_frame
-from microforce.bus.intake import Intake
+from microforce.bus.intake import Accepted
 from microforce.bus.model import Model, load_model
 from microforce.bus.node import Node
 from microforce.bus.process import run_main
@@ -35,13 +35,16 @@ from microforce.bus.stamps import derived_stamps, source_put_ns
 from microforce.bus.status import SensorStatus
 from microforce.bus.window import Window
 from microforce.estimate.adapt import AdaptSettings
-from microforce.estimate.core import Accumulator, Estimates, SensorEstimator, new_estimator
+from microforce.estimate.core import Accumulator, Estimates, SensorEstimator
 from microforce.estimate.design import MODES
+from microforce.estimate.estimator import Estimator
 from microforce.estimate.pipeline import DEFAULT_FORCE_MODEL, FORCE_MODELS
 
 log = logging.getLogger("microforce")
 PROCESS = "estimate"
 MAX_COMMAND_SAMPLES = 100_000_000
+MAX_BATCH = 64
+"""The most adc samples taken from the inbox at once (only those already there)."""
 MAX_HELD = 10_000
 """The most adc frames whose times are kept for their derived frames' stamps (more than a
 lag of up to 1 s holds at 0.2 ms frames)."""
@@ -250,9 +253,9 @@ def _estimator_mode_synonym(argv: list[str] | None) -> list[str]:
 
 @dataclass
 class _Sensor:
-    """One sensor's share of the live estimator."""
+    """One sensor's share of the live estimator: its estimator (in `LiveEstimator.estimator`),
+    its publishers and its status."""
 
-    intake: Intake
     estimator: SensorEstimator
     deflection: zenoh.Publisher
     force: zenoh.Publisher | None
@@ -263,12 +266,23 @@ class _Sensor:
 
 
 class LiveEstimator:
-    """The live shell's state: per sensor, its intake, its estimator and its publishers."""
+    """The live shell: the in-process `Estimator` fed from Zenoh, its derived frames published,
+    per sensor its publishers and status."""
 
     def __init__(self, config: EstimateConfig, node: Node) -> None:
         self.config = config
         self.node = node
         self.model = load_model(config.model_path)
+        self.estimator = Estimator(
+            model=self.model,
+            mode=config.mode,
+            force_model=config.effective_force_model,
+            lag_ms=config.lag_ms,
+            random_walk_n2_per_sample=config.random_walk_n2_per_sample,
+            block=config.block,
+            adapt=config.adapt,
+            stats=lambda sensor: node.board.sensor(sensor).stream("adc", "in"),
+        )
         self.sensors: dict[str, _Sensor] = {}
         self.latency_s = Window()  # adc receipt -> force publication, steady state
         self.lag_s = Window()  # end of the adc frame's samples -> force publication
@@ -282,21 +296,10 @@ class LiveEstimator:
     def sensor(self, sensor: str) -> _Sensor:
         found = self.sensors.get(sensor)
         if found is None:
-            config = self.config
-            est = new_estimator(
-                sensor,
-                self.model,
-                config.mode,
-                random_walk_n2_per_sample=config.random_walk_n2_per_sample,
-                block=config.block,
-                lag_samples=config.lag_samples(self.model.period_s),
-                force_model=config.effective_force_model,
-                adapt=config.adapt,
-            )
+            est = self.estimator.sensor(sensor)
             status = self.node.board.sensor(sensor)
             force = est.design.C_force is not None
             found = _Sensor(
-                intake=est.intake(status.stream("adc", "in")),
                 estimator=est,
                 deflection=self.node.publisher(sensor, keys.DEFLECTION),
                 # One sensor: a control loop's, express; '*' (a fleet): throughput first.
@@ -354,38 +357,37 @@ class LiveEstimator:
             one.status.info.update(one.estimator.info())
 
     # --- adc -------------------------------------------------------------------------------
-    def on_sample(self, sample: zenoh.Sample) -> None:
-        """One adc sample: accepted, filtered, and its derived frames published at once,
-        each put stamped with its adc frame's put, that frame's receipt here and its own put
-        (`bus.stamps`)."""
+    def on_batch(self, samples: list[zenoh.Sample]) -> None:
+        """The adc samples that had arrived together (usually one): each taken in by its
+        sensor's intake, each sensor's consecutive frames filtered in one pass (`Estimator`),
+        and every derived frame published at once, its put stamped with its adc frame's put,
+        that frame's receipt here and its own put (`bus.stamps`)."""
         received_ns = time.perf_counter_ns()
         received_wall_ns = time.time_ns()
-        sensor = self._sensor_of(str(sample.key_expr))
-        if sensor is None:
-            self.rejected_keys += 1
-            return
-        one = self.sensor(sensor)
-        accepted = one.intake.accept(sample.payload.to_bytes())
-        if accepted is not None:
-            attachment = sample.attachment
-            source_ns = source_put_ns(None if attachment is None else attachment.to_bytes())
-            one.times.append((accepted.frame.seq, source_ns, received_wall_ns))
+        taken: dict[str, list[Accepted]] = {}
+        for sample in samples:
+            sensor = self._sensor_of(str(sample.key_expr))
+            if sensor is None:
+                self.rejected_keys += 1
+                continue
+            one = self.sensor(sensor)
+            accepted = self.estimator.accept(sample.payload.to_bytes(), sensor=sensor)
+            if accepted is not None:
+                attachment = sample.attachment
+                source_ns = source_put_ns(None if attachment is None else attachment.to_bytes())
+                one.times.append((accepted.frame.seq, source_ns, received_wall_ns))
+                taken.setdefault(sensor, []).append(accepted)
+        for sensor, frames in taken.items():
+            one = self.sensors[sensor]
             est = one.estimator
             steady = est.converged  # latency figures leave out the start-up phase
-            result = est.process(accepted)  # the frames now complete: none or more, with a lag
-            if result.reset and est.frames > 1:
-                log.warning(
-                    "%s: filter restarted at seq %d (%s before)",
-                    sensor,
-                    accepted.frame.seq,
-                    accepted.continuity.link.value,
-                )
-            for estimates in result.estimates:
+            released = self.estimator.filter(sensor, frames)  # none or more, with a lag
+            for estimates in released:
                 self.publish(one, estimates)
-            if steady and result.estimates:
-                last = result.estimates[-1].deflection
-                self.latency_s.add((time.perf_counter_ns() - received_ns) * 1e-9)
-                self.lag_s.add((time.time_ns() - last.t0_ns - last.duration_ns) * 1e-9)
+                if steady:
+                    last = estimates.deflection
+                    self.latency_s.add((time.perf_counter_ns() - received_ns) * 1e-9)
+                    self.lag_s.add((time.time_ns() - last.t0_ns - last.duration_ns) * 1e-9)
             if est.has_pending:
                 self.finish_commands(est)
         self.busy_secs += (time.perf_counter_ns() - received_ns) * 1e-9
@@ -393,10 +395,9 @@ class LiveEstimator:
     def flush(self) -> None:
         """Publish what every estimator still holds (a lag's last frames) and stop their
         adaptation workers: the stream ended here."""
-        for one in self.sensors.values():
-            for estimates in one.estimator.flush().estimates:
-                self.publish(one, estimates)
-            one.estimator.close()
+        for estimates in self.estimator.flush():
+            self.publish(self.sensors[estimates.deflection.sensor], estimates)
+        self.estimator.close()
 
     def publish(self, one: _Sensor, result: Estimates) -> None:
         streams = one.status.streams
@@ -510,8 +511,8 @@ def run_live(config: EstimateConfig) -> int:
             config.mode,
             live.model.name,
         )
-        for sample in inbox:
-            live.on_sample(sample)
+        for samples in inbox.batches(MAX_BATCH):  # what has arrived; usually one
+            live.on_batch(samples)
         live.flush()
         live.refresh_info()
     return 0

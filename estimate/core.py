@@ -168,11 +168,21 @@ class SensorEstimator:
 
     def process(self, accepted: Accepted) -> Batch:
         """Filter one frame an intake accepted, as it follows the last one."""
-        continuity = accepted.continuity
+        return self.process_run([accepted])
+
+    def process_run(self, run: list[Accepted]) -> Batch:
+        """Filter frames an intake accepted that arrived together, each following the one
+        before (`Continuity.follows`; the first as it follows the last one filtered), in one
+        pass of the pipeline: the same estimates as frame by frame, each adc frame's derived
+        frames its own, at one call's overhead instead of one per frame."""
+        if not run:
+            return Batch((), False)
+        assert all(one.continuity.follows for one in run[1:]), "a run of frames that follow"
+        continuity = run[0].continuity
         if self._restart:
             self._restart = False
             continuity = Continuity(Link.FIRST)
-        return self._filter(accepted.frame, continuity)
+        return self._filter([one.frame for one in run], continuity)
 
     def process_frame(self, frame: Frame) -> Batch | Rejection:
         """Check (with the estimator's own intake) and filter one adc frame; a rejected frame
@@ -189,7 +199,7 @@ class SensorEstimator:
         accepted = self.own_intake.accept(payload)
         return None if accepted is None else self.process(accepted)
 
-    def _filter(self, frame: Frame, continuity: Continuity) -> Batch:
+    def _filter(self, frames: list[Frame], continuity: Continuity) -> Batch:
         p = self.pipeline
         resets_before = p.resets
         link = continuity.link
@@ -214,20 +224,28 @@ class SensorEstimator:
             self._chunks.clear()
             self._buffer_start = p.out_index
         reset = link not in (Link.NEXT, Link.GAP) or p.resets > resets_before
-        self.frames += 1
-        u = np.ascontiguousarray(frame.channels["v_in_v"], dtype=np.float64)
-        z = self.design.measurement_m(frame.channels["v_out_v"])
-        self._queue.append(_Queued(frame, p.index))
+        self.frames += len(frames)
+        inputs = [np.ascontiguousarray(f.channels["v_in_v"], dtype=np.float64) for f in frames]
+        start = p.index
+        for frame in frames:
+            self._queue.append(_Queued(frame, start))
+            start += frame.n_samples
+        if len(frames) == 1:
+            u, z = inputs[0], self.design.measurement_m(frames[0].channels["v_out_v"])
+        else:
+            u = np.concatenate(inputs)
+            z = self.design.measurement_m(np.concatenate([f.channels["v_out_v"] for f in frames]))
         released = p.push(u, z)
-        self._last_u = u
+        self._last_u = inputs[-1]
         self._feed_commands(released)
         estimates += self._collect(released)
         if self.adapter is not None:
             if link is not Link.NEXT:
                 self.adapter.clear()
-            swapped = self.adapter.feed_and_poll(self, frame, wait=self.adapt_in_line)
-            if swapped is not None:
-                estimates += swapped.estimates
+            for frame in frames:
+                swapped = self.adapter.feed_and_poll(self, frame, wait=self.adapt_in_line)
+                if swapped is not None:
+                    estimates += swapped.estimates
         return Batch(tuple(estimates), reset, bridged)
 
     def close(self) -> None:

@@ -71,8 +71,7 @@ def test_the_docs_controller_gets_force_frames_straight_from_the_estimator_with_
 ) -> None:
     # docs/examples/force_controller.py, linked to the estimator `up --topology direct`
     # names, handles 200 frames on its main thread and splits each one's latency.
-    up = launcher.start("up", "--topology", "direct", "--no-viz", "--seed", "1",
-                        "--frame-ms", "1")  # fmt: skip
+    up = launcher.start("up", "--topology", "direct", "--no-viz", "--seed", "1")
     found = wait_until(
         lambda: re.search(r"linked on (tcp/127\.0\.0\.1:\d+)", up.stderr()), 60, "up's endpoint"
     )
