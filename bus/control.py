@@ -60,6 +60,13 @@ class ControlCall:
         log.error("control %s %s: %s", self.sensor, self.command, error)
         self._answer(ControlReply(self.process, self.sensor, self.command, False, error))
 
+    def decline(self) -> None:
+        """Not this process's to answer (another estimator shard owns the sensor): no reply,
+        the owner's is the one the caller gets."""
+        if not self.answered:
+            self.answered = True
+            self.query.drop()
+
     def _answer(self, reply: ControlReply) -> None:
         if self.answered:
             return

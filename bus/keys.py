@@ -12,6 +12,7 @@ No other module spells a key expression: they all call the functions here.
 | microforce/<s>/model                  | JSON (queryable)     |                            |
 | microforce/<s>/control/<process>      | queryable: commands  |                            |
 | microforce/_proc/<process>/<host>/<pid> | liveliness token   |                            |
+| microforce/_shard/estimate/<n>/<i>/<host>/<pid> | liveliness token: shard i of n |              |
 | a key of an inbox's subscription, `_wake` chunks | empty marked put | session-local, DROP   |
 | @/*/router                            | the routers' admin space (get) | background priority |
 | @/<zid>/peer                          | a linked peer's admin space (get) | background priority |
@@ -20,7 +21,8 @@ No other module spells a key expression: they all call the functions here.
 A publisher on the live path of one sensor (acquire's adc, the estimator's force for one
 sensor) is also express (`declare_stream_publisher(..., express=True)`): see there.
 
-Sensor ids starting with '_' are reserved: ``microforce/_proc`` holds the liveliness tokens,
+Sensor ids starting with '_' are reserved: ``microforce/_proc`` holds the liveliness tokens
+(``_shard`` the estimator shards'),
 ``_wake`` the inboxes' local wake-ups, ``_bench`` the benchmarks' probes.
 """
 
@@ -131,6 +133,30 @@ def liveliness_key(process: str, host: str, pid: int) -> str:
 
 
 LIVELINESS_ALL = f"{ROOT}/{PROCESS_SCOPE}/**"
+SHARD_SCOPE = "_shard"
+
+
+def shard_token(count: int, index: int, host: str, pid: int) -> str:
+    """The liveliness token an estimator holds as shard `index` of `count` (--shard I/N)."""
+    return f"{ROOT}/{SHARD_SCOPE}/estimate/{count}/{index}/{_token(host)}/{pid}"
+
+
+def shard_tokens(count: int) -> str:
+    """The liveliness tokens of every shard of `count` (what each shard watches)."""
+    return f"{ROOT}/{SHARD_SCOPE}/estimate/{count}/**"
+
+
+def shard_of_token(key: str) -> int | None:
+    """The shard index a `shard_token` key names, or None if it is not one."""
+    parts = key.split("/")
+    if len(parts) != 7 or parts[:3] != [ROOT, SHARD_SCOPE, "estimate"]:
+        return None
+    try:
+        return int(parts[4])
+    except ValueError:
+        return None
+
+
 ALL_KEYS = f"{ROOT}/**"
 
 

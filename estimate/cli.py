@@ -13,6 +13,7 @@ import contextlib
 import json
 import logging
 import math
+import os
 import sys
 import time
 from collections import deque
@@ -29,7 +30,7 @@ from microforce.bus.frame import encode_frame
 from microforce.bus.intake import Accepted
 from microforce.bus.model import Model, load_model
 from microforce.bus.node import Node
-from microforce.bus.process import run_main
+from microforce.bus.process import host_name, run_main
 from microforce.bus.session import ZenohOptions, add_zenoh_arguments, zenoh_options_from_args
 from microforce.bus.stamps import derived_stamps, source_put_ns
 from microforce.bus.status import SensorStatus
@@ -39,6 +40,7 @@ from microforce.estimate.core import Accumulator, Estimates, SensorEstimator
 from microforce.estimate.design import MODES
 from microforce.estimate.estimator import Estimator
 from microforce.estimate.pipeline import DEFAULT_FORCE_MODEL, FORCE_MODELS
+from microforce.estimate.shard import Shard, parse_shard
 
 log = logging.getLogger("microforce")
 PROCESS = "estimate"
@@ -67,6 +69,7 @@ class EstimateConfig:
     force_model: str | None = None  # None: the default (DEFAULT_FORCE_MODEL) in force mode
     adapt: AdaptSettings | None = None
     as_json: bool = False
+    shard: tuple[int, int] | None = None  # (I, N): --shard I/N
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
     status_interval_secs: float = 1.0
 
@@ -108,6 +111,8 @@ class EstimateConfig:
                 raise ConfigError("--smoother and --adapt do not go together")
         if self.as_json and self.input_path is None:
             raise ConfigError("--json is offline only: it needs --input and --output")
+        if self.shard is not None and (self.sensor != "*" or self.input_path is not None):
+            raise ConfigError("--shard splits a fleet live: it needs --sensor '*' (and no --input)")
 
     @property
     def offline(self) -> bool:
@@ -210,6 +215,14 @@ def parse_args(argv: list[str] | None) -> EstimateConfig:
         action="store_true",
         help="offline: print one JSON object (per sensor: model_check, force_steps, ...)",
     )
+    parser.add_argument(
+        "--shard",
+        default=None,
+        metavar="I/N",
+        help="with --sensor '*': take only this shard's share of the sensors seen (of N "
+        "estimators, each started with its own I): no per-sensor configuration; the share of "
+        "a shard that goes away moves to the others (docs/estimator.md)",
+    )
     add_zenoh_arguments(parser)
     args = parser.parse_args(_estimator_mode_synonym(argv))
     if args.model is not None:
@@ -227,6 +240,7 @@ def parse_args(argv: list[str] | None) -> EstimateConfig:
         force_model=args.force_model,
         adapt=AdaptSettings(args.adapt_window, args.adapt_every) if args.adapt else None,
         as_json=args.json,
+        shard=parse_shard(args.shard) if args.shard is not None else None,
         zenoh=zenoh_options_from_args(args),
     )
 
@@ -284,6 +298,12 @@ class LiveEstimator:
             stats=lambda sensor: node.board.sensor(sensor).stream("adc", "in"),
         )
         self.sensors: dict[str, _Sensor] = {}
+        self._publishers: dict[str, tuple[zenoh.Publisher, zenoh.Publisher | None]] = {}
+        self.shard = Shard(*config.shard) if config.shard is not None else None
+        self.other_shards_frames = 0  # adc frames of sensors another shard owns
+        self._shard_tokens: dict[str, int] = {}  # live shard tokens: key -> index
+        self.own_token = ""  # this shard's token key (run_live declares it)
+        self.held: list[object] = []  # its token and the subscriber to the others'
         self.latency_s = Window()  # adc receipt -> force publication, steady state
         self.lag_s = Window()  # end of the adc frame's samples -> force publication
         self.rejected_keys = 0
@@ -299,15 +319,19 @@ class LiveEstimator:
             est = self.estimator.sensor(sensor)
             status = self.node.board.sensor(sensor)
             force = est.design.C_force is not None
-            found = _Sensor(
-                estimator=est,
-                deflection=self.node.publisher(sensor, keys.DEFLECTION),
-                # One sensor: a control loop's, express; '*' (a fleet): throughput first.
-                force=(
+            publishers = self._publishers.get(sensor)
+            if publishers is None:  # declared once, kept if the sensor moves to another shard
+                publishers = self._publishers[sensor] = (
+                    self.node.publisher(sensor, keys.DEFLECTION),
+                    # One sensor: a control loop's, express; '*' (a fleet): throughput first.
                     self.node.publisher(sensor, keys.FORCE, express=self.config.sensor != "*")
                     if force
-                    else None
-                ),
+                    else None,
+                )
+            found = _Sensor(
+                estimator=est,
+                deflection=publishers[0],
+                force=publishers[1],
                 status=status,
             )
             status.stream("deflection", "out")
@@ -353,6 +377,12 @@ class LiveEstimator:
             lag_p50_ms=lag["p50"],
             lag_p99_ms=lag["p99"],
         )
+        if self.shard is not None:
+            board.info.update(
+                shard=self.shard.label,
+                live_shards=sorted(self.shard.live),
+                other_shards_frames=self.other_shards_frames,
+            )
         for one in list(self.sensors.values()):
             one.status.info.update(one.estimator.info())
 
@@ -369,6 +399,9 @@ class LiveEstimator:
             sensor = self._sensor_of(str(sample.key_expr))
             if sensor is None:
                 self.rejected_keys += 1
+                continue
+            if self.shard is not None and not self.shard.owns(sensor):
+                self.other_shards_frames += 1
                 continue
             one = self.sensor(sensor)
             accepted = self.estimator.accept(sample.payload.to_bytes(), sensor=sensor)
@@ -391,6 +424,50 @@ class LiveEstimator:
             if est.has_pending:
                 self.finish_commands(est)
         self.busy_secs += (time.perf_counter_ns() - received_ns) * 1e-9
+
+    # --- shards ----------------------------------------------------------------------------
+    def on_shard_token(self, key: str, alive: bool) -> None:
+        """A shard's liveliness token appeared or went (main thread): the live shards change,
+        and with them the sensors this one owns."""
+        assert self.shard is not None
+        index = keys.shard_of_token(key)
+        if index is None:
+            return
+        if alive:
+            if (
+                index == self.shard.index
+                and key != self.own_token
+                and key not in (self._shard_tokens)
+            ):
+                log.error("another estimator claims shard %s too (%s)", self.shard.label, key)
+            self._shard_tokens[key] = index
+        else:
+            self._shard_tokens.pop(key, None)
+        before = set(self.shard.live)
+        gained, lost = self.shard.set_live(self._shard_tokens.values())
+        for sensor in lost:
+            self.forget(sensor)
+        if self.shard.live != before:
+            log.info(
+                "shard %s: live shards %s; took %d sensor(s), gave up %d",
+                self.shard.label,
+                sorted(self.shard.live),
+                len(gained),
+                len(lost),
+            )
+
+    def forget(self, sensor: str) -> None:
+        """Another shard owns `sensor` now: publish what its lag holds, then drop its state
+        and its status (it starts afresh if it comes back)."""
+        one = self.sensors.pop(sensor, None)
+        if one is None:
+            return
+        for estimates in one.estimator.flush().estimates:
+            self.publish(one, estimates)
+        for acc in one.estimator.cancel_pending():
+            _pending(acc).refuse("the sensor moved to another estimator shard")
+        self.estimator.forget(sensor)
+        self.node.board.forget(sensor)
 
     def flush(self) -> None:
         """Publish what every estimator still holds (a lag's last frames) and stop their
@@ -427,6 +504,8 @@ class LiveEstimator:
                 names.add(keys.check_sensor(keys.parse_key(str(query.key_expr)).sensor))
             for name in sorted(names):
                 key = keys.model_key(name)
+                if self.shard is not None and not self.shard.owns(name):
+                    continue  # its shard answers
                 if wanted.intersects(zenoh.KeyExpr(key)):
                     one = self.sensors.get(name)
                     model = one.estimator.model() if one is not None else self.model
@@ -436,6 +515,9 @@ class LiveEstimator:
 
     def on_control(self, call: ControlCall) -> None:
         """tare, characterize (over the next ``samples`` samples) and reset."""
+        if self.shard is not None and not self.shard.owns(call.sensor):
+            call.decline()  # its shard answers
+            return
         one = self.sensor(call.sensor)
         est = one.estimator
         name = call.command
@@ -500,6 +582,8 @@ def run_live(config: EstimateConfig) -> int:
         for sensor in sensors:
             live.sensor(sensor)  # publishers and status from the start (up waits for it)
         inbox = node.inbox(keys.stream_key(config.sensor, keys.ADC), depth=256)
+        if live.shard is not None:
+            _join_shards(node, live)
         node.serve(keys.model_key(config.sensor), live.on_model_query)
         node.serve_control(config.sensor, live.on_control)
         node.every(0.5, live.refresh_info)
@@ -516,6 +600,33 @@ def run_live(config: EstimateConfig) -> int:
         live.flush()
         live.refresh_info()
     return 0
+
+
+def _join_shards(node: Node, live: LiveEstimator) -> None:
+    """Hold this shard's liveliness token and follow the others' (their changes are handled
+    on the main thread): the tokens are the whole protocol."""
+    assert live.shard is not None
+    shard = live.shard
+    token = keys.shard_token(shard.count, shard.index, host_name(), os.getpid())
+    live.own_token = token
+    # Kept referenced: a token object that goes is undeclared (held until the session closes).
+    live.held.append(node.session.liveliness().declare_token(token))
+
+    def changed(sample: zenoh.Sample) -> None:
+        alive = sample.kind == zenoh.SampleKind.PUT
+        if not alive and not list(node.session.info.routers_zid()):
+            # Every token goes when our router does: that is not the shards going away, and
+            # the shares stay as they were (the data stops meanwhile anyway).
+            return
+        key = str(sample.key_expr)
+        node.post(lambda: live.on_shard_token(key, alive))
+
+    live.held.append(
+        node.session.liveliness().declare_subscriber(
+            keys.shard_tokens(shard.count), zenoh.handlers.Callback(changed), history=True
+        )
+    )
+    log.info("shard %s: taking its share of every sensor seen", shard.label)
 
 
 def run(config: EstimateConfig) -> int:
