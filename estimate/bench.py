@@ -18,8 +18,15 @@ Figures (units in the names; baselines measured in the same run, these machines 
   150, 200, 300, stopping at the first failure.
 - ``latency_p50_ms`` / ``latency_p99_ms``: adc frame receipt to force frame publication,
   inside the estimator, with one sensor and at the largest sustained N.
+- ``sensors_sustained_2_shards``: the same with two estimator processes on this host,
+  ``--shard 0/2`` and ``1/2`` (each the owner's status must show its sensors' last seq), from
+  the one-process figure up; ``shards_ratio`` = that over ``sensors_sustained`` (goal 1.8).
+- ``shard_failover_s``: two shards estimating ``FAILOVER_SENSORS`` sensors, one killed
+  (SIGKILL): how long after the kill the last of its sensors' force frames flowed again,
+  from the other shard (goal 3 s), timed from force frames received here.
 
-Options: ``--quick`` (a shorter run), ``--seconds S`` per trial, ``--max-sensors N``.
+Options: ``--quick`` (a shorter run), ``--seconds S`` per trial, ``--max-sensors N``,
+``--no-shards`` (skip the shard trials).
 """
 
 from __future__ import annotations
@@ -39,6 +46,8 @@ from microforce.bus.cli import parser_for
 from microforce.bus.process import stop_child
 
 FRAME = 250
+FAILOVER_SENSORS = 20
+STEPS = (25, 50, 75, 100, 150, 200, 300)
 LAG_LIMIT_MS = 100.0
 DRAIN_LIMIT_S = 2.0  # one status period (1 s) for the last seq to show, plus 1 s of backlog
 TRIAL_FORCE_MODEL = "random-walk"
@@ -167,7 +176,7 @@ def publish_main(argv: list[str]) -> int:
     parser.add_argument("--seconds", type=float, required=True)
     args = parser.parse_args(argv)
     from microforce.bus import keys
-    from microforce.bus.frame import Frame, encode_frame
+    from microforce.bus.frame import encode_frame, trusted_frame
     from microforce.bus.session import ZenohOptions, flush, open_session
 
     pool = _frames(1.0)  # one second of frames, re-labelled per sensor and cycled
@@ -197,12 +206,14 @@ def publish_main(argv: list[str]) -> int:
             base = pool[seq % len(pool)]
             t0 = start_ns + seq * FRAME * 40_000
             for sensor, pub in zip(sensors, pubs, strict=True):
-                frame = Frame(
+                # It stands for N front ends: as cheap per frame as theirs (`trusted_frame`).
+                frame = trusted_frame(
                     sensor=sensor,
                     seq=seq,
                     t0_ns=t0,
                     period_ns=40_000,
-                    channels=base.channels,
+                    channels=dict(base.channels),
+                    n_samples=FRAME,
                 )
                 pub.put(encode_frame(frame))
         flush(session)
@@ -210,23 +221,34 @@ def publish_main(argv: list[str]) -> int:
     return 0
 
 
-def trial(endpoint: str, sensors: int, seconds: float) -> dict[str, Any]:
-    """Run one estimator and one N-sensor publisher for `seconds`; did it keep up?"""
+def _estimators(endpoint: str, shards: int) -> list[subprocess.Popen[bytes]]:
+    """`shards` estimator processes for every sensor (--shard i/N when more than one)."""
+    procs = []
+    for i in range(shards):
+        shard = ["--shard", f"{i}/{shards}"] if shards > 1 else []
+        procs.append(
+            subprocess.Popen(
+                [*ESTIMATE, "--sensor", "*", "--connect", endpoint, *shard],
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+        )
+    return procs
+
+
+def trial(endpoint: str, sensors: int, seconds: float, *, shards: int = 1) -> dict[str, Any]:
+    """Run `shards` estimators and one N-sensor publisher for `seconds`; did they keep up?"""
     from microforce.bus import keys
     from microforce.bus.session import ZenohOptions, open_session
     from microforce.bus.watch import StatusWatch
 
     python = sys.executable
-    est = subprocess.Popen(
-        [*ESTIMATE, "--sensor", "*", "--connect", endpoint],
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-    )
+    ests = _estimators(endpoint, shards)
     try:
         with open_session(ZenohOptions(mode="client", connect=(endpoint,))) as session:
             watch = StatusWatch(session, keys.status_key("*", "estimate"))
-            time.sleep(1.5)  # the estimator imports and subscribes (the publisher also waits)
+            time.sleep(1.5 + shards)  # they import, subscribe and (shards) find each other
             pub = subprocess.run(
                 [
                     python,
@@ -258,11 +280,15 @@ def trial(endpoint: str, sensors: int, seconds: float) -> dict[str, Any]:
             drain_s = round(5.0 - (deadline - time.monotonic()), 2)
             time.sleep(1.1)  # one more status period: the percentiles of the whole run
             latest = watch.latest("estimate")
+            # The worst shard's median lag (each shard's own status says its own).
+            lags = [s.info.get("lag_p50_ms") for s in watch.all() if s.process == "estimate"]
             watch.close()
     finally:
-        stop_child(est)
+        for est in ests:
+            stop_child(est)
     info = dict(latest.info) if latest is not None else {}
-    lag_p50 = info.get("lag_p50_ms")
+    known = [lag for lag in lags if lag is not None]
+    lag_p50 = max(known) if known else None
     # Kept up: every frame handled within the drain (no backlog left) and the typical data
     # lag bounded. The lag is measured against each frame's sensor-clock time, so a
     # publisher held back by BLOCK (or starved of CPU) shows in it too.
@@ -271,6 +297,7 @@ def trial(endpoint: str, sensors: int, seconds: float) -> dict[str, Any]:
     )
     return {
         "sensors": sensors,
+        "shards": shards,
         "kept_up": kept_up,
         "all_frames_handled": done,
         "drain_s": drain_s,
@@ -282,7 +309,88 @@ def trial(endpoint: str, sensors: int, seconds: float) -> dict[str, Any]:
     }
 
 
-def through_zenoh(seconds: float, max_sensors: int) -> dict[str, Any]:
+def _sustained(
+    endpoint: str, seconds: float, max_sensors: int, *, shards: int, start_at: int = 0
+) -> tuple[int, dict[str, Any] | None, list[dict[str, Any]]]:
+    """The largest step of `STEPS` (from `start_at`) that `shards` estimators keep up with."""
+    trials: list[dict[str, Any]] = []
+    best, best_trial = 0, None
+    for n in STEPS:
+        if n > max_sensors:
+            break
+        if n < start_at:
+            continue
+        result = trial(endpoint, n, seconds, shards=shards)
+        trials.append(result)
+        if not result["kept_up"]:
+            break
+        best, best_trial = n, result
+    return best, best_trial, trials
+
+
+def failover(endpoint: str) -> dict[str, Any]:
+    """Two shards, FAILOVER_SENSORS sensors; one shard killed: how long until each of its
+    sensors' force frames flowed again (from the other), timed from their receipt here."""
+    import threading
+
+    import zenoh
+
+    from microforce.bus import keys
+    from microforce.bus.session import ZenohOptions, open_session
+    from microforce.estimate.shard import owner
+
+    sensors = [f"b{i:03d}" for i in range(FAILOVER_SENSORS)]
+    moved = [s for s in sensors if owner(s, {0, 1}) == 1]
+    received: dict[str, list[float]] = {s: [] for s in sensors}
+    lock = threading.Lock()
+
+    def on_force(sample: zenoh.Sample) -> None:
+        sensor = str(sample.key_expr).split("/")[1]
+        with lock:
+            if sensor in received:
+                received[sensor].append(time.monotonic())
+
+    ests = _estimators(endpoint, 2)
+    publisher = None
+    try:
+        with open_session(ZenohOptions(mode="client", connect=(endpoint,))) as session:
+            sub = session.declare_subscriber(
+                keys.stream_key("*", keys.FORCE), zenoh.handlers.Callback(on_force)
+            )
+            time.sleep(3.0)  # they import, subscribe and find each other
+            publisher = subprocess.Popen(
+                [sys.executable, "-m", "microforce.estimate.bench", "publish", "--connect",
+                 endpoint, "--sensors", str(len(sensors)), "--seconds", "14"],
+                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            )  # fmt: skip
+            time.sleep(6.0)
+            ests[1].send_signal(signal.SIGKILL)
+            killed = time.monotonic()
+            time.sleep(6.0)
+            sub.undeclare()
+    finally:
+        if publisher is not None:
+            stop_child(publisher)
+        for est in ests:
+            stop_child(est)
+    after: list[float] = []
+    with lock:
+        for sensor in moved:
+            times = [t for t in received[sensor] if t > killed]
+            # The frames still in flight from the dead shard arrive within milliseconds;
+            # the outage ends at the first frame after the longest silence.
+            gaps = [(b - a, b) for a, b in zip([killed, *times], times, strict=False)]
+            after.append(max(gaps)[1] - killed if gaps else float("inf"))
+    worst = max(after) if after else None
+    return {
+        "shard_failover_s": None if worst is None or worst == float("inf") else round(worst, 3),
+        "shard_failover_goal_s": 3.0,
+        "shard_failover_sensors_moved": len(moved),
+        "shard_failover_sensors": len(sensors),
+    }
+
+
+def through_zenoh(seconds: float, max_sensors: int, *, shard_trials: bool) -> dict[str, Any]:
     import socket
 
     with socket.socket() as sock:
@@ -295,28 +403,34 @@ def through_zenoh(seconds: float, max_sensors: int) -> dict[str, Any]:
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
-    trials: list[dict[str, Any]] = []
+    shards: dict[str, Any] = {}
     try:
         time.sleep(1.0)
         single = trial(endpoint, 1, seconds)
-        trials.append(single)
-        best = 1 if single["kept_up"] else 0
-        best_trial = single
-        for n in (25, 50, 75, 100, 150, 200, 300):
-            if n > max_sensors:
-                break
-            result = trial(endpoint, n, seconds)
-            trials.append(result)
-            if not result["kept_up"]:
-                break
-            best, best_trial = n, result
+        trials = [single]
+        best, best_trial, more = _sustained(endpoint, seconds, max_sensors, shards=1)
+        trials += more
+        if best == 0 and single["kept_up"]:
+            best, best_trial = 1, single
+        if shard_trials:
+            best2, _trial2, more2 = _sustained(
+                endpoint, seconds, max_sensors, shards=2, start_at=best
+            )
+            trials += more2
+            shards = {
+                "sensors_sustained_2_shards": best2,
+                "shards_ratio": round(best2 / best, 2) if best else None,
+                "shards_ratio_goal": 1.8,
+                **failover(endpoint),
+            }
     finally:
         os.kill(router.pid, signal.SIGTERM)
         router.wait(timeout=10)
+    best_trial = best_trial or single
     return {
         "sensors_sustained": best,
         "sensors_sustained_with": f"--force-model {TRIAL_FORCE_MODEL} --lag-ms 2",
-        "sensors_goal": 50,
+        "sensors_goal": 150,
         "lag_p50_limit_ms": LAG_LIMIT_MS,
         "drain_limit_s": DRAIN_LIMIT_S,
         "trial_seconds": seconds,
@@ -324,6 +438,7 @@ def through_zenoh(seconds: float, max_sensors: int) -> dict[str, Any]:
         "latency_p99_ms": single["latency_p99_ms"],
         "latency_at_max_p50_ms": best_trial["latency_p50_ms"],
         "latency_at_max_p99_ms": best_trial["latency_p99_ms"],
+        **shards,
         "trials": trials,
     }
 
@@ -334,12 +449,13 @@ def run(argv: list[str]) -> dict[str, Any]:
     parser.add_argument("--seconds", type=float, default=None, help="seconds per Zenoh trial")
     parser.add_argument("--max-sensors", type=int, default=300)
     parser.add_argument("--in-process-only", action="store_true", help="skip the Zenoh trials")
+    parser.add_argument("--no-shards", action="store_true", help="skip the shard trials")
     args = parser.parse_args(argv)
     seconds = args.seconds or (2.0 if args.quick else 4.0)
     result: dict[str, Any] = {"load_average_1min": round(os.getloadavg()[0], 2)}
     result |= frame_path(4.0 if args.quick else 10.0, 10_000 if args.quick else 25_000)
     if not args.in_process_only:
-        result.update(through_zenoh(seconds, args.max_sensors))
+        result.update(through_zenoh(seconds, args.max_sensors, shard_trials=not args.no_shards))
     result["load_average_1min_end"] = round(os.getloadavg()[0], 2)
     return result
 
