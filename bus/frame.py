@@ -256,6 +256,54 @@ def decode_header(payload: bytes | bytearray | memoryview) -> FrameHeader:
     return FrameHeader(sensor, seq, t0_ns, period_ns, n_samples, flags, tuple(names), header_len)
 
 
+_VARYING = struct.Struct("<HQq")  # flags, seq, t0_ns: the header bytes 6..24
+
+
+class HeaderDecoder:
+    """`decode_header` for one stream, fast on a stream whose frames keep their shape.
+
+    Consecutive frames of a stream differ only in flags, seq and t0 (bytes 6..24): when a
+    payload has the last valid one's length and the same bytes elsewhere in its header, those
+    three are all that is read (no names re-checked), so a consumer that needs no samples
+    (the recorder) pays ~1 µs a frame instead of ~10. Anything else goes through
+    `decode_header` and becomes the new reference. Raises `FrameError` exactly as it does.
+    """
+
+    __slots__ = ("_head", "_last", "_size", "_tail")
+
+    def __init__(self) -> None:
+        self._last: FrameHeader | None = None
+        self._size = -1
+        self._head = b""
+        self._tail = b""
+
+    def decode(self, payload: bytes) -> FrameHeader:
+        last = self._last
+        if (
+            last is not None
+            and len(payload) == self._size
+            and payload[24 : last.header_len] == self._tail
+            and payload[:6] == self._head
+        ):
+            flags, seq, t0_ns = _VARYING.unpack_from(payload, 6)
+            return FrameHeader(
+                last.sensor,
+                seq,
+                t0_ns,
+                last.period_ns,
+                last.n_samples,
+                flags,
+                last.channel_names,
+                last.header_len,
+            )
+        header = decode_header(payload)
+        self._last = header
+        self._size = len(payload)
+        self._head = bytes(payload[:6])
+        self._tail = bytes(payload[24 : header.header_len])
+        return header
+
+
 def decode_frame(payload: bytes | bytearray | memoryview) -> Frame:
     """Parse a ``microforce.frame.v1`` payload.
 

@@ -22,13 +22,16 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import Enum
+from typing import Protocol
 
 import numpy as np
+import numpy.typing as npt
 
 from microforce.bus.errors import FrameError
-from microforce.bus.frame import FLAG_CLIPPED, Frame, decode_frame
+from microforce.bus.frame import FLAG_CLIPPED, Frame, FrameHeader, HeaderDecoder, decode_frame
 from microforce.bus.status import StreamStats
 
 log = logging.getLogger("microforce")
@@ -45,6 +48,19 @@ REASONS: dict[str, str] = {
 """Every reason a frame can be rejected for, as counted in status (``rejected_reasons``)."""
 
 INT64_MAX = (1 << 63) - 1
+
+
+class Timed(Protocol):
+    """What the continuity rule reads of a frame (a `Frame` or a `FrameHeader`)."""
+
+    @property
+    def seq(self) -> int: ...
+    @property
+    def t0_ns(self) -> int: ...
+    @property
+    def period_ns(self) -> int: ...
+    @property
+    def n_samples(self) -> int: ...
 
 
 class Link(Enum):
@@ -108,7 +124,7 @@ class ContinuityTracker:
         self._last_seq = None
         self._skipped_samples = 0
 
-    def skip(self, frame: Frame) -> None:
+    def skip(self, frame: Timed) -> None:
         """A rejected frame: its samples (and any lost before it) are missing."""
         last = self._last_seq
         if last is None or frame.seq <= last:
@@ -117,7 +133,7 @@ class ContinuityTracker:
         self._skipped_samples += (frame.seq - last - 1) * self._frame_samples + frame.n_samples
         self._last_seq = frame.seq
 
-    def place(self, frame: Frame) -> Continuity:
+    def place(self, frame: Timed) -> Continuity:
         """How `frame` follows the last accepted one; it becomes the last one."""
         last = self._last_seq
         if last is None:
@@ -171,6 +187,9 @@ class Intake:
         self.reject_clipped = reject_clipped
         self.require_finite = require_finite
         self.tracker = ContinuityTracker()
+        self._headers = HeaderDecoder()
+        # Whether `problem` has more to check of a header than its time range.
+        self._checks_more = bool(require) or period_ns is not None or reject_clipped
 
     def accept(self, payload: bytes | bytearray | memoryview) -> Accepted | None:
         """Decode and accept one payload; None if it was rejected (counted and logged)."""
@@ -202,11 +221,47 @@ class Intake:
             self.stats.clock_step(frame.seq, continuity.t0_error_ns)
         return Accepted(frame, continuity)
 
-    def problem(self, frame: Frame) -> tuple[str, str] | None:
-        """(reason, detail) of the first check `frame` fails, or None if it passes them all."""
+    def accept_header(self, payload: bytes) -> tuple[FrameHeader, Continuity] | None:
+        """`accept` for a consumer that needs no samples (the recorder stores the payload
+        unchanged): the header alone is decoded and checked, the same way, with the same
+        counting. Not for an intake that must check the samples (`require_finite`)."""
+        assert not self.require_finite, "the samples' check needs accept()"
+        try:
+            header = self._headers.decode(payload)
+        except FrameError as error:
+            self.stats.reject("malformed", str(error))
+            return None
+        if header.sensor != self.sensor:
+            self.stats.reject(
+                "sensor",
+                f"seq {header.seq}: a frame of sensor {header.sensor!r} on {self.sensor}'s key",
+            )
+            return None
+        t0_ns = header.t0_ns
+        if (
+            t0_ns < 0
+            or t0_ns + header.n_samples * header.period_ns > INT64_MAX
+            or self._checks_more
+        ) and (problem := self.problem(header)) is not None:
+            reason, detail = problem
+            self.stats.reject(reason, f"seq {header.seq}: {detail}")
+            self.stats.skip(header.seq)
+            self.tracker.skip(header)
+            return None
+        self.stats.observe(header.seq, header.n_samples)
+        continuity = self.tracker.place(header)
+        if continuity.link is Link.CLOCK:
+            self.stats.clock_step(header.seq, continuity.t0_error_ns)
+        return header, continuity
+
+    def problem(self, frame: Frame | FrameHeader) -> tuple[str, str] | None:
+        """(reason, detail) of the first check `frame` fails, or None if it passes them all
+        (a header passes the samples' check: only a `Frame` has samples)."""
         if frame.t0_ns < 0 or frame.t0_ns + frame.duration_ns > INT64_MAX:
             return "time", f"t0_ns {frame.t0_ns} + {frame.duration_ns} ns is outside 0..2^63-1"
-        channels = frame.channels
+        channels: tuple[str, ...] | Mapping[str, npt.NDArray[np.float64]] = (
+            frame.channel_names if isinstance(frame, FrameHeader) else frame.channels
+        )
         missing = [name for name in self.require if name not in channels]
         if missing:
             return "channels", f"no {' or '.join(missing)} channel (has {', '.join(channels)})"
@@ -218,9 +273,9 @@ class Intake:
             )
         if self.reject_clipped and frame.flags & FLAG_CLIPPED:
             return "clipped", "FLAG_CLIPPED: an ADC input sat on a rail"
-        if self.require_finite:
-            for name in self.require or tuple(channels):
-                values = channels[name]
+        if self.require_finite and isinstance(frame, Frame):
+            for name in self.require or tuple(frame.channels):
+                values = frame.channels[name]
                 # A sum is finite when every sample is (or it overflowed: then look closer).
                 if not math.isfinite(float(np.add.reduce(values))):
                     bad = int(np.count_nonzero(~np.isfinite(values)))

@@ -17,6 +17,9 @@ Figures:
   writing the same payloads in this process, no Zenoh, no validation; ``ratio`` = the
   recorder over it. ``core_samples_per_s`` / ``core_ratio``: the recorder's own code
   (`Recorder.handle`: decode, validate, count, write to a file) in this process, no Zenoh.
+- ``recorder_cpu_us_per_frame`` and ``publisher_cpu_us_per_frame``: CPU time (all threads)
+  the recorder process and this publishing process spent per frame while publishing: what
+  the figures above cost, independent of how loaded the machine is; ``machine_load_1m``.
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ from microforce.bus.errors import NoAnswerError
 from microforce.bus.frame import FIXED_HEADER, encode_frame
 from microforce.bus.localrouter import local_router
 from microforce.bus.process import host_name, stop_child
+from microforce.bus.procinfo import Usage, usage
 from microforce.bus.session import ZenohOptions, flush, open_session
 from microforce.bus.watch import StatusWatch
 from microforce.record.reader import read_messages
@@ -116,13 +120,15 @@ def core_rate(payloads: list[bytes], frame_samples: int, secs: float, workdir: P
     writer = SegmentedWriter(workdir / "core.mcap", run_metadata={}, chunk_size=256 << 10)
     recorder = Recorder(writer, StatusBoard("record"))
     streams = [(f"{keys.ROOT}/b{i:03d}/adc", f"b{i:03d}") for i in range(GOAL_STREAMS)]
+    period = frame_samples * 40_000
+    t0 = time.time_ns()
     count = 0
     start = time.perf_counter()
     while time.perf_counter() - start < secs:
         seq = count // GOAL_STREAMS
         index = count % GOAL_STREAMS
         payload = for_sensor(payloads[(seq + 7 * index) % len(payloads)], streams[index][1])
-        SEQ_T0.pack_into(payload, 8, seq, seq)
+        SEQ_T0.pack_into(payload, 8, seq, t0 + seq * period)  # consecutive: no clock step
         recorder.handle(streams[index][0], bytes(payload), time.time_ns())
         count += 1
     elapsed = time.perf_counter() - start
@@ -156,6 +162,7 @@ def run(argv: list[str]) -> dict[str, Any]:
                 period = n * 40_000
                 t0 = time.time_ns()
                 seq = 0
+                cpu_before = (usage(recorder.pid), usage(os.getpid()))
                 start = time.monotonic()
                 while time.monotonic() - start < args.secs:
                     for index, sensor in enumerate(sensors):
@@ -168,6 +175,7 @@ def run(argv: list[str]) -> dict[str, Any]:
                     published[sensor] = seq
                 flush(session)
                 last = _final_seqs(status, sensors, seq - 1, timeout_secs=60)
+                cpu_after = (usage(recorder.pid), usage(os.getpid()))
                 for pub in pubs:
                     pub.undeclare()
         finally:
@@ -213,9 +221,18 @@ def run(argv: list[str]) -> dict[str, Any]:
         "ratio": round(rate / base, 3),
         "core_samples_per_s": round(core),
         "core_ratio": round(core / base, 3),
+        "recorder_cpu_us_per_frame": _cpu_per_frame(cpu_before[0], cpu_after[0], counted),
+        "publisher_cpu_us_per_frame": _cpu_per_frame(cpu_before[1], cpu_after[1], counted),
+        "machine_load_1m": round(os.getloadavg()[0], 2),
     }
     shutil.rmtree(workdir, ignore_errors=True)
     return result
+
+
+def _cpu_per_frame(before: Usage | None, after: Usage | None, frames: int) -> float | None:
+    if before is None or after is None or frames == 0:
+        return None
+    return round((after.cpu_secs - before.cpu_secs) / frames * 1e6, 2)
 
 
 def _wait(predicate: Any, timeout_secs: float) -> None:

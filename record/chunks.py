@@ -169,6 +169,7 @@ class ChunkWriter:
         self._message_start = 0
         self._message_end = 0
         self._metadata_count = 0
+        self._chunks_closed = 0
         self._new_chunk()
         self.submitted = 0  # uncompressed bytes handed to the helpers (owner thread only)
         self.done = 0  # of those, how many are written (writer thread only)
@@ -187,9 +188,8 @@ class ChunkWriter:
     def _new_chunk(self) -> None:
         self._buf = bytearray()
         self._indexes: dict[int, list[tuple[int, int]]] = {}
-        self._chunk_messages = 0
-        self._chunk_start = 0
-        self._chunk_end = 0
+        self._chunk_start = _NO_TIME  # min/max of log times (set by the first message)
+        self._chunk_end = -1
 
     def _submit(self, job: Any) -> None:
         if self.error is not None:
@@ -233,24 +233,15 @@ class ChunkWriter:
     def add_message(
         self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int
     ) -> None:
+        # The recorder's per-frame path: only the chunk's own bookkeeping here; the file's
+        # counts and time span are folded in once per chunk (`_finalize_chunk`).
         if self.error is not None:
             raise self.error
         buf = self._buf
-        if self._message_count == 0:
-            self._message_start = self._message_end = log_time
-        elif log_time < self._message_start:
-            self._message_start = log_time
-        elif log_time > self._message_end:
-            self._message_end = log_time
-        self._message_count += 1
-        self._channel_counts[channel_id] += 1
-        if self._chunk_messages == 0:
-            self._chunk_start = self._chunk_end = log_time
-        elif log_time < self._chunk_start:
+        if log_time < self._chunk_start:  # noqa: PLR1730 - a compare costs less than min()
             self._chunk_start = log_time
-        elif log_time > self._chunk_end:
+        if log_time > self._chunk_end:  # noqa: PLR1730 - likewise
             self._chunk_end = log_time
-        self._chunk_messages += 1
         index = self._indexes.get(channel_id)
         if index is None:
             index = self._indexes[channel_id] = []
@@ -269,8 +260,15 @@ class ChunkWriter:
         self._submit(("raw", bytes(builder.end()), name))
 
     def _finalize_chunk(self) -> None:
-        if self._chunk_messages == 0:
+        if not self._indexes:
             return  # as mcap's Writer: a chunk without messages is not written (yet)
+        for channel_id, index in self._indexes.items():
+            self._channel_counts[channel_id] += len(index)
+            self._message_count += len(index)
+        if self._chunk_start < self._message_start or self._chunks_closed == 0:
+            self._message_start = self._chunk_start
+        self._message_end = max(self._message_end, self._chunk_end)
+        self._chunks_closed += 1
         job = ("chunk", self._buf, self._chunk_start, self._chunk_end, self._indexes)
         self.submitted += len(self._buf)
         self._new_chunk()
@@ -465,4 +463,5 @@ class ChunkWriter:
         )
 
 
+_NO_TIME = 1 << 64  # above every u64 log time
 _CHUNK_HEAD = struct.Struct("<BQQQQII")  # opcode, length, start, end, size, crc, name length

@@ -233,8 +233,17 @@ class ModelQueries:
             log.info("stored the model of sensor %s", info.sensor)
 
 
+# The chunk writer compresses and writes on helper threads (chunks.py); each chunk needs
+# the GIL a few times between its GIL-free zstd and write calls. With the main thread busy
+# on small frames, the interpreter's default 5 ms switch interval made each of those waits
+# up to 5 ms: the helpers, not the CPU, capped recording at ~35 MB/s (profile of bench
+# recorder --frame-samples 250). 0.5 ms keeps them fed.
+SWITCH_INTERVAL_SECS = 0.0005
+
+
 def run(config: RecordConfig) -> int:
     rotate_requested = threading.Event()
+    sys.setswitchinterval(SWITCH_INTERVAL_SECS)
 
     def on_hup(_signum: int, _frame: FrameType | None) -> None:
         rotate_requested.set()

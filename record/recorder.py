@@ -156,6 +156,20 @@ def keep_unfinished(path: Path) -> Path | None:
     return kept
 
 
+class _Route:
+    """What the recorder does with one key: its kind, its stream's intake, and its channel
+    in the segment being written (looked up again after a rotation)."""
+
+    __slots__ = ("channel_id", "intake", "kind", "sensor", "writer")
+
+    def __init__(self, kind: str, intake: Intake | None = None, sensor: str = "") -> None:
+        self.kind = kind
+        self.intake = intake
+        self.sensor = sensor
+        self.writer: SessionWriter | None = None
+        self.channel_id = 0
+
+
 class Recorder:
     """Validates, counts and stores received messages; single-threaded."""
 
@@ -165,17 +179,14 @@ class Recorder:
         self.rejected_keys = 0
         self.new_sensors: list[str] = []  # sensors seen for the first time, for the shell
         self._seen_sensors: set[str] = set()
-        self._routes: dict[str, tuple[str, Intake | None]] = {}
+        self._routes: dict[str, _Route] = {}
         writer.stats_provider = self.stats
 
-    def _route(self, key: str) -> tuple[str, Intake | None]:
-        route = self._routes.get(key)
-        if route is not None:
-            return route
+    def _route(self, key: str) -> _Route:
         try:
             info = keys.parse_key(key)
         except ConfigError:
-            route = ("reject", None)
+            route = _Route("reject")
         else:
             if info.kind in keys.STREAMS:
                 if info.sensor not in self._seen_sensors:
@@ -183,27 +194,31 @@ class Recorder:
                     self.new_sensors.append(info.sensor)
                 name = info.prefix + info.kind
                 stats = self.board.sensor(info.sensor).stream(name, "in")
-                route = ("frame", Intake(stats, sensor=info.sensor))
+                route = _Route("frame", Intake(stats, sensor=info.sensor), info.sensor)
             elif info.kind == "status":
-                route = ("status", None)
+                route = _Route("status", None, info.sensor)
             else:
-                route = ("reject", None)
-        self._routes[key] = route
+                route = _Route("reject")
+        if route.kind != "reject":  # keys that are refused are not remembered (unbounded)
+            self._routes[key] = route
         return route
 
     def handle(self, key: str, payload: bytes, log_time_ns: int) -> bool:
         """Store one received message; False if it was rejected (counted and logged)."""
-        kind, intake = self._route(key)
-        if kind == "frame":
-            assert intake is not None
-            accepted = intake.accept(payload)
+        route = self._routes.get(key) or self._route(key)
+        if route.kind == "frame":
+            assert route.intake is not None
+            accepted = route.intake.accept_header(payload)
             if accepted is None:
                 return False
-            self.writer.current.write_frame(
-                key, payload, log_time_ns=log_time_ns, frame=accepted.frame
-            )
+            header = accepted[0]
+            writer = self.writer.current
+            if route.writer is not writer:
+                route.channel_id = writer.channel(key)
+                route.writer = writer
+            writer.write_message(route.channel_id, payload, log_time_ns, header.t0_ns, header.seq)
             return True
-        if kind == "status":
+        if route.kind == "status":
             try:
                 Status.from_json(payload)
             except MessageError as error:

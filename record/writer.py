@@ -152,6 +152,24 @@ class SessionWriter:
             key, STATUS_ENCODING, payload, log_time_ns=log_time_ns, publish_time_ns=log_time_ns
         )
 
+    def write_message(
+        self, channel_id: int, payload: bytes, log_time_ns: int, publish_time_ns: int, seq: int
+    ) -> None:
+        """Store one message on a channel from `channel` (the recorder's per-frame path:
+        positional and without a context manager, as it runs tens of thousands of times a
+        second). Times must fit MCAP's u64 fields: the caller's intake checked them."""
+        if self._failed is not None:
+            raise self._failed
+        try:
+            self._writer.add_message(
+                channel_id, log_time_ns, payload, publish_time_ns, seq & 0xFFFFFFFF
+            )
+        except OSError as error:
+            self._failed = self._fail(error)
+            raise self._failed from error
+        self.messages_written += 1
+        self.bytes_written += len(payload)
+
     def write_raw(
         self,
         key: str,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -291,3 +292,54 @@ def test_overlapping_key_expressions_record_each_key_once_or_are_refused(tmp_pat
     assert apart.key_exprs == ("microforce/s1/adc", "microforce/s2/adc")
     with pytest.raises(ConfigError, match="overlaps"):
         parse_record_args([*out, "--key", "microforce/*/adc", "--sensor", "s1"])
+
+
+def test_the_chunk_writer_lays_files_out_byte_for_byte_as_mcaps_writer() -> None:
+    """Same records through our ChunkWriter and mcap's Writer give the same bytes, but for
+    the data section CRC that ours fills in (mcap's Python writer leaves it 0)."""
+    import io
+    import random
+
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType
+
+    from microforce.record.chunks import ChunkWriter
+
+    rng = random.Random(13)
+    messages = [
+        (rng.randrange(3), 1000 + 7 * i - rng.randrange(5), rng.randbytes(rng.randrange(1, 300)))
+        for i in range(2000)
+    ]
+
+    def write(ours: bool) -> bytes:
+        out = io.BytesIO()
+        writer: Any = (
+            ChunkWriter(out, chunk_size=4096, compression=CompressionType.NONE)
+            if ours
+            else Writer(out, chunk_size=4096, compression=CompressionType.NONE)
+        )
+        writer.start(profile="", library="microforce")
+        schema = writer.register_schema("x", "raw", b"abc")
+        channels = [
+            writer.register_channel(f"t{i}", "raw", schema, {"key": f"t{i}"}) for i in range(3)
+        ]
+        for seq, (channel, log_time, data) in enumerate(messages):
+            if ours:
+                writer.add_message(channels[channel], log_time, data, log_time + 1, seq)
+            else:
+                writer.add_message(
+                    channels[channel], log_time=log_time, data=data,
+                    publish_time=log_time + 1, sequence=seq,
+                )  # fmt: skip
+        writer.add_metadata("m", {"a": "b"})
+        writer.finish()
+        return out.getvalue()
+
+    ours, theirs = write(True), write(False)
+    summary = make_reader(io.BytesIO(ours)).get_summary()
+    assert summary is not None and summary.statistics is not None
+    assert summary.statistics.message_count == len(messages)
+    data_end = ours.rindex(b"\x0f\x04\x00\x00\x00\x00\x00\x00\x00", 0, len(ours) - 100)
+    crc = slice(data_end + 9, data_end + 13)
+    assert theirs[crc] == bytes(4) and ours[crc] != bytes(4)
+    assert ours[: crc.start] + bytes(4) + ours[crc.stop :] == theirs
