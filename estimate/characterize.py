@@ -33,6 +33,12 @@ from microforce.estimate.noise import NoiseReport, characterize_arrays
 from microforce.estimate.sysid import read_session
 from microforce.estimate.tare import send_command
 
+# The window of samples read and characterised: the recording itself is read chunk by chunk,
+# so memory depends on the window only (a few arrays of it: 60 s is ~1.5 M samples), never on
+# the recording's length.
+DEFAULT_WINDOW_SECS = 60.0
+MAX_WINDOW_SECS = 60.0
+
 DEFAULT_LIVE_SAMPLES = 25_000
 
 
@@ -69,6 +75,11 @@ class CharacterizeConfig:
             math.isfinite(self.duration_s) and self.duration_s > 0
         ):
             raise ConfigError("--duration must be a positive number of seconds")
+        if self.duration_s is not None and self.duration_s > MAX_WINDOW_SECS:
+            raise ConfigError(
+                f"--duration {self.duration_s:g}: at most {MAX_WINDOW_SECS:g} s (memory grows "
+                "with the window); pick the window with --start"
+            )
         if not 1000 <= self.samples <= 100_000_000:
             raise ConfigError("--samples must be 1000..1e8")
         if (self.every_secs is not None or self.count is not None) and not self.live:
@@ -104,7 +115,12 @@ def parse_args(argv: list[str] | None) -> CharacterizeConfig:
     )
     parser.add_argument("--start", type=float, default=0.0, metavar="SECS", help="window start")
     parser.add_argument(
-        "--duration", type=float, default=None, metavar="SECS", help="window length (default all)"
+        "--duration",
+        type=float,
+        default=None,
+        metavar="SECS",
+        help=f"window length (default {DEFAULT_WINDOW_SECS:g} s or the rest, at most "
+        f"{MAX_WINDOW_SECS:g} s): memory is bounded by the window, not the recording",
     )
     parser.add_argument("--alpha", type=float, default=0.001, help="significance of the tests")
     parser.add_argument("--lags", type=int, default=25, help="autocorrelation lags tested")
@@ -165,8 +181,12 @@ def update_model(path: Path, measurement_var_m2: float, input_var_v2: float) -> 
 def characterize_recording(config: CharacterizeConfig) -> tuple[NoiseReport, str]:
     assert config.recording is not None
     model = load_model(config.model or config.update)
-    session = read_session(config.recording, config.sensor)
-    session = session.window(config.start_s, config.duration_s)
+    session = read_session(
+        config.recording,
+        config.sensor,
+        start_s=config.start_s,
+        duration_s=config.duration_s or DEFAULT_WINDOW_SECS,
+    )
     if session.clipped_frames:
         raise ConfigError(f"{config.recording}: {session.clipped_frames} adc frames clipped")
     report = characterize_arrays(

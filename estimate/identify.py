@@ -39,6 +39,11 @@ from microforce.estimate.sysid import (
 )
 
 log = logging.getLogger("microforce")
+# The window of samples read and fitted: the recording itself is read chunk by chunk, so
+# memory depends on the window only (the ARMAX fit holds ~1.2 KB per sample: 10 s peaks at
+# ~450 MB, 20 s at ~760 MB), never on the recording's length.
+DEFAULT_WINDOW_SECS = 10.0
+MAX_WINDOW_SECS = 20.0
 LOWPASS_CHOICES = ("include", "known")
 
 
@@ -68,6 +73,11 @@ class IdentifyConfig:
             math.isfinite(self.duration_s) and self.duration_s > 0
         ):
             raise ConfigError("--duration must be a positive number of seconds")
+        if self.duration_s is not None and self.duration_s > MAX_WINDOW_SECS:
+            raise ConfigError(
+                f"--duration {self.duration_s:g}: at most {MAX_WINDOW_SECS:g} s (the fit's "
+                "memory grows with its window); pick the window with --start"
+            )
         if not 1 <= self.max_iterations <= 1000:
             raise ConfigError("--max-iterations must be 1..1000")
 
@@ -106,7 +116,12 @@ def parse_args(argv: list[str] | None) -> IdentifyConfig:
     )
     parser.add_argument("--start", type=float, default=0.0, metavar="SECS", help="window start")
     parser.add_argument(
-        "--duration", type=float, default=None, metavar="SECS", help="window length (default all)"
+        "--duration",
+        type=float,
+        default=None,
+        metavar="SECS",
+        help=f"window length (default {DEFAULT_WINDOW_SECS:g} s or the rest, at most "
+        f"{MAX_WINDOW_SECS:g} s): memory is bounded by the window, not the recording",
     )
     parser.add_argument("--max-iterations", type=int, default=50, help="Gauss-Newton limit")
     parser.add_argument(
@@ -197,8 +212,19 @@ class Identification:
 def run_identification(config: IdentifyConfig) -> Identification:
     """Read, fit and build the model (no output written)."""
     base = load_model(config.base_model)
-    session = read_session(config.recording, config.sensor)
-    session = session.window(config.start_s, config.duration_s)
+    session = read_session(
+        config.recording,
+        config.sensor,
+        start_s=config.start_s,
+        duration_s=config.duration_s or DEFAULT_WINDOW_SECS,
+    )
+    log.info(
+        "identifying from %.6g s of sensor %s from %g s (at most %g s: --start, --duration)",
+        session.n_samples * session.period_s,
+        session.sensor,
+        config.start_s,
+        MAX_WINDOW_SECS,
+    )
     check_unclipped(session, config.recording)
     if abs(session.period_s - base.period_s) > 1e-9 * base.period_s:
         log.info(

@@ -21,11 +21,11 @@ on the one-step prediction errors::
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
@@ -33,8 +33,11 @@ from scipy import signal, stats
 
 from microforce.bus.errors import ConfigError, RecordingError
 from microforce.bus.frame import FLAG_CLIPPED
-from microforce.bus.keys import parse_key
+from microforce.bus.keys import parse_key, stream_key
 from microforce.bus.model import Matrix, Model, Resonance, canonical_state_space, dominant_resonance
+
+if TYPE_CHECKING:
+    from microforce.record.arrays import StreamArrays
 
 FloatArray = npt.NDArray[np.float64]
 METHODS = ("armax", "arx")
@@ -528,74 +531,167 @@ class SessionArrays:
         )
 
 
-def _concatenate(
-    frames: list[tuple[int, int, int, int, dict[str, FloatArray]]], key: str, path: Path
-) -> tuple[int, int, dict[str, FloatArray], int]:
-    frames.sort(key=lambda item: item[0])
-    seqs = [f[0] for f in frames]
-    for previous, current in itertools.pairwise(seqs):
-        if current != previous + 1:
-            raise RecordingError(
-                f"{path}: {key} has a gap (frame {previous} then {current}); "
-                "identification and characterisation need contiguous samples"
-            )
-    periods = {f[2] for f in frames}
-    if len(periods) != 1:
-        raise RecordingError(f"{path}: {key} changes its sample period {sorted(periods)}")
-    names = frames[0][4].keys()
-    channels = {name: np.concatenate([f[4][name] for f in frames]) for name in names}
-    clipped = sum(1 for f in frames if f[3] & FLAG_CLIPPED)
-    return frames[0][1], periods.pop(), channels, clipped
+def _adc_sensors(path: Path, sensor: str | None) -> str:
+    """The sensor to read: `sensor`, or the recording's only one with an adc stream."""
+    from microforce.record.reader import read_info
 
-
-def read_session(path: str | Path, sensor: str | None = None) -> SessionArrays:
-    """The adc and truth streams of one sensor (default: the only one) as arrays."""
-    from microforce.record.reader import read_messages
-
-    path = Path(path)
-    streams: dict[tuple[str, str], list[tuple[int, int, int, int, dict[str, FloatArray]]]] = {}
-    for message in read_messages(path, frames_only=True):
+    sensors = set()
+    for key in read_info(path).encodings:
         try:
-            info = parse_key(message.key)
+            info = parse_key(key)
         except ConfigError:
             continue
-        if info.kind not in ("adc", "truth") or info.prefix:
-            continue
-        if sensor is not None and info.sensor != sensor:
-            continue
-        frame = message.frame()
-        streams.setdefault((info.sensor, info.kind), []).append(
-            (frame.seq, frame.t0_ns, frame.period_ns, frame.flags, dict(frame.channels))
-        )
-    sensors = sorted({s for s, kind in streams if kind == "adc"})
+        if info.kind == "adc" and not info.prefix and (sensor is None or info.sensor == sensor):
+            sensors.add(info.sensor)
     if not sensors:
         which = f"sensor {sensor!r}" if sensor else "any sensor"
         raise RecordingError(f"{path}: no adc stream of {which} in this recording")
     if len(sensors) > 1:
         raise ConfigError(
-            f"{path}: the recording holds sensors {', '.join(sensors)}; pick one with --sensor"
+            f"{path}: the recording holds sensors {', '.join(sorted(sensors))}; "
+            "pick one with --sensor"
         )
-    chosen = sensors[0]
-    t0_ns, period_ns, adc, clipped = _concatenate(
-        streams[(chosen, "adc")], f"microforce/{chosen}/adc", path
-    )
+    return sensors.pop()
+
+
+class _Window:
+    """The samples of one stream that fall in [start_ns, end_ns) of acquisition time, and
+    the frames they come from (for the continuity check), gathered chunk by chunk."""
+
+    def __init__(self, key: str) -> None:
+        self.key = key
+        self.channels: dict[str, list[FloatArray]] = {}
+        self.frames: list[npt.NDArray[np.int64]] = []  # rows: seq, t0, n, period, flags
+        self.first_ns: int | None = None
+        self.samples = 0
+        self.earlier = False  # whether the stream has samples before the window
+        self.done = False  # whether the stream has samples after the window
+        self.start_ns = 0
+        self.end_ns: int | None = None
+
+    def add(self, chunk: StreamArrays, start_ns: int, end_ns: int | None) -> None:
+        self.start_ns, self.end_ns = start_ns, end_ns
+        t = chunk.t_ns
+        keep = t >= start_ns if end_ns is None else (t >= start_ns) & (t < end_ns)
+        self.earlier = self.earlier or bool(t.size and t[0] < start_ns)
+        if end_ns is not None and t.size and t[-1] >= end_ns:
+            self.done = True
+        if not keep.any():
+            return
+        index = np.flatnonzero(keep)
+        first, last = int(index[0]), int(index[-1]) + 1
+        self.samples += last - first
+        if self.first_ns is None:
+            self.first_ns = int(t[first])
+        for name, values in chunk.channels.items():
+            self.channels.setdefault(name, []).append(values[first:last])
+        ends = np.cumsum(chunk.frame_samples)
+        frames = (ends > first) & (ends - chunk.frame_samples < last)
+        self.frames.append(
+            np.stack(
+                [
+                    chunk.frame_seq.astype(np.int64),
+                    chunk.frame_t0_ns,
+                    chunk.frame_samples,
+                    chunk.frame_period_ns,
+                    chunk.frame_flags.astype(np.int64),
+                ]
+            )[:, frames]
+        )
+
+    def arrays(self, path: Path) -> tuple[int, dict[str, FloatArray], int]:
+        """(period_ns, channels, clipped frames), refusing a window that is not contiguous."""
+        if not self.frames:
+            raise RecordingError(f"{path}: {self.key} has no samples in the window")
+        seq, t0, n, period, flags = np.concatenate(self.frames, axis=1)
+        periods = np.unique(period)
+        if periods.size != 1:
+            raise RecordingError(f"{path}: {self.key} changes its sample period {periods.tolist()}")
+        from microforce.record.arrays import frame_breaks
+
+        broken = frame_breaks(seq, t0, n, period)
+        if broken.size:
+            at = int(broken[0]) - 1
+            what = (
+                f"frame {seq[at]} then {seq[at + 1]}"
+                if seq[at + 1] != seq[at] + 1
+                else f"a clock step at frame {seq[at + 1]}"
+            )
+            raise RecordingError(
+                f"{path}: {self.key} has a gap ({what}); identification and "
+                "characterisation need contiguous samples (--start/--duration pick a window)"
+            )
+        # Samples missing at the window's edges (a gap across its start or its end):
+        period_ns = int(periods[0])
+        assert self.first_ns is not None
+        short_start = self.earlier and self.first_ns - self.start_ns >= period_ns
+        wanted = None if self.end_ns is None else (self.end_ns - self.start_ns) // period_ns
+        if short_start or (self.done and wanted is not None and self.samples < wanted):
+            raise RecordingError(
+                f"{path}: {self.key} has a gap at the edge of the window ({self.samples} "
+                "samples where the recording goes on around it); identification and "
+                "characterisation need contiguous samples (--start/--duration pick a window)"
+            )
+        channels = {name: np.concatenate(parts) for name, parts in self.channels.items()}
+        clipped = int(np.count_nonzero(flags & FLAG_CLIPPED))
+        return period_ns, channels, clipped
+
+
+def read_session(
+    path: str | Path,
+    sensor: str | None = None,
+    *,
+    start_s: float = 0.0,
+    duration_s: float | None = None,
+) -> SessionArrays:
+    """The adc and truth samples of one sensor (default: the only one) from `start_s`
+    seconds after its first adc sample, for `duration_s` (None: to the end), as arrays.
+
+    The recording is read chunk by chunk (`record.iter_chunks`): only the window is held in
+    memory. The window must be contiguous by the intake's continuity rule (seq and time);
+    frames are taken in recorded order (a seq going back is a break, not re-sorted).
+    """
+    from microforce.record.arrays import iter_chunks
+
+    path = Path(path)
+    chosen = _adc_sensors(path, sensor)
+    adc_key, truth_key = stream_key(chosen, "adc"), stream_key(chosen, "truth")
+    windows = {adc_key: _Window(adc_key), truth_key: _Window(truth_key)}
+    start_ns: int | None = None
+    end_ns: int | None = None
+    for chunk in iter_chunks(path, keys=[adc_key, truth_key]):
+        if start_ns is None:
+            if chunk.key != adc_key:
+                continue  # truth before the first adc frame: not in any window
+            start_ns = int(chunk.frame_t0_ns[0]) + round(start_s * 1e9)
+            if duration_s is not None:
+                end_ns = start_ns + round(duration_s * 1e9)
+        windows[chunk.key].add(chunk, start_ns, end_ns)
+        if all(w.done for w in windows.values()):
+            break
+    adc = windows[adc_key]
+    if adc.first_ns is None:
+        raise ConfigError(
+            f"window {start_s:g} s + {duration_s if duration_s is not None else 'rest'} "
+            f"is outside the recording's adc stream of sensor {chosen}"
+        )
+    period_ns, channels, clipped = adc.arrays(path)
     for name in ("v_in_v", "v_out_v"):
-        if name not in adc:
+        if name not in channels:
             raise RecordingError(f"{path}: the adc stream has no {name} channel")
     truth_d: FloatArray | None = None
     truth_f: FloatArray | None = None
-    if (chosen, "truth") in streams:
-        _t, _p, truth, _c = _concatenate(
-            streams[(chosen, "truth")], f"microforce/{chosen}/truth", path
-        )
-        if truth["deflection_m"].size == adc["v_in_v"].size:
-            truth_d, truth_f = truth["deflection_m"], truth["force_n"]
+    truth = windows[truth_key]
+    if truth.first_ns == adc.first_ns:
+        _p, truth_channels, _c = truth.arrays(path)
+        if truth_channels.get("deflection_m", np.zeros(0)).size == channels["v_in_v"].size:
+            truth_d, truth_f = truth_channels["deflection_m"], truth_channels.get("force_n")
     return SessionArrays(
         sensor=chosen,
         period_s=period_ns * 1e-9,
-        t0_ns=t0_ns,
-        v_in_v=adc["v_in_v"],
-        v_out_v=adc["v_out_v"],
+        t0_ns=adc.first_ns,
+        v_in_v=channels["v_in_v"],
+        v_out_v=channels["v_out_v"],
         truth_deflection_m=truth_d,
         truth_force_n=truth_f,
         clipped_frames=clipped,

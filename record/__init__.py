@@ -10,6 +10,6 @@ to write and read recordings (their layout: `microforce.record.layout`);
     adc.t_ns, adc.channels["v_out_v"], adc.frame_seq
 """
 
-from microforce.record.arrays import Recording, StreamArrays, load
+from microforce.record.arrays import Recording, StreamArrays, iter_chunks, load
 
-__all__ = ["Recording", "StreamArrays", "load"]
+__all__ = ["Recording", "StreamArrays", "iter_chunks", "load"]

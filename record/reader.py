@@ -137,7 +137,7 @@ def read_messages(
                         path, channel.topic, channel.message_encoding, _schema_of(summary, channel)
                     )
             for schema, channel, message in reader.iter_messages(
-                topics=wanted, start_time=start_time_ns, end_time=end_time_ns
+                topics=wanted, starting_at=start_time_ns, ending_before=end_time_ns
             ):
                 encoding = channel.message_encoding
                 if summary is None:

@@ -343,3 +343,64 @@ def test_the_chunk_writer_lays_files_out_byte_for_byte_as_mcaps_writer() -> None
     crc = slice(data_end + 9, data_end + 13)
     assert theirs[crc] == bytes(4) and ours[crc] != bytes(4)
     assert ours[: crc.start] + bytes(4) + ours[crc.stop :] == theirs
+
+
+def test_iter_chunks_streams_whole_frames_that_add_up_to_load(tmp_path: Path) -> None:
+    """iter_chunks yields runs of whole frames of about chunk_samples each, per stream, whose
+    concatenation is exactly what load() gives; keys and a time range read only a part."""
+    path = tmp_path / "a.mcap"
+    with SessionWriter(path) as writer:
+        write_frames(writer, range(40))
+        write_frames(writer, range(40), key="microforce/s1/truth")
+    whole = record.load(path)["microforce/s1/adc"]
+    chunks = list(record.iter_chunks(path, keys=["microforce/s1/adc"], chunk_samples=1000))
+    assert {c.key for c in chunks} == {"microforce/s1/adc"}
+    assert [c.n_samples for c in chunks] == [1000] * 10  # 4 frames of 250 each
+    np.testing.assert_array_equal(np.concatenate([c.t_ns for c in chunks]), whole.t_ns)
+    for name in ("v_in_v", "v_out_v"):
+        np.testing.assert_array_equal(
+            np.concatenate([c.channels[name] for c in chunks]), whole.channels[name]
+        )
+    np.testing.assert_array_equal(np.concatenate([c.frame_seq for c in chunks]), whole.frame_seq)
+    assert whole.breaks().size == 0 and whole.clipped_frames == 0
+    # Log times are t0 + 10 ms, one frame every 10 ms: [0.1 s, 0.2 s) holds frames 10..19.
+    part = record.load(path, keys=["microforce/s1/adc"], start_s=0.1, end_s=0.2)
+    assert list(part.streams) == ["microforce/s1/adc"]
+    assert list(part["microforce/s1/adc"].frame_seq) == list(range(10, 20))
+
+
+def test_breaks_follow_the_intakes_continuity_rule(tmp_path: Path) -> None:
+    """A seq jump, a seq going back and a t0 half a frame off are breaks; jitter below half
+    a frame is not."""
+    path = tmp_path / "a.mcap"
+    key = "microforce/s1/adc"
+    with SessionWriter(path) as writer:
+        for index, (seq, shift_ns) in enumerate(
+            [(0, 0), (1, 3_000), (2, 0), (4, 0), (5, 0), (6, 5_000_000), (7, 5_000_000), (1, 0)]
+        ):
+            f = frame(seq)
+            f = Frame(f.sensor, f.seq, f.t0_ns + shift_ns, f.period_ns, f.channels)
+            writer.write_frame(key, encode_frame(f), log_time_ns=T0_NS + index, frame=f)
+    stream = record.load(path)[key]
+    assert list(stream.frame_seq) == [0, 1, 2, 4, 5, 6, 7, 1]  # recorded order, not sorted
+    assert list(stream.breaks()) == [3, 5, 7]  # gap 2->4, clock step at 6, back to 1
+
+
+def test_read_session_reads_only_its_window_and_refuses_a_gap_inside_it(tmp_path: Path) -> None:
+    """read_session cuts [start, start + duration) by acquisition time from the chunks and
+    needs the window, not the whole recording, to be contiguous."""
+    from microforce.estimate.sysid import read_session
+
+    path = tmp_path / "a.mcap"
+    with SessionWriter(path) as writer:
+        write_frames(writer, range(20))
+        write_frames(writer, range(30, 40))  # a gap after frame 19
+        write_frames(writer, range(20), key="microforce/s1/truth")
+    period_s = PERIOD_NS * 1e-9
+    window = read_session(path, start_s=100 * period_s, duration_s=1000 * period_s)
+    expected = np.concatenate([frame(s).channels["v_out_v"] for s in range(20)])[100:1100]
+    np.testing.assert_array_equal(window.v_out_v, expected)
+    assert window.t0_ns == T0_NS + 100 * PERIOD_NS
+    assert window.truth_deflection_m is None  # no truth channels of that name here
+    with pytest.raises(RecordingError, match="gap"):
+        read_session(path, start_s=0.0, duration_s=6000 * period_s)
