@@ -218,13 +218,7 @@ def run_identification(config: IdentifyConfig) -> Identification:
         start_s=config.start_s,
         duration_s=config.duration_s or DEFAULT_WINDOW_SECS,
     )
-    log.info(
-        "identifying from %.6g s of sensor %s from %g s (at most %g s: --start, --duration)",
-        session.n_samples * session.period_s,
-        session.sensor,
-        config.start_s,
-        MAX_WINDOW_SECS,
-    )
+
     check_unclipped(session, config.recording)
     if abs(session.period_s - base.period_s) > 1e-9 * base.period_s:
         log.info(
@@ -260,6 +254,14 @@ def run_identification(config: IdentifyConfig) -> Identification:
             f"{', '.join(f'{abs(p):.4f}' for p in fit.poles())}): try another order or a "
             "longer recording"
         )
+    log.info(
+        "identified from %.6g s of sensor %s from %g s (the window: --start, --duration, at "
+        "most %g s)",
+        session.n_samples * session.period_s,
+        session.sensor,
+        config.start_s,
+        MAX_WINDOW_SECS,
+    )
     o = config.orders
     what = (
         "V -> measured deflection, including the gauge chain's low-pass (lowpass_hz = 0)"
