@@ -23,6 +23,7 @@ BENCHMARKS: dict[str, str] = {
     "visualize": "microforce.visualize.bench",
     "latency": "microforce.deploy.bench",
     "reconnect": "microforce.deploy.bench_reconnect",
+    "soak": "microforce.deploy.bench_soak",
 }
 
 
