@@ -49,7 +49,7 @@ from microforce.bus.control import ControlCall, call_from_query
 from microforce.bus.messages import FINAL_STATES
 from microforce.bus.process import Stopper, StopRequested, liveliness_token
 from microforce.bus.session import FLUSH_SECS, ZenohOptions, flush, open_session
-from microforce.bus.status import StatusBoard, StatusPublisher
+from microforce.bus.status import FORGET_SECS, StatusBoard, StatusPublisher
 
 log = logging.getLogger("microforce")
 
@@ -86,6 +86,7 @@ class Node:
         for sensor in sensors:
             if sensor != "*":
                 self.board.sensor(sensor)  # reported from the start, before any data
+                self.board.pinned.add(sensor)
         self.stopper = Stopper()
         self.status_interval_secs = status_interval_secs
         self._stack = ExitStack()
@@ -235,6 +236,30 @@ class Node:
         due = time.monotonic() + period_secs
         self._timers.append(_Timer(period_secs, work, due))
         self._next_due = min(self._next_due, due)
+
+    def forget_idle_sensors(
+        self,
+        forget: Callable[[str], None] = lambda _sensor: None,
+        *,
+        idle_secs: float = FORGET_SECS,
+    ) -> None:
+        """Forget, about every minute, each sensor that sent nothing for `idle_secs` (those
+        not named on the command line): `forget(sensor)` drops the process's own state of
+        it, then its status goes (logged). Bounds what a long-running wildcard process holds
+        to the sensors that are there."""
+
+        def sweep() -> None:
+            for sensor in self.board.idle_sensors(idle_secs):
+                forget(sensor)
+                self.board.forget(sensor)
+                log.warning(
+                    "sensor %s: nothing for %.0f s: forgotten (its state and status dropped; "
+                    "it starts afresh if it comes back)",
+                    sensor,
+                    idle_secs,
+                )
+
+        self.every(min(60.0, idle_secs / 4), sweep)
 
     def service(self) -> None:
         """Run what was posted and the timers that are due (main thread; cheap when idle)."""

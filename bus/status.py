@@ -147,6 +147,13 @@ class SensorStatus:
         return stats
 
 
+FORGET_SECS = 600.0
+"""A sensor of a wildcard (``'*'``) process that sends nothing for this long is forgotten:
+its status and per-sensor state are dropped (logged), so that a process that runs for days
+while sensors come and go holds only the ones that are there. It starts afresh if it comes
+back."""
+
+
 class StatusBoard:
     """All the status a process keeps, one `SensorStatus` per sensor it handles."""
 
@@ -157,7 +164,33 @@ class StatusBoard:
         self.sensors: dict[str, SensorStatus] = {}
         self.info: dict[str, Any] = {}
         self.replayed = False  # a replay's board: its messages say so
+        self.pinned: set[str] = set()  # named on the command line: never forgotten
         self._lock = threading.Lock()
+        self._activity: dict[str, tuple[int, float]] = {}  # sensor -> (frames seen, since)
+
+    def idle_sensors(self, idle_secs: float, now: float | None = None) -> list[str]:
+        """The sensors (not pinned) whose streams took in nothing for `idle_secs`, judged by
+        their counters between calls (no cost on the data path): call it periodically."""
+        now = time.monotonic() if now is None else now
+        idle: list[str] = []
+        with self._lock:
+            sensors = list(self.sensors.items())
+        for name, status in sensors:
+            if name in self.pinned:
+                continue
+            count = sum(s.frames + s.rejected for s in list(status.streams.values()))
+            seen = self._activity.get(name)
+            if seen is None or seen[0] != count:
+                self._activity[name] = (count, now)
+            elif now - seen[1] >= idle_secs:
+                idle.append(name)
+        return idle
+
+    def forget(self, sensor: str) -> None:
+        """Drop a sensor's status (its counters go with it; logged by the caller)."""
+        with self._lock:
+            self.sensors.pop(sensor, None)
+        self._activity.pop(sensor, None)
 
     def sensor(self, sensor: str) -> SensorStatus:
         status = self.sensors.get(sensor)

@@ -21,9 +21,12 @@ import zenoh
 from microforce.bus import keys
 from microforce.bus.errors import MessageError, NoAnswerError
 from microforce.bus.messages import Status
+from microforce.bus.status import FORGET_SECS
 
 log = logging.getLogger("microforce")
 _T = TypeVar("_T")
+MAX_WATCHED = 10_000
+"""At most this many (process, sensor, host, pid) are kept; the least recently heard go."""
 
 
 class StatusWatch:
@@ -33,6 +36,8 @@ class StatusWatch:
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
         self._latest: dict[tuple[str, str, str, int], Status] = {}
+        self._heard: dict[tuple[str, str, str, int], float] = {}  # when, monotonic
+        self._swept = time.monotonic()
         self.malformed = 0
         self._sub = session.declare_subscriber(
             key_expr or keys.status_key("*", "*"), zenoh.handlers.Callback(self._on_sample)
@@ -58,11 +63,29 @@ class StatusWatch:
             log.error("ignored a malformed status message on %s: %s", sample.key_expr, error)
             return
         ident = (status.process, status.sensor, status.host, status.pid)
+        now = time.monotonic()
         with self._changed:
             previous = self._latest.get(ident)
             if previous is None or previous.time_ns <= status.time_ns:
+                self._latest.pop(ident, None)  # re-inserted: the dict's order is by arrival
                 self._latest[ident] = status
+                self._heard[ident] = now
+            if now - self._swept >= 10.0 or len(self._latest) > MAX_WATCHED:
+                self._sweep(now)
             self._changed.notify_all()
+
+    def _sweep(self, now: float) -> None:
+        """Forget the processes not heard of for FORGET_SECS (a PID that died, a sensor that
+        went away), and the oldest beyond MAX_WATCHED: a watch that runs for days (`status
+        --watch`, a bench) holds what is there, whatever arrived. Lock held."""
+        self._swept = now
+        for ident in [i for i, t in self._heard.items() if now - t >= FORGET_SECS]:
+            del self._heard[ident]
+            self._latest.pop(ident, None)
+        while len(self._latest) > MAX_WATCHED:
+            oldest = next(iter(self._latest))
+            del self._latest[oldest]
+            self._heard.pop(oldest, None)
 
     def all(self) -> list[Status]:
         with self._lock:

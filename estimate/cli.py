@@ -217,6 +217,19 @@ class LiveEstimator:
             )
         return found
 
+    def forget(self, sensor: str) -> None:
+        """Drop a sensor that went away (`Node.forget_idle_sensors`): its filter and its
+        publishers (idle for minutes, so nothing is queued behind them)."""
+        found = self.sensors.pop(sensor, None)
+        if found is None:
+            return
+        for publisher in (found.deflection, found.force):
+            if publisher is not None:
+                try:
+                    publisher.undeclare()
+                except zenoh.ZError as error:
+                    log.warning("sensor %s: undeclaring a publisher: %s", sensor, error)
+
     def _sensor_of(self, key: str) -> str | None:
         if key in self._sensor_by_key:
             return self._sensor_by_key[key]
@@ -368,6 +381,7 @@ def run_live(config: EstimateConfig) -> int:
         node.serve(keys.model_key(config.sensor), live.on_model_query)
         node.serve_control(config.sensor, live.on_control)
         node.every(0.5, live.refresh_info)
+        node.forget_idle_sensors(live.forget)
         live.refresh_info()
         node.running()
         log.info(

@@ -299,6 +299,7 @@ def run(config: RecordConfig) -> int:
             node.every(config.flush_secs, lambda: writer.current.flush(sync=True))
             node.every(HOUSEKEEPING_SECS, housekeeping)
             node.every(0.5, refresh)
+            node.forget_idle_sensors(recorder.forget)
             models.ask("*")
             node.running()
             log.info("recording %s to %s", ", ".join(config.key_exprs), config.output)

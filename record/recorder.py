@@ -199,9 +199,17 @@ class Recorder:
                 route = _Route("status", None, info.sensor)
             else:
                 route = _Route("reject")
-        if route.kind != "reject":  # keys that are refused are not remembered (unbounded)
+        if route.kind == "frame":  # only frame streams' (forgotten with their sensor)
             self._routes[key] = route
         return route
+
+    def forget(self, sensor: str) -> None:
+        """Drop what the recorder keeps of a sensor that went away (`Node.forget_idle_sensors`):
+        its streams' routes and intakes, and its model for the next segments."""
+        for key in [k for k, route in self._routes.items() if route.sensor == sensor]:
+            del self._routes[key]
+        self._seen_sensors.discard(sensor)
+        self.writer.models.pop(sensor, None)
 
     def handle(self, key: str, payload: bytes, log_time_ns: int) -> bool:
         """Store one received message; False if it was rejected (counted and logged)."""

@@ -52,6 +52,7 @@ log = logging.getLogger("microforce")
 NAME = "visualize"
 DEFAULT_DECIMATE = 25
 DEFAULT_WINDOW_SECS = 10.0
+MAX_STATUSES = 1000  # the newest status of this many (sensor, process): bounded, whatever arrives
 
 
 @dataclass(frozen=True)
@@ -336,13 +337,29 @@ class Visualiser:
             log.error("ignored a malformed status message on %s: %s", key, error)
             return
         if self.wants(message.sensor):
-            self.statuses[(message.sensor, message.process)] = message
+            ident = (message.sensor, message.process)
+            self.statuses.pop(ident, None)  # re-inserted: the dict's order is by arrival
+            self.statuses[ident] = message
+            while len(self.statuses) > MAX_STATUSES:  # statuses of sensors not shown
+                del self.statuses[next(iter(self.statuses))]
+
+    def forget(self, sensor: str) -> None:
+        """Drop a sensor that went away (`Node.forget_idle_sensors`) from the view, the
+        layout and the tables (what was logged of it stays in the viewer and the file)."""
+        for ident in [i for i in self.statuses if i[0] == sensor]:
+            del self.statuses[ident]
+        for ident in [i for i in self._intakes if i[0] == sensor]:
+            del self._intakes[ident]
+        self.clipped.pop(sensor, None)
+        if self.view.forget(sensor):
+            self.output.remove_sensor(sensor)
 
     def flush(self, *, force: bool = False) -> None:
         now = time.monotonic()
         if not force and now - self.last_flush < self.config.flush_secs:
             return
         self.last_flush = now
+        self.output.check_viewer()
         columns = self.view.take_columns()
         self.points_sent += self.output.send(columns)
         self.send_calls += len(columns)
@@ -443,6 +460,15 @@ class Visualiser:
             "rss_start_mib": round(self.rss_start_mib, 1),
             "rss_max_mib": round(self.rss_max_mib, 1),
             "ring_frames": self.config.ring_frames,
+            **(
+                {
+                    "viewer_connected": remote.stream is not None,
+                    "viewer_outages": remote.outages,
+                    "viewer_dropped_points": remote.dropped_points,
+                }
+                if (remote := self.output.remote) is not None
+                else {}
+            ),
         }
 
 
@@ -500,6 +526,7 @@ def run_live(config: VisualizeConfig, output: RerunOutput) -> Visualiser:
         refresh()
         node.every(config.flush_secs, vis.flush)
         node.every(0.5, refresh)
+        node.forget_idle_sensors(vis.forget)
         if config.duration_secs is not None:
             node.every(config.duration_secs, lambda: node.stopper.request("--duration"))
         node.running()

@@ -234,6 +234,13 @@ class SessionView:
         self.samples_in = 0
         self.points_out = 0
 
+    def forget(self, sensor: str) -> bool:
+        """Drop a sensor's view and what is pending of it; whether it was shown."""
+        prefix = f"{sensor}/"
+        for entity in [e for e in self._pending if e.startswith(prefix)]:
+            del self._pending[entity]
+        return self.sensors.pop(sensor, None) is not None
+
     def sensor(self, sensor: str) -> SensorView:
         view = self.sensors.get(sensor)
         if view is None:

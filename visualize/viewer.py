@@ -17,8 +17,10 @@ cursor (the noise view a tenth of it); a recording is shown whole.
 
 from __future__ import annotations
 
+import logging
 import shutil
 import sys
+import threading
 import time
 import uuid
 from dataclasses import dataclass
@@ -32,6 +34,8 @@ import rerun.blueprint as rrb
 
 from microforce.bus.errors import ConfigError
 from microforce.visualize.core import BarUpdate, Column
+
+log = logging.getLogger("microforce")
 
 TIMELINE = "acquisition_time"
 APPLICATION_ID = "microforce"
@@ -86,6 +90,78 @@ def check_reachable(url: str, *, timeout_secs: float = 3.0) -> None:
             f"--connect-viewer {url}: no viewer answers at {host}:{port} ({reason}); "
             "start it first (`rerun`, or `rerun --serve-grpc` on that host)"
         ) from error
+
+
+def _reachable(url: str, timeout_secs: float) -> bool:
+    try:
+        check_reachable(url, timeout_secs=timeout_secs)
+    except ConfigError:
+        return False
+    return True
+
+
+class RemoteViewer:
+    """The --connect-viewer stream, cut off while its viewer is gone.
+
+    Rerun's GrpcSink buffers without bound while it cannot reach its server (rerun-sdk 0.41
+    has no limit for it; a viewer that went away for an hour would cost the visualiser its
+    memory). A helper thread probes the viewer's port every `PROBE_SECS`; once it has not
+    answered for `DETACH_SECS` the stream is dropped (its pending data with it, on the helper:
+    Rerun blocks ~12 s trying to flush it) and what is logged meanwhile is counted as
+    dropped, not kept. When the viewer answers again a new stream with the same recording id
+    is attached and given the layout and the static entities again.
+    """
+
+    PROBE_SECS = 1.0
+    DETACH_SECS = 3.0
+
+    def __init__(self, url: str, recording_id: str) -> None:
+        self.url = url
+        self.recording_id = recording_id
+        self.stream: rr.RecordingStream | None = None
+        self.dropped_points = 0  # logged while the viewer was gone
+        self.outages = 0
+        self._last_answer = time.monotonic()
+        self._stop = threading.Event()
+        self._attach()
+        self._prober = threading.Thread(target=self._probe, name="viewer probe", daemon=True)
+        self._prober.start()
+
+    def _attach(self) -> None:
+        self.stream = _stream(self.recording_id)
+        self.stream.set_sinks(rr.GrpcSink(self.url))
+
+    def _probe(self) -> None:
+        while not self._stop.wait(self.PROBE_SECS):
+            if _reachable(self.url, timeout_secs=self.PROBE_SECS):
+                self._last_answer = time.monotonic()
+
+    def check(self) -> bool:
+        """Detach or re-attach as the viewer went or came back (main thread); True when it
+        was re-attached (the caller sends the layout and static entities again)."""
+        gone = time.monotonic() - self._last_answer >= self.DETACH_SECS
+        if gone and self.stream is not None:
+            old, self.stream = self.stream, None
+            self.outages += 1
+            log.warning(
+                "viewer at %s: no answer for %.0f s: no longer sent to (what is logged while "
+                "it is gone is dropped and counted; it is sent to again when it is back)",
+                self.url,
+                self.DETACH_SECS,
+            )
+            threading.Thread(target=old.set_sinks, name="viewer drop", daemon=True).start()
+        elif not gone and self.stream is None:
+            self._attach()
+            log.warning(
+                "viewer at %s is back: sending to it again (%d points dropped while it was gone)",
+                self.url,
+                self.dropped_points,
+            )
+            return True
+        return False
+
+    def close(self) -> None:
+        self._stop.set()
 
 
 @dataclass(frozen=True)
@@ -203,9 +279,10 @@ class RerunOutput:
                 hide_welcome_screen=True,
             )
             targets.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{sinks.spawn_port}/proxy"))
+        self.remote: RemoteViewer | None = None
         if sinks.connect_url is not None:
             check_reachable(sinks.connect_url)
-            targets.append(rr.GrpcSink(sinks.connect_url))
+            self.remote = RemoteViewer(sinks.connect_url, recording_id)
         self.serve_uri: str | None = None
         if sinks.serve_bind is not None:
             server = rr.GrpcServerSink(
@@ -223,15 +300,35 @@ class RerunOutput:
         if sinks.save is not None:
             self.file = _stream(recording_id, rr.ChunkBatcherConfig(flush_tick=file_batch_secs))
             self.file.set_sinks(rr.FileSink(str(sinks.save)))
-        if self.live is None and self.file is None:
+        if self.live is None and self.file is None and self.remote is None:
             raise ConfigError("nowhere to show: no viewer, server or file")
-        self.streams = [r for r in (self.live, self.file) if r is not None]
+        self._statics: dict[str, Any] = {}  # entity -> static archetype, for a new viewer
         self._file_pending: dict[str, list[tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]]]
         self._file_pending = {}
         self._file_flushed = time.monotonic()
         self.sensors: list[str] = []
         self.decimation = ""
         self.send_layout()
+
+    @property
+    def streams(self) -> list[rr.RecordingStream]:
+        """Every stream being written now (the remote viewer's only while it answers)."""
+        remote = self.remote.stream if self.remote is not None else None
+        return [r for r in (self.live, remote, self.file) if r is not None]
+
+    def _log_static(self, entity: str, archetype: Any) -> None:
+        self._statics[entity] = archetype
+        for rec in self.streams:
+            rec.log(entity, archetype, static=True)
+
+    def check_viewer(self) -> None:
+        """Follow the remote viewer going and coming back (about every flush)."""
+        if self.remote is not None and self.remote.check() and self.remote.stream is not None:
+            for entity, archetype in self._statics.items():
+                self.remote.stream.log(entity, archetype, static=True)
+            self.remote.stream.send_blueprint(
+                layout(self.sensors, window_secs=self.window_secs, decimation=self.decimation)
+            )
 
     def send_layout(self) -> None:
         blueprint = layout(self.sensors, window_secs=self.window_secs, decimation=self.decimation)
@@ -241,16 +338,24 @@ class RerunOutput:
     def add_sensor(self, sensor: str, *, about: str, decimation: str) -> None:
         """Styles for a new sensor's series (static), its notes, and the layout again."""
         for suffix, (name, colour, width) in SERIES.items():
-            for rec in self.streams:
-                rec.log(
-                    f"{sensor}/{suffix}",
-                    rr.SeriesLines(colors=[colour], widths=[width], names=[name]),
-                    static=True,
-                )
+            self._log_static(
+                f"{sensor}/{suffix}", rr.SeriesLines(colors=[colour], widths=[width], names=[name])
+            )
         self.decimation = decimation
         self.text(f"{sensor}/about", about, t_ns=None)
         self.sensors.append(sensor)
         self.send_layout()
+
+    def remove_sensor(self, sensor: str) -> None:
+        """A sensor that went away leaves the layout (its data stays where it was logged)."""
+        if sensor in self.sensors:
+            self.sensors.remove(sensor)
+            prefix = f"{sensor}/"
+            for entity in [e for e in self._file_pending if e.startswith(prefix)]:
+                del self._file_pending[entity]
+            for entity in [e for e in self._statics if e.startswith(prefix)]:
+                del self._statics[entity]
+            self.send_layout()
 
     def send(self, columns: list[Column]) -> int:
         """One send_columns call per entity (to the viewers now, to the file in batches);
@@ -259,6 +364,11 @@ class RerunOutput:
         for column in columns:
             if self.live is not None:
                 _send_column(self.live, column.entity, column.t_ns, column.values)
+            if self.remote is not None:
+                if self.remote.stream is not None:
+                    _send_column(self.remote.stream, column.entity, column.t_ns, column.values)
+                else:
+                    self.remote.dropped_points += column.values.shape[0]
             if self.file is not None:
                 self._file_pending.setdefault(column.entity, []).append(
                     (column.t_ns, column.values)
@@ -294,18 +404,27 @@ class RerunOutput:
     def text(self, entity: str, markdown: str, *, t_ns: int | None) -> None:
         """A text document, on the timeline at `t_ns` (or static when None)."""
         document = rr.TextDocument(markdown, media_type="text/markdown")
+        if t_ns is None:
+            self._log_static(entity, document)
+            return
         for rec in self.streams:
-            if t_ns is None:
-                rec.log(entity, document, static=True)
-            else:
-                rec.set_time(TIMELINE, timestamp=np.datetime64(t_ns, "ns"))
-                rec.log(entity, document)
+            rec.set_time(TIMELINE, timestamp=np.datetime64(t_ns, "ns"))
+            rec.log(entity, document)
 
     def close(self) -> list[str]:
         """Send what is pending, flush every sink (bounded), end the recording; return what
         could not be delivered (one line each), for the caller to report as an error."""
         self.flush_file()
         problems = []
+        if self.remote is not None:
+            self.remote.close()
+            if self.remote.outages:  # by design (the viewer feed drops), said, not failed
+                log.warning(
+                    "the viewer at %s was gone %d time(s): %d points were not sent to it",
+                    self.remote.url,
+                    self.remote.outages,
+                    self.remote.dropped_points,
+                )
         for rec in self.streams:
             try:
                 rec.flush(timeout_sec=10.0)

@@ -16,7 +16,7 @@ from numpy.testing import assert_array_equal
 from microforce.bus.model import paper_model
 from microforce.visualize.synthetic import FrameSet, read_rrd, write_session
 from microforce.visualize.viewer import rerun_executable
-from tests.conftest import Launcher
+from tests.conftest import Launcher, Router
 
 pytestmark = pytest.mark.e2e
 MESA_ICDS = (
@@ -274,4 +274,49 @@ def test_connect_viewer_streams_a_recording_into_a_viewer_on_another_port(
         assert "s1/deflection/measured" in entities()
     finally:
         viewer.terminate()
+        viewer.wait(timeout=10)
+
+
+def test_a_remote_viewer_that_dies_is_cut_off_counted_and_taken_back(
+    launcher: Launcher, router: Router
+) -> None:
+    """Live, a --connect-viewer viewer killed mid-run is no longer sent to (Rerun would
+    buffer for it without bound): the visualiser says so, counts what it drops, and sends
+    to the viewer again once one answers on that port."""
+    from tests.conftest import free_port, port_open, wait_until
+
+    if not any(icd.is_file() for icd in MESA_ICDS):
+        if os.environ.get("CI") == "true":
+            pytest.fail("Mesa's Vulkan driver is missing in CI; .ci/run must install it")
+        pytest.skip("mesa-vulkan-drivers not installed (headless Rerun viewer)")
+    port = free_port()
+
+    def start_viewer() -> subprocess.Popen[bytes]:
+        viewer = subprocess.Popen(
+            [rerun_executable(), "--headless", "--bind", "127.0.0.1", "--port", str(port)],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        wait_until(lambda: port_open(port), 30, "the headless viewer's port")
+        return viewer
+
+    viewer = start_viewer()
+    try:
+        vis = launcher.start(
+            "visualize", "--connect-viewer", f"rerun+http://127.0.0.1:{port}/proxy",
+            "--connect", router.endpoint,
+        )  # fmt: skip
+        launcher.start("acquire", "--connect", router.endpoint, "--seed", "3")
+        wait_until(lambda: "showing" in vis.stderr(), 60, "the visualiser running")
+        viewer.kill()
+        viewer.wait(timeout=10)
+        wait_until(lambda: "no longer sent to" in vis.stderr(), 60, "the viewer cut off")
+        viewer = start_viewer()
+        wait_until(lambda: "is back" in vis.stderr(), 60, "the viewer taken back")
+        assert vis.popen.poll() is None, vis.stderr()
+        assert vis.stop(timeout_secs=60) == 0, vis.stderr()
+        assert "points were not sent to it" in vis.stderr()
+    finally:
+        viewer.kill()
         viewer.wait(timeout=10)
