@@ -399,6 +399,8 @@ def load_model(path: str | Path | None = None) -> Model:
             text = Path(path).read_text(encoding="utf-8")
         except OSError as error:
             raise ModelError(f"{source}: cannot read model file: {error.strerror}") from error
+        except UnicodeDecodeError as error:  # found by tests/fuzz: not text at all
+            raise ModelError(f"{source}: not a valid TOML model file: {error}") from error
     try:
         data = tomllib.loads(text)
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:

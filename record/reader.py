@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 
@@ -26,6 +27,20 @@ from microforce.record.layout import (
     KNOWN_ENCODINGS,
     MCAP_MAGIC,
 )
+
+DAMAGE_ERRORS: tuple[type[BaseException], ...] = (
+    McapError,
+    EOFError,
+    ValueError,  # a bad string (UnicodeDecodeError), a CRC mismatch
+    OSError,
+    struct.error,
+    zstandard.ZstdError,  # a damaged zstd chunk: not a ValueError (found by tests/fuzz)
+    RuntimeError,  # lz4.frame's own error for a damaged lz4 chunk
+    OverflowError,  # a length field beyond what can be read
+    LookupError,  # a message on a channel or schema id the file never declared
+)
+"""What reading a damaged MCAP file raises from inside the mcap library and its
+decompressors: each becomes one RecordingError naming the file."""
 
 
 @dataclass(frozen=True)
@@ -129,7 +144,7 @@ def read_messages(
                 raise RecordingError(
                     f"{path}: truncated (no footer: its writer died?); try `microforce recover`"
                 )
-            reader = make_reader(handle)
+            reader = make_reader(handle, validate_crcs=True)  # damage is an error, never silent
             summary = reader.get_summary()
             if summary is not None:
                 for channel in summary.channels.values():
@@ -155,7 +170,7 @@ def read_messages(
                 )
         except RecordingError:
             raise
-        except (McapError, EOFError, ValueError, OSError, struct.error) as error:
+        except DAMAGE_ERRORS as error:
             raise _unreadable(path, error) from error
 
 
@@ -180,7 +195,7 @@ def read_info(path: str | Path) -> RecordingInfo:
             summary = make_reader(handle).get_summary()
         except RecordingError:
             raise
-        except (McapError, EOFError, ValueError, OSError, struct.error) as error:
+        except DAMAGE_ERRORS as error:
             raise _unreadable(path, error) from error
     if summary is not None and summary.statistics is not None:
         encodings: dict[str, str] = {}
@@ -226,11 +241,11 @@ def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
                 raise RecordingError(
                     f"{path}: truncated (no footer: its writer died?); try `microforce recover`"
                 )
-            reader = make_reader(handle)
+            reader = make_reader(handle, validate_crcs=True)  # damage is an error, never silent
             return {record.name: dict(record.metadata) for record in reader.iter_metadata()}
         except RecordingError:
             raise
-        except (McapError, EOFError, ValueError, OSError, struct.error) as error:
+        except DAMAGE_ERRORS as error:
             raise _unreadable(path, error) from error
 
 
@@ -245,5 +260,5 @@ def stream_messages(handle: IO[bytes]) -> Iterator[tuple[Any, Any]]:
     try:
         for _schema, channel, message in reader.iter_messages():
             yield channel, message
-    except (McapError, EOFError, ValueError, struct.error) as error:
+    except DAMAGE_ERRORS as error:
         raise RecordingError(f"stopped at a damaged record: {error}") from error

@@ -41,6 +41,7 @@ from microforce.bus.errors import ConfigError, FrameError, OutputError, Recordin
 from microforce.bus.frame import decode_frame
 from microforce.bus.process import run_main
 from microforce.record.layout import FRAME_ENCODING, MCAP_MAGIC
+from microforce.record.reader import DAMAGE_ERRORS
 
 log = logging.getLogger("microforce")
 RECORD_HEAD = struct.Struct("<BQ")
@@ -57,6 +58,7 @@ class Report:
     messages: Counter[str] = field(default_factory=Counter)
     messages_from_cut_chunk: int = 0
     damaged_chunks: int = 0
+    damaged_records: int = 0
     metadata_records: int = 0
     first_log_time_ns: int | None = None
     last_log_time_ns: int | None = None
@@ -80,6 +82,7 @@ class Report:
             "messages_per_key": dict(self.messages),
             "messages_from_cut_chunk": self.messages_from_cut_chunk,
             "damaged_chunks": self.damaged_chunks,
+            "damaged_records": self.damaged_records,
             "metadata_records": self.metadata_records,
             "first_log_time_ns": self.first_log_time_ns,
             "last_log_time_ns": self.last_log_time_ns,
@@ -101,6 +104,8 @@ class Report:
             parts.append(f"{missing_s:.3f} s of the cut chunk's span")
         if self.damaged_chunks:
             parts.append(f"{self.damaged_chunks} damaged chunk(s)")
+        if self.damaged_records:
+            parts.append(f"{self.damaged_records} damaged record(s)")
         parts.append(
             "and whatever the writer had not flushed when it died (microforce record "
             "flushes every second)"
@@ -151,6 +156,16 @@ class Salvager:
             self.report.bytes_salvaged = offset
 
     def _record(self, opcode: int, body: bytes) -> None:
+        try:
+            self._parse_record(opcode, body)
+        except DAMAGE_ERRORS as error:  # a complete record whose contents are damaged
+            self._damaged(opcode, error)
+
+    def _damaged(self, opcode: int, error: BaseException) -> None:
+        self.report.damaged_records += 1
+        log.error("skipped a damaged %s record: %s", _opcode_name(opcode), error)
+
+    def _parse_record(self, opcode: int, body: bytes) -> None:
         stream = ReadDataStream(BytesIO(body))
         if opcode == Opcode.HEADER:
             self.header = Header.read(stream)
@@ -207,7 +222,10 @@ class Salvager:
             pos += RECORD_HEAD.size
             if pos + length > len(data):
                 return  # a cut chunk ends mid-record
-            self._inner_record(opcode, data[pos : pos + length], cut=cut)
+            try:
+                self._inner_record(opcode, data[pos : pos + length], cut=cut)
+            except DAMAGE_ERRORS as error:
+                self._damaged(opcode, error)
             pos += length
 
     def _inner_record(self, opcode: int, body: bytes, *, cut: bool) -> None:
@@ -336,7 +354,10 @@ def _peek_header(handle: IO[bytes]) -> Header | None:
         opcode, length = RECORD_HEAD.unpack(head)
         body = handle.read(min(length, 1 << 16))
         if opcode == Opcode.HEADER and len(body) == length:
-            header = Header.read(ReadDataStream(BytesIO(body)))
+            try:
+                header = Header.read(ReadDataStream(BytesIO(body)))
+            except DAMAGE_ERRORS:
+                header = None  # salvaged without its profile
     handle.seek(0)
     return header
 
