@@ -24,6 +24,7 @@ BENCHMARKS: dict[str, str] = {
     "latency": "microforce.deploy.bench",
     "reconnect": "microforce.deploy.bench_reconnect",
     "soak": "microforce.deploy.bench_soak",
+    "faults": "microforce.deploy.bench_faults",
 }
 
 

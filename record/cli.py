@@ -14,9 +14,11 @@ crash can lose), check rotation and ask the estimator for the models of new sens
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -32,9 +34,15 @@ from microforce.bus import keys
 from microforce.bus.cli import parser_for
 from microforce.bus.errors import ConfigError, OutputError
 from microforce.bus.node import Node
-from microforce.bus.process import host_name, run_main
+from microforce.bus.process import host_name, run_main, stop_child
 from microforce.bus.session import ZenohOptions, add_zenoh_arguments, zenoh_options_from_args
-from microforce.record.recorder import Recorder, Rotation, SegmentedWriter, parse_size
+from microforce.record.recorder import (
+    Recorder,
+    Rotation,
+    SegmentedWriter,
+    parse_size,
+    previous_run_losses,
+)
 
 log = logging.getLogger("microforce")
 PROCESS = "record"
@@ -241,6 +249,73 @@ class ModelQueries:
 SWITCH_INTERVAL_SECS = 0.0005
 
 
+class Salvage:
+    """What a recorder that died left here: `microforce recover` on it, in a child process
+    (its work never competes with recording for the GIL), into ``<stem>.recovered-<time>``,
+    and then what the outage lost between that file and this run, per stream, in the status
+    (``info.previous_run``) and the log. The unfinished file itself is kept."""
+
+    def __init__(self, node: Node, recorder: Recorder, kept: Path) -> None:
+        self.node = node
+        self.recorder = recorder
+        self.kept = kept
+        self.output = kept.with_name(kept.name.replace(".unfinished-", ".recovered-", 1))
+        self.report: dict[str, Any] | None = None
+        self.logged: set[str] = set()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "microforce", "recover", str(kept), "-o", str(self.output),
+             "--json"],
+            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        threading.Thread(target=self._wait, name="salvage", daemon=True).start()
+
+    def _wait(self) -> None:
+        out, _ = self.proc.communicate()
+        self.node.post(lambda: self._done(self.proc.returncode, out))
+
+    def _done(self, code: int, out: bytes) -> None:
+        try:
+            self.report = json.loads(out) if code == 0 else None
+        except ValueError:
+            self.report = None
+        if self.report is None:
+            log.error("could not salvage %s (recover exited %d)", self.kept, code)
+            return
+        log.info(
+            "salvaged %d messages of the previous run from %s into %s",
+            self.report["messages"],
+            self.kept,
+            self.output,
+        )
+
+    def losses(self) -> dict[str, Any] | None:
+        """The previous run's file and, per stream seen since, what the outage lost."""
+        if self.report is None:
+            return None
+        streams = previous_run_losses(
+            {k: int(v) for k, v in self.report["last_end_ns_per_key"].items()},
+            {k: int(v) for k, v in self.report["last_seq_per_key"].items()},
+            self.recorder.first_frames(),
+        )
+        for key, loss in streams.items():
+            if key not in self.logged:
+                self.logged.add(key)
+                log.warning(
+                    "%s: %s frames (%.3f s) lost between the previous run (%s, last seq %d) "
+                    "and this one (first seq %d)",
+                    key,
+                    "?" if loss["lost_frames"] is None else loss["lost_frames"],
+                    loss["lost_secs"],
+                    self.output.name,
+                    loss["previous_last_seq"],
+                    loss["first_seq"],
+                )
+        return {"file": str(self.output), "streams": streams}
+
+    def close(self) -> None:
+        stop_child(self.proc, 10.0, name="the salvage of the previous run")
+
+
 def run(config: RecordConfig) -> int:
     rotate_requested = threading.Event()
     sys.setswitchinterval(SWITCH_INTERVAL_SECS)
@@ -272,6 +347,7 @@ def run(config: RecordConfig) -> int:
                 compression=COMPRESSIONS[config.compression],
             )
             recorder = Recorder(writer, board)
+            salvages = [Salvage(node, recorder, kept) for kept in writer.unfinished]
             models = ModelQueries(node, writer)
             first, *others = config.key_exprs
             inbox = node.inbox(first, depth=config.queue_depth)
@@ -285,6 +361,9 @@ def run(config: RecordConfig) -> int:
                     messages=writer.messages_total + writer.current.messages_written,
                     rejected_messages=recorder.rejected_keys,
                 )
+                previous = [found for s in salvages if (found := s.losses()) is not None]
+                if previous:
+                    board.info["previous_run"] = previous[-1]
 
             def housekeeping() -> None:
                 if rotate_requested.is_set() or writer.due():
@@ -314,6 +393,8 @@ def run(config: RecordConfig) -> int:
                         housekeeping()
                 refresh()
             finally:
+                for salvage in salvages:
+                    salvage.close()
                 try:
                     writer.finish()  # also after an unexpected error: keep the file readable
                 except OutputError:

@@ -71,11 +71,14 @@ class SegmentedWriter:
         self.paths: list[Path] = []
         self.messages_total = 0
         self.stats_provider: Any = None  # () -> dict, written into each finished segment
+        self.unfinished: list[Path] = []  # recordings a writer that died left here (kept)
         self._writer = self._open(0)
 
     def _open(self, index: int) -> SessionWriter:
         path = segment_path(self.base, index)
-        keep_unfinished(path)
+        kept = keep_unfinished(path)
+        if kept is not None:
+            self.unfinished.append(kept)
         writer = SessionWriter(path, chunk_size=self.chunk_size, compression=self.compression)
         self.paths.append(path)
         self._opened = time.monotonic()
@@ -160,7 +163,7 @@ class _Route:
     """What the recorder does with one key: its kind, its stream's intake, and its channel
     in the segment being written (looked up again after a rotation)."""
 
-    __slots__ = ("channel_id", "intake", "kind", "sensor", "writer")
+    __slots__ = ("channel_id", "first", "intake", "kind", "sensor", "writer")
 
     def __init__(self, kind: str, intake: Intake | None = None, sensor: str = "") -> None:
         self.kind = kind
@@ -168,6 +171,7 @@ class _Route:
         self.sensor = sensor
         self.writer: SessionWriter | None = None
         self.channel_id = 0
+        self.first: tuple[int, int] | None = None  # (seq, t0_ns) of this run's first frame
 
 
 class Recorder:
@@ -203,6 +207,10 @@ class Recorder:
             self._routes[key] = route
         return route
 
+    def first_frames(self) -> dict[str, tuple[int, int]]:
+        """(seq, t0_ns) of the first frame this run recorded, per key."""
+        return {key: r.first for key, r in self._routes.items() if r.first is not None}
+
     def forget(self, sensor: str) -> None:
         """Drop what the recorder keeps of a sensor that went away (`Node.forget_idle_sensors`):
         its streams' routes and intakes, and its model for the next segments."""
@@ -224,6 +232,8 @@ class Recorder:
             if route.writer is not writer:
                 route.channel_id = writer.channel(key)
                 route.writer = writer
+                if route.first is None:
+                    route.first = (header.seq, header.t0_ns)
             writer.write_message(route.channel_id, payload, log_time_ns, header.t0_ns, header.seq)
             return True
         if route.kind == "status":
@@ -250,6 +260,26 @@ class Recorder:
             for name, stats in list(status.streams.items())
         }
         return {"streams": streams, "rejected_messages": self.rejected_keys}
+
+
+def previous_run_losses(
+    last_end_ns: dict[str, int], last_seq: dict[str, int], first: dict[str, tuple[int, int]]
+) -> dict[str, dict[str, Any]]:
+    """Per key, what is missing between the previous (dead) run's last recorded frame and
+    this run's first one: frames (when the publisher kept counting) and seconds of
+    acquisition time (the gap a reader of both files sees)."""
+    out: dict[str, dict[str, Any]] = {}
+    for key, (seq, t0_ns) in first.items():
+        if key not in last_end_ns:
+            continue
+        previous = last_seq[key]
+        out[key] = {
+            "lost_frames": seq - previous - 1 if seq > previous else None,
+            "lost_secs": round((t0_ns - last_end_ns[key]) / 1e9, 6),
+            "previous_last_seq": previous,
+            "first_seq": seq,
+        }
+    return out
 
 
 def parse_size(text: str) -> int:

@@ -38,7 +38,7 @@ from mcap.writer import CompressionType, Writer
 
 from microforce.bus.cli import parser_for
 from microforce.bus.errors import ConfigError, FrameError, OutputError, RecordingError
-from microforce.bus.frame import decode_frame
+from microforce.bus.frame import decode_header
 from microforce.bus.process import run_main
 from microforce.record.layout import FRAME_ENCODING, MCAP_MAGIC
 from microforce.record.reader import DAMAGE_ERRORS
@@ -66,6 +66,7 @@ class Report:
     cut_span_ns: tuple[int, int] | None = None  # log times the cut chunk covered
     frame_gaps: dict[str, int] = field(default_factory=dict)
     last_seq: dict[str, int] = field(default_factory=dict)
+    last_end_ns: dict[str, int] = field(default_factory=dict)  # the last frame's end, per key
     invalid_frames: int = 0
 
     @property
@@ -90,6 +91,7 @@ class Report:
             "cut_chunk_log_time_span_ns": list(self.cut_span_ns) if self.cut_span_ns else None,
             "frame_gaps_per_key": self.frame_gaps,
             "last_seq_per_key": self.last_seq,
+            "last_end_ns_per_key": self.last_end_ns,
             "invalid_frames": self.invalid_frames,
         }
 
@@ -274,10 +276,12 @@ class Salvager:
         if channel.message_encoding != FRAME_ENCODING:
             return
         try:
-            seq = decode_frame(message.data).seq
+            header = decode_header(message.data)
         except FrameError:
             report.invalid_frames += 1
             return
+        seq = header.seq
+        report.last_end_ns[key] = header.t0_ns + header.duration_ns
         last = self._seq.get(key)
         if last is not None and seq != last + 1:
             report.frame_gaps[key] = report.frame_gaps.get(key, 0) + 1
