@@ -4,10 +4,11 @@ as systemd's ``Restart=always`` would, and measure how it comes back and what it
 One sensor (``f1``, real time) through a router on a free 127.0.0.1 port: acquire, estimate,
 record (``-o faults.mcap``) and visualize (``--save``). In turn acquire, estimate, record,
 visualize and the router get SIGKILL; after ``--restart-delay-secs`` (`launch`'s restart
-backoff, 1 s; systemd's RestartSec in deploy/systemd is 2 s) the same command starts again; the next fault follows ``--gap-secs`` later. Then the
-pipeline is stopped and the recordings are read back: the recorder's restart left the dead
-run's file (kept, and salvaged by the new recorder into ``faults.recovered-*.mcap``) and the
-new run's ``faults.mcap``.
+backoff, 1 s; systemd's RestartSec in deploy/systemd is 2 s) the same command starts again;
+the next fault follows ``--gap-secs`` later. Then the pipeline is stopped and the
+recordings are read back: the recorder's restart left the dead run's file (kept, and
+salvaged by the new recorder into ``faults.recovered-*.mcap``) and the new run's
+``faults.mcap``.
 
 Per fault:
 - record: ``lost_at_kill_s`` (from its last frame in the salvaged file to the kill: what
