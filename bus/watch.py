@@ -66,7 +66,9 @@ class StatusWatch:
         now = time.monotonic()
         with self._changed:
             previous = self._latest.get(ident)
-            if previous is None or previous.time_ns <= status.time_ns:
+            # Newest by the process's own uptime (monotonic), not its wall clock: a step of
+            # the sender's system clock must not make its next statuses look old.
+            if previous is None or previous.uptime_s <= status.uptime_s:
                 self._latest.pop(ident, None)  # re-inserted: the dict's order is by arrival
                 self._latest[ident] = status
                 self._heard[ident] = now

@@ -32,6 +32,7 @@ from mcap.writer import CompressionType
 
 from microforce.bus import keys
 from microforce.bus.cli import parser_for
+from microforce.bus.clock import SteadyWallClock
 from microforce.bus.errors import ConfigError, OutputError
 from microforce.bus.node import Node
 from microforce.bus.process import host_name, run_main, stop_child
@@ -347,6 +348,7 @@ def run(config: RecordConfig) -> int:
                 compression=COMPRESSIONS[config.compression],
             )
             recorder = Recorder(writer, board)
+            clock = SteadyWallClock()  # log times stay monotonic if the system clock steps
             salvages = [Salvage(node, recorder, kept) for kept in writer.unfinished]
             models = ModelQueries(node, writer)
             first, *others = config.key_exprs
@@ -361,6 +363,8 @@ def run(config: RecordConfig) -> int:
                     messages=writer.messages_total + writer.current.messages_written,
                     rejected_messages=recorder.rejected_keys,
                 )
+                clock.check()
+                board.info.update(clock.info())
                 previous = [found for s in salvages if (found := s.losses()) is not None]
                 if previous:
                     board.info["previous_run"] = previous[-1]
@@ -384,7 +388,7 @@ def run(config: RecordConfig) -> int:
             log.info("recording %s to %s", ", ".join(config.key_exprs), config.output)
             try:
                 for batch in inbox.batches(BATCH):
-                    log_time_ns = time.time_ns()
+                    log_time_ns = clock.now_ns()
                     for sample in batch:
                         recorder.handle(
                             str(sample.key_expr), sample.payload.to_bytes(), log_time_ns

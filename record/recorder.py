@@ -72,6 +72,7 @@ class SegmentedWriter:
         self.messages_total = 0
         self.stats_provider: Any = None  # () -> dict, written into each finished segment
         self.unfinished: list[Path] = []  # recordings a writer that died left here (kept)
+        self._finished: SessionWriter | None = None
         self._writer = self._open(0)
 
     def _open(self, index: int) -> SessionWriter:
@@ -126,6 +127,9 @@ class SegmentedWriter:
 
     def _finish_current(self) -> None:
         writer = self._writer
+        if self._finished is writer:
+            return  # a rotation finished it, then could not open the next segment
+        self._finished = writer
         stats = self.stats_provider() if self.stats_provider is not None else {}
         writer.write_metadata(STATS_METADATA, {"messages": writer.messages_written, **stats})
         writer.finish()
