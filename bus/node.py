@@ -128,6 +128,10 @@ class Node:
         failed = exc is not None and not isinstance(exc, StopRequested | KeyboardInterrupt)
         try:
             self._closing.set()
+            if self._ticker is not None:
+                # Joined before the session closes: a wake-up put racing the close, on a
+                # thread the interpreter then tears down, is how a process aborts at exit.
+                self._ticker.join(timeout=5)
             for inbox in self._inboxes:
                 inbox.close()  # stop taking data first: a full FIFO would hold close() back
             for call in self._calls:

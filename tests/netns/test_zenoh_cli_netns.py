@@ -42,7 +42,8 @@ def test_zenoh_cli_decoder_model_get_and_the_docs_consumer_on_a_live_run(lab: La
     def force_lines() -> list[str]:
         return [line for line in sub.stdout().splitlines() if "force_n: mean=" in line]
 
-    wait_until(lambda: len(force_lines()) >= 5, 40, "zenoh-cli printing force frames")
+    # Generous deadlines: on a loaded machine five namespaced processes start slowly.
+    wait_until(lambda: len(force_lines()) >= 5, 120, "zenoh-cli printing force frames")
     line = force_lines()[-1]
     assert line.startswith("microforce/s1/force seq=")
     assert re.search(r"force_n: mean=[+-][0-9.]+(e[+-]?[0-9]+)? [nµm]?N ", line), line
@@ -52,7 +53,7 @@ def test_zenoh_cli_decoder_model_get_and_the_docs_consumer_on_a_live_run(lab: La
     get = lab.run(
         "laptop",
         [ZENOH_CLI, *cli, "get", "-s", "microforce/s1/model", "--decoder", "json"],
-        timeout_secs=30,
+        timeout_secs=90,
     )
     assert get.returncode == 0, get.stderr
     model = json.loads(get.stdout.splitlines()[0])
@@ -63,7 +64,7 @@ def test_zenoh_cli_decoder_model_get_and_the_docs_consumer_on_a_live_run(lab: La
     result = lab.run(
         "laptop",
         [PYTHON, "-I", str(consumer), "--connect", connect, "--count", "20"],
-        timeout_secs=60,
+        timeout_secs=120,
     )
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
