@@ -20,6 +20,7 @@ BENCHMARKS: dict[str, str] = {
     "estimator": "microforce.estimate.bench",
     "recorder": "microforce.record.bench",
     "replay": "microforce.record.bench_replay",
+    "offline": "microforce.record.bench_offline",
     "visualize": "microforce.visualize.bench",
     "latency": "microforce.deploy.bench",
     "reconnect": "microforce.deploy.bench_reconnect",
