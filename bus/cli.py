@@ -7,6 +7,7 @@ as ``python -m PACKAGE``); this module only dispatches to it, importing nothing 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import sys
 from typing import NoReturn
@@ -20,8 +21,16 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "record": ("microforce.record.cli", "record microforce keys to an MCAP file"),
     "replay": ("microforce.record.replay", "publish a recording back onto Zenoh"),
-    "export": ("microforce.record.export", "recorded streams as NPZ or CSV arrays"),
+    "export": ("microforce.record.export", "recorded streams as NPZ, CSV or a Foxglove MCAP"),
     "recover": ("microforce.record.recover", "salvage a recording whose writer died"),
+    "info": ("microforce.record.info", "what a recording holds: streams, counts, rates, gaps"),
+    "cat": ("microforce.record.cat", "a recording's messages as lines"),
+    "filter": ("microforce.record.filter", "a time window or some keys of a recording"),
+    "merge": ("microforce.record.merge", "recordings (rotated segments) back into one"),
+    "foxglove": (
+        "microforce.visualize.foxglove_bridge",
+        "the live streams on a Foxglove WebSocket server",
+    ),
     "visualize": ("microforce.visualize.cli", "the Rerun visualiser (live, or --input FILE.mcap)"),
     "up": ("microforce.deploy.up", "the whole pipeline on this host (the demo)"),
     "status": ("microforce.deploy.status", "live processes and streams, rates and losses"),
@@ -48,10 +57,13 @@ def parser_for(command: str, description: str) -> ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     if not args or args[0] in ("-h", "--help"):
-        print("usage: microforce COMMAND [OPTIONS]  (microforce COMMAND --help for its options)")
-        print()
-        for name, (_module, summary) in COMMANDS.items():
-            print(f"  {name:<13} {summary}")
+        lines = [
+            "usage: microforce COMMAND [OPTIONS]  (microforce COMMAND --help for its options)",
+            "",
+        ]
+        lines += [f"  {name:<13} {summary}" for name, (_module, summary) in COMMANDS.items()]
+        with contextlib.suppress(BrokenPipeError):  # `microforce --help | head`
+            print("\n".join(lines), flush=True)
         return 0 if args else 2
     if args[0] == "--version":
         from importlib.metadata import version

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import zenoh
 
+from microforce.bus import keys
 from microforce.bus.errors import ConfigError, SessionError
 
 log = logging.getLogger("microforce")
@@ -222,6 +223,11 @@ def _why_not_open(text: str, config: zenoh.Config, options: ZenohOptions) -> str
     if "address already in use" in lowered or "addrinuse" in lowered:
         where = ", ".join(listen) or "the configured listen endpoint"
         return f"cannot listen on {where}: the port is in use (give another with --listen)"
+    if "cannot assign requested address" in lowered:
+        where = ", ".join(listen) or "the configured listen endpoint"
+        return (
+            f"cannot listen on {where}: this host has no such address (give another with --listen)"
+        )
     if options.mode == "client":
         where = ", ".join(connect) or DEFAULT_ROUTER
         if _uses_security(config, options):
@@ -268,7 +274,7 @@ def flush(session: zenoh.Session, *, timeout_secs: float = FLUSH_SECS) -> bool:
         return False
     answered = 0
     # Lowest priority: it leaves after everything queued at the data priorities.
-    replies = session.get("@/*/router", timeout=timeout_secs, priority=zenoh.Priority.BACKGROUND)
+    replies = session.get(keys.ROUTER_ADMIN, timeout=timeout_secs, priority=keys.ADMIN_PRIORITY)
     for reply in replies:
         if reply.ok is not None:
             answered += 1

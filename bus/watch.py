@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -24,6 +25,7 @@ from microforce.bus.messages import Status
 from microforce.bus.status import FORGET_SECS
 
 log = logging.getLogger("microforce")
+WAKE_MARK = b"microforce-status-watch-close"
 _T = TypeVar("_T")
 MAX_WATCHED = 10_000
 """At most this many (process, sensor, host, pid) are kept; the least recently heard go."""
@@ -39,9 +41,22 @@ class StatusWatch:
         self._heard: dict[tuple[str, str, str, int], float] = {}  # when, monotonic
         self._swept = time.monotonic()
         self.malformed = 0
-        self._sub = session.declare_subscriber(
-            key_expr or keys.status_key("*", "*"), zenoh.handlers.Callback(self._on_sample)
-        )
+        self._session = session
+        self._key_expr = key_expr or keys.status_key("*", "*")
+        self._closed = threading.Event()
+        self._sub = session.declare_subscriber(self._key_expr, zenoh.handlers.FifoChannel(4096))
+        self._thread = threading.Thread(target=self._receive, name="status watch", daemon=True)
+        self._thread.start()
+
+    def _receive(self) -> None:
+        while True:
+            try:
+                sample = self._sub.recv()
+            except zenoh.ZError:  # the session closed
+                return
+            if self._closed.is_set():
+                return
+            self._on_sample(sample)
 
     def __enter__(self) -> StatusWatch:
         return self
@@ -132,7 +147,14 @@ class StatusWatch:
                 self._changed.wait(min(remaining, 0.1))
 
     def close(self) -> None:
-        try:
-            self._sub.undeclare()
-        except zenoh.ZError as error:
-            log.warning("undeclaring the status watch: %s", error)
+        """Stop watching: end the receiving thread (a local put wakes it), then undeclare
+        (undeclaring a subscription a thread waits on fails)."""
+        self._closed.set()
+        with contextlib.suppress(zenoh.ZError):  # a closed session has ended the thread
+            keys.put_wake(self._session, keys.wake_key(self._key_expr), WAKE_MARK)
+        self._thread.join(timeout=5)
+        if not self._thread.is_alive():
+            try:
+                self._sub.undeclare()
+            except zenoh.ZError as error:
+                log.warning("undeclaring the status watch: %s", error)

@@ -36,6 +36,7 @@ from microforce.bus.clock import SteadyWallClock
 from microforce.bus.errors import ConfigError, OutputError
 from microforce.bus.node import Node
 from microforce.bus.process import host_name, run_main, stop_child
+from microforce.bus.progress import Progress
 from microforce.bus.session import ZenohOptions, add_zenoh_arguments, zenoh_options_from_args
 from microforce.record.recorder import (
     Recorder,
@@ -43,6 +44,7 @@ from microforce.record.recorder import (
     SegmentedWriter,
     parse_size,
     previous_run_losses,
+    refuse_existing,
 )
 
 log = logging.getLogger("microforce")
@@ -133,6 +135,11 @@ def parse_args(argv: list[str] | None) -> RecordConfig:
         default=16384,
         help="messages buffered per subscription before publishers are slowed (default 16384)",
     )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing recording at -o (default: refuse, exit 2)",
+    )
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
     output: Path = args.output
@@ -142,6 +149,8 @@ def parse_args(argv: list[str] | None) -> RecordConfig:
         raise ConfigError(f"-o {output}: is a directory")
     if not output.parent.is_dir():
         raise ConfigError(f"-o {output}: directory {output.parent} does not exist")
+    if not args.overwrite:
+        refuse_existing(output)
     sensors = tuple(keys.check_sensor(sensor) for sensor in args.sensor)
     key_exprs = tuple(keys.sensor_keys(sensor) for sensor in sensors) + tuple(args.key)
     key_exprs = distinct_key_exprs(key_exprs or (keys.ALL_KEYS,))
@@ -356,11 +365,15 @@ def run(config: RecordConfig) -> int:
             for expr in others:
                 inbox.also(expr)
 
+            # Live counts on a terminal (a service's log gets the status, not a line a second).
+            counts = Progress("record", unit="msg", enabled=sys.stderr.isatty())
+
             def refresh() -> None:
+                messages = writer.messages_total + writer.current.messages_written
                 board.info.update(
                     file=str(writer.path),
                     segments=len(writer.paths),
-                    messages=writer.messages_total + writer.current.messages_written,
+                    messages=messages,
                     rejected_messages=recorder.rejected_keys,
                 )
                 clock.check()
@@ -368,6 +381,17 @@ def run(config: RecordConfig) -> int:
                 previous = [found for s in salvages if (found := s.losses()) is not None]
                 if previous:
                     board.info["previous_run"] = previous[-1]
+                if counts.is_bar:
+                    gaps = sum(
+                        stats.gaps
+                        for status in list(board.sensors.values())
+                        for stats in list(status.streams.values())
+                    )
+                    counts.note(
+                        f"{writer.path.name}, {writer.current.bytes_on_disk / 1e6:.1f} MB, "
+                        f"{gaps} gap(s), {recorder.rejected_keys} rejected"
+                    )
+                    counts.set(messages)
 
             def housekeeping() -> None:
                 if rotate_requested.is_set() or writer.due():
@@ -399,6 +423,7 @@ def run(config: RecordConfig) -> int:
             finally:
                 for salvage in salvages:
                     salvage.close()
+                counts.close()
                 try:
                     writer.finish()  # also after an unexpected error: keep the file readable
                 except OutputError:

@@ -16,6 +16,7 @@ single-threaded, so the message after the last one of a segment is the first of 
 
 from __future__ import annotations
 
+import glob
 import logging
 import time
 from dataclasses import dataclass
@@ -140,6 +141,39 @@ class SegmentedWriter:
         self._finish_current()
 
 
+def _finished_recording(path: Path) -> bool:
+    """Whether `path` ends with the MCAP magic (a writer that died leaves none)."""
+    try:
+        with open(path, "rb") as handle:
+            handle.seek(0, 2)
+            size = handle.tell()
+            handle.seek(max(0, size - len(MCAP_MAGIC)))
+            return size >= 2 * len(MCAP_MAGIC) and handle.read() == MCAP_MAGIC
+    except OSError:
+        return False
+
+
+def existing_recordings(base: Path) -> list[Path]:
+    """The files a recording to `base` would replace: the base and its rotated segments
+    (empty files hold nothing to lose, and an unfinished one, left by a writer that died, is
+    kept aside by `keep_unfinished`, never replaced: a restarted recorder may start again)."""
+    found = [base] if base.is_file() and _finished_recording(base) else []
+    pattern = f"{glob.escape(base.stem)}-[0-9][0-9][0-9]{glob.escape(base.suffix)}"
+    found += sorted(p for p in base.parent.glob(pattern) if _finished_recording(p))
+    return found
+
+
+def refuse_existing(base: Path, *, flag: str = "-o") -> None:
+    """ConfigError (exit 2) if recording to `base` would replace a file (give --overwrite)."""
+    found = existing_recordings(base)
+    if found:
+        more = f" (and {len(found) - 1} more segment(s))" if len(found) > 1 else ""
+        raise ConfigError(
+            f"{flag} {base}: {found[0]} exists{more}; give --overwrite to replace it, "
+            "or another name"
+        )
+
+
 def keep_unfinished(path: Path) -> Path | None:
     """A finished recording at `path` is overwritten, as ``-o`` does; an unfinished one (its
     writer died: a restarted service would otherwise truncate the only copy before anyone
@@ -167,7 +201,7 @@ class _Route:
     """What the recorder does with one key: its kind, its stream's intake, and its channel
     in the segment being written (looked up again after a rotation)."""
 
-    __slots__ = ("channel_id", "first", "intake", "kind", "sensor", "writer")
+    __slots__ = ("channel_id", "end_ns", "first", "intake", "kind", "sensor", "writer")
 
     def __init__(self, kind: str, intake: Intake | None = None, sensor: str = "") -> None:
         self.kind = kind
@@ -176,6 +210,7 @@ class _Route:
         self.writer: SessionWriter | None = None
         self.channel_id = 0
         self.first: tuple[int, int] | None = None  # (seq, t0_ns) of this run's first frame
+        self.end_ns = 0  # where the latest frame ended (the stream's span, for the stats)
 
 
 class Recorder:
@@ -239,6 +274,9 @@ class Recorder:
                 if route.first is None:
                     route.first = (header.seq, header.t0_ns)
             writer.write_message(route.channel_id, payload, log_time_ns, header.t0_ns, header.seq)
+            end = header.t0_ns + header.n_samples * header.period_ns
+            if end > route.end_ns:  # noqa: PLR1730 - a compare costs less than max() here
+                route.end_ns = end
             return True
         if route.kind == "status":
             try:
@@ -257,12 +295,23 @@ class Recorder:
             log.error("rejected a message on %s: %s (%d so far)", key, why, self.rejected_keys)
 
     def stats(self) -> dict[str, Any]:
-        """Per-stream counters (``sensor/stream``) and the rejected-key count."""
-        streams = {
-            f"{sensor}/{name}": stats.snapshot().to_dict()
-            for sensor, status in list(self.board.sensors.items())
-            for name, stats in list(status.streams.items())
+        """Per-stream counters (``sensor/stream``) and the rejected-key count; rate_hz is
+        the stream's rate over the whole recording (samples over the acquisition span), not
+        the status's rate of the last second (0 once the stream has stopped)."""
+        spans = {
+            (route.sensor, route.intake.stats.name): (route.first[1], route.end_ns)
+            for route in list(self._routes.values())
+            if route.first is not None and route.intake is not None
         }
+        streams: dict[str, Any] = {}
+        for sensor, status in list(self.board.sensors.items()):
+            for name, stats in list(status.streams.items()):
+                counters = stats.snapshot().to_dict()
+                first, end = spans.get((sensor, name), (0, 0))
+                span_s = (end - first) / 1e9
+                counters["rate_hz"] = round(counters["samples"] / span_s, 6) if span_s > 0 else 0.0
+                counters["span_s"] = span_s
+                streams[f"{sensor}/{name}"] = counters
         return {"streams": streams, "rejected_messages": self.rejected_keys}
 
 

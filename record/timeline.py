@@ -18,8 +18,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from microforce.bus.errors import MessageError, RecordingError
+from microforce.bus.errors import FrameError, MessageError, RecordingError
+from microforce.bus.frame import decode_header
 from microforce.bus.messages import ControlRequest
+from microforce.record.layout import FRAME_ENCODING
 from microforce.record.reader import RecordedMessage, RecordingInfo, read_messages
 
 log = logging.getLogger("microforce")
@@ -41,6 +43,9 @@ class Timeline:
     published: int = 0
     seek_to_ns: int | None = None
     stop: bool = False
+    # receive time advances with acquisition time (a real-time recording), so a position
+    # can be looked up by log time; not so for a --pace max one
+    log_follows_acquisition: bool = True
     # the schedule: position anchor_pos_ns is due at monotonic anchor_mono
     anchor_mono: float | None = None
     anchor_pos_ns: int = 0
@@ -105,18 +110,47 @@ def apply_command(timeline: Timeline, request: ControlRequest) -> str | None:
 
 
 def publish_span(path: Path, info: RecordingInfo) -> tuple[int, int, int]:
-    """(first publish time, its log time, last publish time) of the recording."""
-    first: RecordedMessage | None = None
-    for message in read_messages(path):
-        first = message
-        break
-    if first is None or info.end_log_ns is None:
-        raise RecordingError(f"{path}: the recording holds no messages")
-    last_pub = first.publish_time_ns
-    tail_start = max(0, info.end_log_ns - SEEK_MARGIN_NS)
-    for message in read_messages(path, start_time_ns=tail_start):
-        last_pub = max(last_pub, message.publish_time_ns)
-    return first.publish_time_ns, first.log_time_ns, last_pub
+    """(first acquisition time, the log time of that frame, end of the last frame's
+    acquisition) over the recording's frame streams: the one time base of replay, filter and
+    the exports. Status messages are stamped with their receive time, another clock, and do
+    not count (a ``--pace max`` recording holds 120 s of data received in 5 s).
+
+    Each stream's acquisition times increase in file order, so its first message and its
+    last ones suffice: read per key through the file's index, not the whole file.
+    """
+    frame_keys = [k for k, e in info.encodings.items() if e == FRAME_ENCODING]
+    if not frame_keys or info.end_log_ns is None:
+        raise RecordingError(f"{path}: the recording holds no frames (no microforce data)")
+    first: tuple[int, int] | None = None
+    end: int | None = None
+    for key in frame_keys:
+        for message in read_messages(path, keys=[key]):
+            if first is None or message.publish_time_ns < first[0]:
+                first = (message.publish_time_ns, message.log_time_ns)
+            break
+        tail = read_messages(path, keys=[key], start_time_ns=info.end_log_ns - SEEK_MARGIN_NS)
+        last = _last_end(tail)
+        if last is None:  # the stream ended long before the file: read it all
+            last = _last_end(read_messages(path, keys=[key]))
+        if last is not None:
+            end = last if end is None else max(end, last)
+    if first is None or end is None:
+        raise RecordingError(f"{path}: the recording holds no frames (no microforce data)")
+    return first[0], first[1], end
+
+
+def _last_end(messages: Iterator[RecordedMessage]) -> int | None:
+    """The acquisition time just after the last sample of the last frame among `messages`."""
+    last: RecordedMessage | None = None
+    for message in messages:
+        last = message
+    if last is None:
+        return None
+    try:
+        header = decode_header(last.payload)
+    except FrameError:
+        return last.publish_time_ns
+    return header.t0_ns + header.duration_ns
 
 
 def by_publish_time(
@@ -142,12 +176,14 @@ def by_publish_time(
 
 
 class Progress:
-    """A bar on a terminal, a periodic log line otherwise."""
+    """A bar on a terminal, a periodic log line otherwise: the position within the selected
+    window (``--start`` to ``--end``, acquisition time)."""
 
-    def __init__(self, enabled: bool) -> None:
+    def __init__(self, enabled: bool, *, window_ns: tuple[int, int] | None = None) -> None:
         self.enabled = enabled
         self.tty = enabled and sys.stderr.isatty()
         self.next_at = 0.0
+        self.window_ns = window_ns
 
     def show(self, timeline: Timeline, *, final: bool = False) -> None:
         if not self.enabled:
@@ -156,12 +192,14 @@ class Progress:
         if now < self.next_at and not final:
             return
         self.next_at = now + (0.2 if self.tty else 5.0)
-        done = timeline.position_ns / timeline.duration_ns if timeline.duration_ns else 1.0
+        start, end = self.window_ns or (0, timeline.duration_ns)
+        span = end - start
+        done = (timeline.position_ns - start) / span if span > 0 else 1.0
         done = min(1.0, max(0.0, done))
         state = "paused" if timeline.paused else f"x{timeline.speed:g}"
         text = (
-            f"{timeline.position_ns / 1e9:8.2f} / {timeline.duration_ns / 1e9:.2f} s "
-            f"{state}, {timeline.published} messages"
+            f"{timeline.position_ns / 1e9:8.2f} s in {start / 1e9:.2f}..{end / 1e9:.2f} s "
+            f"{state}, {timeline.published} frames"
         )
         if self.tty:
             width = 30
