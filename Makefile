@@ -3,7 +3,7 @@ PY ?= python3.11
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup demo test lint bench fuzz clean
 
 $(BIN)/microforce: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -18,6 +18,13 @@ demo: setup
 
 test: setup
 	$(BIN)/python -m pytest
+
+# The long fuzzing run: FUZZ_EXAMPLES cases per target (tests/fuzz: 7 targets, the live one
+# sends that many adc payloads plus status and control messages), over 100 000 in all; the
+# suite (`make test`) runs a short seeded slice of the same targets.
+FUZZ_EXAMPLES ?= 15000
+fuzz: setup
+	MICROFORCE_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) $(BIN)/python -m pytest -q tests/fuzz --hypothesis-show-statistics
 
 lint: setup
 	$(BIN)/ruff check .

@@ -107,6 +107,10 @@ def test_no_payload_stops_a_process_that_reads_the_network(
             lambda: all(watch.latest(p) is not None for p in ("estimate", "replay")),
             60, "the estimator and the replay running",
         )  # fmt: skip
+        # The recorder and the visualiser say so in their log once they take data (they
+        # publish no status before a sensor shows up): fuzz only what is running.
+        wait_until(lambda: "recording" in procs["record"].stderr(), 60, "the recorder running")
+        wait_until(lambda: "showing" in procs["visualize"].stderr(), 60, "the visualiser up")
         for index in range(CASES):
             adc.put(mutate(r, valid[index % len(valid)]))
             if index % 4 == 0:
