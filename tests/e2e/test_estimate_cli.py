@@ -88,7 +88,9 @@ def test_offline_copies_everything_and_replaces_the_derived_channels(
         assert [f.seq for f in frames] == [f.seq for f in adc]
         assert [f.t0_ns for f in frames] == [f.t0_ns for f in adc]
         values = np.concatenate([f.channels[channel] for f in frames])
-        assert_allclose(values, expected[channel], rtol=1e-12, atol=1e-20)
+        # The offline estimator streams: the causal filter runs frame by frame (as live),
+        # summing in another order than one pass over the run: ~1e-17 apart (0.01 fm/fN).
+        assert_allclose(values, expected[channel], rtol=1e-12, atol=1e-16)
     metadata = read_metadata(target)
     assert model_from_json(metadata["microforce.model.s1"]["json"]).name == "haddab2009"
     assert metadata["microforce.run"] == {"scenario": "test"}

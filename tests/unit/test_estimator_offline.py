@@ -77,3 +77,34 @@ def test_a_recording_whose_every_adc_frame_is_rejected_is_an_error(tmp_path: Pat
     with pytest.raises(RecordingError, match="every adc frame was rejected"):
         reestimate(source, tmp_path / "out.mcap")
     assert not (tmp_path / "out.mcap").exists()
+
+
+def test_a_run_longer_than_the_smoothing_window_is_smoothed_window_by_window(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With a window of 0.2 s (and the default 0.5 s margins), a 1.5 s run is smoothed
+    window by window, each over its margins: within 1e-4 σ of the whole run smoothed at once,
+    which would hold the whole run in memory. (With 0.02 s margins the filter had not
+    forgotten its start at the next window: errors of 100 σ there.)"""
+    from microforce.estimate import recording
+
+    monkeypatch.setattr(recording, "SMOOTH_WINDOW_SECS", 0.2)
+    front = FrontEnd(FrontEndConfig(voltage=parse_profile("prbs:5"), seed=9))
+    adc = [front.next_frames()[0] for _ in range(150)]
+    source, target = tmp_path / "in.mcap", tmp_path / "out.mcap"
+    with SessionWriter(source) as writer:
+        for frame in adc:
+            writer.write_frame(
+                keys.stream_key("s1", "adc"), encode_frame(frame), log_time_ns=frame.t0_ns,
+                frame=frame,
+            )  # fmt: skip
+    summary = reestimate(source, target, mode="deflection", smoother=True)
+    assert summary.sensors["s1"]["runs"] == 1
+    out = [m.frame() for m in read_messages(target) if m.key.endswith("/deflection")]
+    assert [f.seq for f in out] == [f.seq for f in adc]
+    got = np.concatenate([f.channels["deflection_m"] for f in out])
+    u = np.concatenate([f.channels["v_in_v"] for f in adc])
+    v = np.concatenate([f.channels["v_out_v"] for f in adc])
+    whole = estimate_arrays(paper_model(), u, v, mode="deflection", smoother=True)
+    sigma = whole["sigma_m"]
+    assert np.max(np.abs(got - whole["deflection_m"]) / sigma) < 1e-4  # far below its σ
