@@ -277,7 +277,9 @@ class Intake:
             for name in self.require or tuple(frame.channels):
                 values = frame.channels[name]
                 # A sum is finite when every sample is (or it overflowed: then look closer).
-                if not math.isfinite(float(np.add.reduce(values))):
+                with np.errstate(over="ignore", invalid="ignore"):
+                    total = float(np.add.reduce(values))
+                if not math.isfinite(total):
                     bad = int(np.count_nonzero(~np.isfinite(values)))
                     if bad:
                         return "non_finite", f"{bad} NaN/inf sample(s) in {name}"

@@ -38,6 +38,7 @@ DAMAGE_ERRORS: tuple[type[BaseException], ...] = (
     RuntimeError,  # lz4.frame's own error for a damaged lz4 chunk
     OverflowError,  # a length field beyond what can be read
     LookupError,  # a message on a channel or schema id the file never declared
+    MemoryError,  # a damaged length field asking for more bytes than exist (tests/fuzz)
 )
 """What reading a damaged MCAP file raises from inside the mcap library and its
 decompressors: each becomes one RecordingError naming the file."""
