@@ -24,7 +24,7 @@ test: setup
 # suite (`make test`) runs a short seeded slice of the same targets.
 FUZZ_EXAMPLES ?= 15000
 fuzz: setup
-	MICROFORCE_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) $(BIN)/python -m pytest -q tests/fuzz --hypothesis-show-statistics
+	MICROFORCE_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) $(BIN)/python -m pytest -q -p no:logging --timeout 3600 tests/fuzz --hypothesis-show-statistics
 
 lint: setup
 	$(BIN)/ruff check .
