@@ -9,6 +9,7 @@ import errno
 import os
 import queue
 import struct
+import tempfile
 import threading
 import zlib
 from collections import defaultdict
@@ -162,11 +163,12 @@ class ChunkWriter:
         self._data_crc = 0
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
-        # The chunk index records, serialised as each chunk is written: the summary needs
-        # every one at the end, and as bytes (~0.4 KB a chunk with 32 channels, 0.15 % of a
-        # 256 KB chunk) they cost a tenth of ChunkIndex objects with their offset dicts (a
-        # 10-minute soak's recorder grew 50 % on those).
-        self._chunk_index_data = bytearray()
+        # The chunk index records, serialised as each chunk is written (~0.4 KB a chunk with
+        # 32 channels; ChunkIndex objects with their offset dicts cost ten times that: a
+        # 10-minute soak's recorder grew 50 % on them) and spooled to an unnamed temporary
+        # file past 1 MB: the summary needs every one at the end, but nothing of them need
+        # stay in memory meanwhile, however long the file.
+        self._chunk_index_spool = tempfile.SpooledTemporaryFile(max_size=1 << 20)  # noqa: SIM115
         self._chunk_count = 0
         self._metadata_indexes: list[MetadataIndex] = []
         self._channel_counts: defaultdict[int, int] = defaultdict(int)
@@ -333,7 +335,9 @@ class ChunkWriter:
         )
         group(Opcode.STATISTICS, [statistics])
         start = summary.count
-        summary.write(self._chunk_index_data)
+        self._chunk_index_spool.seek(0)
+        summary.write(self._chunk_index_spool.read())
+        self._chunk_index_spool.close()
         offsets.append(
             SummaryOffset(Opcode.CHUNK_INDEX, summary_start + start, summary.count - start)
         )
@@ -469,7 +473,7 @@ class ChunkWriter:
             compressed_size=len(compressed),
             uncompressed_size=size,
         ).write(index)
-        self._chunk_index_data += index.end()
+        self._chunk_index_spool.write(index.end())
         self._chunk_count += 1
 
 
