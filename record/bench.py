@@ -17,6 +17,8 @@ Figures:
   writing the same payloads in this process, no Zenoh, no validation; ``ratio`` = the
   recorder over it. ``core_samples_per_s`` / ``core_ratio``: the recorder's own code
   (`Recorder.handle`: decode, validate, count, write to a file) in this process, no Zenoh.
+- ``mcap_core_frames``: the adc frames @mcap/core (the TypeScript reader, tests/js) reads
+  back from the file, every CRC checked (null, with why, when it is not installed).
 - ``recorder_cpu_us_per_frame`` and ``publisher_cpu_us_per_frame``: CPU time (all threads)
   the recorder process and this publishing process spent per frame while publishing: what
   the figures above cost, independent of how loaded the machine is; ``machine_load_1m``.
@@ -26,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 import shutil
 import struct
@@ -195,6 +198,7 @@ def run(argv: list[str]) -> dict[str, Any]:
         first_log = message.log_time_ns if first_log is None else first_log
         last_log = message.log_time_ns
     lost = sum(published.values()) - counted
+    mcap_core = _read_with_mcap_core(output)
     size = output.stat().st_size
     samples = counted * n
     span_s = ((last_log or 0) - (first_log or 0)) / 1e9 or float("nan")
@@ -224,9 +228,29 @@ def run(argv: list[str]) -> dict[str, Any]:
         "recorder_cpu_us_per_frame": _cpu_per_frame(cpu_before[0], cpu_after[0], counted),
         "publisher_cpu_us_per_frame": _cpu_per_frame(cpu_before[1], cpu_after[1], counted),
         "machine_load_1m": round(os.getloadavg()[0], 2),
+        **mcap_core,
     }
     shutil.rmtree(workdir, ignore_errors=True)
     return result
+
+
+def _read_with_mcap_core(path: Path) -> dict[str, Any]:
+    """The file read back whole by @mcap/core (tests/js, when installed: `npm ci --prefix
+    tests/js`), every CRC checked: the frames it read (indexed), or why it could not."""
+    script = Path(__file__).resolve().parents[1] / "tests" / "js" / "count.mjs"
+    node = shutil.which("node")
+    if node is None or not (script.parent / "node_modules" / "@mcap" / "core").is_dir():
+        return {"mcap_core_frames": None, "mcap_core": "not installed (npm ci --prefix tests/js)"}
+    result = subprocess.run(
+        [node, "--max-old-space-size=4096", str(script), str(path)],
+        capture_output=True, text=True, timeout=600, check=False,
+    )  # fmt: skip
+    if result.returncode != 0:
+        lines = result.stderr.strip().splitlines()
+        return {"mcap_core_frames": None, "mcap_core": lines[-1] if lines else "failed"}
+    indexed = json.loads(result.stdout)["indexed"]
+    frames = sum(n for topic, n in indexed.items() if topic.endswith("/adc"))
+    return {"mcap_core_frames": frames, "mcap_core": "read whole, CRCs checked"}
 
 
 def _cpu_per_frame(before: Usage | None, after: Usage | None, frames: int) -> float | None:
