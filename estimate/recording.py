@@ -2,15 +2,16 @@
 
 Every message of the input is copied unchanged, except the derived channels
 (``microforce/<s>/deflection`` and ``.../force`` of every sensor with an adc stream), which are
-recomputed from the adc frames with the chosen model, mode and tuning (optionally smoothed).
-Each sensor's adc stream is cut into runs of accepted frames that follow each other (the
-intake's continuity rule, `microforce.bus.intake`); a gap or a rejected frame restarts the
-filter exactly as the live estimator does. A derived frame carries the seq and times of its
-adc frame and is logged at the adc frame's log time.
+recomputed from the adc frames with the chosen model, mode and tuning. Each sensor's adc
+frames go, in order, through the live estimator's core (`SensorEstimator`: the same intake,
+continuity, gap bridging, lag, force model and model check), so the output is what the live
+estimator would have published. With the smoother, each sensor's stream is cut into runs at
+every discontinuity (the intake's continuity rule) and each run is RTS-smoothed by
+`estimate_arrays`. A derived frame carries the seq and times of its adc frame and is logged
+at the adc frame's log time (with a lag, the time of the adc frame that completed it).
 
 The recording is read once, in log-time order, and written as it goes: memory does not grow
-with its length. The causal filter carries its state from batch to batch of a run's frames
-(the same result as `estimate_arrays` over each run, to rounding). The RTS smoother needs
+with its length (the live core keeps only its own bounded state). The RTS smoother needs
 what comes after a sample: it holds
 at most `SMOOTH_WINDOW_SECS` of a run plus `SMOOTH_MARGIN_SECS` each side, and a longer run is
 smoothed window by window, each over its margins (the filter started a margin earlier,
@@ -29,16 +30,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 
 from microforce.bus import keys
 from microforce.bus.errors import ConfigError, RecordingError
 from microforce.bus.frame import Frame, encode_frame
+from microforce.bus.intake import Intake, Link
 from microforce.bus.model import Model, paper_model
-from microforce.bus.status import StatusBoard
-from microforce.estimate.core import SensorEstimator, derived_frame
-from microforce.estimate.kalman import KalmanRunner, design
+from microforce.bus.status import StreamStats
+from microforce.estimate.adapt import AdaptSettings
+from microforce.estimate.core import ADC_CHANNELS, Batch, Rejection, SensorEstimator, derived_frame
+from microforce.estimate.design import design
 from microforce.estimate.offline import estimate_arrays
+from microforce.estimate.pipeline import DEFAULT_FORCE_MODEL, Settings
 from microforce.record.layout import MODEL_METADATA_PREFIX
 from microforce.record.models import Metadata, recorded_model
 from microforce.record.reader import (
@@ -52,13 +55,8 @@ from microforce.record.writer import SessionWriter
 
 log = logging.getLogger("microforce")
 DERIVED = (keys.DEFLECTION.name, keys.FORCE.name)
-
-
 SMOOTH_WINDOW_SECS = 10.0
 SMOOTH_MARGIN_SECS = 0.5
-# adc frames per filter call: the filter's block engine is fastest on about a frame
-# (0.5 µs a sample at 250; 3 µs at 16 000)
-FILTER_BATCH_FRAMES = 1
 
 
 @dataclass
@@ -79,116 +77,149 @@ def _model_for(sensor: str, metadata: Metadata, model: Model | None, source: Pat
     return found
 
 
-class _SensorJob:
-    """One sensor's adc stream, taken frame by frame: its intake, its current run and the
-    derived frames it is ready to write."""
+Derived = list[tuple[int, Frame]]
+"""Derived frames ready to write, each with its log time."""
 
-    def __init__(
-        self,
-        sensor: str,
-        model: Model,
-        *,
-        mode: str,
-        smoother: bool,
-        random_walk_n2_per_sample: float | None,
-    ) -> None:
+
+class _CausalJob:
+    """One sensor through the live estimator's core, frame by frame, in order."""
+
+    def __init__(self, sensor: str, model: Model, settings: Settings, adapt: AdaptSettings | None):
         self.sensor = sensor
-        self.model = model
-        self.mode = mode
-        self.smoother = smoother
-        self.random_walk = random_walk_n2_per_sample
-        self.design = design(model, mode, random_walk_n2_per_sample=random_walk_n2_per_sample)
-        self.stats = StatusBoard("estimate").sensor(sensor).stream("adc", "in")
-        self.intake = SensorEstimator(sensor, self.design).intake(self.stats)
+        self.est = SensorEstimator(sensor, model, settings, adapt=adapt, adapt_in_line=True)
         self.frames = 0
-        self.runs = 0
-        period_ns = model.period_s * 1e9
-        self.window = round(SMOOTH_WINDOW_SECS * 1e9 / period_ns)
-        self.margin = round(SMOOTH_MARGIN_SECS * 1e9 / period_ns)
-        # causal: the filter of the current run and its sample index
-        self.runner: KalmanRunner | None = None
-        self.k = 0
-        # smoother: frames of the current run not yet written, and the frames before them
-        # kept as the window's leading margin (already written)
-        self.pending: list[tuple[int, Frame]] = []
-        self.lead: list[tuple[int, Frame]] = []
+        self.accepted = 0
+        self.last_time = 0
 
-    def take(self, log_time_ns: int, frame: Frame) -> list[tuple[int, Frame]]:
-        """One adc frame in; the derived frames ready to write (log time, frame)."""
+    @property
+    def stats(self) -> StreamStats:
+        return self.est.own_intake.stats
+
+    def take(self, log_time_ns: int, frame: Frame) -> Derived:
         self.frames += 1
-        accepted = self.intake.accept_frame(frame)
-        out: list[tuple[int, Frame]] = []
-        if accepted is None:
-            out += self.end_run()
-            return out
-        if not accepted.continuity.follows:
-            out += self.end_run()
-            self.runs += 1
-        self.pending.append((log_time_ns, frame))
-        if not self.smoother:
-            if len(self.pending) >= FILTER_BATCH_FRAMES:
-                out += self._filter()
-            return out
-        if sum(f.n_samples for _t, f in self.pending) >= self.window + self.margin:
-            out += self._smooth_window(final=False)
+        self.last_time = log_time_ns
+        result = self.est.process_frame(frame)
+        if isinstance(result, Rejection):
+            return []
+        self.accepted += 1
+        return self._keep(result, log_time_ns)
+
+    def finish(self) -> Derived:
+        out = self._keep(self.est.flush(), self.last_time)
+        self.est.close()
         return out
 
-    def end_run(self) -> list[tuple[int, Frame]]:
+    @staticmethod
+    def _keep(batch: Batch, log_time_ns: int) -> Derived:
+        out: Derived = []
+        for estimates in batch.estimates:
+            out.append((log_time_ns, estimates.deflection))
+            if estimates.force is not None:
+                out.append((log_time_ns, estimates.force))
+        return out
+
+    def model(self) -> Model:
+        return self.est.model()
+
+    def facts(self) -> dict[str, Any]:
+        est, stats = self.est, self.stats
+        info = est.info()
+        return {
+            "adc_frames": self.frames,
+            "rejected": dict(stats.rejected_reasons),
+            "gaps": stats.gaps,
+            "resets": est.resets,
+            "bridged_gaps": info["bridged_gaps"],
+            "model": est.pipeline.model.name,
+            "model_check": est.pipeline.check.run_result(),
+            "force_steps": est.pipeline.force_steps,
+            "fallback_episodes": est.pipeline.fallback_episodes,
+            "adaptations": est.adapter.swaps if est.adapter is not None else 0,
+        }
+
+
+class _SmoothJob:
+    """One sensor, RTS-smoothed run by run (a run: accepted frames each the very next one,
+    the intake's rule), a long run window by window over its margins."""
+
+    def __init__(self, sensor: str, model: Model, mode: str, random_walk: float | None) -> None:
+        self.sensor = sensor
+        self.model_used = model
+        self.mode = mode
+        self.random_walk = random_walk
+        self.force = design(model, mode, random_walk_n2_per_sample=random_walk).C_force is not None
+        self.stats = StreamStats("adc", "in", sensor=sensor)
+        self.intake = Intake(
+            self.stats,
+            sensor=sensor,
+            require=ADC_CHANNELS,
+            period_ns=model.period_s * 1e9,
+            reject_clipped=True,
+            require_finite=True,
+        )
+        self.frames = 0
+        self.accepted = 0
+        self.runs = 0
+        self.window = round(SMOOTH_WINDOW_SECS / model.period_s)
+        self.margin = round(SMOOTH_MARGIN_SECS / model.period_s)
+        # frames of the current run not yet written, and those before them kept as the
+        # window's leading margin (already written)
+        self.pending: Derived = []
+        self.lead: Derived = []
+
+    def take(self, log_time_ns: int, frame: Frame) -> Derived:
+        self.frames += 1
+        accepted = self.intake.accept_frame(frame)
+        if accepted is None:
+            return self.finish()  # the rejected frame's samples are missing: a new run
+        self.accepted += 1
+        out: Derived = []
+        if accepted.continuity.link is not Link.NEXT:
+            out += self.finish()
+            self.runs += 1
+        self.pending.append((log_time_ns, frame))
+        if sum(f.n_samples for _t, f in self.pending) >= self.window + self.margin:
+            out += self._window(final=False)
+        return out
+
+    def finish(self) -> Derived:
         """The current run is over (a break, a rejected frame, the end): write its rest."""
-        out: list[tuple[int, Frame]] = []
-        if self.pending:
-            out = self._smooth_window(final=True) if self.smoother else self._filter()
-        self.runner = None
-        self.k = 0
+        out = self._window(final=True) if self.pending else []
         self.lead = []
         return out
 
-    def _filter(self) -> list[tuple[int, Frame]]:
-        """The pending frames through the causal filter, in one call (its state carries on
-        to the next batch of the run)."""
-        d = self.design
-        frames, self.pending = self.pending, []
-        if self.runner is None:
-            self.runner = KalmanRunner(d, rows=np.eye(d.n))
-            self.k = 0
-        u = np.concatenate([f.channels["v_in_v"] for _t, f in frames])
-        z = d.measurement_m(np.concatenate([f.channels["v_out_v"] for _t, f in frames]))
-        states = self.runner.process(u, z).values
-        n = u.size
-        sig = np.empty((n, d.rows.shape[0]))
-        M = len(d.schedule.K)
-        start_up = max(0, min(n, M - self.k))
-        if start_up:
-            sig[:start_up] = d.sigmas(d.schedule.P_post[self.k : self.k + start_up])
-        sig[start_up:] = d.steady_sigmas()
-        self.k += n
-        return self._derived(frames, states @ d.rows.T, sig, 0)
-
-    def _smooth_window(self, *, final: bool) -> list[tuple[int, Frame]]:
+    def _window(self, *, final: bool) -> Derived:
         """Smooth lead + pending; write the pending frames of the first `window` samples (all
-        of them at the end of the run), keep the margin's worth before the rest as lead."""
+        of them at the end of the run); keep a margin's worth before the rest as the lead."""
         frames = self.lead + self.pending
-        u = np.concatenate([f.channels["v_in_v"] for _t, f in frames])
-        v = np.concatenate([f.channels["v_out_v"] for _t, f in frames])
         est = estimate_arrays(
-            self.model, u, v, mode=self.mode, smoother=True,
+            self.model_used,
+            np.concatenate([f.channels["v_in_v"] for _t, f in frames]),
+            np.concatenate([f.channels["v_out_v"] for _t, f in frames]),
+            mode=self.mode,
+            smoother=True,
             random_walk_n2_per_sample=self.random_walk,
-        )  # fmt: skip
-        skip = sum(f.n_samples for _t, f in self.lead)
-        if final:
-            emit = len(self.pending)
-        else:
-            emit, samples = 0, 0
+        )
+        start = sum(f.n_samples for _t, f in self.lead)
+        emit, samples = len(self.pending), 0
+        if not final:
+            emit = 0
             while emit < len(self.pending) and samples < self.window:
                 samples += self.pending[emit][1].n_samples
                 emit += 1
-        outputs = np.stack([est["deflection_m"], est["force_n"] + self.model.offset_n], axis=1)[
-            :, : self.design.rows.shape[0]
-        ]
-        sig = np.stack([est["sigma_m"], est["sigma_n"]], axis=1)[:, : self.design.rows.shape[0]]
-        out = self._derived(self.pending[:emit], outputs, sig, skip)
+        out: Derived = []
+        for log_time_ns, frame in self.pending[:emit]:
+            part = slice(start, start + frame.n_samples)
+            start += frame.n_samples
+            out.append((log_time_ns, derived_frame(
+                frame, {"deflection_m": est["deflection_m"][part], "sigma_m": est["sigma_m"][part]}
+            )))  # fmt: skip
+            if self.force:
+                out.append((log_time_ns, derived_frame(
+                    frame, {"force_n": est["force_n"][part], "sigma_n": est["sigma_n"][part]}
+                )))  # fmt: skip
         written, self.pending = self.pending[:emit], self.pending[emit:]
-        lead: list[tuple[int, Frame]] = []
+        lead: Derived = []
         for item in reversed(self.lead + written):
             if sum(f.n_samples for _t, f in lead) >= self.margin:
                 break
@@ -196,42 +227,15 @@ class _SensorJob:
         self.lead = lead
         return out
 
-    def _derived(
-        self,
-        frames: list[tuple[int, Frame]],
-        outputs: npt.NDArray[np.float64],
-        sig: npt.NDArray[np.float64],
-        start: int,
-    ) -> list[tuple[int, Frame]]:
-        """The deflection (and force) frames of `frames`, from rows `start`... of the
-        outputs (δ, F before the offset) and their sigmas."""
-        out: list[tuple[int, Frame]] = []
-        force = self.design.C_force is not None
-        for log_time_ns, frame in frames:
-            part = slice(start, start + frame.n_samples)
-            start += frame.n_samples
-            out.append(
-                (log_time_ns, derived_frame(
-                    frame, {"deflection_m": np.ascontiguousarray(outputs[part, 0]),
-                            "sigma_m": np.ascontiguousarray(sig[part, 0])},
-                ))
-            )  # fmt: skip
-            if force:
-                out.append(
-                    (log_time_ns, derived_frame(
-                        frame,
-                        {"force_n": np.ascontiguousarray(outputs[part, 1] - self.model.offset_n),
-                         "sigma_n": np.ascontiguousarray(sig[part, 1])},
-                    ))
-                )  # fmt: skip
-        return out
+    def model(self) -> Model:
+        return self.model_used
 
     def facts(self) -> dict[str, Any]:
         return {
             "adc_frames": self.frames,
             "runs": self.runs,
             "rejected": dict(self.stats.rejected_reasons),
-            "model": self.model.name,
+            "model": self.model_used.name,
         }
 
 
@@ -255,18 +259,27 @@ def reestimate(
     mode: str = "force",
     smoother: bool = False,
     random_walk_n2_per_sample: float | None = None,
+    force_model: str | None = None,
+    lag_ms: float = 0.0,
+    adapt: AdaptSettings | None = None,
 ) -> Summary:
     """Re-estimate `input_path` into `output_path` (see the module docstring)."""
     info = read_info(input_path)
     metadata = read_metadata(input_path)
     sensors = _adc_sensors(info)
-    jobs = {
-        s: _SensorJob(
-            s, _model_for(s, metadata, model, input_path), mode=mode, smoother=smoother,
-            random_walk_n2_per_sample=random_walk_n2_per_sample,
-        )
-        for s in sensors
-    }  # fmt: skip
+    jobs: dict[str, _CausalJob | _SmoothJob] = {}
+    for sensor in sensors:
+        used = _model_for(sensor, metadata, model, input_path)
+        if smoother:
+            jobs[sensor] = _SmoothJob(sensor, used, mode, random_walk_n2_per_sample)
+        else:
+            settings = Settings(
+                mode=mode,
+                force_model=force_model or DEFAULT_FORCE_MODEL,
+                lag_samples=round(lag_ms * 1e-3 / used.period_s),
+                random_walk_n2_per_sample=random_walk_n2_per_sample,
+            )
+            jobs[sensor] = _CausalJob(sensor, used, settings, adapt)
     adc_keys = {keys.stream_key(s, keys.ADC.name): s for s in sensors}
     derived_keys = {keys.stream_key(s, name) for s in sensors for name in DERIVED}
     summary = Summary()
@@ -276,8 +289,6 @@ def reestimate(
             for name, record in metadata.items():
                 if not name.startswith(MODEL_METADATA_PREFIX):
                     writer.write_metadata(name, dict(record))  # copied unchanged
-            for sensor, job in jobs.items():
-                writer.write_model(sensor, job.model.to_json())
 
             channels: dict[tuple[str, str], int] = {}
 
@@ -303,16 +314,24 @@ def reestimate(
                     taken = jobs[adc_of].take(message.log_time_ns, message.frame())
                     write_derived(taken, adc_of)
             for sensor, job in jobs.items():
-                write_derived(job.end_run(), sensor)
+                write_derived(job.finish(), sensor)
                 summary.sensors[sensor] = job.facts()
-                if job.frames and not job.stats.frames:
+                if job.frames and not job.accepted:
                     reasons = ", ".join(f"{k}: {v}" for k, v in job.stats.rejected_reasons.items())
                     raise RecordingError(f"{sensor}: every adc frame was rejected ({reasons})")
+                # The model used (after adaptation, if any): written at the end, which MCAP
+                # allows; a later metadata record of a name replaces an earlier one.
+                writer.write_model(sensor, job.model().to_json())
             writer.write_metadata(
                 "microforce.estimate",
                 {
                     "input": str(input_path),
                     "mode": mode,
+                    "force_model": (force_model or DEFAULT_FORCE_MODEL)
+                    if mode == "force"
+                    else None,
+                    "lag_ms": lag_ms,
+                    "adapt": adapt is not None,
                     "smoother": smoother,
                     "random_walk_n2_per_sample": random_walk_n2_per_sample,
                     "sensors": summary.sensors,

@@ -164,6 +164,9 @@ def test_two_sensors_bad_frames_rejected_counted_good_ones_flow_and_queries_answ
             ok = all(
                 (m := found[s]) is not None and m.streams["adc"].last_seq == last[s] for s in last
             )
+            # info is refreshed twice a second: wait for the one after the last frame
+            s2 = found["s2"]
+            ok = ok and s2 is not None and s2.info.get("bridged_gaps", 0) >= 5
             return {s: m for s, m in found.items() if m is not None} if ok else None
 
         final = wait_until(final_status, 10, "status with the last seq")
@@ -181,5 +184,10 @@ def test_two_sensors_bad_frames_rejected_counted_good_ones_flow_and_queries_answ
         extra = fronts["s1"].seq - 30 if sensor == "s1" else 0
         assert final[sensor].streams["force"].frames == len(good[sensor]) + extra
     assert final["s2"].streams["adc"].gaps >= 1
-    assert final["s2"].info["resets"] >= 5
+    # The lost frame and the four rejected ones are short gaps: bridged, never a restart.
+    info = final["s2"].info
+    assert info["bridged_gaps"] == 5 and info["resets"] == 0
+    # Status per sensor carries the model check and the force steps.
+    assert set(info["model_check"]) >= {"nis_ratio", "white", "ok"}
+    assert isinstance(info["force_steps"], int)
     assert proc.stop() == 0, proc.stderr()
