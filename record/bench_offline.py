@@ -9,8 +9,9 @@ command runs on each as a subprocess, alone:
 - ``identify FILE --json``, ``estimate --input FILE --output OUT``,
   ``export FILE -o OUT.npz``, ``report FILE -o DIR`` (``--commands`` picks some).
 
-Figures, per command and recording: ``peak_rss_mb`` (the child's maximum resident set, from
-wait4), ``secs``, ``x_real_time`` (recording seconds per second of the command);
+Figures, per command and recording: ``peak_rss_mb`` (the child's high-water resident set,
+VmHWM, read from /proc while it runs), ``secs``, ``x_real_time`` (recording seconds per
+second of the command);
 ``rss_long_over_short`` (the goal: ≤ 1.2, memory that does not grow with the recording, and
 ≤ 1 GB) and, as the same-run baseline for the timing figures, ``read_secs``: reading every
 frame of the recording (the floor any offline tool pays) and ``ratio`` = secs / read_secs.
@@ -25,12 +26,14 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
 
 from microforce.bus.cli import parser_for
 from microforce.bus.errors import ConfigError
+from microforce.bus.procinfo import usage
 from microforce.record.reader import read_messages
 from microforce.record.writer import SessionWriter
 
@@ -104,14 +107,24 @@ def measure(command: str, source: Path, workdir: Path, recording_secs: float) ->
         stderr=subprocess.PIPE,
     )
     assert proc.stderr is not None
-    stderr = proc.stderr.read()
-    _pid, status, rusage = os.wait4(proc.pid, 0)
+    # The child's high-water mark (VmHWM) from /proc until it exits: wait4's ru_maxrss would
+    # count this process's pages the forked child held before its exec (a 136 MB floor).
+    peak = 0
+    tail = bytearray()
+    reader = threading.Thread(target=lambda: tail.extend(proc.stderr.read()), daemon=True)
+    reader.start()
+    while proc.poll() is None:
+        found = usage(proc.pid)
+        if found is not None:
+            peak = max(peak, found.peak_rss_bytes)
+        time.sleep(0.05)
+    reader.join(timeout=10)
+    stderr = bytes(tail)
     secs = time.monotonic() - start
-    proc.returncode = os.waitstatus_to_exitcode(status)
     shutil.rmtree(out, ignore_errors=True)
     result: dict[str, Any] = {
         "exit_status": proc.returncode,
-        "peak_rss_mb": round(rusage.ru_maxrss * 1024 / MB, 1),  # ru_maxrss is in KiB
+        "peak_rss_mb": round(peak / MB, 1),
         "secs": round(secs, 2),
         "x_real_time": round(recording_secs / secs, 1),
     }
