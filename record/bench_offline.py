@@ -106,12 +106,13 @@ def measure(command: str, source: Path, workdir: Path, recording_secs: float) ->
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
     )
-    assert proc.stderr is not None
+    errors = proc.stderr
+    assert errors is not None
     # The child's high-water mark (VmHWM) from /proc until it exits: wait4's ru_maxrss would
     # count this process's pages the forked child held before its exec (a 136 MB floor).
     peak = 0
     tail = bytearray()
-    reader = threading.Thread(target=lambda: tail.extend(proc.stderr.read()), daemon=True)
+    reader = threading.Thread(target=lambda: tail.extend(errors.read()), daemon=True)
     reader.start()
     while proc.poll() is None:
         found = usage(proc.pid)
