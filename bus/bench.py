@@ -22,9 +22,12 @@ BENCHMARKS: dict[str, str] = {
     "accuracy": "microforce.estimate.bench_accuracy",
     "recorder": "microforce.record.bench",
     "replay": "microforce.record.bench_replay",
+    "offline": "microforce.record.bench_offline",
     "visualize": "microforce.visualize.bench",
     "latency": "microforce.deploy.bench",
     "reconnect": "microforce.deploy.bench_reconnect",
+    "soak": "microforce.deploy.bench_soak",
+    "faults": "microforce.deploy.bench_faults",
 }
 
 

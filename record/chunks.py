@@ -9,6 +9,7 @@ import errno
 import os
 import queue
 import struct
+import tempfile
 import threading
 import zlib
 from collections import defaultdict
@@ -162,13 +163,20 @@ class ChunkWriter:
         self._data_crc = 0
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
-        self._chunk_indexes: list[ChunkIndex] = []
+        # The chunk index records, serialised as each chunk is written (~0.4 KB a chunk with
+        # 32 channels; ChunkIndex objects with their offset dicts cost ten times that: a
+        # 10-minute soak's recorder grew 50 % on them) and spooled to an unnamed temporary
+        # file past 1 MB: the summary needs every one at the end, but nothing of them need
+        # stay in memory meanwhile, however long the file.
+        self._chunk_index_spool = tempfile.SpooledTemporaryFile(max_size=1 << 20)  # noqa: SIM115
+        self._chunk_count = 0
         self._metadata_indexes: list[MetadataIndex] = []
         self._channel_counts: defaultdict[int, int] = defaultdict(int)
         self._message_count = 0
         self._message_start = 0
         self._message_end = 0
         self._metadata_count = 0
+        self._chunks_closed = 0
         self._new_chunk()
         self.submitted = 0  # uncompressed bytes handed to the helpers (owner thread only)
         self.done = 0  # of those, how many are written (writer thread only)
@@ -187,9 +195,8 @@ class ChunkWriter:
     def _new_chunk(self) -> None:
         self._buf = bytearray()
         self._indexes: dict[int, list[tuple[int, int]]] = {}
-        self._chunk_messages = 0
-        self._chunk_start = 0
-        self._chunk_end = 0
+        self._chunk_start = _NO_TIME  # min/max of log times (set by the first message)
+        self._chunk_end = -1
 
     def _submit(self, job: Any) -> None:
         if self.error is not None:
@@ -233,24 +240,15 @@ class ChunkWriter:
     def add_message(
         self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int
     ) -> None:
+        # The recorder's per-frame path: only the chunk's own bookkeeping here; the file's
+        # counts and time span are folded in once per chunk (`_finalize_chunk`).
         if self.error is not None:
             raise self.error
         buf = self._buf
-        if self._message_count == 0:
-            self._message_start = self._message_end = log_time
-        elif log_time < self._message_start:
-            self._message_start = log_time
-        elif log_time > self._message_end:
-            self._message_end = log_time
-        self._message_count += 1
-        self._channel_counts[channel_id] += 1
-        if self._chunk_messages == 0:
-            self._chunk_start = self._chunk_end = log_time
-        elif log_time < self._chunk_start:
+        if log_time < self._chunk_start:  # noqa: PLR1730 - a compare costs less than min()
             self._chunk_start = log_time
-        elif log_time > self._chunk_end:
+        if log_time > self._chunk_end:  # noqa: PLR1730 - likewise
             self._chunk_end = log_time
-        self._chunk_messages += 1
         index = self._indexes.get(channel_id)
         if index is None:
             index = self._indexes[channel_id] = []
@@ -269,8 +267,15 @@ class ChunkWriter:
         self._submit(("raw", bytes(builder.end()), name))
 
     def _finalize_chunk(self) -> None:
-        if self._chunk_messages == 0:
+        if not self._indexes:
             return  # as mcap's Writer: a chunk without messages is not written (yet)
+        for channel_id, index in self._indexes.items():
+            self._channel_counts[channel_id] += len(index)
+            self._message_count += len(index)
+        if self._chunk_start < self._message_start or self._chunks_closed == 0:
+            self._message_start = self._chunk_start
+        self._message_end = max(self._message_end, self._chunk_end)
+        self._chunks_closed += 1
         job = ("chunk", self._buf, self._chunk_start, self._chunk_end, self._indexes)
         self.submitted += len(self._buf)
         self._new_chunk()
@@ -321,7 +326,7 @@ class ChunkWriter:
             attachment_count=0,
             channel_count=len(self._channels),
             channel_message_counts=self._channel_counts,
-            chunk_count=len(self._chunk_indexes),
+            chunk_count=self._chunk_count,
             message_count=self._message_count,
             metadata_count=self._metadata_count,
             message_start_time=self._message_start,
@@ -329,7 +334,13 @@ class ChunkWriter:
             schema_count=len(self._schemas),
         )
         group(Opcode.STATISTICS, [statistics])
-        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        start = summary.count
+        self._chunk_index_spool.seek(0)
+        summary.write(self._chunk_index_spool.read())
+        self._chunk_index_spool.close()
+        offsets.append(
+            SummaryOffset(Opcode.CHUNK_INDEX, summary_start + start, summary.count - start)
+        )
         group(Opcode.ATTACHMENT_INDEX, [])
         group(Opcode.METADATA_INDEX, self._metadata_indexes)
         summary_offset_start = summary_start + summary.count
@@ -450,19 +461,21 @@ class ChunkWriter:
             MessageIndex(channel_id=channel_id, records=records).write(builder)
         index_data = bytes(builder.end())
         self._write(index_data)
-        self._chunk_indexes.append(
-            ChunkIndex(
-                message_start_time=start_time,
-                message_end_time=end_time,
-                chunk_start_offset=chunk_start,
-                chunk_length=chunk_length,
-                message_index_offsets=offsets,
-                message_index_length=len(index_data),
-                compression=name,
-                compressed_size=len(compressed),
-                uncompressed_size=size,
-            )
-        )
+        index = RecordBuilder()
+        ChunkIndex(
+            message_start_time=start_time,
+            message_end_time=end_time,
+            chunk_start_offset=chunk_start,
+            chunk_length=chunk_length,
+            message_index_offsets=offsets,
+            message_index_length=len(index_data),
+            compression=name,
+            compressed_size=len(compressed),
+            uncompressed_size=size,
+        ).write(index)
+        self._chunk_index_spool.write(index.end())
+        self._chunk_count += 1
 
 
+_NO_TIME = 1 << 64  # above every u64 log time
 _CHUNK_HEAD = struct.Struct("<BQQQQII")  # opcode, length, start, end, size, crc, name length

@@ -14,9 +14,11 @@ crash can lose), check rotation and ask the estimator for the models of new sens
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -30,9 +32,10 @@ from mcap.writer import CompressionType
 
 from microforce.bus import keys
 from microforce.bus.cli import parser_for
+from microforce.bus.clock import SteadyWallClock
 from microforce.bus.errors import ConfigError, OutputError
 from microforce.bus.node import Node
-from microforce.bus.process import host_name, run_main
+from microforce.bus.process import host_name, run_main, stop_child
 from microforce.bus.progress import Progress
 from microforce.bus.session import ZenohOptions, add_zenoh_arguments, zenoh_options_from_args
 from microforce.record.recorder import (
@@ -40,6 +43,7 @@ from microforce.record.recorder import (
     Rotation,
     SegmentedWriter,
     parse_size,
+    previous_run_losses,
     refuse_existing,
 )
 
@@ -247,8 +251,84 @@ class ModelQueries:
             log.info("stored the model of sensor %s", info.sensor)
 
 
+# The chunk writer compresses and writes on helper threads (chunks.py); each chunk needs
+# the GIL a few times between its GIL-free zstd and write calls. With the main thread busy
+# on small frames, the interpreter's default 5 ms switch interval made each of those waits
+# up to 5 ms: the helpers, not the CPU, capped recording at ~35 MB/s (profile of bench
+# recorder --frame-samples 250). 0.5 ms keeps them fed.
+SWITCH_INTERVAL_SECS = 0.0005
+
+
+class Salvage:
+    """What a recorder that died left here: `microforce recover` on it, in a child process
+    (its work never competes with recording for the GIL), into ``<stem>.recovered-<time>``,
+    and then what the outage lost between that file and this run, per stream, in the status
+    (``info.previous_run``) and the log. The unfinished file itself is kept."""
+
+    def __init__(self, node: Node, recorder: Recorder, kept: Path) -> None:
+        self.node = node
+        self.recorder = recorder
+        self.kept = kept
+        self.output = kept.with_name(kept.name.replace(".unfinished-", ".recovered-", 1))
+        self.report: dict[str, Any] | None = None
+        self.logged: set[str] = set()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "microforce", "recover", str(kept), "-o", str(self.output),
+             "--json"],
+            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        threading.Thread(target=self._wait, name="salvage", daemon=True).start()
+
+    def _wait(self) -> None:
+        out, _ = self.proc.communicate()
+        self.node.post(lambda: self._done(self.proc.returncode, out))
+
+    def _done(self, code: int, out: bytes) -> None:
+        try:
+            self.report = json.loads(out) if code == 0 else None
+        except ValueError:
+            self.report = None
+        if self.report is None:
+            log.error("could not salvage %s (recover exited %d)", self.kept, code)
+            return
+        log.info(
+            "salvaged %d messages of the previous run from %s into %s",
+            self.report["messages"],
+            self.kept,
+            self.output,
+        )
+
+    def losses(self) -> dict[str, Any] | None:
+        """The previous run's file and, per stream seen since, what the outage lost."""
+        if self.report is None:
+            return None
+        streams = previous_run_losses(
+            {k: int(v) for k, v in self.report["last_end_ns_per_key"].items()},
+            {k: int(v) for k, v in self.report["last_seq_per_key"].items()},
+            self.recorder.first_frames(),
+        )
+        for key, loss in streams.items():
+            if key not in self.logged:
+                self.logged.add(key)
+                log.warning(
+                    "%s: %s frames (%.3f s) lost between the previous run (%s, last seq %d) "
+                    "and this one (first seq %d)",
+                    key,
+                    "?" if loss["lost_frames"] is None else loss["lost_frames"],
+                    loss["lost_secs"],
+                    self.output.name,
+                    loss["previous_last_seq"],
+                    loss["first_seq"],
+                )
+        return {"file": str(self.output), "streams": streams}
+
+    def close(self) -> None:
+        stop_child(self.proc, 10.0, name="the salvage of the previous run")
+
+
 def run(config: RecordConfig) -> int:
     rotate_requested = threading.Event()
+    sys.setswitchinterval(SWITCH_INTERVAL_SECS)
 
     def on_hup(_signum: int, _frame: FrameType | None) -> None:
         rotate_requested.set()
@@ -277,6 +357,8 @@ def run(config: RecordConfig) -> int:
                 compression=COMPRESSIONS[config.compression],
             )
             recorder = Recorder(writer, board)
+            clock = SteadyWallClock()  # log times stay monotonic if the system clock steps
+            salvages = [Salvage(node, recorder, kept) for kept in writer.unfinished]
             models = ModelQueries(node, writer)
             first, *others = config.key_exprs
             inbox = node.inbox(first, depth=config.queue_depth)
@@ -294,6 +376,11 @@ def run(config: RecordConfig) -> int:
                     messages=messages,
                     rejected_messages=recorder.rejected_keys,
                 )
+                clock.check()
+                board.info.update(clock.info())
+                previous = [found for s in salvages if (found := s.losses()) is not None]
+                if previous:
+                    board.info["previous_run"] = previous[-1]
                 if counts.is_bar:
                     gaps = sum(
                         stats.gaps
@@ -319,12 +406,13 @@ def run(config: RecordConfig) -> int:
             node.every(config.flush_secs, lambda: writer.current.flush(sync=True))
             node.every(HOUSEKEEPING_SECS, housekeeping)
             node.every(0.5, refresh)
+            node.forget_idle_sensors(recorder.forget)
             models.ask("*")
             node.running()
             log.info("recording %s to %s", ", ".join(config.key_exprs), config.output)
             try:
                 for batch in inbox.batches(BATCH):
-                    log_time_ns = time.time_ns()
+                    log_time_ns = clock.now_ns()
                     for sample in batch:
                         recorder.handle(
                             str(sample.key_expr), sample.payload.to_bytes(), log_time_ns
@@ -333,6 +421,8 @@ def run(config: RecordConfig) -> int:
                         housekeeping()
                 refresh()
             finally:
+                for salvage in salvages:
+                    salvage.close()
                 counts.close()
                 try:
                     writer.finish()  # also after an unexpected error: keep the file readable

@@ -72,11 +72,15 @@ class SegmentedWriter:
         self.paths: list[Path] = []
         self.messages_total = 0
         self.stats_provider: Any = None  # () -> dict, written into each finished segment
+        self.unfinished: list[Path] = []  # recordings a writer that died left here (kept)
+        self._finished: SessionWriter | None = None
         self._writer = self._open(0)
 
     def _open(self, index: int) -> SessionWriter:
         path = segment_path(self.base, index)
-        keep_unfinished(path)
+        kept = keep_unfinished(path)
+        if kept is not None:
+            self.unfinished.append(kept)
         writer = SessionWriter(path, chunk_size=self.chunk_size, compression=self.compression)
         self.paths.append(path)
         self._opened = time.monotonic()
@@ -124,6 +128,9 @@ class SegmentedWriter:
 
     def _finish_current(self) -> None:
         writer = self._writer
+        if self._finished is writer:
+            return  # a rotation finished it, then could not open the next segment
+        self._finished = writer
         stats = self.stats_provider() if self.stats_provider is not None else {}
         writer.write_metadata(STATS_METADATA, {"messages": writer.messages_written, **stats})
         writer.finish()
@@ -134,12 +141,25 @@ class SegmentedWriter:
         self._finish_current()
 
 
+def _finished_recording(path: Path) -> bool:
+    """Whether `path` ends with the MCAP magic (a writer that died leaves none)."""
+    try:
+        with open(path, "rb") as handle:
+            handle.seek(0, 2)
+            size = handle.tell()
+            handle.seek(max(0, size - len(MCAP_MAGIC)))
+            return size >= 2 * len(MCAP_MAGIC) and handle.read() == MCAP_MAGIC
+    except OSError:
+        return False
+
+
 def existing_recordings(base: Path) -> list[Path]:
     """The files a recording to `base` would replace: the base and its rotated segments
-    (empty files hold nothing to lose and are not counted)."""
-    found = [base] if base.is_file() and base.stat().st_size > 0 else []
+    (empty files hold nothing to lose, and an unfinished one, left by a writer that died, is
+    kept aside by `keep_unfinished`, never replaced: a restarted recorder may start again)."""
+    found = [base] if base.is_file() and _finished_recording(base) else []
     pattern = f"{glob.escape(base.stem)}-[0-9][0-9][0-9]{glob.escape(base.suffix)}"
-    found += sorted(p for p in base.parent.glob(pattern) if p.stat().st_size > 0)
+    found += sorted(p for p in base.parent.glob(pattern) if _finished_recording(p))
     return found
 
 
@@ -177,6 +197,22 @@ def keep_unfinished(path: Path) -> Path | None:
     return kept
 
 
+class _Route:
+    """What the recorder does with one key: its kind, its stream's intake, and its channel
+    in the segment being written (looked up again after a rotation)."""
+
+    __slots__ = ("channel_id", "end_ns", "first", "intake", "kind", "sensor", "writer")
+
+    def __init__(self, kind: str, intake: Intake | None = None, sensor: str = "") -> None:
+        self.kind = kind
+        self.intake = intake
+        self.sensor = sensor
+        self.writer: SessionWriter | None = None
+        self.channel_id = 0
+        self.first: tuple[int, int] | None = None  # (seq, t0_ns) of this run's first frame
+        self.end_ns = 0  # where the latest frame ended (the stream's span, for the stats)
+
+
 class Recorder:
     """Validates, counts and stores received messages; single-threaded."""
 
@@ -186,20 +222,14 @@ class Recorder:
         self.rejected_keys = 0
         self.new_sensors: list[str] = []  # sensors seen for the first time, for the shell
         self._seen_sensors: set[str] = set()
-        self._routes: dict[str, tuple[str, Intake | None]] = {}
-        # per stream (sensor, name): [first acquisition time, end of the last frame], for
-        # the stats' rate over the whole file
-        self._spans: dict[tuple[str, str], list[int]] = {}
+        self._routes: dict[str, _Route] = {}
         writer.stats_provider = self.stats
 
-    def _route(self, key: str) -> tuple[str, Intake | None]:
-        route = self._routes.get(key)
-        if route is not None:
-            return route
+    def _route(self, key: str) -> _Route:
         try:
             info = keys.parse_key(key)
         except ConfigError:
-            route = ("reject", None)
+            route = _Route("reject")
         else:
             if info.kind in keys.STREAMS:
                 if info.sensor not in self._seen_sensors:
@@ -207,32 +237,48 @@ class Recorder:
                     self.new_sensors.append(info.sensor)
                 name = info.prefix + info.kind
                 stats = self.board.sensor(info.sensor).stream(name, "in")
-                route = ("frame", Intake(stats, sensor=info.sensor))
+                route = _Route("frame", Intake(stats, sensor=info.sensor), info.sensor)
             elif info.kind == "status":
-                route = ("status", None)
+                route = _Route("status", None, info.sensor)
             else:
-                route = ("reject", None)
-        self._routes[key] = route
+                route = _Route("reject")
+        if route.kind == "frame":  # only frame streams' (forgotten with their sensor)
+            self._routes[key] = route
         return route
+
+    def first_frames(self) -> dict[str, tuple[int, int]]:
+        """(seq, t0_ns) of the first frame this run recorded, per key."""
+        return {key: r.first for key, r in self._routes.items() if r.first is not None}
+
+    def forget(self, sensor: str) -> None:
+        """Drop what the recorder keeps of a sensor that went away (`Node.forget_idle_sensors`):
+        its streams' routes and intakes, and its model for the next segments."""
+        for key in [k for k, route in self._routes.items() if route.sensor == sensor]:
+            del self._routes[key]
+        self._seen_sensors.discard(sensor)
+        self.writer.models.pop(sensor, None)
 
     def handle(self, key: str, payload: bytes, log_time_ns: int) -> bool:
         """Store one received message; False if it was rejected (counted and logged)."""
-        kind, intake = self._route(key)
-        if kind == "frame":
-            assert intake is not None
-            accepted = intake.accept(payload)
+        route = self._routes.get(key) or self._route(key)
+        if route.kind == "frame":
+            assert route.intake is not None
+            accepted = route.intake.accept_header(payload)
             if accepted is None:
                 return False
-            frame = accepted.frame
-            self.writer.current.write_frame(key, payload, log_time_ns=log_time_ns, frame=frame)
-            span = self._spans.get((intake.sensor, intake.stats.name))
-            end = frame.t0_ns + frame.duration_ns
-            if span is None:
-                self._spans[(intake.sensor, intake.stats.name)] = [frame.t0_ns, end]
-            else:
-                span[1] = max(span[1], end)
+            header = accepted[0]
+            writer = self.writer.current
+            if route.writer is not writer:
+                route.channel_id = writer.channel(key)
+                route.writer = writer
+                if route.first is None:
+                    route.first = (header.seq, header.t0_ns)
+            writer.write_message(route.channel_id, payload, log_time_ns, header.t0_ns, header.seq)
+            end = header.t0_ns + header.n_samples * header.period_ns
+            if end > route.end_ns:  # noqa: PLR1730 - a compare costs less than max() here
+                route.end_ns = end
             return True
-        if kind == "status":
+        if route.kind == "status":
             try:
                 Status.from_json(payload)
             except MessageError as error:
@@ -252,16 +298,41 @@ class Recorder:
         """Per-stream counters (``sensor/stream``) and the rejected-key count; rate_hz is
         the stream's rate over the whole recording (samples over the acquisition span), not
         the status's rate of the last second (0 once the stream has stopped)."""
+        spans = {
+            (route.sensor, route.intake.stats.name): (route.first[1], route.end_ns)
+            for route in list(self._routes.values())
+            if route.first is not None and route.intake is not None
+        }
         streams: dict[str, Any] = {}
         for sensor, status in list(self.board.sensors.items()):
             for name, stats in list(status.streams.items()):
                 counters = stats.snapshot().to_dict()
-                first, end = self._spans.get((sensor, name), (0, 0))
+                first, end = spans.get((sensor, name), (0, 0))
                 span_s = (end - first) / 1e9
                 counters["rate_hz"] = round(counters["samples"] / span_s, 6) if span_s > 0 else 0.0
                 counters["span_s"] = span_s
                 streams[f"{sensor}/{name}"] = counters
         return {"streams": streams, "rejected_messages": self.rejected_keys}
+
+
+def previous_run_losses(
+    last_end_ns: dict[str, int], last_seq: dict[str, int], first: dict[str, tuple[int, int]]
+) -> dict[str, dict[str, Any]]:
+    """Per key, what is missing between the previous (dead) run's last recorded frame and
+    this run's first one: frames (when the publisher kept counting) and seconds of
+    acquisition time (the gap a reader of both files sees)."""
+    out: dict[str, dict[str, Any]] = {}
+    for key, (seq, t0_ns) in first.items():
+        if key not in last_end_ns:
+            continue
+        previous = last_seq[key]
+        out[key] = {
+            "lost_frames": seq - previous - 1 if seq > previous else None,
+            "lost_secs": round((t0_ns - last_end_ns[key]) / 1e9, 6),
+            "previous_last_seq": previous,
+            "first_seq": seq,
+        }
+    return out
 
 
 def parse_size(text: str) -> int:

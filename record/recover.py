@@ -38,10 +38,11 @@ from mcap.writer import CompressionType, Writer
 
 from microforce.bus.cli import parser_for
 from microforce.bus.errors import ConfigError, FrameError, OutputError, RecordingError
-from microforce.bus.frame import decode_frame
+from microforce.bus.frame import decode_header
 from microforce.bus.process import run_main
 from microforce.bus.progress import Progress
 from microforce.record.layout import FRAME_ENCODING, MCAP_MAGIC
+from microforce.record.reader import DAMAGE_ERRORS
 
 log = logging.getLogger("microforce")
 RECORD_HEAD = struct.Struct("<BQ")
@@ -58,6 +59,7 @@ class Report:
     messages: Counter[str] = field(default_factory=Counter)
     messages_from_cut_chunk: int = 0
     damaged_chunks: int = 0
+    damaged_records: int = 0
     metadata_records: int = 0
     first_log_time_ns: int | None = None
     last_log_time_ns: int | None = None
@@ -65,6 +67,7 @@ class Report:
     cut_span_ns: tuple[int, int] | None = None  # log times the cut chunk covered
     frame_gaps: dict[str, int] = field(default_factory=dict)
     last_seq: dict[str, int] = field(default_factory=dict)
+    last_end_ns: dict[str, int] = field(default_factory=dict)  # the last frame's end, per key
     invalid_frames: int = 0
 
     @property
@@ -81,6 +84,7 @@ class Report:
             "messages_per_key": dict(self.messages),
             "messages_from_cut_chunk": self.messages_from_cut_chunk,
             "damaged_chunks": self.damaged_chunks,
+            "damaged_records": self.damaged_records,
             "metadata_records": self.metadata_records,
             "first_log_time_ns": self.first_log_time_ns,
             "last_log_time_ns": self.last_log_time_ns,
@@ -88,6 +92,7 @@ class Report:
             "cut_chunk_log_time_span_ns": list(self.cut_span_ns) if self.cut_span_ns else None,
             "frame_gaps_per_key": self.frame_gaps,
             "last_seq_per_key": self.last_seq,
+            "last_end_ns_per_key": self.last_end_ns,
             "invalid_frames": self.invalid_frames,
         }
 
@@ -102,6 +107,8 @@ class Report:
             parts.append(f"{missing_s:.3f} s of the cut chunk's span")
         if self.damaged_chunks:
             parts.append(f"{self.damaged_chunks} damaged chunk(s)")
+        if self.damaged_records:
+            parts.append(f"{self.damaged_records} damaged record(s)")
         parts.append(
             "and whatever the writer had not flushed when it died (microforce record "
             "flushes every second)"
@@ -155,6 +162,16 @@ class Salvager:
                 self.progress.set(offset)
 
     def _record(self, opcode: int, body: bytes) -> None:
+        try:
+            self._parse_record(opcode, body)
+        except DAMAGE_ERRORS as error:  # a complete record whose contents are damaged
+            self._damaged(opcode, error)
+
+    def _damaged(self, opcode: int, error: BaseException) -> None:
+        self.report.damaged_records += 1
+        log.error("skipped a damaged %s record: %s", _opcode_name(opcode), error)
+
+    def _parse_record(self, opcode: int, body: bytes) -> None:
         stream = ReadDataStream(BytesIO(body))
         if opcode == Opcode.HEADER:
             self.header = Header.read(stream)
@@ -211,7 +228,10 @@ class Salvager:
             pos += RECORD_HEAD.size
             if pos + length > len(data):
                 return  # a cut chunk ends mid-record
-            self._inner_record(opcode, data[pos : pos + length], cut=cut)
+            try:
+                self._inner_record(opcode, data[pos : pos + length], cut=cut)
+            except DAMAGE_ERRORS as error:
+                self._damaged(opcode, error)
             pos += length
 
     def _inner_record(self, opcode: int, body: bytes, *, cut: bool) -> None:
@@ -260,10 +280,12 @@ class Salvager:
         if channel.message_encoding != FRAME_ENCODING:
             return
         try:
-            seq = decode_frame(message.data).seq
+            header = decode_header(message.data)
         except FrameError:
             report.invalid_frames += 1
             return
+        seq = header.seq
+        report.last_end_ns[key] = header.t0_ns + header.duration_ns
         last = self._seq.get(key)
         if last is not None and seq != last + 1:
             report.frame_gaps[key] = report.frame_gaps.get(key, 0) + 1
@@ -345,7 +367,10 @@ def _peek_header(handle: IO[bytes]) -> Header | None:
         opcode, length = RECORD_HEAD.unpack(head)
         body = handle.read(min(length, 1 << 16))
         if opcode == Opcode.HEADER and len(body) == length:
-            header = Header.read(ReadDataStream(BytesIO(body)))
+            try:
+                header = Header.read(ReadDataStream(BytesIO(body)))
+            except DAMAGE_ERRORS:
+                header = None  # salvaged without its profile
     handle.seek(0)
     return header
 

@@ -31,6 +31,7 @@ every sample of the window, never from the decimated points.
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import TypeVar
@@ -234,6 +235,13 @@ class SessionView:
         self.samples_in = 0
         self.points_out = 0
 
+    def forget(self, sensor: str) -> bool:
+        """Drop a sensor's view and what is pending of it; whether it was shown."""
+        prefix = f"{sensor}/"
+        for entity in [e for e in self._pending if e.startswith(prefix)]:
+            del self._pending[entity]
+        return self.sensors.pop(sensor, None) is not None
+
     def sensor(self, sensor: str) -> SensorView:
         view = self.sensors.get(sensor)
         if view is None:
@@ -328,6 +336,12 @@ class SessionView:
             return
         view.last_noise_update_ns = now_ns
         window = view.noise.values()
+        with np.errstate(over="ignore", invalid="ignore"):
+            spread = float(np.std(window))
+        if not math.isfinite(spread):
+            # A sample far beyond the sensor's range (found by tests/fuzz: a frame of 1e308
+            # volts) overflows the statistics: no histogram or spectrum from this window.
+            return
         counts, centres = noise_histogram(window, self.config.histogram_bins)
         asd, freqs = noise_spectrum(window, view.period_ns, self.config.spectrum_segment)
         s = view.sensor

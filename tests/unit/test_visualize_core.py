@@ -145,3 +145,14 @@ def test_bad_view_settings_are_refused() -> None:
         ViewConfig(decimate=0)
     with pytest.raises(ValueError, match="spectrum"):
         ViewConfig(noise_window_samples=100, spectrum_segment=1024)
+
+
+def test_a_frame_of_huge_values_updates_no_noise_figure_and_raises_nothing() -> None:
+    """Found by tests/fuzz (live): a frame of 1e308 V overflowed the noise window's spread
+    to inf and np.histogram raised, which stopped the visualiser."""
+    view = SessionView(ViewConfig(decimate=1, spectrum_segment=256, noise_window_samples=512))
+    n = 512
+    huge = np.full(n, 1e308)
+    view.add_frame("adc", _frame({"v_in_v": np.zeros(n), "v_out_v": huge}, seq=0))
+    view.add_frame("deflection", _frame({"deflection_m": -huge, "sigma_m": np.ones(n)}, seq=0))
+    assert view.take_bars() == []  # no histogram nor spectrum from an overflowed window
