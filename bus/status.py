@@ -199,11 +199,6 @@ class StatusBoard:
                 status = self.sensors.setdefault(sensor, SensorStatus(sensor))
         return status
 
-    def forget(self, sensor: str) -> None:
-        """Stop reporting `sensor` (another process handles it now)."""
-        with self._lock:
-            self.sensors.pop(sensor, None)
-
     def messages(self) -> list[tuple[str, Status]]:
         """(key, status) for every sensor seen so far (none before the first; liveliness
         shows the process meanwhile)."""

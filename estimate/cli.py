@@ -347,20 +347,6 @@ class LiveEstimator:
             )
         return found
 
-    def forget(self, sensor: str) -> None:
-        """Drop a sensor that went away (`Node.forget_idle_sensors`): its filter and its
-        publishers (idle for minutes, so nothing is queued behind them)."""
-        found = self.sensors.pop(sensor, None)
-        if found is None:
-            return
-        found.estimator.close()  # its adaptation worker, if any
-        for publisher in (found.deflection, found.force):
-            if publisher is not None:
-                try:
-                    publisher.undeclare()
-                except zenoh.ZError as error:
-                    log.warning("sensor %s: undeclaring a publisher: %s", sensor, error)
-
     def _sensor_of(self, key: str) -> str | None:
         if key in self._sensor_by_key:
             return self._sensor_by_key[key]
@@ -471,17 +457,24 @@ class LiveEstimator:
             )
 
     def forget(self, sensor: str) -> None:
-        """Another shard owns `sensor` now: publish what its lag holds, then drop its state
-        and its status (it starts afresh if it comes back)."""
+        """Drop `sensor`: another shard owns it now, or it went away (idle for minutes,
+        `Node.forget_idle_sensors`). Publish what its lag holds, refuse its open calls, then
+        drop its state, its publishers and its status (it starts afresh if it comes back)."""
         one = self.sensors.pop(sensor, None)
         if one is None:
             return
         for estimates in one.estimator.flush().estimates:
             self.publish(one, estimates)
         for acc in one.estimator.cancel_pending():
-            _pending(acc).refuse("the sensor moved to another estimator shard")
-        self.estimator.forget(sensor)
+            _pending(acc).refuse("the sensor is no longer estimated here")
+        self.estimator.forget(sensor)  # closes its adaptation worker, if any
         self.node.board.forget(sensor)
+        for publisher in (one.deflection, one.force):
+            if publisher is not None:
+                try:
+                    publisher.undeclare()
+                except zenoh.ZError as error:
+                    log.warning("sensor %s: undeclaring a publisher: %s", sensor, error)
 
     def flush(self) -> None:
         """Publish what every estimator still holds (a lag's last frames) and stop their
