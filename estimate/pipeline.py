@@ -399,8 +399,10 @@ class Pipeline:
         # Release the samples whose look-ahead is complete, member by member.
         parts = []
         for m, out in zip(self.members, outs, strict=True):
-            values, sigmas = m.line.push(out.values, out.sigmas, out.innovation_m, steady)
-            parts.append((values, sigmas))
+            if out.steady_start == 0:  # every member is steady-state once started
+                parts.append(m.line.push_steady(out.values, out.innovation_m))
+            else:
+                parts.append(m.line.push(out.values, out.sigmas, out.innovation_m, steady))
         count = parts[0][0].shape[0]
         m_abs = self.out_index + np.arange(count)
         at = m_abs + self.lag - k0  # the sample each estimate is made after (in this block)
@@ -463,15 +465,11 @@ class Pipeline:
             history = np.concatenate([m.history, out.innovation_m])
             offset = history.size - n  # index in history of the block's first sample
             if m.detector is not None and steps_out is not None:
-                sums = np.zeros(evals.size)
-                for e_i, e in enumerate(evals.tolist()):
-                    if fallback[e]:
-                        continue  # its weight is 0 there anyway
-                    first_i = max(0, offset + e + 1 - w)
-                    samples = self.index + (np.arange(first_i, offset + e + 1) - offset)
-                    fit = m.detector.innovation_fit(samples, int(e), steps_out)
-                    r = history[first_i : offset + e + 1] - fit
-                    sums[e_i] = float(r @ r)
+                # Its innovations net of the corrections known at each evaluation (a
+                # fallback's weight is 0 anyway: skipped).
+                sums = m.detector.residual_sums(
+                    history, self.index - offset, evals, ~fallback[evals], w, steps_out
+                )
                 counts = np.minimum(offset + evals + 1, w)
             else:
                 cs = np.concatenate([[0.0], np.cumsum(history**2)])

@@ -567,6 +567,55 @@ class StepDetector:
         add(out.pend_onset[at], np.zeros(m.size), out.var_pend[at])
         return values, var
 
+    def residual_sums(
+        self,
+        history: FloatArray,
+        first_abs: int,
+        evals: npt.NDArray[np.int64],
+        use: BoolArray,
+        window: int,
+        out: StepOutput,
+    ) -> FloatArray:
+        """Σ r² over the `window` samples up to each evaluation e (an index into `out`'s
+        block), r = ν minus what the corrections known after e predict there
+        (`innovation_fit`); `history` holds ν from absolute sample `first_abs` on; 0 where
+        not `use`. All evaluations at once: the onsets any of them knows, their ρ over the
+        span the windows cover, one product with each evaluation's amplitudes."""
+        sig = self.sig
+        sums = np.zeros(evals.size)
+        ev = evals[use]
+        if ev.size == 0:
+            return sums
+        hi = ev + (out.start - first_abs + 1)  # each window's end (exclusive), in `history`
+        lo = np.maximum(hi - window, 0)
+        at_abs = out.start + ev
+        onsets_cols: list[npt.NDArray[np.int64]] = []
+        b_cols: list[FloatArray] = []
+        for c in self.corrections:
+            if c.frozen_b is not None:
+                known = at_abs >= c.frozen_at
+                onsets_cols.append(np.where(known, c.onset, -1))
+                b_cols.append(np.where(known, c.frozen_b, 0.0))
+        on = np.column_stack([*onsets_cols, out.live_onset[ev], out.pend_candidates[ev]])
+        b = np.column_stack([*b_cols, out.b_live[ev], out.pend_wb[ev]])
+        valid = (on >= 0) & (b != 0.0)
+        span_lo, span_hi = int(lo.min()), int(hi.max())
+        h = history[span_lo:span_hi]
+        if np.any(valid):
+            onsets, inverse = np.unique(on[valid], return_inverse=True)
+            coef = np.zeros((ev.size, onsets.size))
+            np.add.at(coef, (np.nonzero(valid)[0], inverse), b[valid])
+            ages = (first_abs + np.arange(span_lo, span_hi))[None, :] - onsets[:, None]
+            inside = (ages >= 0) & (ages < sig.length)
+            rho = np.where(inside, sig.rho[np.clip(ages, 0, sig.length - 1)], 0.0)
+            r = h[None, :] - coef @ rho  # (evaluations, span)
+        else:
+            r = np.broadcast_to(h, (ev.size, h.size))
+        index = np.arange(span_lo, span_hi)[None, :]
+        inside_window = (index >= lo[:, None]) & (index < hi[:, None])
+        sums[use] = np.sum(np.where(inside_window, r * r, 0.0), axis=1)
+        return sums
+
     def innovation_fit(
         self, samples: npt.NDArray[np.int64], at: int, out: StepOutput
     ) -> FloatArray:
