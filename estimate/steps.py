@@ -225,7 +225,10 @@ class StepDetector:
         self.confirm = max(CONFIRM, lag)
         self.k = 0  # absolute index of the next sample
         self.min_onset = 0
-        self._carry: dict[int, float] = {}  # C(k-1, j) of the coarse onsets j still in reach
+        # C(k-1, j) of the coarse onsets still in reach: j = _carry_first + STRIDE i (the
+        # coarse onsets are the multiples of STRIDE, so a segment's are a slice of them).
+        self._carry = np.zeros(0)
+        self._carry_first = 0
         self._refine: dict[int, float] = {}  # C(k-1, j) of a pending alarm's onsets
         self._history = np.zeros(0)  # the last WINDOW + REFINE residuals, up to sample k-1
         self._pend_prev = np.zeros(2 * REFINE + 1)  # the pending candidates' shares, last sample
@@ -274,7 +277,7 @@ class StepDetector:
             )
         )
         self.pending = None
-        self._carry = {}
+        self._carry = np.zeros(0)
         self._refine = {}
         self.min_onset = onset + 1
 
@@ -282,7 +285,7 @@ class StepDetector:
         """Forget everything (a reset, a gap, a swapped design): the next sample is `at`."""
         self.k = at
         self.min_onset = at
-        self._carry = {}
+        self._carry = np.zeros(0)
         self._refine = {}
         self._history = np.zeros(0)
         self.corrections = []
@@ -350,6 +353,19 @@ class StepDetector:
             C[r] += start
         return C
 
+    def _carried(self, first_onset: int, count: int) -> FloatArray:
+        """The carried sums of the `count` coarse onsets from `first_onset` on (0 for one
+        not carried)."""
+        carried = np.zeros(count)
+        if self._carry.size:
+            shift = (first_onset - self._carry_first) // STRIDE
+            src = self._carry[max(shift, 0) :]
+            dst = max(-shift, 0)
+            take = min(src.size, count - dst)
+            if take > 0:
+                carried[dst : dst + take] = src[:take]
+        return carried
+
     def process(self, nu: FloatArray, *, quiet: BoolArray | None = None) -> StepOutput:
         """Run the detector over the innovations ν of the next len(ν) samples.
 
@@ -411,11 +427,12 @@ class StepDetector:
         first_onset = k0 - WINDOW + phase
         rho_t, inv_info = self._table(phase, n)
         onset_abs = first_onset + STRIDE * np.arange(rho_t.shape[0])
-        C = np.cumsum(rho_t * residual[None, :], axis=1)
-        carried = np.array([self._carry.get(int(j), 0.0) for j in onset_abs])
-        C += carried[:, None]
-        T = C * C * inv_info
-        T[onset_abs < self.min_onset] = 0.0
+        C = rho_t * residual[None, :]
+        np.cumsum(C, axis=1, out=C)
+        C += self._carried(first_onset, onset_abs.size)[:, None]
+        T = C * C
+        T *= inv_info
+        T[: int(np.searchsorted(onset_abs, self.min_onset))] = 0.0
         end = n
         event: tuple[str, int, int] | None = None
         p = self.pending
@@ -483,10 +500,9 @@ class StepDetector:
             out.b_live[span] = b_live[:end]
             out.var_live[span] = 1.0 / info[:end]
         # Carry the sums (and the residuals) to the sample after the segment.
-        keep = onset_abs >= k0 + end - WINDOW
-        self._carry = {
-            int(j): float(c) for j, c in zip(onset_abs[keep], C[keep, end - 1], strict=True)
-        }
+        kept = int(np.searchsorted(onset_abs, k0 + end - WINDOW))
+        self._carry = C[kept:, end - 1].copy()
+        self._carry_first = first_onset + STRIDE * kept
         self._history = np.concatenate([self._history, residual[:end]])[-(WINDOW + REFINE) :]
         if live is not None and C_live is not None:
             live.C = float(C_live[end - 1])
@@ -521,7 +537,7 @@ class StepDetector:
         self.found.append((onset, detected_at))
         self.corrections.append(correction)
         self.pending = None
-        self._carry = {}
+        self._carry = np.zeros(0)
         self._refine = {}
         self.min_onset = onset + 1
         self.steps += 1
