@@ -229,6 +229,7 @@ class StepDetector:
         # coarse onsets are the multiples of STRIDE, so a segment's are a slice of them).
         self._carry = np.zeros(0)
         self._carry_first = 0
+        self._buffers = [np.zeros(0), np.zeros(0)]
         self._refine: dict[int, float] = {}  # C(k-1, j) of a pending alarm's onsets
         self._history = np.zeros(0)  # the last WINDOW + REFINE residuals, up to sample k-1
         self._pend_prev = np.zeros(2 * REFINE + 1)  # the pending candidates' shares, last sample
@@ -353,6 +354,15 @@ class StepDetector:
             C[r] += start
         return C
 
+    def _scratch(self, which: int, shape: tuple[int, ...]) -> FloatArray:
+        """A contiguous (rows, n) array over scratch buffer `which` (its contents left over
+        from before: every caller overwrites it whole)."""
+        size = int(np.prod(shape))
+        buffer = self._buffers[which]
+        if buffer.size < size:
+            buffer = self._buffers[which] = np.empty(size)
+        return buffer[:size].reshape(shape)
+
     def _carried(self, first_onset: int, count: int) -> FloatArray:
         """The carried sums of the `count` coarse onsets from `first_onset` on (0 for one
         not carried)."""
@@ -427,10 +437,12 @@ class StepDetector:
         first_onset = k0 - WINDOW + phase
         rho_t, inv_info = self._table(phase, n)
         onset_abs = first_onset + STRIDE * np.arange(rho_t.shape[0])
-        C = rho_t * residual[None, :]
+        # In two buffers kept from segment to segment: tables this size are otherwise new
+        # pages to fault in every segment, which costs as much as the arithmetic.
+        C = np.multiply(rho_t, residual[None, :], out=self._scratch(0, rho_t.shape))
         np.cumsum(C, axis=1, out=C)
         C += self._carried(first_onset, onset_abs.size)[:, None]
-        T = C * C
+        T = np.multiply(C, C, out=self._scratch(1, rho_t.shape))
         T *= inv_info
         T[: int(np.searchsorted(onset_abs, self.min_onset))] = 0.0
         end = n
