@@ -36,6 +36,7 @@ from microforce.bus.stamps import derived_stamps, source_put_ns
 from microforce.bus.status import SensorStatus
 from microforce.bus.window import Window
 from microforce.estimate.adapt import AdaptSettings
+from microforce.estimate.batch import single_threaded_blas
 from microforce.estimate.core import Accumulator, Estimates, SensorEstimator
 from microforce.estimate.design import MODES
 from microforce.estimate.estimator import Estimator
@@ -410,12 +411,14 @@ class LiveEstimator:
                 source_ns = source_put_ns(None if attachment is None else attachment.to_bytes())
                 one.times.append((accepted.frame.seq, source_ns, received_wall_ns))
                 taken.setdefault(sensor, []).append(accepted)
-        for sensor, frames in taken.items():
+        # Latency figures leave out the start-up phase; sensors that can share a pass are
+        # filtered in one (estimate/batch.py).
+        steady_before = {sensor: self.sensors[sensor].estimator.converged for sensor in taken}
+        for sensor, released in self.estimator.filter_many(taken).items():
             one = self.sensors[sensor]
             est = one.estimator
-            steady = est.converged  # latency figures leave out the start-up phase
-            released = self.estimator.filter(sensor, frames)  # none or more, with a lag
-            for estimates in released:
+            steady = steady_before[sensor]
+            for estimates in released:  # none or more, with a lag
                 self.publish(one, estimates)
                 if steady:
                     last = estimates.deflection
@@ -584,6 +587,7 @@ def _pending(acc: Accumulator) -> ControlCall:
 
 def run_live(config: EstimateConfig) -> int:
     sensors = [] if config.sensor == "*" else [config.sensor]
+    single_threaded_blas()  # stacked passes of many sensors (estimate/batch.py)
     with Node(PROCESS, config.zenoh, sensors=sensors) as node:
         live = LiveEstimator(config, node)
         for sensor in sensors:

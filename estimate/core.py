@@ -95,6 +95,19 @@ class Accumulator:
 
 
 @dataclass
+class Prepared:
+    """A run of frames checked and queued, its samples ready for the pipeline's push."""
+
+    frames: list[Frame]
+    link: Link
+    estimates: list[Estimates]  # released before the push (a reset, a bridge)
+    reset: bool
+    bridged: int
+    u: FloatArray
+    z: FloatArray
+
+
+@dataclass
 class _Queued:
     frame: Frame
     start: int  # the pipeline's index of its first sample
@@ -177,12 +190,18 @@ class SensorEstimator:
         frames its own, at one call's overhead instead of one per frame."""
         if not run:
             return Batch((), False)
+        prepared = self.prepare_run(run)
+        return self.finish(prepared, self.pipeline.push(prepared.u, prepared.z))
+
+    def prepare_run(self, run: list[Accepted]) -> Prepared:
+        """`process_run` up to the pipeline's push (which estimate/batch.py may do for
+        several sensors in one pass), then `finish`."""
         assert all(one.continuity.follows for one in run[1:]), "a run of frames that follow"
         continuity = run[0].continuity
         if self._restart:
             self._restart = False
             continuity = Continuity(Link.FIRST)
-        return self._filter([one.frame for one in run], continuity)
+        return self._prepare([one.frame for one in run], continuity)
 
     def process_frame(self, frame: Frame) -> Batch | Rejection:
         """Check (with the estimator's own intake) and filter one adc frame; a rejected frame
@@ -199,7 +218,7 @@ class SensorEstimator:
         accepted = self.own_intake.accept(payload)
         return None if accepted is None else self.process(accepted)
 
-    def _filter(self, frames: list[Frame], continuity: Continuity) -> Batch:
+    def _prepare(self, frames: list[Frame], continuity: Continuity) -> Prepared:
         p = self.pipeline
         resets_before = p.resets
         link = continuity.link
@@ -235,8 +254,12 @@ class SensorEstimator:
         else:
             u = np.concatenate(inputs)
             z = self.design.measurement_m(np.concatenate([f.channels["v_out_v"] for f in frames]))
-        released = p.push(u, z)
-        self._last_u = inputs[-1]
+        return Prepared(frames, link, estimates, reset, bridged, u, z)
+
+    def finish(self, prepared: Prepared, released: Released) -> Batch:
+        """What the pipeline released for a prepared run: the derived frames now complete."""
+        frames, link, estimates = prepared.frames, prepared.link, prepared.estimates
+        self._last_u = np.ascontiguousarray(frames[-1].channels["v_in_v"], dtype=np.float64)
         self._feed_commands(released)
         estimates += self._collect(released)
         if self.adapter is not None:
@@ -246,7 +269,7 @@ class SensorEstimator:
                 swapped = self.adapter.feed_and_poll(self, frame, wait=self.adapt_in_line)
                 if swapped is not None:
                     estimates += swapped.estimates
-        return Batch(tuple(estimates), reset, bridged)
+        return Batch(tuple(estimates), prepared.reset, prepared.bridged)
 
     def close(self) -> None:
         """Stop the adaptation worker, if any (the estimator is stopping)."""

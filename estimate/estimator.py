@@ -35,7 +35,8 @@ from microforce.bus.keys import check_sensor
 from microforce.bus.model import Model, load_model
 from microforce.bus.status import StreamStats
 from microforce.estimate.adapt import AdaptSettings
-from microforce.estimate.core import Estimates, SensorEstimator, new_estimator
+from microforce.estimate.batch import filter_together
+from microforce.estimate.core import Batch, Estimates, SensorEstimator, new_estimator
 from microforce.estimate.design import MODES
 from microforce.estimate.pipeline import FORCE_MODELS
 
@@ -176,8 +177,28 @@ class Estimator:
             if accepted is not None:
                 taken.setdefault(accepted.frame.sensor, []).append(accepted)
         out: list[Estimates] = []
+        for released in self.filter_many(taken).values():
+            out += released
+        return out
+
+    def filter_many(self, taken: dict[str, list[Accepted]]) -> dict[str, list[Estimates]]:
+        """`filter` for several sensors' accepted frames: the sensors whose frames form one
+        run and whose filters can share a pass go through one stacked pass
+        (estimate/batch.py: many sensors' frames that arrived together, the same estimates);
+        the others one by one."""
+        out: dict[str, list[Estimates]] = {}
+        work: list[tuple[str, list[Accepted]]] = []
         for name, frames in taken.items():
-            out += self.filter(name, frames)
+            cut = runs(frames, max_samples=self.max_run_samples)
+            if len(cut) == 1:
+                work.append((name, cut[0]))
+            else:
+                out[name] = self.filter(name, frames)
+        sensors = [self._sensors[name].estimator for name, _run in work]
+        results = filter_together(list(zip(sensors, [run for _n, run in work], strict=True)))
+        for (name, run), est, result in zip(work, sensors, results, strict=True):
+            self._warn_restart(name, est, run, result)
+            out[name] = list(result.estimates)
         return out
 
     def filter(self, name: str, frames: list[Accepted]) -> list[Estimates]:
@@ -186,16 +207,20 @@ class Estimator:
         out: list[Estimates] = []
         for run in runs(frames, max_samples=self.max_run_samples):
             result = est.process_run(run)
-            if result.reset and est.frames > len(run):
-                first = run[0]
-                log.warning(
-                    "%s: filter restarted at seq %d (%s before)",
-                    name,
-                    first.frame.seq,
-                    first.continuity.link.value,
-                )
+            self._warn_restart(name, est, run, result)
             out += result.estimates
         return out
+
+    @staticmethod
+    def _warn_restart(name: str, est: SensorEstimator, run: list[Accepted], result: Batch) -> None:
+        if result.reset and est.frames > len(run):
+            first = run[0]
+            log.warning(
+                "%s: filter restarted at seq %d (%s before)",
+                name,
+                first.frame.seq,
+                first.continuity.link.value,
+            )
 
     def accept(self, adc: Adc, *, sensor: str | None = None) -> Accepted | None:
         """Take one adc frame in through its sensor's intake (decoded, checked, placed,

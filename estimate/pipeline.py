@@ -351,8 +351,24 @@ class Pipeline:
 
     def _push_single(self, u: FloatArray, z: FloatArray) -> Released:
         """One filter (random-walk, smooth, deflection): no guards, no weights, no mixture."""
+        return self.release_single(self.members[0].runner.process(u, z), u)
+
+    def stack_key(self, n: int) -> object | None:
+        """What pipelines must share to filter their next `n` samples in one stacked pass
+        (estimate/batch.py): the steady-state engine, the lag and n; None if this one
+        cannot (not a single steady-state filter now)."""
+        if not self.started or len(self.members) != 1:
+            return None
         m = self.members[0]
-        out = m.runner.process(u, z)
+        runner = m.runner
+        if runner.x_prior is None or not runner.converged or not runner.engine.lti.stackable(n):
+            return None
+        return (runner.engine, m.line.gains, n)
+
+    def release_single(self, out: FilterOutput, u: FloatArray) -> Released:
+        """The rest of `_push_single` once its one filter has run over the samples (here or
+        in a stacked pass): the model check, the lag, the release."""
+        m = self.members[0]
         n = int(u.size)
         self.last_check_innovations = self.last_innovations = out.innovation_m
         self.check_design = m.design
@@ -468,7 +484,7 @@ class Pipeline:
                 # Its innovations net of the corrections known at each evaluation (a
                 # fallback's weight is 0 anyway: skipped).
                 sums = m.detector.residual_sums(
-                    history, self.index - offset, evals, ~fallback[evals], w, steps_out
+                    history, self.index - offset, evals, ~fallback[evals], window=w, out=steps_out
                 )
                 counts = np.minimum(offset + evals + 1, w)
             else:

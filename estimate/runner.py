@@ -16,6 +16,7 @@ added to the process noise), then the filter runs time-varying from that covaria
 from __future__ import annotations
 
 import weakref
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -145,6 +146,11 @@ class KalmanRunner:
         self._steady = False
 
     @property
+    def engine(self) -> Engine:
+        """The steady-state engine (shared by every runner of this design and rows)."""
+        return self._engine
+
+    @property
     def schedule(self) -> Schedule:
         return self.design.schedule if self._schedule is None else self._schedule
 
@@ -268,3 +274,23 @@ class KalmanRunner:
         sigmas[:count] = row_sigmas(self.rows, schedule.P_post[k0 : k0 + count])
         self.k += count
         return v[:n].copy()
+
+
+def process_stacked(
+    runners: Sequence[KalmanRunner], us: Sequence[FloatArray], zs: Sequence[FloatArray]
+) -> list[FilterOutput]:
+    """`process` of converged runners sharing one engine, each over a block of the same
+    (`BlockLti.stackable`) length, in one stacked pass (`BlockLti.run_stacked`): the same
+    estimates as one by one, to rounding."""
+    first = runners[0]
+    P0 = np.stack([r.x_prior for r in runners if r.x_prior is not None])
+    assert P0.shape[0] == len(runners), "every runner has a state"
+    Y, ends = first.engine.lti.run_stacked(P0, (np.stack(zs), np.stack(us)))
+    N = Y.shape[1]
+    q = first.rows.shape[0]
+    outs = []
+    for runner, y, end in zip(runners, Y, ends, strict=True):
+        runner.x_prior = end
+        runner.k += N
+        outs.append(FilterOutput(y[:, :q], runner._steady_block(N), y[:, q], 0))
+    return outs

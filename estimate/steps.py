@@ -601,6 +601,7 @@ class StepDetector:
         first_abs: int,
         evals: npt.NDArray[np.int64],
         use: BoolArray,
+        *,
         window: int,
         out: StepOutput,
     ) -> FloatArray:
