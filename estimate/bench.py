@@ -35,9 +35,11 @@ import argparse
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -112,6 +114,8 @@ def frame_path(seconds: float, baseline_samples: int, rounds: int = 5) -> dict[s
         estimators[name] = e
     steady = frames[warm + 20 :]
 
+    stack = _stacked_sensors(frames[: warm + 20], steady)
+
     d = est.design
     u = np.concatenate([f.channels["v_in_v"] for f in frames])[:baseline_samples]
     z = d.measurement_m(np.concatenate([f.channels["v_out_v"] for f in frames]))
@@ -124,7 +128,9 @@ def frame_path(seconds: float, baseline_samples: int, rounds: int = 5) -> dict[s
     per_loop = max(1, u.size // rounds)
     ours_s: dict[str, list[float]] = {name: [] for name in CONFIGS}
     theirs_s = []
+    stacked_s: list[float] = []
     for r in range(rounds):
+        stacked_s.append(stack.time_round(r, rounds))
         for name, e in estimators.items():
             t = time.perf_counter()
             for frame in steady[r * per_frame : (r + 1) * per_frame]:
@@ -148,6 +154,14 @@ def frame_path(seconds: float, baseline_samples: int, rounds: int = 5) -> dict[s
     }
     for figures in by_model.values():
         figures["ratio"] = round(figures["samples_per_s"] / baseline, 1)
+    stacked = {
+        "sensors": STACKED_SENSORS,
+        "samples_per_s": round(1.0 / min(stacked_s)),
+        "ratio": round(1.0 / min(stacked_s) / baseline, 1),
+        "us_per_sample": round(1e6 * min(stacked_s), 4),
+        "median_ratio": round(float(np.median(theirs_s) / np.median(stacked_s)), 1),
+        "with": "--force-model random-walk --lag-ms 2",
+    }
     head = by_model[next(iter(CONFIGS))]
     return {
         "samples_per_s": head["samples_per_s"],
@@ -161,9 +175,68 @@ def frame_path(seconds: float, baseline_samples: int, rounds: int = 5) -> dict[s
         "by_model": by_model,
         "piecewise_samples_per_s": by_model["piecewise_lag2ms"]["samples_per_s"],
         "switch_samples_per_s": by_model["switch_lag2ms"]["samples_per_s"],
+        "stacked": stacked,
         "startup_samples_per_s": round(warm * FRAME / startup_s),
         "startup_samples": startup,
     }
+
+
+STACKED_SENSORS = 100
+
+
+class _Stacked:
+    """STACKED_SENSORS random-walk sensors (2 ms lag), one frame each per step, filtered
+    together as the live shell does when their frames arrive together
+    (`batch.filter_together`, through each sensor's intake)."""
+
+    def __init__(self, warmup: list[Any], steady: list[Any]) -> None:
+        from microforce.bus.model import paper_model
+        from microforce.estimate.core import new_estimator
+
+        self.estimators = [
+            new_estimator(f"b{i:03d}", paper_model(), "force", force_model="random-walk",
+                          lag_samples=50)
+            for i in range(STACKED_SENSORS)
+        ]  # fmt: skip
+        self.steady = steady
+        for frame in warmup:
+            self._step(frame)
+
+    def _step(self, frame: Any) -> None:
+        from microforce.bus.frame import trusted_frame
+        from microforce.estimate.batch import filter_together
+
+        work = []
+        for est in self.estimators:
+            relabelled = trusted_frame(
+                sensor=est.sensor,
+                seq=frame.seq,
+                t0_ns=frame.t0_ns,
+                period_ns=frame.period_ns,
+                channels=dict(frame.channels),
+                n_samples=frame.n_samples,
+            )
+            accepted = est.own_intake.accept_frame(relabelled)
+            assert accepted is not None
+            work.append((est, [accepted]))
+        filter_together(work)
+
+    def time_round(self, r: int, rounds: int) -> float:
+        """Seconds per sample (per sensor) over round r's frames (a tenth of the frame
+        path's: each is STACKED_SENSORS frames)."""
+        per = max(1, len(self.steady) // rounds // 10)
+        frames = self.steady[r * per : (r + 1) * per]
+        t = time.perf_counter()
+        for frame in frames:
+            self._step(frame)
+        return (time.perf_counter() - t) / (len(frames) * FRAME * STACKED_SENSORS)
+
+
+def _stacked_sensors(warmup: list[Any], steady: list[Any]) -> _Stacked:
+    from microforce.estimate.batch import single_threaded_blas
+
+    single_threaded_blas()  # as the live estimator runs (estimate/batch.py)
+    return _Stacked(warmup, steady)
 
 
 # --- through Zenoh ---------------------------------------------------------------------------
@@ -176,11 +249,11 @@ def publish_main(argv: list[str]) -> int:
     parser.add_argument("--seconds", type=float, required=True)
     args = parser.parse_args(argv)
     from microforce.bus import keys
-    from microforce.bus.frame import encode_frame, trusted_frame
     from microforce.bus.session import ZenohOptions, flush, open_session
 
     pool = _frames(1.0)  # one second of frames, re-labelled per sensor and cycled
     sensors = [f"b{i:03d}" for i in range(args.sensors)]
+    payload = _payloads(pool, sensors)
     n_frames = round(args.seconds / (FRAME * 4e-5))
     late = 0
     worst_late_ms = 0.0
@@ -203,22 +276,43 @@ def publish_main(argv: list[str]) -> int:
             else:
                 late += 1
                 worst_late_ms = max(worst_late_ms, -pause * 1e3)
-            base = pool[seq % len(pool)]
             t0 = start_ns + seq * FRAME * 40_000
-            for sensor, pub in zip(sensors, pubs, strict=True):
-                # It stands for N front ends: as cheap per frame as theirs (`trusted_frame`).
-                frame = trusted_frame(
-                    sensor=sensor,
-                    seq=seq,
-                    t0_ns=t0,
-                    period_ns=40_000,
-                    channels=dict(base.channels),
-                    n_samples=FRAME,
-                )
-                pub.put(encode_frame(frame))
+            for i, pub in enumerate(pubs):
+                pub.put(payload(i, seq, t0))
         flush(session)
     print(json.dumps({"frames": n_frames, "late_frames": late, "worst_late_ms": worst_late_ms}))
     return 0
+
+
+def _payloads(pool: list[Any], sensors: list[str]) -> Callable[[int, int, int], bytes]:
+    """payload(i, seq, t0_ns): the adc payload of sensor i's frame `seq` (pool frame seq mod
+    its length) at t0_ns, as `encode_frame` would make it (checked here for one), built from
+    each sensor's header and each pool frame's samples encoded once: the publisher stands for
+    N front ends, so its cost per frame must stay well below the estimator's."""
+    from microforce.bus.frame import decode_header, encode_frame, trusted_frame
+
+    def frame_of(sensor: str, k: int, seq: int, t0_ns: int) -> Any:
+        base = pool[k]
+        return trusted_frame(sensor=sensor, seq=seq, t0_ns=t0_ns, period_ns=base.period_ns,
+                             channels=dict(base.channels), n_samples=base.n_samples)  # fmt: skip
+
+    heads = []
+    for sensor in sensors:
+        whole = encode_frame(frame_of(sensor, 0, 0, 0))
+        heads.append(whole[: decode_header(whole).header_len])
+    size = len(heads[0]) if heads else 0
+    samples = [encode_frame(frame_of(sensors[0], k, 0, 0))[size:] for k in range(len(pool))]
+    at = struct.Struct("<Qq")  # seq and t0_ns, at byte 8 of the header (bus/frame.py)
+
+    def payload(i: int, seq: int, t0_ns: int) -> bytes:
+        head = bytearray(heads[i])
+        at.pack_into(head, 8, seq, t0_ns)
+        return bytes(head) + samples[seq % len(samples)]
+
+    if sensors:
+        check = encode_frame(frame_of(sensors[-1], 3 % len(pool), 3, 12_345))
+        assert payload(len(sensors) - 1, 3, 12_345) == check, "the publisher's payloads"
+    return payload
 
 
 def _estimators(endpoint: str, shards: int) -> list[subprocess.Popen[bytes]]:
@@ -295,10 +389,16 @@ def trial(endpoint: str, sensors: int, seconds: float, *, shards: int = 1) -> di
     kept_up = bool(
         done and drain_s <= DRAIN_LIMIT_S and lag_p50 is not None and lag_p50 < LAG_LIMIT_MS
     )
+    # The publisher is judged too: one that could not keep real time (its frames went out
+    # later than the lag limit) makes the lag the publisher's, not the estimator's.
+    worst_late_ms = published.get("worst_late_ms")
+    publisher_kept_time = worst_late_ms is not None and worst_late_ms < LAG_LIMIT_MS
     return {
         "sensors": sensors,
         "shards": shards,
         "kept_up": kept_up,
+        "publisher_kept_time": publisher_kept_time,
+        "publisher_worst_late_ms": None if worst_late_ms is None else round(worst_late_ms, 1),
         "all_frames_handled": done,
         "drain_s": drain_s,
         "publisher_late_frames": published.get("late_frames"),
@@ -326,6 +426,16 @@ def _sustained(
             break
         best, best_trial = n, result
     return best, best_trial, trials
+
+
+def _limited_by(trials: list[dict[str, Any]], *, shards: int) -> str | None:
+    """What stopped the search of `shards`-process trials: the first failed trial's
+    estimator, or its publisher if that could not keep real time (then the figure is a lower
+    bound of the estimator's); None if none failed (the search ran out of steps)."""
+    for one in trials:
+        if one["shards"] == shards and not one["kept_up"]:
+            return "estimator" if one["publisher_kept_time"] else "publisher"
+    return None
 
 
 def failover(endpoint: str) -> dict[str, Any]:
@@ -419,6 +529,7 @@ def through_zenoh(seconds: float, max_sensors: int, *, shard_trials: bool) -> di
             trials += more2
             shards = {
                 "sensors_sustained_2_shards": best2,
+                "sensors_sustained_2_shards_limited_by": _limited_by(more2, shards=2),
                 "shards_ratio": round(best2 / best, 2) if best else None,
                 "shards_ratio_goal": 1.8,
                 **failover(endpoint),
@@ -430,6 +541,7 @@ def through_zenoh(seconds: float, max_sensors: int, *, shard_trials: bool) -> di
     return {
         "sensors_sustained": best,
         "sensors_sustained_with": f"--force-model {TRIAL_FORCE_MODEL} --lag-ms 2",
+        "sensors_sustained_limited_by": _limited_by(trials, shards=1),
         "sensors_goal": 150,
         "lag_p50_limit_ms": LAG_LIMIT_MS,
         "drain_limit_s": DRAIN_LIMIT_S,
