@@ -4,8 +4,9 @@ Sensors whose pipelines run one steady-state filter (the random-walk or smooth f
 or deflection mode) of the same design, with the same lag and as many new samples, are
 filtered together: their states and sub-blocks become the rows of the block recursion's
 products (`BlockLti.run_stacked`), so S sensors cost the filter's dozen numpy calls once, not
-S times, and each product is big enough to run at the BLAS's speed. The model check, the lag
-and the release then run per sensor on views of the result. Every other sensor (starting up,
+S times, and each product is big enough to run at the BLAS's speed; the lag's FIRs likewise
+(`lag.push_steady_stacked`). The model check and the release then run per sensor on views of
+the result. Every other sensor (starting up,
 after a gap, a step-detecting model, `--adapt`) is filtered on its own, as before. The
 estimates are each sensor's own pass's, to rounding (the products sum in another order):
 tests/unit/test_batch.py.
@@ -25,6 +26,7 @@ import numpy.typing as npt
 
 from microforce.bus.intake import Accepted
 from microforce.estimate.core import Batch, Prepared, SensorEstimator
+from microforce.estimate.lag import push_steady_stacked
 from microforce.estimate.pipeline import Pipeline, Released
 from microforce.estimate.runner import process_stacked
 
@@ -46,7 +48,16 @@ def push_stacked(
     """`Pipeline.push` of pipelines with one `stack_key`, in one stacked pass."""
     runners = [p.members[0].runner for p in pipelines]
     outs = process_stacked(runners, us, zs)
-    return [p.release_single(out, u) for p, out, u in zip(pipelines, outs, us, strict=True)]
+    lines = [p.members[0].line for p in pipelines]
+    lagged: list[tuple[FloatArray, FloatArray] | None] = [None] * len(lines)
+    if all(line.stackable() for line in lines):
+        lagged = list(
+            push_steady_stacked(lines, [o.values for o in outs], [o.innovation_m for o in outs])
+        )
+    return [
+        p.release_single(out, u, lag)
+        for p, out, u, lag in zip(pipelines, outs, us, lagged, strict=True)
+    ]
 
 
 def filter_together(work: Sequence[tuple[SensorEstimator, list[Accepted]]]) -> list[Batch]:

@@ -48,6 +48,7 @@ from microforce.bus.cli import parser_for
 from microforce.bus.process import stop_child
 
 FRAME = 250
+SETTLE_S = 0.5
 FAILOVER_SENSORS = 20
 STEPS = (25, 50, 75, 100, 150, 200, 300)
 LAG_LIMIT_MS = 100.0
@@ -58,19 +59,26 @@ ESTIMATE += ["--lag-ms", "2"]
 """The Zenoh trials run the fastest force model with a 2 ms lag: their figure is capacity."""
 
 
-def _frames(seconds: float, *, sensor: str = "s1", seed: int = 1) -> list[Any]:
+def _frames(
+    seconds: float, *, sensor: str = "s1", seed: int = 1, settled: bool = False
+) -> list[Any]:
+    """A 15 V step at 50 ms and a 1 mN step at 0.1 s; `settled`: both from the start, the
+    first SETTLE_S left out (its ringing), so that the frames cycled make a seamless stream
+    (a jump at each wrap would fail the model check and widen every σ)."""
     from microforce.acquire.frontend import FrontEnd, FrontEndConfig
     from microforce.acquire.profiles import parse_profile
 
     front = FrontEnd(
         FrontEndConfig(
             sensor=sensor,
-            voltage=parse_profile("step:15@0.05"),
-            force=parse_profile("step:1e-3@0.1"),
+            voltage=parse_profile("step:15@0" if settled else "step:15@0.05"),
+            force=parse_profile("step:1e-3@0" if settled else "step:1e-3@0.1"),
             seed=seed,
         )
     )
-    return [front.next_frames()[0] for _ in range(round(seconds / (FRAME * 4e-5)))]
+    skip = round(SETTLE_S / (FRAME * 4e-5)) if settled else 0
+    frames = [front.next_frames()[0] for _ in range(skip + round(seconds / (FRAME * 4e-5)))]
+    return frames[skip:]
 
 
 CONFIGS: dict[str, dict[str, Any]] = {
@@ -251,7 +259,7 @@ def publish_main(argv: list[str]) -> int:
     from microforce.bus import keys
     from microforce.bus.session import ZenohOptions, flush, open_session
 
-    pool = _frames(1.0)  # one second of frames, re-labelled per sensor and cycled
+    pool = _frames(1.0, settled=True)  # one second of frames, re-labelled and cycled
     sensors = [f"b{i:03d}" for i in range(args.sensors)]
     payload = _payloads(pool, sensors)
     n_frames = round(args.seconds / (FRAME * 4e-5))

@@ -365,15 +365,23 @@ class Pipeline:
             return None
         return (runner.engine, m.line.gains, n)
 
-    def release_single(self, out: FilterOutput, u: FloatArray) -> Released:
+    def release_single(
+        self,
+        out: FilterOutput,
+        u: FloatArray,
+        lagged: tuple[FloatArray, FloatArray] | None = None,
+    ) -> Released:
         """The rest of `_push_single` once its one filter has run over the samples (here or
-        in a stacked pass): the model check, the lag, the release."""
+        in a stacked pass): the model check, the lag (`lagged`: done in a stacked pass too),
+        the release."""
         m = self.members[0]
         n = int(u.size)
         self.last_check_innovations = self.last_innovations = out.innovation_m
         self.check_design = m.design
         self._check_changed(self.check.update(out.innovation_m, 1.0 / math.sqrt(m.S)))
-        values, sigmas = m.line.push_steady(out.values, out.innovation_m)
+        if lagged is None:
+            lagged = m.line.push_steady(out.values, out.innovation_m)
+        values, sigmas = lagged
         self._last_u = float(u[-1])
         self.index += n
         start = self.out_index
