@@ -26,6 +26,7 @@ deflection), until the episode ends (`Pipeline` applies it). A warning is logged
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -78,10 +79,10 @@ class CheckResult:
 def judge(sum_sq: float, sums_lag: FloatArray, count: int) -> CheckResult:
     """The verdict from Σν²/S, Σ ν(k)ν(k-l)/S (l = 1..LAGS) over `count` samples."""
     nis = sum_sq / count
-    rho = sums_lag / max(sum_sq, 1e-300)
-    k = np.arange(1, LAGS + 1)
-    q = float(count * (count + 2) * np.sum(rho**2 / np.maximum(count - k, 1)))
-    max_rho = float(np.max(np.abs(rho)))
+    # Ten numbers: Python floats (numpy's per-call cost would be most of the check's).
+    rho = [float(s) / max(sum_sq, 1e-300) for s in sums_lag]
+    q = count * (count + 2) * math.fsum(r * r / max(count - k, 1) for k, r in enumerate(rho, 1))
+    max_rho = max(abs(r) for r in rho)
     white = q <= Q_LIMIT or max_rho <= MATERIAL_RHO
     ok = white and abs(nis - 1.0) <= NIS_TOL
     return CheckResult(nis, white, ok, q, max_rho, count)
