@@ -8,14 +8,20 @@ Figures (units in the names; baselines measured in the same run, these machines 
   predict/update loop on the same data; ``ratio`` (goal >= 200). ``by_model``: the same for
   each force model and lag (`CONFIGS`); ``piecewise_samples_per_s`` and
   ``switch_samples_per_s`` (the default) with the 2 ms lag.
+- ``stacked``: `STACKED_SENSORS` random-walk sensors (2 ms lag) whose frames arrive together,
+  filtered in stacked passes (estimate/batch.py) through their intakes: samples/s of all of
+  them per process, against the same filterpy baseline (``ratio``).
 - ``startup_samples_per_s``: the time-varying start-up phase (per sample, precomputed gains).
 - ``sensors_sustained`` (with `TRIAL_FORCE_MODEL` and a 2 ms lag): the largest N of 25 kHz
   sensors for which one estimator process,
   fed in real time through a router by one publisher process emitting N sensors' adc frames,
   handled every frame (the last seq of every sensor in its status within DRAIN_LIMIT_S of the
   publisher's end) with a median data lag (publication minus acquisition of the frame's last
-  sample, on the sensor clock) under LAG_LIMIT_MS (goal >= 50); N in 1, 25, 50, 75, 100,
-  150, 200, 300, stopping at the first failure.
+  sample, on the sensor clock) under LAG_LIMIT_MS (goal >= 150); N in 1, 25, 50, 75, 100,
+  150, 200, 300, stopping at the first failure. The publisher's payloads are pre-encoded
+  (`_payloads`) so that it stays cheaper than what it feeds; each trial says whether it kept
+  real time (``publisher_kept_time``), and ``sensors_sustained_limited_by`` whether the
+  first failure was the estimator's or the publisher's (then the figure is a lower bound).
 - ``latency_p50_ms`` / ``latency_p99_ms``: adc frame receipt to force frame publication,
   inside the estimator, with one sensor and at the largest sustained N.
 - ``sensors_sustained_2_shards``: the same with two estimator processes on this host,
