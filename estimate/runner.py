@@ -250,30 +250,42 @@ class KalmanRunner:
         sigmas: FloatArray,
         innovation: FloatArray,
     ) -> FloatArray:
-        """filterpy's update/predict, sample by sample, with the precomputed gains.
+        """filterpy's update/predict with the precomputed gains, for a whole block at once.
 
         Per sample k, with K = K(k) (all data-independent, so precomputed per schedule):
             y = z - H x⁻;  x = x⁻ + K y;  out = rows x;  x⁻ = A x + B u
-        folded into one matrix M(k) applied to [x⁻; z; u], giving [out; y; next x⁻].
+        folded into one matrix M(k) applied to [x⁻; z; u], giving [out; y; next x⁻]. The
+        state recursion x⁻(k+1) = F(k) x⁻(k) + G(k) w(k) (F, G blocks of M(k)) is an affine
+        map per sample; their compositions from the block's start are a prefix scan
+        (Hillis–Steele: log2(N) batched products), so no per-sample Python runs; then every
+        output is M(k) applied at once.
         """
         schedule = self.schedule
         steps = tv_steps(self.design, schedule, self.rows)
         n, q = self.design.n, self._q
         assert self.x_prior is not None
-        v = np.empty(n + 2)
-        v[:n] = self.x_prior
         k0 = self.k
         count = u.shape[0]
-        for i in range(count):
-            v[n] = z[i]
-            v[n + 1] = u[i]
-            r = steps[k0 + i] @ v
-            values[i] = r[:q]
-            innovation[i] = r[q]
-            v[:n] = r[q + 1 :]
+        M = steps[k0 : k0 + count]  # (N, q + 1 + n, n + 2)
+        w = np.stack([z, u], axis=1)  # (N, 2)
+        F = M[:, q + 1 :, :n]
+        P = F.copy()  # P[i] ∘ c[i]: the map from x⁻(0) to x⁻(i + 1)
+        c = np.einsum("kij,kj->ki", M[:, q + 1 :, n:], w)
+        d = 1
+        while d < count:
+            c[d:] += np.einsum("kij,kj->ki", P[d:], c[:-d])
+            P[d:] = P[d:] @ P[:-d]
+            d *= 2
+        x = np.empty((count + 1, n))
+        x[0] = self.x_prior
+        x[1:] = np.einsum("kij,j->ki", P, self.x_prior) + c
+        r = np.einsum("kij,kj->ki", M[:, : q + 1, :n], x[:-1])
+        r += np.einsum("kij,kj->ki", M[:, : q + 1, n:], w)
+        values[:count] = r[:, :q]
+        innovation[:count] = r[:, q]
         sigmas[:count] = row_sigmas(self.rows, schedule.P_post[k0 : k0 + count])
         self.k += count
-        return v[:n].copy()
+        return x[count].copy()
 
 
 def process_stacked(
