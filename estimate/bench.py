@@ -11,7 +11,7 @@ Figures (units in the names; baselines measured in the same run, these machines 
 - ``stacked``: `STACKED_SENSORS` random-walk sensors (2 ms lag) whose frames arrive together,
   filtered in stacked passes (estimate/batch.py) through their intakes: samples/s of all of
   them per process, against the same filterpy baseline (``ratio``).
-- ``startup_samples_per_s``: the time-varying start-up phase (per sample, precomputed gains).
+- ``startup_samples_per_s``: the time-varying start-up phase (a prefix scan, precomputed gains).
 - ``sensors_sustained`` (with `TRIAL_FORCE_MODEL` and a 2 ms lag): the largest N of 25 kHz
   sensors for which one estimator process,
   fed in real time through a router by one publisher process emitting N sensors' adc frames,

@@ -2,7 +2,8 @@
 
 The gain sequence of a linear time-invariant filter does not depend on the data, so from a
 given prior it is computed once (`Schedule`: the design's start-up one from P0, or one from
-the covariance a bridged gap left) and replayed sample by sample; once it has converged
+the covariance a bridged gap left) and applied a block at a time (a prefix scan of the
+per-sample affine maps, `KalmanRunner._time_varying`); once it has converged
 (`Design.switch_tol`) the filter is the steady-state one, a fixed linear recursion run a
 whole frame at a time (`BlockLti`). The tables both phases use depend only on the design (or
 the schedule) and the output rows: they are built once and kept in weak caches keyed by the
