@@ -191,9 +191,8 @@ class LagLine:
             return self.push(rows, self._sigma_tile(n, 0), innovations, np.ones(n, dtype=bool))
         all_nu = np.concatenate([self._innovations, innovations])
         count = all_nu.size - L
-        return self._release_steady(
-            rows, all_nu, fir_stacked(all_nu[None, :], self.gains, count)[0]
-        )
+        # One stream: np.correlate per row costs fewer calls than the block product.
+        return self._release_steady(rows, all_nu, fir(all_nu, self.gains.taps, count))
 
     def stackable(self) -> bool:
         """Whether `push_steady_stacked` takes this line (it holds the whole lag, steady)."""
