@@ -129,6 +129,7 @@ class SensorEstimator:
     _restart: bool = field(default=False, init=False)
     _queue: deque[_Queued] = field(default_factory=deque, init=False)
     _chunks: deque[tuple[int, FloatArray, FloatArray]] = field(default_factory=deque, init=False)
+    _chunks_end: int = field(default=0, init=False)  # the sample after the last chunk's
     _buffer_start: int = field(default=0, init=False)
     _step_onsets: list[int] = field(default_factory=list, init=False)
     _pending: list[Accumulator] = field(default_factory=list, init=False)
@@ -287,12 +288,12 @@ class SensorEstimator:
         covered. The released pieces are kept as they came (no copy while a frame is made of
         one piece, as without a lag)."""
         if released.count:
-            end = self._buffer_start + sum(v.shape[0] for _s, v, _g in self._chunks)
             if not self._chunks:
                 self._buffer_start = released.start
             else:
-                assert released.start == end, (released.start, end)
+                assert released.start == self._chunks_end, (released.start, self._chunks_end)
             self._chunks.append((released.start, released.values, released.sigmas))
+            self._chunks_end = released.start + released.count
         self._step_onsets += released.steps
         out: list[Estimates] = []
         while self._queue:
@@ -301,6 +302,8 @@ class SensorEstimator:
             if head.start < self._buffer_start:  # lost in a reset before it was released
                 self._queue.popleft()
                 continue
+            if not self._chunks or head.start + n > self._chunks_end:
+                break  # not all in yet
             piece = self._take(head.start, n)
             if piece is None:
                 break
