@@ -31,7 +31,7 @@ from microforce.estimate.pipeline import Pipeline, Released
 from microforce.estimate.runner import process_stacked
 
 FloatArray = npt.NDArray[np.float64]
-STACK_LIMIT = 64
+STACK_LIMIT = 32
 """Sensors per stacked pass (the products' size, ∝ sensors, stays in cache)."""
 
 
