@@ -36,11 +36,13 @@ def test_ten_seconds_real_time_arrive_complete_and_on_the_sensor_clock(
             "acquire", "--duration", "10", "--seed", "1", "--connect", router.endpoint
         )
         frames: dict[str, list] = {"adc": [], "truth": []}
+        first_received_ns: int | None = None
         deadline = time.monotonic() + 40
         while time.monotonic() < deadline and any(len(f) < 1000 for f in frames.values()):
             for name, sub in subs.items():
                 sample = sub.try_recv()
                 while sample is not None:
+                    first_received_ns = first_received_ns or time.time_ns()
                     frames[name].append(decode_frame(sample.payload.to_bytes()))
                     sample = sub.try_recv()
             time.sleep(0.005)
@@ -57,7 +59,10 @@ def test_ten_seconds_real_time_arrive_complete_and_on_the_sensor_clock(
         t0 = np.array([f.t0_ns for f in received])
         assert np.all(np.diff(t0) == 250 * 40_000), name
         assert all(f.period_ns == 40_000 for f in received)
-        assert abs(received[0].t0_ns - started_ns) < 5e9  # the sensor clock starts at wall time
+        # The sensor clock starts at wall time: after the process started, before its first
+        # frame arrived (however long a loaded machine takes to start it).
+        assert first_received_ns is not None
+        assert started_ns <= received[0].t0_ns < first_received_ns
     assert [f.t0_ns for f in frames["adc"]] == [f.t0_ns for f in frames["truth"]]
     assert statuses, "no status message seen"
     final = statuses[-1]
