@@ -3,7 +3,8 @@
 The source (`acquire.source`: the simulator's `FrontEnd`, `FileSource`, `SerialSource`) yields
 adc frames (and truth, simulated); this shell paces them on a monotonic clock (or as fast as
 possible; a serial board paces itself), publishes them with BLOCK/reliable QoS and reports
-status about once a second: a thin Zenoh shell around them.
+status about once a second: a thin Zenoh shell around them. Each adc frame's put carries its
+put time (`bus.stamps`), from which consumers split a frame's latency into hops.
 """
 
 from __future__ import annotations
@@ -30,13 +31,18 @@ from microforce.bus.errors import ConfigError
 from microforce.bus.frame import Frame, encode_frame
 from microforce.bus.model import load_model
 from microforce.bus.node import Node
-from microforce.bus.process import run_main
+from microforce.bus.process import precise_timers, run_main
 from microforce.bus.session import ZenohOptions, add_zenoh_arguments, zenoh_options_from_args
+from microforce.bus.stamps import source_stamps
 from microforce.bus.window import Window
 
 log = logging.getLogger("microforce")
 PACES = ("realtime", "max")
 MAX_PACE_SAMPLES = 2500
+REALTIME_AHEAD_SAMPLES = 50
+"""In real time, samples a paced source produces per pass (2 ms at 25 kHz: ten 0.2 ms frames,
+one 10 ms frame): the per-call cost of making them is shared, and each frame is still put at
+its own deadline."""
 
 
 @dataclass(frozen=True)
@@ -223,7 +229,7 @@ def run(config: AcquireConfig) -> int:
 def _publish(config: AcquireConfig, source: FrameSource) -> int:
     fe_config = config.front_end
     with Node("acquire", config.zenoh, sensors=[fe_config.sensor]) as node:
-        adc_pub = node.publisher(fe_config.sensor, keys.ADC)
+        adc_pub = node.publisher(fe_config.sensor, keys.ADC, express=True)  # the live path
         truth_pub = node.publisher(fe_config.sensor, keys.TRUTH) if source.publishes_truth else None
         sensor = node.board.sensor(fe_config.sensor)
         adc_stats = sensor.stream("adc", "out")
@@ -243,11 +249,18 @@ def _publish(config: AcquireConfig, source: FrameSource) -> int:
                 **source.info(),
             )
 
-        def publish(adc: Frame, truth: Frame | None) -> None:
-            adc_pub.put(encode_frame(adc))
+        def encoded(adc: Frame, truth: Frame | None) -> tuple[bytes, bytes | None]:
+            if truth is None or truth_pub is None:
+                return encode_frame(adc), None
+            return encode_frame(adc), encode_frame(truth)
+
+        def publish(adc: Frame, payloads: tuple[bytes, bytes | None], truth: Frame | None) -> None:
+            adc_payload, truth_payload = payloads
+            adc_pub.put(adc_payload, attachment=source_stamps(time.time_ns()))
+            if truth_payload is not None and truth_pub is not None and truth_stats is not None:
+                truth_pub.put(truth_payload)
             adc_stats.observe(adc.seq, adc.n_samples)
-            if truth is not None and truth_pub is not None and truth_stats is not None:
-                truth_pub.put(encode_frame(truth))
+            if truth is not None and truth_stats is not None:
                 truth_stats.observe(truth.seq, truth.n_samples)
 
         refresh_info()
@@ -271,17 +284,29 @@ def _publish(config: AcquireConfig, source: FrameSource) -> int:
         # exactly when it is published (else t0 ran ms ahead of it).
         start_ns = time.time_ns()
         source.begin(start_ns)
-        # At --pace max, produce ~0.1 s of samples per pass (the same samples, less per-call
-        # overhead); in real time, one frame per deadline.
-        per_pass = 1 if realtime else max(1, MAX_PACE_SAMPLES // fe_config.frame_samples)
+        # Produce ~0.1 s of samples per pass at --pace max, ~2 ms in real time (the same
+        # samples, less per-call overhead); in real time each frame still waits for its own
+        # deadline (the simulator makes each just before that wait: `FrontEnd.iter_block`).
+        ahead = REALTIME_AHEAD_SAMPLES if realtime else MAX_PACE_SAMPLES
+        per_pass = max(1, ahead // fe_config.frame_samples)
+        if realtime:
+            precise_timers()  # a deadline's wait ends within ~1 µs of it, not 50 µs
         stopper = node.stopper
         while not source.finished and not stopper.requested:
             for adc, truth in source.next_block(per_pass):
+                # Encoded before the wait: after it, only the puts stand between the frame's
+                # deadline and its publication.
+                payloads = encoded(adc, truth)
+                late = 0.0
                 if realtime:
                     deadline = start + (adc.t0_ns + adc.duration_ns - start_ns) * 1e-9
                     if not node.sleep(deadline - time.monotonic()):
                         break
                     late = time.monotonic() - deadline
+                elif stopper.requested and source.paced:
+                    break
+                publish(adc, payloads, truth)
+                if realtime:
                     lateness_s.add(late)
                     if late > config.frame_secs:
                         late_frames += 1
@@ -291,13 +316,10 @@ def _publish(config: AcquireConfig, source: FrameSource) -> int:
                                 late * 1e3,
                                 late_frames,
                             )
-                elif stopper.requested and source.paced:
-                    break
-                publish(adc, truth)
             if not realtime:
                 node.service()  # the status timer, between blocks (a board paces this loop)
         for adc, truth in source.finish():
-            publish(adc, truth)
+            publish(adc, encoded(adc, truth), truth)
         refresh_info()
         if source.failure is not None:
             raise ConfigError(source.failure)  # after the tail: the node flushes it, "failed"

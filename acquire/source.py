@@ -10,6 +10,7 @@ bytes arrive. Only the simulator publishes truth frames.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Any, Protocol
 
 from microforce.acquire.frontend import FrontEnd
@@ -33,8 +34,9 @@ class FrameSource(Protocol):
     def begin(self, start_ns: int) -> None:
         """Publishing starts now: `start_ns` is the host's wall time."""
 
-    def next_block(self, max_frames: int) -> list[tuple[Frame, Frame | None]]:
-        """The next frames (adc, truth or None), at most `max_frames`; may be empty."""
+    def next_block(self, max_frames: int) -> Iterable[tuple[Frame, Frame | None]]:
+        """The next frames (adc, truth or None), at most `max_frames`; may be empty. The
+        caller iterates them once, each as it comes (a source may make them as it goes)."""
 
     def finish(self) -> list[tuple[Frame, Frame | None]]:
         """At a stop: whatever is still buffered, as (short) frames."""
@@ -63,11 +65,12 @@ class SimSource:
     def begin(self, start_ns: int) -> None:
         self.front.start_ns = start_ns
 
-    def next_block(self, max_frames: int) -> list[tuple[Frame, Frame | None]]:
+    def next_block(self, max_frames: int) -> Iterable[tuple[Frame, Frame | None]]:
         count = (
             max_frames if self.n_frames is None else min(max_frames, self.n_frames - self.front.seq)
         )
-        return list(self.front.next_block(count)) if count > 0 else []
+        # Each pair made as it is asked for (in real time, just before its deadline's wait).
+        return self.front.iter_block(count) if count > 0 else []
 
     def finish(self) -> list[tuple[Frame, Frame | None]]:
         return []

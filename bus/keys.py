@@ -7,16 +7,22 @@ No other module spells a key expression: they all call the functions here.
 | microforce/<s>/adc                    | frame v_in_v, v_out_v| reliable, BLOCK, data_high |
 | microforce/<s>/truth                  | frame deflection_m, force_n | reliable, BLOCK     |
 | microforce/<s>/deflection             | frame deflection_m, sigma_m | reliable, BLOCK     |
-| microforce/<s>/force                  | frame force_n, sigma_n      | reliable, BLOCK     |
+| microforce/<s>/force                  | frame force_n, sigma_n      | reliable, BLOCK, data_high |
 | microforce/<s>/status/<process>       | JSON status, ~1 Hz   | reliable, DROP (newest wins)|
 | microforce/<s>/model                  | JSON (queryable)     |                            |
 | microforce/<s>/control/<process>      | queryable: commands  |                            |
 | microforce/_proc/<process>/<host>/<pid> | liveliness token   |                            |
+| microforce/_shard/estimate/<n>/<i>/<host>/<pid> | liveliness token: shard i of n |              |
 | a key of an inbox's subscription, `_wake` chunks | empty marked put | session-local, DROP   |
 | @/*/router                            | the routers' admin space (get) | background priority |
+| @/<zid>/peer                          | a linked peer's admin space (get) | background priority |
 | microforce/_bench/<name>              | benchmark probes     | reliable, BLOCK, data_high |
 
-Sensor ids starting with '_' are reserved: ``microforce/_proc`` holds the liveliness tokens,
+A publisher on the live path of one sensor (acquire's adc, the estimator's force for one
+sensor) is also express (`declare_stream_publisher(..., express=True)`): see there.
+
+Sensor ids starting with '_' are reserved: ``microforce/_proc`` holds the liveliness tokens
+(``_shard`` the estimator shards'),
 ``_wake`` the inboxes' local wake-ups, ``_bench`` the benchmarks' probes.
 """
 
@@ -65,6 +71,13 @@ STREAMS: dict[str, Stream] = {s.name: s for s in (ADC, TRUTH, DEFLECTION, FORCE)
 STATUS_CONGESTION = zenoh.CongestionControl.DROP
 """Status is a snapshot: on a congested network the next one replaces it."""
 ROUTER_ADMIN = "@/*/router"
+
+
+def peer_admin(zid: str) -> str:
+    """``@/<zid>/peer``: one peer's admin space (`flush` asks a directly linked peer)."""
+    return f"@/{zid}/peer"
+
+
 ADMIN_PRIORITY = zenoh.Priority.BACKGROUND
 """A query to the routers' admin space leaves after everything queued at the data
 priorities (`microforce.bus.session.flush` relies on it)."""
@@ -120,6 +133,30 @@ def liveliness_key(process: str, host: str, pid: int) -> str:
 
 
 LIVELINESS_ALL = f"{ROOT}/{PROCESS_SCOPE}/**"
+SHARD_SCOPE = "_shard"
+
+
+def shard_token(count: int, index: int, host: str, pid: int) -> str:
+    """The liveliness token an estimator holds as shard `index` of `count` (--shard I/N)."""
+    return f"{ROOT}/{SHARD_SCOPE}/estimate/{count}/{index}/{_token(host)}/{pid}"
+
+
+def shard_tokens(count: int) -> str:
+    """The liveliness tokens of every shard of `count` (what each shard watches)."""
+    return f"{ROOT}/{SHARD_SCOPE}/estimate/{count}/**"
+
+
+def shard_of_token(key: str) -> int | None:
+    """The shard index a `shard_token` key names, or None if it is not one."""
+    parts = key.split("/")
+    if len(parts) != 7 or parts[:3] != [ROOT, SHARD_SCOPE, "estimate"]:
+        return None
+    try:
+        return int(parts[4])
+    except ValueError:
+        return None
+
+
 ALL_KEYS = f"{ROOT}/**"
 
 
@@ -234,9 +271,21 @@ def _token(text: str) -> str:
 
 
 def declare_stream_publisher(
-    session: zenoh.Session, sensor: str, stream: Stream, *, key_prefix: str = ""
+    session: zenoh.Session,
+    sensor: str,
+    stream: Stream,
+    *,
+    key_prefix: str = "",
+    express: bool = False,
 ) -> zenoh.Publisher:
-    """A publisher for one stream of one sensor, with the stream's QoS and encoding."""
+    """A publisher for one stream of one sensor, with the stream's QoS and encoding.
+
+    `express`: each put is sent at once, never held back to be batched with what follows.
+    On a loaded machine Zenoh batches when its sending thread runs late: the direct
+    topology's force p99 was 11-15 ms with acquire's adc and the estimator's force express,
+    19-26 ms without (docs/latency.md). But a publisher of many streams loses throughput
+    (`bench recorder`, 400 streams: 2.0 M samples/s express, 3.5 M batched), so only the
+    live path of one sensor asks for it."""
     from microforce.bus.frame import ENCODING
 
     return session.declare_publisher(
@@ -245,4 +294,5 @@ def declare_stream_publisher(
         congestion_control=stream.congestion_control,
         priority=stream.priority,
         reliability=stream.reliability,
+        express=express,
     )

@@ -18,12 +18,14 @@ still open, the final status (``finished``, ``stopped`` or ``failed``), a flush 
 tail of the data and that status reach the router), then the session.
 
 `Inbox` is the one receive loop. Its main subscription is received on the process's main
-thread, blocking in the FIFO's ``recv()`` with no thread hop between the network and the
-code that handles a sample (a derived frame is published by the thread that received its
-input). Everything else that must run on the main thread (queries, commands, replies to our
-own queries, timers, a stop request) wakes that ``recv()`` with an empty sample put on a key
-of the subscription and marked by its attachment, with ``SESSION_LOCAL`` destination: it
-never leaves this session and is never handed to the loop. A ticker wakes it at least every
+thread, blocking in the FIFO's ``recv()``: the one hand-over between the network and the
+code that handles a sample is that FIFO, from Zenoh's receiving thread to this one, with no
+queue, timer or poll of ours in between (a derived frame is published by the thread that
+received its input; docs/latency.md measures what each hop costs). Everything else that
+must run on the main thread (queries, commands, replies to our own queries, timers, a stop
+request) wakes that ``recv()`` with an empty sample put on a key of the subscription and
+marked by its attachment, with ``SESSION_LOCAL`` destination: it never leaves this session
+and is never handed to the loop. A ticker wakes it at least every
 `TICK_SECS`, so every wait is bounded and Ctrl-C is honoured, without spinning. A stop ends
 the iteration after the samples already received have been handed over: nothing received is
 dropped by a stop.
@@ -196,13 +198,16 @@ class Node:
 
     # --- declarations ----------------------------------------------------------------------
     def publisher(
-        self, sensor: str, stream: keys.Stream, *, key_prefix: str = ""
+        self, sensor: str, stream: keys.Stream, *, key_prefix: str = "", express: bool = False
     ) -> zenoh.Publisher:
-        """A data publisher with the stream's QoS; the node flushes its tail at close.
-        (Never undeclared before the session closes: the undeclaration would overtake frames
-        still queued for a slow subscriber, and the router would drop them.)"""
+        """A data publisher with the stream's QoS (`express`: the live path of one sensor,
+        see `keys.declare_stream_publisher`); the node flushes its tail at close. (Never
+        undeclared before the session closes: the undeclaration would overtake frames still
+        queued for a slow subscriber, and the router would drop them.)"""
         self._published_data = True
-        return keys.declare_stream_publisher(self.session, sensor, stream, key_prefix=key_prefix)
+        return keys.declare_stream_publisher(
+            self.session, sensor, stream, key_prefix=key_prefix, express=express
+        )
 
     def declared_data(self) -> None:
         """This node publishes data through publishers of its own making: flush it at close."""
@@ -332,10 +337,18 @@ class Node:
             inbox.wake()
 
     def _tick(self) -> None:
+        signalled = None  # the due time the main thread was last woken for
         while not self._closing.is_set():
-            wait = min(TICK_SECS, max(0.0, self._next_due - time.monotonic()))
-            if self._closing.wait(wait):
+            due = self._next_due
+            # A due time already signalled is the main thread's to run (it may be busy, or
+            # not scheduled yet): wake it again only a tick later. Waking it at once, again
+            # and again, spun this thread, filled the inbox with wake-ups and held the GIL
+            # from the main thread for whole switch intervals (5 ms late adc frames).
+            wait = TICK_SECS if due == signalled else max(0.0, due - time.monotonic())
+            if self._closing.wait(min(TICK_SECS, wait)):
                 return
+            if time.monotonic() >= self._next_due:
+                signalled = self._next_due
             for inbox in self._inboxes:
                 inbox.wake()
 

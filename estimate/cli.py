@@ -13,8 +13,10 @@ import contextlib
 import json
 import logging
 import math
+import os
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,21 +27,29 @@ from microforce.bus.cli import parser_for
 from microforce.bus.control import ControlCall
 from microforce.bus.errors import ConfigError, MessageError
 from microforce.bus.frame import encode_frame
-from microforce.bus.intake import Intake
+from microforce.bus.intake import Accepted
 from microforce.bus.model import Model, load_model
 from microforce.bus.node import Node
-from microforce.bus.process import run_main
+from microforce.bus.process import host_name, run_main
 from microforce.bus.session import ZenohOptions, add_zenoh_arguments, zenoh_options_from_args
+from microforce.bus.stamps import derived_stamps, source_put_ns
 from microforce.bus.status import SensorStatus
 from microforce.bus.window import Window
 from microforce.estimate.adapt import AdaptSettings
-from microforce.estimate.core import Accumulator, Estimates, SensorEstimator, new_estimator
+from microforce.estimate.core import Accumulator, Estimates, SensorEstimator
 from microforce.estimate.design import MODES
+from microforce.estimate.estimator import Estimator
 from microforce.estimate.pipeline import DEFAULT_FORCE_MODEL, FORCE_MODELS
+from microforce.estimate.shard import Shard, parse_shard
 
 log = logging.getLogger("microforce")
 PROCESS = "estimate"
 MAX_COMMAND_SAMPLES = 100_000_000
+MAX_BATCH = 64
+"""The most adc samples taken from the inbox at once (only those already there)."""
+MAX_HELD = 10_000
+"""The most adc frames whose times are kept for their derived frames' stamps (more than a
+lag of up to 1 s holds at 0.2 ms frames)."""
 MAX_LAG_MS = 1000.0
 
 
@@ -59,6 +69,7 @@ class EstimateConfig:
     force_model: str | None = None  # None: the default (DEFAULT_FORCE_MODEL) in force mode
     adapt: AdaptSettings | None = None
     as_json: bool = False
+    shard: tuple[int, int] | None = None  # (I, N): --shard I/N
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
     status_interval_secs: float = 1.0
 
@@ -100,6 +111,8 @@ class EstimateConfig:
                 raise ConfigError("--smoother and --adapt do not go together")
         if self.as_json and self.input_path is None:
             raise ConfigError("--json is offline only: it needs --input and --output")
+        if self.shard is not None and (self.sensor != "*" or self.input_path is not None):
+            raise ConfigError("--shard splits a fleet live: it needs --sensor '*' (and no --input)")
 
     @property
     def offline(self) -> bool:
@@ -202,6 +215,14 @@ def parse_args(argv: list[str] | None) -> EstimateConfig:
         action="store_true",
         help="offline: print one JSON object (per sensor: model_check, force_steps, ...)",
     )
+    parser.add_argument(
+        "--shard",
+        default=None,
+        metavar="I/N",
+        help="with --sensor '*': take only this shard's share of the sensors seen (of N "
+        "estimators, each started with its own I): no per-sensor configuration; the share of "
+        "a shard that goes away moves to the others (docs/estimator.md)",
+    )
     add_zenoh_arguments(parser)
     args = parser.parse_args(_estimator_mode_synonym(argv))
     if args.model is not None:
@@ -219,6 +240,7 @@ def parse_args(argv: list[str] | None) -> EstimateConfig:
         force_model=args.force_model,
         adapt=AdaptSettings(args.adapt_window, args.adapt_every) if args.adapt else None,
         as_json=args.json,
+        shard=parse_shard(args.shard) if args.shard is not None else None,
         zenoh=zenoh_options_from_args(args),
     )
 
@@ -245,23 +267,43 @@ def _estimator_mode_synonym(argv: list[str] | None) -> list[str]:
 
 @dataclass
 class _Sensor:
-    """One sensor's share of the live estimator."""
+    """One sensor's share of the live estimator: its estimator (in `LiveEstimator.estimator`),
+    its publishers and its status."""
 
-    intake: Intake
     estimator: SensorEstimator
     deflection: zenoh.Publisher
     force: zenoh.Publisher | None
     status: SensorStatus
+    # (seq, acquire's put, our receipt) of the adc frames whose estimates are not out yet
+    # (one with no lag; a lag's worth otherwise): what their derived frames' stamps carry.
+    times: deque[tuple[int, int, int]] = field(default_factory=lambda: deque(maxlen=MAX_HELD))
 
 
 class LiveEstimator:
-    """The live shell's state: per sensor, its intake, its estimator and its publishers."""
+    """The live shell: the in-process `Estimator` fed from Zenoh, its derived frames published,
+    per sensor its publishers and status."""
 
     def __init__(self, config: EstimateConfig, node: Node) -> None:
         self.config = config
         self.node = node
         self.model = load_model(config.model_path)
+        self.estimator = Estimator(
+            model=self.model,
+            mode=config.mode,
+            force_model=config.effective_force_model,
+            lag_ms=config.lag_ms,
+            random_walk_n2_per_sample=config.random_walk_n2_per_sample,
+            block=config.block,
+            adapt=config.adapt,
+            stats=lambda sensor: node.board.sensor(sensor).stream("adc", "in"),
+        )
         self.sensors: dict[str, _Sensor] = {}
+        self._publishers: dict[str, tuple[zenoh.Publisher, zenoh.Publisher | None]] = {}
+        self.shard = Shard(*config.shard) if config.shard is not None else None
+        self.other_shards_frames = 0  # adc frames of sensors another shard owns
+        self._shard_tokens: dict[str, int] = {}  # live shard tokens: key -> index
+        self.own_token = ""  # this shard's token key (run_live declares it)
+        self.held: list[object] = []  # its token and the subscriber to the others'
         self.latency_s = Window()  # adc receipt -> force publication, steady state
         self.lag_s = Window()  # end of the adc frame's samples -> force publication
         self.rejected_keys = 0
@@ -274,24 +316,22 @@ class LiveEstimator:
     def sensor(self, sensor: str) -> _Sensor:
         found = self.sensors.get(sensor)
         if found is None:
-            config = self.config
-            est = new_estimator(
-                sensor,
-                self.model,
-                config.mode,
-                random_walk_n2_per_sample=config.random_walk_n2_per_sample,
-                block=config.block,
-                lag_samples=config.lag_samples(self.model.period_s),
-                force_model=config.effective_force_model,
-                adapt=config.adapt,
-            )
+            est = self.estimator.sensor(sensor)
             status = self.node.board.sensor(sensor)
             force = est.design.C_force is not None
+            publishers = self._publishers.get(sensor)
+            if publishers is None:  # declared once, kept if the sensor moves to another shard
+                publishers = self._publishers[sensor] = (
+                    self.node.publisher(sensor, keys.DEFLECTION),
+                    # One sensor: a control loop's, express; '*' (a fleet): throughput first.
+                    self.node.publisher(sensor, keys.FORCE, express=self.config.sensor != "*")
+                    if force
+                    else None,
+                )
             found = _Sensor(
-                intake=est.intake(status.stream("adc", "in")),
                 estimator=est,
-                deflection=self.node.publisher(sensor, keys.DEFLECTION),
-                force=self.node.publisher(sensor, keys.FORCE) if force else None,
+                deflection=publishers[0],
+                force=publishers[1],
                 status=status,
             )
             status.stream("deflection", "out")
@@ -306,20 +346,6 @@ class LiveEstimator:
                 len(est.design.schedule.K),
             )
         return found
-
-    def forget(self, sensor: str) -> None:
-        """Drop a sensor that went away (`Node.forget_idle_sensors`): its filter and its
-        publishers (idle for minutes, so nothing is queued behind them)."""
-        found = self.sensors.pop(sensor, None)
-        if found is None:
-            return
-        found.estimator.close()  # its adaptation worker, if any
-        for publisher in (found.deflection, found.force):
-            if publisher is not None:
-                try:
-                    publisher.undeclare()
-                except zenoh.ZError as error:
-                    log.warning("sensor %s: undeclaring a publisher: %s", sensor, error)
 
     def _sensor_of(self, key: str) -> str | None:
         if key in self._sensor_by_key:
@@ -351,55 +377,125 @@ class LiveEstimator:
             lag_p50_ms=lag["p50"],
             lag_p99_ms=lag["p99"],
         )
+        if self.shard is not None:
+            board.info.update(
+                shard=self.shard.label,
+                live_shards=sorted(self.shard.live),
+                other_shards_frames=self.other_shards_frames,
+            )
         for one in list(self.sensors.values()):
             one.status.info.update(one.estimator.info())
 
     # --- adc -------------------------------------------------------------------------------
-    def on_sample(self, sample: zenoh.Sample) -> None:
-        """One adc sample: accepted, filtered, and its derived frames published at once."""
+    def on_batch(self, samples: list[zenoh.Sample]) -> None:
+        """The adc samples that had arrived together (usually one): each taken in by its
+        sensor's intake, each sensor's consecutive frames filtered in one pass (`Estimator`),
+        and every derived frame published at once, its put stamped with its adc frame's put,
+        that frame's receipt here and its own put (`bus.stamps`)."""
         received_ns = time.perf_counter_ns()
-        sensor = self._sensor_of(str(sample.key_expr))
-        if sensor is None:
-            self.rejected_keys += 1
-            return
-        one = self.sensor(sensor)
-        accepted = one.intake.accept(sample.payload.to_bytes())
-        if accepted is not None:
+        received_wall_ns = time.time_ns()
+        taken: dict[str, list[Accepted]] = {}
+        for sample in samples:
+            sensor = self._sensor_of(str(sample.key_expr))
+            if sensor is None:
+                self.rejected_keys += 1
+                continue
+            if self.shard is not None and not self.shard.owns(sensor):
+                self.other_shards_frames += 1
+                continue
+            one = self.sensor(sensor)
+            accepted = self.estimator.accept(sample.payload.to_bytes(), sensor=sensor)
+            if accepted is not None:
+                attachment = sample.attachment
+                source_ns = source_put_ns(None if attachment is None else attachment.to_bytes())
+                one.times.append((accepted.frame.seq, source_ns, received_wall_ns))
+                taken.setdefault(sensor, []).append(accepted)
+        for sensor, frames in taken.items():
+            one = self.sensors[sensor]
             est = one.estimator
             steady = est.converged  # latency figures leave out the start-up phase
-            result = est.process(accepted)  # the frames now complete: none or more, with a lag
-            if result.reset and est.frames > 1:
-                log.warning(
-                    "%s: filter restarted at seq %d (%s before)",
-                    sensor,
-                    accepted.frame.seq,
-                    accepted.continuity.link.value,
-                )
-            for estimates in result.estimates:
+            released = self.estimator.filter(sensor, frames)  # none or more, with a lag
+            for estimates in released:
                 self.publish(one, estimates)
-            if steady and result.estimates:
-                last = result.estimates[-1].deflection
-                self.latency_s.add((time.perf_counter_ns() - received_ns) * 1e-9)
-                self.lag_s.add((time.time_ns() - last.t0_ns - last.duration_ns) * 1e-9)
+                if steady:
+                    last = estimates.deflection
+                    self.latency_s.add((time.perf_counter_ns() - received_ns) * 1e-9)
+                    self.lag_s.add((time.time_ns() - last.t0_ns - last.duration_ns) * 1e-9)
             if est.has_pending:
                 self.finish_commands(est)
         self.busy_secs += (time.perf_counter_ns() - received_ns) * 1e-9
 
+    # --- shards ----------------------------------------------------------------------------
+    def on_shard_token(self, key: str, alive: bool) -> None:
+        """A shard's liveliness token appeared or went (main thread): the live shards change,
+        and with them the sensors this one owns."""
+        assert self.shard is not None
+        index = keys.shard_of_token(key)
+        if index is None:
+            return
+        if alive:
+            if (
+                index == self.shard.index
+                and key != self.own_token
+                and key not in (self._shard_tokens)
+            ):
+                log.error("another estimator claims shard %s too (%s)", self.shard.label, key)
+            self._shard_tokens[key] = index
+        else:
+            self._shard_tokens.pop(key, None)
+        before = set(self.shard.live)
+        gained, lost = self.shard.set_live(self._shard_tokens.values())
+        for sensor in lost:
+            self.forget(sensor)
+        if self.shard.live != before:
+            log.info(
+                "shard %s: live shards %s; took %d sensor(s), gave up %d",
+                self.shard.label,
+                sorted(self.shard.live),
+                len(gained),
+                len(lost),
+            )
+
+    def forget(self, sensor: str) -> None:
+        """Drop `sensor`: another shard owns it now, or it went away (idle for minutes,
+        `Node.forget_idle_sensors`). Publish what its lag holds, refuse its open calls, then
+        drop its state, its publishers and its status (it starts afresh if it comes back)."""
+        one = self.sensors.pop(sensor, None)
+        if one is None:
+            return
+        for estimates in one.estimator.flush().estimates:
+            self.publish(one, estimates)
+        for acc in one.estimator.cancel_pending():
+            _pending(acc).refuse("the sensor is no longer estimated here")
+        self.estimator.forget(sensor)  # closes its adaptation worker, if any
+        self.node.board.forget(sensor)
+        for publisher in (one.deflection, one.force):
+            if publisher is not None:
+                try:
+                    publisher.undeclare()
+                except zenoh.ZError as error:
+                    log.warning("sensor %s: undeclaring a publisher: %s", sensor, error)
+
     def flush(self) -> None:
         """Publish what every estimator still holds (a lag's last frames) and stop their
         adaptation workers: the stream ended here."""
-        for one in self.sensors.values():
-            for estimates in one.estimator.flush().estimates:
-                self.publish(one, estimates)
-            one.estimator.close()
+        for estimates in self.estimator.flush():
+            self.publish(self.sensors[estimates.deflection.sensor], estimates)
+        self.estimator.close()
 
     def publish(self, one: _Sensor, result: Estimates) -> None:
         streams = one.status.streams
+        source_ns, received_ns = _times_of(one.times, result.deflection.seq)
         # Force first: it is what the instrument is for (lowest latency).
         if one.force is not None and result.force is not None:
-            one.force.put(encode_frame(result.force))
+            payload = encode_frame(result.force)
+            stamps = derived_stamps(source_ns, received_ns, time.time_ns())
+            one.force.put(payload, attachment=stamps)
             streams["force"].observe(result.force.seq, result.force.n_samples)
-        one.deflection.put(encode_frame(result.deflection))
+        payload = encode_frame(result.deflection)
+        one.deflection.put(
+            payload, attachment=derived_stamps(source_ns, received_ns, time.time_ns())
+        )
         self.published_frames += 1
         streams["deflection"].observe(result.deflection.seq, result.deflection.n_samples)
 
@@ -415,6 +511,8 @@ class LiveEstimator:
                 names.add(keys.check_sensor(keys.parse_key(str(query.key_expr)).sensor))
             for name in sorted(names):
                 key = keys.model_key(name)
+                if self.shard is not None and not self.shard.owns(name):
+                    continue  # its shard answers
                 if wanted.intersects(zenoh.KeyExpr(key)):
                     one = self.sensors.get(name)
                     model = one.estimator.model() if one is not None else self.model
@@ -424,6 +522,9 @@ class LiveEstimator:
 
     def on_control(self, call: ControlCall) -> None:
         """tare, characterize (over the next ``samples`` samples) and reset."""
+        if self.shard is not None and not self.shard.owns(call.sensor):
+            call.decline()  # its shard answers
+            return
         one = self.sensor(call.sensor)
         est = one.estimator
         name = call.command
@@ -466,6 +567,16 @@ class LiveEstimator:
 _JSON = zenoh.Encoding.APPLICATION_JSON
 
 
+def _times_of(times: deque[tuple[int, int, int]], seq: int) -> tuple[int, int]:
+    """(acquire's put, our receipt) of adc frame `seq`, forgetting the frames before it;
+    (0, 0) if not known (the stamps then say so)."""
+    while times and times[0][0] < seq:
+        times.popleft()
+    if times and times[0][0] == seq:
+        return times[0][1], times[0][2]
+    return 0, 0
+
+
 def _pending(acc: Accumulator) -> ControlCall:
     assert isinstance(acc.token, ControlCall)
     return acc.token
@@ -478,6 +589,8 @@ def run_live(config: EstimateConfig) -> int:
         for sensor in sensors:
             live.sensor(sensor)  # publishers and status from the start (up waits for it)
         inbox = node.inbox(keys.stream_key(config.sensor, keys.ADC), depth=256)
+        if live.shard is not None:
+            _join_shards(node, live)
         node.serve(keys.model_key(config.sensor), live.on_model_query)
         node.serve_control(config.sensor, live.on_control)
         node.every(0.5, live.refresh_info)
@@ -490,11 +603,38 @@ def run_live(config: EstimateConfig) -> int:
             config.mode,
             live.model.name,
         )
-        for sample in inbox:
-            live.on_sample(sample)
+        for samples in inbox.batches(MAX_BATCH):  # what has arrived; usually one
+            live.on_batch(samples)
         live.flush()
         live.refresh_info()
     return 0
+
+
+def _join_shards(node: Node, live: LiveEstimator) -> None:
+    """Hold this shard's liveliness token and follow the others' (their changes are handled
+    on the main thread): the tokens are the whole protocol."""
+    assert live.shard is not None
+    shard = live.shard
+    token = keys.shard_token(shard.count, shard.index, host_name(), os.getpid())
+    live.own_token = token
+    # Kept referenced: a token object that goes is undeclared (held until the session closes).
+    live.held.append(node.session.liveliness().declare_token(token))
+
+    def changed(sample: zenoh.Sample) -> None:
+        alive = sample.kind == zenoh.SampleKind.PUT
+        if not alive and not list(node.session.info.routers_zid()):
+            # Every token goes when our router does: that is not the shards going away, and
+            # the shares stay as they were (the data stops meanwhile anyway).
+            return
+        key = str(sample.key_expr)
+        node.post(lambda: live.on_shard_token(key, alive))
+
+    live.held.append(
+        node.session.liveliness().declare_subscriber(
+            keys.shard_tokens(shard.count), zenoh.handlers.Callback(changed), history=True
+        )
+    )
+    log.info("shard %s: taking its share of every sensor seen", shard.label)
 
 
 def run(config: EstimateConfig) -> int:
