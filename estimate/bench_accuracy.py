@@ -54,6 +54,7 @@ from microforce.bus.cli import parser_for
 from microforce.bus.model import Model, paper_model
 from microforce.estimate.core import Batch, new_estimator
 from microforce.estimate.design import ForceSpec, design
+from microforce.estimate.figures import simulate
 from microforce.estimate.lag import LagLine, lag_gains
 from microforce.estimate.offline import estimate_arrays
 from microforce.estimate.runner import KalmanRunner
@@ -78,24 +79,9 @@ def _simulate(
     seed: int,
     **plant: Any,
 ) -> dict[str, FloatArray]:
-    config = FrontEndConfig(
-        model=model,
-        force=parse_profile(force) if isinstance(force, str) else force,
-        voltage=parse_profile(voltage) if isinstance(voltage, str) else voltage,
-        frame_samples=250,
-        seed=seed,
-        **plant,
+    return simulate(
+        seconds, model=model, force=force, voltage=voltage, seed=seed, frame_samples=250, **plant
     )
-    front = FrontEnd(config)
-    pairs = front.next_block(round(seconds / (250 * model.period_s)))
-    if front.clipped_frames:
-        raise ValueError(f"{front.clipped_frames} frames clipped: the scenario is out of range")
-    return {
-        "v_in_v": np.concatenate([a.channels["v_in_v"] for a, _ in pairs]),
-        "v_out_v": np.concatenate([a.channels["v_out_v"] for a, _ in pairs]),
-        "deflection_m": np.concatenate([t.channels["deflection_m"] for _, t in pairs]),
-        "force_n": np.concatenate([t.channels["force_n"] for _, t in pairs]),
-    }
 
 
 def scenario(kind: str, seed: int) -> tuple[Profile, tuple[float, float]]:

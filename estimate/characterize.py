@@ -30,7 +30,7 @@ from microforce.bus.session import (
     zenoh_options_from_args,
 )
 from microforce.estimate.noise import NoiseReport, characterize_arrays
-from microforce.estimate.sysid import read_session
+from microforce.estimate.sysid import add_window_arguments, check_window, read_session
 from microforce.estimate.tare import send_command
 
 # The window of samples read and characterised: the recording itself is read chunk by chunk,
@@ -69,17 +69,7 @@ class CharacterizeConfig:
             raise ConfigError("--alpha must be between 0 and 1")
         if not 1 <= self.lags <= 1000:
             raise ConfigError("--lags must be 1..1000")
-        if not (math.isfinite(self.start_s) and self.start_s >= 0):
-            raise ConfigError("--start must be a non-negative number of seconds")
-        if self.duration_s is not None and not (
-            math.isfinite(self.duration_s) and self.duration_s > 0
-        ):
-            raise ConfigError("--duration must be a positive number of seconds")
-        if self.duration_s is not None and self.duration_s > MAX_WINDOW_SECS:
-            raise ConfigError(
-                f"--duration {self.duration_s:g}: at most {MAX_WINDOW_SECS:g} s (memory grows "
-                "with the window); pick the window with --start"
-            )
+        check_window(self.start_s, self.duration_s, max_secs=MAX_WINDOW_SECS)
         if not 1000 <= self.samples <= 100_000_000:
             raise ConfigError("--samples must be 1000..1e8")
         if (self.every_secs is not None or self.count is not None) and not self.live:
@@ -113,15 +103,7 @@ def parse_args(argv: list[str] | None) -> CharacterizeConfig:
         metavar="MODEL.toml",
         help="write the variances into this model file's [noise]",
     )
-    parser.add_argument("--start", type=float, default=0.0, metavar="SECS", help="window start")
-    parser.add_argument(
-        "--duration",
-        type=float,
-        default=None,
-        metavar="SECS",
-        help=f"window length (default {DEFAULT_WINDOW_SECS:g} s or the rest, at most "
-        f"{MAX_WINDOW_SECS:g} s): memory is bounded by the window, not the recording",
-    )
+    add_window_arguments(parser, default_secs=DEFAULT_WINDOW_SECS, max_secs=MAX_WINDOW_SECS)
     parser.add_argument("--alpha", type=float, default=0.001, help="significance of the tests")
     parser.add_argument("--lags", type=int, default=25, help="autocorrelation lags tested")
     parser.add_argument(

@@ -47,17 +47,21 @@ def simulate(
     force: str | Profile = "zero",
     seed: int = 1,
     model: Model | None = None,
+    frame_samples: int = 2500,
+    **plant: Any,
 ) -> dict[str, FloatArray]:
-    """The simulator (matched model unless told otherwise) as flat arrays."""
+    """The simulator (matched model unless told otherwise; `plant`: its other
+    `FrontEndConfig` fields, e.g. a mismatch) as flat arrays."""
     config = FrontEndConfig(
         model=model or paper_model(),
         voltage=parse_profile(voltage) if isinstance(voltage, str) else voltage,
         force=parse_profile(force) if isinstance(force, str) else force,
-        frame_samples=2500,
+        frame_samples=frame_samples,
         seed=seed,
+        **plant,
     )
     front = FrontEnd(config)
-    pairs = [front.next_frames() for _ in range(round(seconds / 0.1))]
+    pairs = front.next_block(round(seconds / (frame_samples * config.model.period_s)))
     if front.clipped_frames:  # a scenario must not measure the ADC's rails
         raise ValueError(f"{front.clipped_frames} frames clipped: the scenario is out of range")
     return {

@@ -35,6 +35,8 @@ from microforce.estimate.sysid import (
     Fit,
     Orders,
     SessionArrays,
+    add_window_arguments,
+    check_window,
     identify,
     prefilter_lowpass,
     read_session,
@@ -70,17 +72,7 @@ class IdentifyConfig:
             raise ConfigError(f"--method must be one of {', '.join(METHODS)}")
         if self.gauge_lowpass not in LOWPASS_CHOICES:
             raise ConfigError(f"--gauge-lowpass must be one of {', '.join(LOWPASS_CHOICES)}")
-        if not (math.isfinite(self.start_s) and self.start_s >= 0):
-            raise ConfigError("--start must be a non-negative number of seconds")
-        if self.duration_s is not None and not (
-            math.isfinite(self.duration_s) and self.duration_s > 0
-        ):
-            raise ConfigError("--duration must be a positive number of seconds")
-        if self.duration_s is not None and self.duration_s > MAX_WINDOW_SECS:
-            raise ConfigError(
-                f"--duration {self.duration_s:g}: at most {MAX_WINDOW_SECS:g} s (the fit's "
-                "memory grows with its window); pick the window with --start"
-            )
+        check_window(self.start_s, self.duration_s, max_secs=MAX_WINDOW_SECS)
         if not 1 <= self.max_iterations <= 1000:
             raise ConfigError("--max-iterations must be 1..1000")
 
@@ -118,15 +110,7 @@ def parse_args(argv: list[str] | None) -> IdentifyConfig:
         "include: G contains the chain's low-pass (model lowpass_hz = 0); auto (default): "
         "known if the base model has a low-pass, else include",
     )
-    parser.add_argument("--start", type=float, default=0.0, metavar="SECS", help="window start")
-    parser.add_argument(
-        "--duration",
-        type=float,
-        default=None,
-        metavar="SECS",
-        help=f"window length (default {DEFAULT_WINDOW_SECS:g} s or the rest, at most "
-        f"{MAX_WINDOW_SECS:g} s): memory is bounded by the window, not the recording",
-    )
+    add_window_arguments(parser, default_secs=DEFAULT_WINDOW_SECS, max_secs=MAX_WINDOW_SECS)
     parser.add_argument("--max-iterations", type=int, default=50, help="Gauss-Newton limit")
     parser.add_argument(
         "--alpha", type=float, default=0.01, help="significance of the whiteness test"

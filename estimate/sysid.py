@@ -21,6 +21,7 @@ on the one-step prediction errors::
 
 from __future__ import annotations
 
+import argparse
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -552,6 +553,35 @@ def _adc_sensors(path: Path, sensor: str | None) -> str:
             "pick one with --sensor"
         )
     return sensors.pop()
+
+
+def add_window_arguments(
+    parser: argparse.ArgumentParser, *, default_secs: float, max_secs: float
+) -> None:
+    """`--start` and `--duration`: the analysis window of a recording (the offline tools'
+    memory is bounded by it, not by the recording's length)."""
+    parser.add_argument("--start", type=float, default=0.0, metavar="SECS", help="window start")
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="SECS",
+        help=f"window length (default {default_secs:g} s or the rest, at most "
+        f"{max_secs:g} s): memory is bounded by the window, not the recording",
+    )
+
+
+def check_window(start_s: float, duration_s: float | None, *, max_secs: float) -> None:
+    """Refuse a window `add_window_arguments` parsed that is not one (ConfigError)."""
+    if not (math.isfinite(start_s) and start_s >= 0):
+        raise ConfigError("--start must be a non-negative number of seconds")
+    if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
+        raise ConfigError("--duration must be a positive number of seconds")
+    if duration_s is not None and duration_s > max_secs:
+        raise ConfigError(
+            f"--duration {duration_s:g}: at most {max_secs:g} s (memory grows with the "
+            "window); pick the window with --start"
+        )
 
 
 class _Window:
