@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from microforce.acquire.cli import add_scenario_arguments
+from microforce.acquire.options import SIM_ONLY
 from microforce.bus import keys
 from microforce.bus.cli import parser_for
 from microforce.bus.errors import ConfigError, NoAnswerError
@@ -40,26 +41,16 @@ log = logging.getLogger("microforce")
 DRAIN_SECS = 15.0
 DEFAULT_PORT = 7447
 TOPOLOGIES = ("router", "direct")
+# The simulator's scenario, passed on to acquire: what up shares with every source, then
+# what only the simulator takes.
 SCENARIO_FLAGS = (
     "sensor",
     "duration",
-    "seed",
     "pace",
-    "voltage",
-    "force",
     "model",
     "frame_ms",
-    "noise_scale",
-    "noise_shape",
-    "noise_corner_hz",
-    "mismatch_gain",
-    "mismatch_resonance",
-    "mismatch_damping",
-    "vout_adc_bits",
-    "vout_range_v",
-    "vin_adc_bits",
-    "vin_range_v",
     "clock_jitter_ns",
+    *SIM_ONLY,
 )
 
 
