@@ -379,7 +379,12 @@ def decode_frame(payload: bytes | bytearray | memoryview) -> Frame:
     oversized, inconsistent or of another version. The channel arrays are read-only views of
     the payload (no copy).
     """
-    header = decode_header(payload)
+    return frame_of(payload, decode_header(payload))
+
+
+def frame_of(payload: bytes | bytearray | memoryview, header: FrameHeader) -> Frame:
+    """The frame of `payload` whose header `header` is (`decode_header`'s, or a
+    `HeaderDecoder`'s for the same payload): its channels are read-only views of it."""
     names = header.channel_names
     data = np.frombuffer(
         payload, dtype="<f8", count=len(names) * header.n_samples, offset=header.header_len

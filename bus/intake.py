@@ -23,7 +23,6 @@ the last one means the publisher restarted (or a replay looped): the stream star
 from __future__ import annotations
 
 import logging
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import Enum
@@ -33,7 +32,7 @@ import numpy as np
 import numpy.typing as npt
 
 from microforce.bus.errors import FrameError
-from microforce.bus.frame import FLAG_CLIPPED, Frame, FrameHeader, HeaderDecoder, decode_frame
+from microforce.bus.frame import FLAG_CLIPPED, Frame, FrameHeader, HeaderDecoder, frame_of
 from microforce.bus.status import StreamStats
 
 log = logging.getLogger("microforce")
@@ -100,6 +99,8 @@ class Continuity:
 
 
 FIRST = Continuity(Link.FIRST)
+NEXT = Continuity(Link.NEXT)
+"""The very next frame, exactly where it was expected (most frames: one object for all)."""
 
 
 @dataclass(frozen=True)
@@ -160,7 +161,7 @@ class ContinuityTracker:
             if abs(error_ns) >= half_frame_ns:
                 result = Continuity(Link.CLOCK, lost, missing, error_ns)
             elif missing == 0:
-                result = Continuity(Link.NEXT, 0, 0, error_ns)
+                result = NEXT if error_ns == 0 else Continuity(Link.NEXT, 0, 0, error_ns)
             else:
                 result = Continuity(Link.GAP, lost, missing, error_ns)
         self._last_seq = frame.seq
@@ -209,7 +210,9 @@ class Intake:
     def accept(self, payload: bytes | bytearray | memoryview) -> Accepted | None:
         """Decode and accept one payload; None if it was rejected (counted and logged)."""
         try:
-            frame = decode_frame(payload)
+            # The stream's header decoder: a frame shaped like the last one has only its
+            # seq, t0 and flags read (its names are not checked again, frame after frame).
+            frame = frame_of(payload, self._headers.decode(payload))
         except FrameError as error:
             self.stats.reject("malformed", str(error))
             self.rejection = ("malformed", str(error))
@@ -292,14 +295,10 @@ class Intake:
             return "clipped", "FLAG_CLIPPED: an ADC input sat on a rail"
         if self.require_finite and isinstance(frame, Frame):
             for name in self.require or tuple(frame.channels):
-                values = frame.channels[name]
-                # A sum is finite when every sample is (or it overflowed: then look closer).
-                with np.errstate(over="ignore", invalid="ignore"):
-                    total = float(np.add.reduce(values))
-                if not math.isfinite(total):
-                    bad = int(np.count_nonzero(~np.isfinite(values)))
-                    if bad:
-                        return "non_finite", f"{bad} NaN/inf sample(s) in {name}"
+                finite = np.isfinite(frame.channels[name])
+                if not finite.all():  # (numpy's errstate around a sum cost more, per frame)
+                    bad = int(np.count_nonzero(~finite))
+                    return "non_finite", f"{bad} NaN/inf sample(s) in {name}"
         return None
 
     def restart(self) -> None:
