@@ -58,10 +58,15 @@ def read_stamps(attachment: bytes | None) -> Stamps | None:
     return Stamps(source, received, put)
 
 
+_SOURCE = struct.Struct("<4sq")  # the magic and source_put_ns
+
+
 def source_put_ns(attachment: bytes | None) -> int:
     """An adc frame's ``source_put_ns`` (0 when it carries no stamps)."""
-    stamps = read_stamps(attachment)
-    return 0 if stamps is None else stamps.source_put_ns
+    if attachment is None or len(attachment) != STAMPS.size:
+        return 0
+    magic, put_ns = _SOURCE.unpack_from(attachment)
+    return int(put_ns) if magic == MAGIC else 0
 
 
 @dataclass(frozen=True)

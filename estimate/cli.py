@@ -309,6 +309,7 @@ class LiveEstimator:
         self.lag_s = Window()  # end of the adc frame's samples -> force publication
         self.rejected_keys = 0
         self._sensor_by_key: dict[str, str | None] = {}
+        self._one_sensor = config.sensor if config.sensor != "*" else None
         self.busy_secs = 0.0  # main-thread time spent on adc frames
         self.published_frames = 0
         self._busy_mark = (time.monotonic(), 0.0)
@@ -397,7 +398,8 @@ class LiveEstimator:
         received_wall_ns = time.time_ns()
         taken: dict[str, list[Accepted]] = {}
         for sample in samples:
-            sensor = self._sensor_of(str(sample.key_expr))
+            # One sensor: its key is the subscription's own (no key to read and parse).
+            sensor = self._one_sensor or self._sensor_of(str(sample.key_expr))
             if sensor is None:
                 self.rejected_keys += 1
                 continue
