@@ -39,10 +39,12 @@ from microforce.bus.window import Window
 log = logging.getLogger("microforce")
 PACES = ("realtime", "max")
 MAX_PACE_SAMPLES = 2500
-REALTIME_AHEAD_SAMPLES = 50
-"""In real time, samples a paced source produces per pass (2 ms at 25 kHz: ten 0.2 ms frames,
-one 10 ms frame): the per-call cost of making them is shared, and each frame is still put at
-its own deadline."""
+REALTIME_AHEAD_SAMPLES = 250
+"""In real time, samples a paced source produces per pass (10 ms at 25 kHz: fifty 0.2 ms
+frames, ten 1 ms frames, one 10 ms frame): the per-call cost of making them is shared (the
+simulator: 22 µs a 1 ms frame two to a pass, 8 µs ten to a pass), and each frame is still put
+at its own deadline; a pass's first frame waits on its simulation (~50 µs) well inside a
+0.2 ms frame."""
 
 
 @dataclass(frozen=True)
