@@ -534,7 +534,7 @@ def _wait_status(hosts: Hosts, netns: bool, connect: list[str], process: str) ->
 def _helper(argv: list[str]) -> int:
     import zenoh
 
-    from microforce.bus.frame import decode_header
+    from microforce.bus.frame import HeaderDecoder
     from microforce.bus.process import Stopper, StopRequested
     from microforce.bus.session import (
         add_zenoh_arguments,
@@ -542,7 +542,6 @@ def _helper(argv: list[str]) -> int:
         open_session,
         zenoh_options_from_args,
     )
-    from microforce.bus.stamps import Hops, read_stamps
 
     parser = argparse.ArgumentParser(prog="deploy.bench")
     parser.add_argument("role", choices=("send", "receive", "open"))
@@ -578,7 +577,11 @@ def _helper(argv: list[str]) -> int:
                 time.sleep(0.02)
         sub = session.declare_subscriber(args.key, zenoh.handlers.FifoChannel(65536))
         print("ready", flush=True)
-        rows: list[str] = []
+        # Per frame, only what must be read then (its receipt time, its validated header's
+        # seq and t0, its stamps): the hops are worked out after the run, so the receiver,
+        # the controller of the figure, costs the machine little more than its receive.
+        received: list[tuple[int, int, int, bytes | None]] = []
+        headers = HeaderDecoder()
         count = 0
         # A blocking receive (not a polling loop, which would take the CPU the pipeline
         # needs); SIGTERM, or the alarm at --secs, ends it.
@@ -595,23 +598,40 @@ def _helper(argv: list[str]) -> int:
                 payload = sample.payload.to_bytes()
                 count += 1
                 if args.raw:
-                    rows.append(str(now - STAMP.unpack_from(payload)[0]))
+                    received.append((now, STAMP.unpack_from(payload)[0], 0, None))
                     continue
-                header = decode_header(payload)
+                header = headers.decode(payload)
                 attachment = sample.attachment
-                stamps = read_stamps(None if attachment is None else attachment.to_bytes())
-                hops = Hops.of(stamps, frame_end_ns=header.t0_ns + args.frame_ns, received_ns=now)
-                split = (hops.pacing, hops.to_estimator, hops.estimator, hops.to_consumer)
-                if stamps is not None and not stamps.estimator_put_ns:  # an adc frame
-                    split = (stamps.source_put_ns - header.t0_ns - args.frame_ns, None, None,
-                             None)  # fmt: skip
-                cells = " ".join(str(MISSING if v is None else v) for v in split)
-                rows.append(f"{header.seq} {hops.total} {cells}")
+                received.append(
+                    (now, header.seq, header.t0_ns, None if attachment is None else
+                     attachment.to_bytes())
+                )  # fmt: skip
         finally:
             assert args.out is not None
-            args.out.write_text("\n".join(rows) + "\n")
+            args.out.write_text("\n".join(_rows(received, raw=args.raw, frame_ns=args.frame_ns)))
             sub.undeclare()
     return 0
+
+
+def _rows(
+    received: list[tuple[int, int, int, bytes | None]], *, raw: bool, frame_ns: int
+) -> list[str]:
+    """The receiver's rows from what it noted per frame: raw, each put -> receive (ns);
+    else seq, total, then each hop (`_read_rows`)."""
+    from microforce.bus.stamps import Hops, read_stamps
+
+    if raw:
+        return [str(now - sent) for now, sent, _, _ in received] + [""]
+    rows = []
+    for now, seq, t0_ns, attachment in received:
+        stamps = read_stamps(attachment)
+        hops = Hops.of(stamps, frame_end_ns=t0_ns + frame_ns, received_ns=now)
+        split = (hops.pacing, hops.to_estimator, hops.estimator, hops.to_consumer)
+        if stamps is not None and not stamps.estimator_put_ns:  # an adc frame
+            split = (stamps.source_put_ns - t0_ns - frame_ns, None, None, None)
+        cells = " ".join(str(MISSING if v is None else v) for v in split)
+        rows.append(f"{seq} {hops.total} {cells}")
+    return [*rows, ""]
 
 
 if __name__ == "__main__":
