@@ -345,7 +345,7 @@ class HeaderDecoder:
         self._head = b""
         self._tail = b""
 
-    def decode(self, payload: bytes) -> FrameHeader:
+    def decode(self, payload: bytes | bytearray | memoryview) -> FrameHeader:
         last = self._last
         if (
             last is not None

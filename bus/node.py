@@ -49,7 +49,7 @@ import zenoh
 from microforce.bus import keys
 from microforce.bus.control import ControlCall, call_from_query
 from microforce.bus.messages import FINAL_STATES
-from microforce.bus.process import Stopper, StopRequested, liveliness_token
+from microforce.bus.process import Stopper, StopRequested, liveliness_token, short_slice
 from microforce.bus.session import FLUSH_SECS, ZenohOptions, flush, open_session
 from microforce.bus.status import FORGET_SECS, StatusBoard, StatusPublisher
 
@@ -82,8 +82,13 @@ class Node:
         *,
         sensors: Iterable[str] = (),
         status_interval_secs: float = 1.0,
+        live_path: bool = False,
     ) -> None:
         self.process = process
+        self.live_path = live_path
+        """A process on the live path (acquire, a one-sensor estimator): its threads ask for
+        a short scheduler slice before the session starts Zenoh's (`process.short_slice`)."""
+        self.short_slice = False
         self.options = options
         self.board = StatusBoard(process)
         for sensor in sensors:
@@ -111,6 +116,9 @@ class Node:
         self.stopper.install()
         self.stopper.on_request(self._wake)
         try:
+            if self.live_path:
+                self.short_slice = short_slice()
+                self.board.info["short_slice"] = self.short_slice
             self._session = self._stack.enter_context(open_session(self.options))
             self._stack.enter_context(liveliness_token(self._session, self.process))
             self._status = StatusPublisher(

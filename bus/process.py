@@ -19,6 +19,7 @@ import logging
 import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -151,6 +152,35 @@ def precise_timers() -> None:
     A no-op where prctl is not available."""
     with contextlib.suppress(OSError, AttributeError):
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_TIMERSLACK, PRECISE_SLACK_NS, 0, 0, 0)
+
+
+SHORT_SLICE_NS = 100_000
+"""The scheduler slice a live-path process asks for: Linux's shortest (0.1 ms)."""
+_SCHED_ATTR = struct.Struct("<IIQiIQQQII")  # struct sched_attr (VER1), linux/sched/types.h
+_SYS_SCHED_SETATTR = {"x86_64": 314, "aarch64": 274}
+
+
+def short_slice(slice_ns: int = SHORT_SLICE_NS) -> bool:
+    """Ask the kernel for a short time slice for this thread and the threads it starts next
+    (Zenoh's, once the session opens): still normal scheduling (SCHED_OTHER, this nice
+    level, the same fair share of the CPU), but on Linux >= 6.12 (EEVDF) a thread with a
+    shorter slice has an earlier deadline, so when it wakes on a busy machine it preempts
+    the thread running instead of waiting out that thread's slice (on the 2-core development
+    machine: a 1 ms sleep's p99 oversleep under two CPU hogs 2.3 ms at the default 1.4 ms
+    slice, 0.15-1.5 ms at 0.1 ms). What each process on the live path does (and, like for
+    like, the raw hops `bench latency` compares it with). Returns whether the kernel took it
+    (older kernels and other systems: no, and nothing changes)."""
+    number = _SYS_SCHED_SETATTR.get(os.uname().machine) if sys.platform == "linux" else None
+    if number is None:
+        return False
+    attr = ctypes.create_string_buffer(
+        _SCHED_ATTR.pack(_SCHED_ATTR.size, 0, 0, os.getpriority(os.PRIO_PROCESS, 0), 0,
+                         slice_ns, 0, 0, 0, 0)
+    )  # fmt: skip
+    try:
+        return int(ctypes.CDLL(None, use_errno=True).syscall(number, 0, attr, 0)) == 0
+    except (OSError, AttributeError):
+        return False
 
 
 def host_name() -> str:
