@@ -230,7 +230,7 @@ def run(config: AcquireConfig) -> int:
 
 def _publish(config: AcquireConfig, source: FrameSource) -> int:
     fe_config = config.front_end
-    with Node("acquire", config.zenoh, sensors=[fe_config.sensor]) as node:
+    with Node("acquire", config.zenoh, sensors=[fe_config.sensor], live_path=True) as node:
         adc_pub = node.publisher(fe_config.sensor, keys.ADC, express=True)  # the live path
         truth_pub = node.publisher(fe_config.sensor, keys.TRUTH) if source.publishes_truth else None
         sensor = node.board.sensor(fe_config.sensor)

@@ -10,7 +10,7 @@ import logging
 from dataclasses import dataclass, field
 
 from microforce.bus.cli import parser_for
-from microforce.bus.process import Stopper, liveliness_token, run_main
+from microforce.bus.process import Stopper, liveliness_token, run_main, short_slice
 from microforce.bus.session import (
     ZenohOptions,
     add_zenoh_arguments,
@@ -37,6 +37,7 @@ def parse_args(argv: list[str] | None) -> RouterConfig:
 
 def run(config: RouterConfig) -> int:
     stopper = Stopper().install()
+    short_slice()  # it forwards the live path in the router topology (bus.process)
     try:
         with open_session(config.zenoh) as session, liveliness_token(session, "router"):
             where = ", ".join(config.zenoh.listen) or "the endpoints of its config"

@@ -590,7 +590,8 @@ def _pending(acc: Accumulator) -> ControlCall:
 def run_live(config: EstimateConfig) -> int:
     sensors = [] if config.sensor == "*" else [config.sensor]
     single_threaded_blas()  # stacked passes of many sensors (estimate/batch.py)
-    with Node(PROCESS, config.zenoh, sensors=sensors) as node:
+    # One sensor: a control loop's live path (a short slice, like its express force).
+    with Node(PROCESS, config.zenoh, sensors=sensors, live_path=bool(sensors)) as node:
         live = LiveEstimator(config, node)
         for sensor in sensors:
             live.sensor(sensor)  # publishers and status from the start (up waits for it)
