@@ -376,16 +376,20 @@ def run(argv: list[str]) -> dict[str, Any]:
              "--seed", "1", *acq_net],
             "acquire",
         )  # fmt: skip
+        slices = {"acquire": acquire, "estimate": est, "router": router, "receiver": recv,
+                  **{f"baseline_{n}_receiver": r[0] for n, r in baseline_runs.items()}}  # fmt: skip
         meter = CpuMeter({"acquire": acquire, "estimate": est, "router": router,
                           "receiver": recv, **{f"baseline_{n}_sender": snd for n, snd in
                                                zip(baseline_nets, senders, strict=False)},
                           **{f"baseline_{n}_receiver": run[0] for n, run in
                              baseline_runs.items() if during}})  # fmt: skip
         started = time.monotonic()
+        slice_us: dict[str, float | None] = {}
         while acquire.poll() is None:
             if time.monotonic() > started + args.secs + 120:
                 raise ConfigError("bench: acquire did not end")
             meter.sample(time.monotonic() - started)
+            slice_us = slice_us or {name: _slice_us(p.pid) for name, p in slices.items()}
             time.sleep(CPU_SAMPLE_SECS)
         deadline = time.monotonic() + 30
         while (recv.poll() is None or adc_recv.poll() is None) and time.monotonic() < deadline:
@@ -451,6 +455,9 @@ def run(argv: list[str]) -> dict[str, Any]:
         "cpu_per_frame_us": {k: v[0] for k, v in cpu.items()},
         "cpu_cores": {k: v[1] for k, v in cpu.items()},
         "hop_paths": HOP_PATHS[args.topology],
+        # Each process's scheduler slice (µs; Linux's /proc/PID/sched): the live path's and
+        # the baselines' ask for 100 (bus.process.short_slice), the default is ~1400 here.
+        "slice_us": slice_us,
         # The adc frames, received on ops from the router (what a recorder gets): acquire's
         # pacing and one router hop.
         "adc_beyond_frame_p50_ms": round(adc_p50, 4),
@@ -508,6 +515,17 @@ class CpuMeter:
         return out
 
 
+def _slice_us(pid: int) -> float | None:
+    """A process's main-thread scheduler slice (µs), where the kernel shows it."""
+    try:
+        for line in Path(f"/proc/{pid}/sched").read_text().splitlines():
+            if line.startswith("se.slice"):
+                return round(int(line.split(":")[1]) / 1e3, 1)
+    except (OSError, ValueError):
+        pass
+    return None
+
+
 def _force_payload_size(frame_ms: float) -> int:
     from microforce.bus.frame import Frame, encode_frame
 
@@ -535,7 +553,7 @@ def _helper(argv: list[str]) -> int:
     import zenoh
 
     from microforce.bus.frame import HeaderDecoder
-    from microforce.bus.process import Stopper, StopRequested
+    from microforce.bus.process import Stopper, StopRequested, short_slice
     from microforce.bus.session import (
         add_zenoh_arguments,
         flush,
@@ -556,6 +574,8 @@ def _helper(argv: list[str]) -> int:
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
     stopper = Stopper().install()
+    # The controller, and the raw hops of the baselines, schedule as the live path does.
+    short_slice()
     with open_session(zenoh_options_from_args(args)) as session:
         if args.role == "open":
             return 0 if list(session.info.routers_zid()) else 1
