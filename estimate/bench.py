@@ -58,7 +58,11 @@ SETTLE_S = 0.5
 FAILOVER_SENSORS = 20
 STEPS = (25, 50, 75, 100, 150, 200, 300)
 LAG_LIMIT_MS = 100.0
+SLOW_PUT_S = 1e-3
+"""A put that took longer waited for room downstream (a put takes ~10 µs otherwise)."""
 DRAIN_LIMIT_S = 2.0  # one status period (1 s) for the last seq to show, plus 1 s of backlog
+BLOCKED_LIMIT = 0.05
+"""A publisher whose puts waited more than this fraction of the trial was pushed back."""
 TRIAL_FORCE_MODEL = "random-walk"
 ESTIMATE = [sys.executable, "-m", "microforce", "estimate", "--force-model", TRIAL_FORCE_MODEL]
 ESTIMATE += ["--lag-ms", "2"]
@@ -271,6 +275,8 @@ def publish_main(argv: list[str]) -> int:
     n_frames = round(args.seconds / (FRAME * 4e-5))
     late = 0
     worst_late_ms = 0.0
+    blocked_s = 0.0  # in puts that waited (Zenoh's BLOCK: the receivers pushing back)
+    cpu0 = time.process_time()
     with open_session(ZenohOptions(mode="client", connect=(args.connect,))) as session:
         pubs = [keys.declare_stream_publisher(session, s, keys.ADC) for s in sensors]
         deadline = time.monotonic() + 10
@@ -292,9 +298,16 @@ def publish_main(argv: list[str]) -> int:
                 worst_late_ms = max(worst_late_ms, -pause * 1e3)
             t0 = start_ns + seq * FRAME * 40_000
             for i, pub in enumerate(pubs):
-                pub.put(payload(i, seq, t0))
+                data = payload(i, seq, t0)
+                before = time.perf_counter()
+                pub.put(data)
+                took = time.perf_counter() - before
+                if took > SLOW_PUT_S:
+                    blocked_s += took
         flush(session)
-    print(json.dumps({"frames": n_frames, "late_frames": late, "worst_late_ms": worst_late_ms}))
+    summary = {"frames": n_frames, "late_frames": late, "worst_late_ms": worst_late_ms}
+    summary |= {"blocked_s": round(blocked_s, 3), "cpu_s": round(time.process_time() - cpu0, 3)}
+    print(json.dumps(summary))
     return 0
 
 
@@ -404,14 +417,20 @@ def trial(endpoint: str, sensors: int, seconds: float, *, shards: int = 1) -> di
         done and drain_s <= DRAIN_LIMIT_S and lag_p50 is not None and lag_p50 < LAG_LIMIT_MS
     )
     # The publisher is judged too: one that could not keep real time (its frames went out
-    # later than the lag limit) makes the lag the publisher's, not the estimator's.
+    # later than the lag limit) for want of CPU makes the lag its own, not the estimator's;
+    # one held back in its puts (BLOCK) was late because what it feeds could not keep up.
     worst_late_ms = published.get("worst_late_ms")
     publisher_kept_time = worst_late_ms is not None and worst_late_ms < LAG_LIMIT_MS
+    blocked_s = float(published.get("blocked_s", 0.0))
+    pushed_back = blocked_s > BLOCKED_LIMIT * seconds
     return {
         "sensors": sensors,
         "shards": shards,
         "kept_up": kept_up,
         "publisher_kept_time": publisher_kept_time,
+        "publisher_blocked_s": blocked_s,
+        "publisher_pushed_back": pushed_back,
+        "publisher_cpu_s": published.get("cpu_s"),
         "publisher_worst_late_ms": None if worst_late_ms is None else round(worst_late_ms, 1),
         "all_frames_handled": done,
         "drain_s": drain_s,
@@ -444,11 +463,13 @@ def _sustained(
 
 def _limited_by(trials: list[dict[str, Any]], *, shards: int) -> str | None:
     """What stopped the search of `shards`-process trials: the first failed trial's
-    estimator, or its publisher if that could not keep real time (then the figure is a lower
-    bound of the estimator's); None if none failed (the search ran out of steps)."""
+    estimator, or its publisher if that could not keep real time without being pushed back
+    (then the figure is a lower bound of the estimator's); None if none failed (the search
+    ran out of steps)."""
     for one in trials:
         if one["shards"] == shards and not one["kept_up"]:
-            return "estimator" if one["publisher_kept_time"] else "publisher"
+            ahead = one["publisher_kept_time"] or one["publisher_pushed_back"]
+            return "estimator" if ahead else "publisher"
     return None
 
 
