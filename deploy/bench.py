@@ -389,7 +389,8 @@ def run(argv: list[str]) -> dict[str, Any]:
             if time.monotonic() > started + args.secs + 120:
                 raise ConfigError("bench: acquire did not end")
             meter.sample(time.monotonic() - started)
-            slice_us = slice_us or {name: _slice_us(p.pid) for name, p in slices.items()}
+            if not slice_us and time.monotonic() > started + args.warmup_secs:  # all set up
+                slice_us = {name: _slice_us(p.pid) for name, p in slices.items()}
             time.sleep(CPU_SAMPLE_SECS)
         deadline = time.monotonic() + 30
         while (recv.poll() is None or adc_recv.poll() is None) and time.monotonic() < deadline:
