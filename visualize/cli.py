@@ -1,16 +1,11 @@
 """`microforce visualize`: the Rerun visualiser, live from Zenoh or from --input FILE.mcap.
 
-A thin shell around `visualize.core.SessionView`: it receives frames (each stream on a Zenoh
-ring channel, so a slow viewer can never slow the pipeline: under load the oldest frames are
-dropped, counted from the seq gaps and said in the status and in the view), hands them to the
-core, and sends the core's columns to Rerun with one ``send_columns`` call per entity per
-batch (about every 50 ms live). It publishes its own status and shows everyone's.
-
-The main loop drains the five ring channels (four streams and everyone's status) with
-``try_recv()``, a bounded number per pass, and sleeps 5 ms on the stopper when a pass found
-nothing: a blocking ``recv()`` on one channel would starve the others, and the short sleep
-keeps an idle visualiser off the CPU while SIGINT/SIGTERM still end it at once. Work happens
-here, never in a Zenoh callback.
+A thin shell around `visualize.core.SessionView` on the process kit (`bus.node.Node`): one
+ring inbox on the sensor's keys (a slow viewer can never slow the pipeline: under load the
+oldest frames are dropped, counted from the seq gaps and said in the status and in the
+view) hands frames to the core on the main thread, and the core's columns go to Rerun with
+one ``send_columns`` call per entity per batch (about every 50 ms live). It publishes its own
+status and shows everyone's.
 
 Where it shows (any combination): a local viewer (spawned when a display exists and neither
 --connect-viewer nor --serve is given), --connect-viewer URL, --serve (a gRPC server on
