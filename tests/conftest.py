@@ -26,6 +26,15 @@ ROOT = Path(__file__).resolve().parent.parent
 PYTHON = sys.executable
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """Ctrl-C reaches the tools the tests start, however the suite was started: a suite run
+    as a shell's background job (`cmd &` in a script, no job control) inherits SIGINT
+    ignored and hands that to every child, and a Python tool that starts with SIGINT ignored
+    never raises KeyboardInterrupt (zenoh-cli then outlives the Ctrl-C the docs tests send)."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def wait_until(predicate: Callable[[], Any], timeout_secs: float, what: str) -> Any:
     """Poll `predicate` until it returns something truthy; fail the test at the deadline."""
     deadline = time.monotonic() + timeout_secs
