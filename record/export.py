@@ -208,6 +208,9 @@ class NpzStreams:
     def _spool(self, name: str, dtype: str) -> _Spool:
         spool = self.spools.get(name)
         if spool is None:
+            member = f"{name}.npy"
+            if zipfile.ZipInfo(member).filename != member:  # zip rewrites it (e.g. at a NUL)
+                raise RecordingError(f"{name!r} cannot name an NPZ member (a damaged key?)")
             spool = self.spools[name] = _Spool(Path(self._tmp.name), dtype)
         return spool
 

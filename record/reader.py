@@ -93,7 +93,11 @@ def _unreadable(path: str | Path, error: BaseException) -> RecordingError:
 
 
 def _check_encoding(path: str | Path, topic: str, encoding: str, schema: str | None = None) -> None:
-    """A channel must carry frames (with the frame schema) or JSON status."""
+    """A channel must be named by a key and carry frames (with the frame schema) or JSON
+    status."""
+    if not topic or not topic.isprintable():
+        # A damaged topic (a NUL ends a name in a zip file: NPZ members would collide).
+        raise RecordingError(f"{path}: channel topic {topic!r} is not a key (a damaged file?)")
     if encoding not in KNOWN_ENCODINGS:
         raise RecordingError(
             f"{path}: channel {topic!r} has unknown encoding {encoding!r} "
@@ -207,6 +211,8 @@ def read_info(path: str | Path) -> RecordingInfo:
             )
             encodings[channel.topic] = channel.message_encoding
         for channel_id, count in summary.statistics.channel_message_counts.items():
+            if channel_id not in summary.channels:
+                raise _unreadable(path, LookupError(f"counts for undeclared channel {channel_id}"))
             topic = summary.channels[channel_id].topic
             counts[topic] = counts.get(topic, 0) + count
         stats = summary.statistics

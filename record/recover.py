@@ -9,6 +9,12 @@ channel and metadata records, to a new, finished file:
   still known, so the records after it are read) and reported;
 - the last chunk, if cut short, is decompressed as far as its data goes and its complete
   messages are kept too (they cannot be CRC-checked; the report counts them apart);
+- a message whose channel record was lost (schema and channel records live in the first
+  chunk that follows their registration, so a damaged first chunk takes them with it) is
+  kept on the channel the file's summary declares for its id, when the file has one, else
+  on the key its payload names: a frame's sensor and channel names (``v_in_v, v_out_v`` is
+  ``microforce/<sensor>/adc``, ...), a status message's sensor and process; the report
+  counts the channels restored so (``restored_channels``) and what could not be kept;
 - what is lost is reported: the bytes after the last complete record, the time span the cut
   chunk announced but did not deliver, and the writer's unflushed tail (at most --flush-secs,
   one second by default, with `microforce record`).
@@ -33,15 +39,31 @@ import lz4.frame  # type: ignore[import-untyped]  # lz4 ships no type informatio
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
+from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
+from microforce.bus import frame as wire
+from microforce.bus import keys
 from microforce.bus.cli import parser_for
-from microforce.bus.errors import ConfigError, FrameError, OutputError, RecordingError
+from microforce.bus.errors import (
+    ConfigError,
+    FrameError,
+    MessageError,
+    OutputError,
+    RecordingError,
+)
 from microforce.bus.frame import decode_header
+from microforce.bus.messages import Status
 from microforce.bus.process import run_main
 from microforce.bus.progress import Progress
-from microforce.record.layout import FRAME_ENCODING, MCAP_MAGIC
+from microforce.record.layout import (
+    FRAME_ENCODING,
+    FRAME_SCHEMA_ENCODING,
+    FRAME_SCHEMA_NAME,
+    MCAP_MAGIC,
+    STATUS_ENCODING,
+)
 from microforce.record.reader import DAMAGE_ERRORS
 
 log = logging.getLogger("microforce")
@@ -60,6 +82,8 @@ class Report:
     messages_from_cut_chunk: int = 0
     damaged_chunks: int = 0
     damaged_records: int = 0
+    restored_channels: dict[str, str] = field(default_factory=dict)  # key -> from where
+    messages_without_channel: int = 0  # on a lost channel that nothing could name
     metadata_records: int = 0
     first_log_time_ns: int | None = None
     last_log_time_ns: int | None = None
@@ -85,6 +109,8 @@ class Report:
             "messages_from_cut_chunk": self.messages_from_cut_chunk,
             "damaged_chunks": self.damaged_chunks,
             "damaged_records": self.damaged_records,
+            "restored_channels": self.restored_channels,
+            "messages_without_channel": self.messages_without_channel,
             "metadata_records": self.metadata_records,
             "first_log_time_ns": self.first_log_time_ns,
             "last_log_time_ns": self.last_log_time_ns,
@@ -109,6 +135,8 @@ class Report:
             parts.append(f"{self.damaged_chunks} damaged chunk(s)")
         if self.damaged_records:
             parts.append(f"{self.damaged_records} damaged record(s)")
+        if self.messages_without_channel:
+            parts.append(f"{self.messages_without_channel} message(s) of a lost channel")
         parts.append(
             "and whatever the writer had not flushed when it died (microforce record "
             "flushes every second)"
@@ -119,7 +147,14 @@ class Report:
 class Salvager:
     """Reads a possibly broken MCAP file and copies its complete records to a new writer."""
 
-    def __init__(self, source: IO[bytes], writer: Writer, report: Report) -> None:
+    def __init__(
+        self,
+        source: IO[bytes],
+        writer: Writer,
+        report: Report,
+        *,
+        declared: tuple[dict[int, Schema], dict[int, Channel]] = ({}, {}),
+    ) -> None:
         self.source = source
         self.writer = writer
         self.report = report
@@ -127,6 +162,11 @@ class Salvager:
         self.channels: dict[int, Channel] = {}
         self.schema_ids: dict[int, int] = {}
         self.channel_ids: dict[int, int] = {}
+        # The summary's schema and channel records (a finished file's), for messages whose
+        # own records were in a damaged chunk.
+        self.declared_schemas, self.declared_channels = declared
+        self._inferred: dict[str, int] = {}  # key -> output channel id, named from payloads
+        self._frame_schema: int | None = None
         self.header: Header | None = None
         self._seq: dict[str, int] = {}
         self.progress: Progress | None = None  # bytes read, if shown
@@ -234,39 +274,87 @@ class Salvager:
                 self._damaged(opcode, error)
             pos += length
 
+    def _add_schema(self, schema: Schema) -> None:
+        if schema.id not in self.schemas:
+            self.schemas[schema.id] = schema
+            self.schema_ids[schema.id] = self.writer.register_schema(
+                schema.name, schema.encoding, schema.data
+            )
+
+    def _add_channel(self, channel: Channel) -> None:
+        if channel.id not in self.channels:
+            self.channels[channel.id] = channel
+            self.channel_ids[channel.id] = self.writer.register_channel(
+                channel.topic,
+                channel.message_encoding,
+                self.schema_ids.get(channel.schema_id, 0),
+                dict(channel.metadata),
+            )
+
     def _inner_record(self, opcode: int, body: bytes, *, cut: bool) -> None:
         stream = ReadDataStream(BytesIO(body))
         if opcode == Opcode.SCHEMA:
-            schema = Schema.read(stream)
-            if schema.id not in self.schemas:
-                self.schemas[schema.id] = schema
-                self.schema_ids[schema.id] = self.writer.register_schema(
-                    schema.name, schema.encoding, schema.data
-                )
+            self._add_schema(Schema.read(stream))
         elif opcode == Opcode.CHANNEL:
-            channel = Channel.read(stream)
-            if channel.id not in self.channels:
-                self.channels[channel.id] = channel
-                self.channel_ids[channel.id] = self.writer.register_channel(
-                    channel.topic,
-                    channel.message_encoding,
-                    self.schema_ids.get(channel.schema_id, 0),
-                    dict(channel.metadata),
-                )
+            self._add_channel(Channel.read(stream))
         elif opcode == Opcode.MESSAGE:
             message = Message.read(stream, len(body))
-            channel = self.channels.get(message.channel_id)
+            channel = self.channels.get(message.channel_id) or self._lost_channel(message)
             if channel is None:
-                log.error("skipped a message of unknown channel %d", message.channel_id)
+                self.report.messages_without_channel += 1
+                if self.report.messages_without_channel == 1:
+                    log.error("skipped a message of unknown channel %d", message.channel_id)
                 return
+            out_id = self.channel_ids.get(channel.id)
+            if out_id is None:  # a channel named from its payload (`_lost_channel`)
+                out_id = self._inferred[channel.topic]
             self.writer.add_message(
-                self.channel_ids[message.channel_id],
+                out_id,
                 log_time=message.log_time,
                 data=message.data,
                 publish_time=message.publish_time,
                 sequence=message.sequence,
             )
             self._count(channel, message, cut=cut)
+
+    def _lost_channel(self, message: Message) -> Channel | None:
+        """The channel of a message whose channel record was lost: the summary's record
+        for its id, else one named from its payload (None if neither can name it)."""
+        declared = self.declared_channels.get(message.channel_id)
+        if declared is not None:
+            schema = self.declared_schemas.get(declared.schema_id)
+            if schema is not None:
+                self._add_schema(schema)
+            self._add_channel(declared)
+            self._restored(declared.topic, "the summary")
+            return declared
+        named = _name_from_payload(message.data)
+        if named is None:
+            return None
+        key, encoding = named
+        if key not in self._inferred:
+            schema_id = 0
+            if encoding == FRAME_ENCODING:
+                if self._frame_schema is None:
+                    self._frame_schema = self.writer.register_schema(
+                        FRAME_SCHEMA_NAME,
+                        FRAME_SCHEMA_ENCODING,
+                        (wire.__doc__ or "").encode("utf-8"),
+                    )
+                schema_id = self._frame_schema
+            self._inferred[key] = self.writer.register_channel(
+                key, encoding, schema_id, {"key": key}
+            )
+            self._restored(key, "its payload")
+        # Not entered in self.channels: another lost id may name the same key.
+        return Channel(
+            id=-1, topic=key, message_encoding=encoding, schema_id=0, metadata={"key": key}
+        )
+
+    def _restored(self, key: str, source: str) -> None:
+        if key not in self.report.restored_channels:
+            self.report.restored_channels[key] = source
+            log.warning("%s: its channel record was lost; restored from %s", key, source)
 
     def _count(self, channel: Channel, message: Message, *, cut: bool) -> None:
         report = self.report
@@ -291,6 +379,52 @@ class Salvager:
             report.frame_gaps[key] = report.frame_gaps.get(key, 0) + 1
         self._seq[key] = seq
         report.last_seq[key] = seq
+
+
+def _name_from_payload(payload: bytes) -> tuple[str, str] | None:
+    """(key, encoding) a payload names by itself: a frame of a known stream (its sensor and
+    channel names), or a status message (its sensor and process); None otherwise."""
+    try:
+        header = decode_header(payload)
+    except FrameError:
+        pass
+    else:
+        names = set(header.channel_names)
+        for stream in keys.STREAMS.values():
+            if names == set(stream.channels):
+                return keys.stream_key(header.sensor, stream), FRAME_ENCODING
+        return None
+    try:
+        status = Status.from_json(payload)
+        return keys.status_key(status.sensor, status.process), STATUS_ENCODING
+    except (MessageError, ConfigError):
+        return None
+
+
+def _declared(handle: IO[bytes]) -> tuple[dict[int, Schema], dict[int, Channel]]:
+    """The schema and channel records of a finished file's summary (none without one, or
+    when it is damaged too), leaving the file at its start."""
+    found: tuple[dict[int, Schema], dict[int, Channel]] = ({}, {})
+    try:
+        if _ends_with_magic(handle):
+            summary = make_reader(handle).get_summary()
+            if summary is not None:
+                found = (dict(summary.schemas), dict(summary.channels))
+    except DAMAGE_ERRORS:
+        pass  # salvaged from the records themselves
+    handle.seek(0)
+    return found
+
+
+def _ends_with_magic(handle: IO[bytes]) -> bool:
+    handle.seek(0, 2)
+    size = handle.tell()
+    if size < 2 * len(MCAP_MAGIC):
+        return False
+    handle.seek(size - len(MCAP_MAGIC))
+    ends = handle.read(len(MCAP_MAGIC)) == MCAP_MAGIC
+    handle.seek(0)
+    return ends
 
 
 def _decompress(compression: str, data: bytes, size: int) -> bytes:
@@ -331,7 +465,7 @@ def recover(source: Path, output: Path, *, progress: bool = False) -> Report:
                 raise OutputError(f"cannot write {output}: {error.strerror}") from error
             with out:
                 writer = Writer(out, compression=CompressionType.ZSTD, enable_data_crcs=True)
-                salvager = Salvager(handle, writer, report)
+                salvager = Salvager(handle, writer, report, declared=_declared(handle))
                 if handle.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
                     raise RecordingError(f"{source}: not an MCAP file (bad magic)")
                 handle.seek(0)

@@ -74,3 +74,95 @@ def test_a_message_on_an_undeclared_channel_is_one_recording_error(tmp_path: Pat
     path.write_bytes(data)
     with pytest.raises(RecordingError):
         list(read_messages(path))
+
+
+@pytest.mark.parametrize("finished", [True, False])
+def test_recover_salvages_the_chunks_after_a_damaged_first_chunk(
+    tmp_path: Path, finished: bool
+) -> None:
+    """A damaged first chunk (it holds every schema and channel record) is skipped and
+    counted, and every message of the later chunks is salvaged on its own key: from the
+    summary's channel records in a finished file, from what the payloads name in one whose
+    writer died (no summary)."""
+    path = tmp_path / "d.mcap"
+    recording(path, CompressionType.ZSTD)
+    with open(path, "rb") as handle:
+        summary = make_reader(handle).get_summary()
+    assert summary is not None and len(summary.chunk_indexes) >= 3
+    first = summary.chunk_indexes[0]
+    in_first = sum(1 for m in read_messages(path) if m.log_time_ns <= first.message_end_time)
+    data = bytearray(path.read_bytes())
+    middle = first.chunk_start_offset + first.chunk_length // 2
+    data[middle : middle + 16] = bytes(range(16))
+    if not finished:  # cut where the writer would have died: no data end, summary, footer
+        data = data[
+            : summary.chunk_indexes[-1].chunk_start_offset + summary.chunk_indexes[-1].chunk_length
+        ]
+    path.write_bytes(data)
+    report = recover(path, tmp_path / "fixed.mcap")
+    assert report.damaged_chunks == 1
+    assert report.messages_without_channel == 0
+    assert report.restored_channels == {
+        "microforce/s1/adc": "the summary" if finished else "its payload"
+    }
+    salvaged = list(read_messages(tmp_path / "fixed.mcap", frames_only=True))
+    assert len(salvaged) == 20 - in_first > 0
+    assert {m.key for m in salvaged} == {"microforce/s1/adc"}
+    assert [m.frame().seq for m in salvaged] == list(range(in_first, 20))
+
+
+def test_a_nul_in_a_summary_topic_is_one_recording_error_not_colliding_npz_members(
+    tmp_path: Path,
+) -> None:
+    """A NUL byte in the summary's copy of a channel topic: zip ends a member name at a NUL,
+    so the NPZ export wrote every array of that key under one duplicate name; now the
+    readers refuse the topic with one RecordingError and nothing is written."""
+    path = tmp_path / "d.mcap"
+    recording(path, CompressionType.ZSTD)
+    data = bytearray(path.read_bytes())
+    # The summary's channel record comes last: its topic, then its {"key": topic} metadata.
+    at = data.rindex(b"microforce/s1/adc", 0, data.rindex(b"microforce/s1/adc"))
+    data[at + 14] = 0
+    path.write_bytes(data)
+    with pytest.raises(RecordingError, match="is not a key"):
+        export_run(ExportConfig(path, tmp_path / "out.npz"))
+    assert not (tmp_path / "out.npz").exists()
+
+
+def test_npz_streams_refuse_a_name_zip_would_rewrite(tmp_path: Path) -> None:
+    """The NPZ writer itself refuses a member name that zip would change (a NUL ends it),
+    so two arrays can never share one name in the archive."""
+    from microforce.record.export import NpzStreams
+
+    sink = NpzStreams(tmp_path / "out.npz", compress=False)
+    frame = Frame(sensor="s1", seq=0, t0_ns=0, period_ns=40_000, channels={"a": np.zeros(4)})
+    try:
+        with pytest.raises(RecordingError, match="cannot name an NPZ member"):
+            sink.add("microforce/s1/a\x00dc", frame)
+    finally:
+        sink.close()
+
+
+def test_summary_counts_for_an_undeclared_channel_are_one_recording_error(
+    tmp_path: Path,
+) -> None:
+    """A damaged channel id in the summary's statistics: read_info raised KeyError (a
+    traceback from info and export); now RecordingError."""
+    path = tmp_path / "d.mcap"
+    recording(path, CompressionType.ZSTD)
+    with open(path, "rb") as handle:
+        summary = make_reader(handle).get_summary()
+    assert summary is not None and summary.statistics is not None
+    data = bytearray(path.read_bytes())
+    # Statistics: opcode 0x0B, length, message_count u64, schema u16, channel u32,
+    # attachment u32, metadata u32, chunk u32, start u64, end u64, then the counts map
+    # (u32 byte length, then channel id u16 + count u64 entries).
+    start = data.rindex(b"\x0b", 0, len(data) - 8)
+    count = summary.statistics.message_count
+    while int.from_bytes(data[start + 9 : start + 17], "little") != count:
+        start = data.rindex(b"\x0b", 0, start)
+    counts_at = start + 9 + 8 + 2 + 4 * 4 + 8 + 8 + 4
+    data[counts_at : counts_at + 2] = (0x7777).to_bytes(2, "little")
+    path.write_bytes(data)
+    with pytest.raises(RecordingError, match="undeclared channel"):
+        export_run(ExportConfig(path, tmp_path / "out.npz"))
