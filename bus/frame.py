@@ -260,7 +260,9 @@ def decode_header(payload: bytes | bytearray | memoryview) -> FrameHeader:
     return FrameHeader(sensor, seq, t0_ns, period_ns, n_samples, flags, tuple(names), header_len)
 
 
-_VARYING = struct.Struct("<HQq")  # flags, seq, t0_ns: the header bytes 6..24
+VARYING = struct.Struct("<HQq")
+"""flags, seq and t0_ns: the header bytes 6..24, all that differs between consecutive frames
+of a stream that keeps its shape."""
 
 
 class HeaderDecoder:
@@ -289,7 +291,7 @@ class HeaderDecoder:
             and payload[24 : last.header_len] == self._tail
             and payload[:6] == self._head
         ):
-            flags, seq, t0_ns = _VARYING.unpack_from(payload, 6)
+            flags, seq, t0_ns = VARYING.unpack_from(payload, 6)
             return FrameHeader(
                 last.sensor,
                 seq,

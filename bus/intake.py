@@ -33,7 +33,14 @@ import numpy as np
 import numpy.typing as npt
 
 from microforce.bus.errors import FrameError
-from microforce.bus.frame import FLAG_CLIPPED, Frame, FrameHeader, HeaderDecoder, decode_frame
+from microforce.bus.frame import (
+    FLAG_CLIPPED,
+    VARYING,
+    Frame,
+    FrameHeader,
+    HeaderDecoder,
+    decode_frame,
+)
 from microforce.bus.status import StreamStats
 
 log = logging.getLogger("microforce")
@@ -136,6 +143,21 @@ class ContinuityTracker:
         self._skipped_samples += (frame.seq - last - 1) * self._frame_samples + frame.n_samples
         self._last_seq = frame.seq
 
+    def place_next(self, seq: int, t0_ns: int) -> int | None:
+        """`place` for a frame of the last accepted one's length and period, when it is the
+        very next one (Link.NEXT: seq the next, nothing skipped, t0 within half a frame of
+        where the last ended): it becomes the last one and its end (ns) is returned. For
+        anything else nothing changes and None is returned: `place` judges it."""
+        last = self._last_seq
+        if last is None or seq != last + 1 or self._skipped_samples:
+            return None
+        length_ns = self._frame_samples * self._period_ns
+        if abs(t0_ns - self._end_ns) >= max(1, length_ns // 2):
+            return None
+        self._last_seq = seq
+        self._end_ns = end_ns = t0_ns + length_ns
+        return end_ns
+
     def place(self, frame: Timed) -> Continuity:
         """How `frame` follows the last accepted one; it becomes the last one."""
         last = self._last_seq
@@ -203,6 +225,9 @@ class Intake:
         self._headers = HeaderDecoder()
         # Whether `problem` has more to check of a header than its time range.
         self._checks_more = bool(require) or period_ns is not None or reject_clipped
+        # The last accepted payload's length, bytes 0..6 and 24..header_len, header_len and
+        # sample count (`accept_times`).
+        self._shape: tuple[int, bytes, bytes, int, int] | None = None
         self.rejection: tuple[str, str] | None = None
         """(reason, detail) of the last frame rejected (for a caller that reports it)."""
 
@@ -270,6 +295,40 @@ class Intake:
         if continuity.link is Link.CLOCK:
             self.stats.clock_step(header.seq, continuity.t0_error_ns)
         return header, continuity
+
+    def accept_times(self, payload: bytes) -> tuple[int, int, int] | None:
+        """`accept_header` for a consumer that keeps only (seq, t0_ns, end_ns) of each
+        accepted frame (the recorder: 40 k frames/s at 10 ms frames from 400 sensors): the
+        same checks, counting and continuity, but the very next frame of a stream whose
+        header keeps its shape is judged from its seq and t0 alone, without building a
+        header or a `Continuity` (which cost more than the rest of the recorder's frame).
+        None if rejected (counted and logged)."""
+        shape = self._shape
+        if (
+            shape is not None
+            and len(payload) == shape[0]
+            and payload[24 : shape[3]] == shape[2]
+            and payload[:6] == shape[1]
+        ):
+            _flags, seq, t0_ns = VARYING.unpack_from(payload, 6)
+            stats = self.stats
+            if (
+                t0_ns >= 0
+                and stats.last_seq == seq - 1
+                and (end_ns := self.tracker.place_next(seq, t0_ns)) is not None
+                and end_ns <= INT64_MAX
+            ):
+                stats.observe_next(seq, shape[4])
+                return seq, t0_ns, end_ns
+        accepted = self.accept_header(payload)
+        if accepted is None:
+            return None
+        header = accepted[0]
+        end_ns = header.t0_ns + header.duration_ns
+        if not self._checks_more:  # else flags and period must be looked at every time
+            tail = payload[24 : header.header_len]
+            self._shape = (len(payload), payload[:6], tail, header.header_len, header.n_samples)
+        return header.seq, header.t0_ns, end_ns
 
     def problem(self, frame: Frame | FrameHeader) -> tuple[str, str] | None:
         """(reason, detail) of the first check `frame` fails, or None if it passes them all

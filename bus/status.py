@@ -55,6 +55,13 @@ class StreamStats:
         self._window_samples += n_samples
         return missing
 
+    def observe_next(self, seq: int, n_samples: int) -> None:
+        """`observe` for a frame known to be the next one (seq = last_seq + 1)."""
+        self.last_seq = seq
+        self.frames += 1
+        self.samples += n_samples
+        self._window_samples += n_samples
+
     def skip(self, seq: int) -> int:
         """A frame that arrived but was rejected: its seq is no gap, its samples not counted."""
         return self._sequence(seq)

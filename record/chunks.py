@@ -23,11 +23,9 @@ from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import (
     Channel,
-    ChunkIndex,
     DataEnd,
     Footer,
     Header,
-    MessageIndex,
     Metadata,
     MetadataIndex,
     Schema,
@@ -193,7 +191,11 @@ class ChunkWriter:
     # -- owner thread ------------------------------------------------------------------------
 
     def _new_chunk(self) -> None:
-        self._buf = bytearray()
+        # Preallocated (a chunk rarely outgrows it by more than one message): appending 4 KB
+        # messages to a growing bytearray reallocated and copied it every few messages
+        # (bytearray grows by 1/8), which cost more than the rest of `add_message`.
+        self._buf = bytearray(self._chunk_size + _SLACK)
+        self._used = 0  # bytes of `_buf` that hold records
         self._indexes: dict[int, list[tuple[int, int]]] = {}
         self._chunk_start = _NO_TIME  # min/max of log times (set by the first message)
         self._chunk_end = -1
@@ -233,9 +235,17 @@ class ChunkWriter:
     def _append_record(self, record: Any) -> None:
         builder = RecordBuilder()
         record.write(builder)
-        self._buf += builder.end()
-        if len(self._buf) > self._chunk_size:
+        self._append(builder.end())
+        if self._used > self._chunk_size:
             self._finalize_chunk()
+
+    def _append(self, data: bytes | bytearray | memoryview) -> None:
+        start = self._used
+        end = start + len(data)
+        if end > len(self._buf):
+            self._buf.extend(bytes(end - len(self._buf)))
+        self._buf[start:end] = data
+        self._used = end
 
     def add_message(
         self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int
@@ -244,7 +254,6 @@ class ChunkWriter:
         # counts and time span are folded in once per chunk (`_finalize_chunk`).
         if self.error is not None:
             raise self.error
-        buf = self._buf
         if log_time < self._chunk_start:  # noqa: PLR1730 - a compare costs less than min()
             self._chunk_start = log_time
         if log_time > self._chunk_end:  # noqa: PLR1730 - likewise
@@ -252,12 +261,20 @@ class ChunkWriter:
         index = self._indexes.get(channel_id)
         if index is None:
             index = self._indexes[channel_id] = []
-        index.append((log_time, len(buf)))
-        buf += self._MESSAGE.pack(
-            Opcode.MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time
+        start = self._used
+        index.append((log_time, start))
+        size = len(data)
+        end = start + 31 + size
+        buf = self._buf
+        if end > len(buf):
+            buf.extend(bytes(end - len(buf)))
+        # The record header packed in place and the payload copied in place: no temporaries.
+        self._MESSAGE.pack_into(
+            buf, start, _MESSAGE_OPCODE, 22 + size, channel_id, sequence, log_time, publish_time
         )
-        buf += data
-        if len(buf) > self._chunk_size:
+        buf[start + 31 : end] = data
+        self._used = end
+        if end > self._chunk_size:
             self._finalize_chunk()
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
@@ -276,8 +293,9 @@ class ChunkWriter:
             self._message_start = self._chunk_start
         self._message_end = max(self._message_end, self._chunk_end)
         self._chunks_closed += 1
-        job = ("chunk", self._buf, self._chunk_start, self._chunk_end, self._indexes)
-        self.submitted += len(self._buf)
+        records = memoryview(self._buf)[: self._used]  # the buffer is not reused: no copy
+        job = ("chunk", records, self._chunk_start, self._chunk_end, self._indexes)
+        self.submitted += self._used
         self._new_chunk()
         self._submit(job)
 
@@ -390,7 +408,7 @@ class ChunkWriter:
     def _compressed(
         self,
         compressor: Any,
-        data: bytearray,
+        data: memoryview,
         start_time: int,
         end_time: int,
         indexes: dict[int, list[tuple[int, int]]],
@@ -453,29 +471,47 @@ class ChunkWriter:
         self._write(head + encoded + struct.pack("<Q", len(compressed)))
         self._write(compressed)
         chunk_length = self.position - chunk_start
+        # The message indexes and the chunk index packed with struct directly (as
+        # `MessageIndex.write` and `ChunkIndex.write` lay them out): mcap's RecordBuilder
+        # makes one pack and one write per field, ~10 µs of GIL-holding Python per channel
+        # per chunk on this thread, as much as the main thread's whole work per message.
         index_start = self.position
-        builder = RecordBuilder()
-        offsets: dict[int, int] = {}
+        parts: list[bytes] = []
+        offsets: list[int] = []
+        at = index_start
         for channel_id, records in indexes.items():
-            offsets[channel_id] = index_start + builder.count
-            MessageIndex(channel_id=channel_id, records=records).write(builder)
-        index_data = bytes(builder.end())
+            n = len(records)
+            if n == 1:
+                part = _INDEX_OF_ONE.pack(_INDEX_OPCODE, 22, channel_id, 16, *records[0])
+            else:
+                flat = [value for record in records for value in record]
+                part = _INDEX_HEAD.pack(_INDEX_OPCODE, 6 + 16 * n, channel_id, 16 * n)
+                part += struct.pack(f"<{2 * n}Q", *flat)
+            offsets += (channel_id, at)
+            at += len(part)
+            parts.append(part)
+        index_data = b"".join(parts)
         self._write(index_data)
-        index = RecordBuilder()
-        ChunkIndex(
-            message_start_time=start_time,
-            message_end_time=end_time,
-            chunk_start_offset=chunk_start,
-            chunk_length=chunk_length,
-            message_index_offsets=offsets,
-            message_index_length=len(index_data),
-            compression=name,
-            compressed_size=len(compressed),
-            uncompressed_size=size,
-        ).write(index)
-        self._chunk_index_spool.write(index.end())
+        count = len(indexes)
+        encoded_offsets = struct.pack("<" + "HQ" * count, *offsets)
+        body = (
+            _CHUNK_INDEX_HEAD.pack(start_time, end_time, chunk_start, chunk_length, 10 * count)
+            + encoded_offsets
+            + struct.pack("<QI", len(index_data), len(encoded))
+            + encoded
+            + struct.pack("<QQ", len(compressed), size)
+        )
+        self._chunk_index_spool.write(struct.pack("<BQ", _CHUNK_INDEX_OPCODE, len(body)) + body)
         self._chunk_count += 1
 
 
 _NO_TIME = 1 << 64  # above every u64 log time
+_MESSAGE_OPCODE = int(Opcode.MESSAGE)
+_INDEX_OPCODE = int(Opcode.MESSAGE_INDEX)
+_CHUNK_INDEX_OPCODE = int(Opcode.CHUNK_INDEX)
+_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, length, channel id, records' byte length
+_INDEX_OF_ONE = struct.Struct("<BQHIQQ")  # the same with its one (log time, offset) record
+# start, end, chunk offset, chunk length, offsets' byte length (then the offsets)
+_CHUNK_INDEX_HEAD = struct.Struct("<QQQQI")
+_SLACK = 64 << 10  # room past the chunk size for the message that ends a chunk
 _CHUNK_HEAD = struct.Struct("<BQQQQII")  # opcode, length, start, end, size, crc, name length

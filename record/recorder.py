@@ -263,20 +263,19 @@ class Recorder:
         route = self._routes.get(key) or self._route(key)
         if route.kind == "frame":
             assert route.intake is not None
-            accepted = route.intake.accept_header(payload)
-            if accepted is None:
+            times = route.intake.accept_times(payload)
+            if times is None:
                 return False
-            header = accepted[0]
+            seq, t0_ns, end_ns = times
             writer = self.writer.current
             if route.writer is not writer:
                 route.channel_id = writer.channel(key)
                 route.writer = writer
                 if route.first is None:
-                    route.first = (header.seq, header.t0_ns)
-            writer.write_message(route.channel_id, payload, log_time_ns, header.t0_ns, header.seq)
-            end = header.t0_ns + header.n_samples * header.period_ns
-            if end > route.end_ns:  # noqa: PLR1730 - a compare costs less than max() here
-                route.end_ns = end
+                    route.first = (seq, t0_ns)
+            writer.write_message(route.channel_id, payload, log_time_ns, t0_ns, seq)
+            if end_ns > route.end_ns:  # noqa: PLR1730 - a compare costs less than max() here
+                route.end_ns = end_ns
             return True
         if route.kind == "status":
             try:

@@ -146,3 +146,61 @@ def test_a_window_keeps_only_the_latest_values() -> None:
     assert window.percentile(100) == 4.0
     assert window.maximum == 100.0  # the maximum is over the whole run
     assert window.summary(scale=1e3)["p50"] == 2500.0
+
+
+def test_accept_times_counts_and_places_every_frame_as_accept_header_does() -> None:
+    """The recorder's short path (`accept_times`: the very next frame of an unchanged header
+    judged from seq and t0 alone) accepts, rejects, counts and places a seeded mix of next
+    frames, gaps, repeats, clock jitter and steps, length changes, foreign sensors and
+    garbage exactly as `accept_header`, and returns the same (seq, t0, end)."""
+    rng = np.random.default_rng(21)
+    payloads: list[bytes] = []
+    seq, t0 = 0, T0_NS
+    n = N
+    for _ in range(3000):
+        event = rng.choice(
+            12, p=[0.7, 0.04, 0.03, 0.04, 0.03, 0.03, 0.03, 0.02, 0.02, 0.02, 0.02, 0.02]
+        )
+        if event == 1:  # a gap
+            lost = int(rng.integers(1, 4))
+            seq, t0 = seq + lost, t0 + lost * n * PERIOD_NS
+        elif event == 2:  # the publisher restarted
+            seq = max(0, seq - int(rng.integers(1, 5)))
+        elif event == 3:  # clock jitter below half a frame
+            t0 += int(rng.integers(-n * PERIOD_NS // 3, n * PERIOD_NS // 3))
+        elif event == 4:  # a clock step
+            t0 += int(rng.choice([-1, 1])) * n * PERIOD_NS
+        elif event == 5:  # the frame length changes
+            n = int(rng.choice([N, N // 2, 2 * N]))
+        frame = adc(seq, t0_ns=t0, n=n)
+        payload = encode_frame(frame)
+        if event == 6:
+            payload = encode_frame(adc(seq, t0_ns=t0, n=n, sensor="s2"))
+        elif event == 7:
+            payload = payload[:-8]  # truncated: malformed
+        elif event == 8:
+            payload = encode_frame(dataclasses.replace(frame, t0_ns=-5))
+        elif event == 9:
+            payload = encode_frame(dataclasses.replace(frame, t0_ns=(1 << 63) - 1000))
+        elif event == 10:
+            payload = bytes(payload[:10]) + bytes(8) + bytes(payload[18:])  # seq 0 in place
+        payloads.append(payload)
+        seq, t0 = seq + 1, t0 + n * PERIOD_NS
+    reference = Intake(StatusBoard("a").sensor("s1").stream("adc", "in"), sensor="s1")
+    short = Intake(StatusBoard("b").sensor("s1").stream("adc", "in"), sensor="s1")
+    accepted = 0
+    for payload in payloads:
+        expected = reference.accept_header(payload)
+        got = short.accept_times(payload)
+        if expected is None:
+            assert got is None
+            continue
+        header = expected[0]
+        assert got == (header.seq, header.t0_ns, header.t0_ns + header.duration_ns)
+        assert vars(short.tracker) == vars(reference.tracker)
+        accepted += 1
+    assert 2000 < accepted < len(payloads)
+    a, b = reference.stats.snapshot().to_dict(), short.stats.snapshot().to_dict()
+    a.pop("rate_hz"), b.pop("rate_hz")
+    assert a == b
+    assert a["gaps"] > 0 and a["out_of_order"] > 0 and a["clock_steps"] > 0 and a["rejected"] > 0

@@ -295,9 +295,11 @@ def test_overlapping_key_expressions_record_each_key_once_or_are_refused(tmp_pat
         parse_record_args([*out, "--key", "microforce/*/adc", "--sensor", "s1"])
 
 
-def test_the_chunk_writer_lays_files_out_byte_for_byte_as_mcaps_writer() -> None:
+@pytest.mark.parametrize("n_channels", [3, 300])
+def test_the_chunk_writer_lays_files_out_byte_for_byte_as_mcaps_writer(n_channels: int) -> None:
     """Same records through our ChunkWriter and mcap's Writer give the same bytes, but for
-    the data section CRC that ours fills in (mcap's Python writer leaves it 0)."""
+    the data section CRC that ours fills in (mcap's Python writer leaves it 0), with few
+    channels (many messages per message index) and many (mostly one)."""
     import io
     import random
 
@@ -308,7 +310,11 @@ def test_the_chunk_writer_lays_files_out_byte_for_byte_as_mcaps_writer() -> None
 
     rng = random.Random(13)
     messages = [
-        (rng.randrange(3), 1000 + 7 * i - rng.randrange(5), rng.randbytes(rng.randrange(1, 300)))
+        (
+            rng.randrange(n_channels),
+            1000 + 7 * i - rng.randrange(5),
+            rng.randbytes(rng.randrange(1, 300)),
+        )
         for i in range(2000)
     ]
 
@@ -322,7 +328,8 @@ def test_the_chunk_writer_lays_files_out_byte_for_byte_as_mcaps_writer() -> None
         writer.start(profile="", library="microforce")
         schema = writer.register_schema("x", "raw", b"abc")
         channels = [
-            writer.register_channel(f"t{i}", "raw", schema, {"key": f"t{i}"}) for i in range(3)
+            writer.register_channel(f"t{i}", "raw", schema, {"key": f"t{i}"})
+            for i in range(n_channels)
         ]
         for seq, (channel, log_time, data) in enumerate(messages):
             if ours:
