@@ -6,12 +6,17 @@ a 1 mN force step, the paper's noise), ``--short-minutes`` and ``--long-minutes`
 written in this process (the simulated front end and the session writer: no Zenoh). Then each
 command runs on each as a subprocess, alone:
 
-- ``identify FILE --json``, ``estimate --input FILE --output OUT``,
+- ``identify FILE --json``, ``estimate --input FILE --output OUT`` (the default force
+  model), ``estimate:MODEL`` (the same with ``--force-model MODEL``, e.g.
+  ``estimate:random-walk``; ``estimate:smoother`` with ``--smoother``),
   ``export FILE -o OUT.npz``, ``report FILE -o DIR`` (``--commands`` picks some).
 
 Figures, per command and recording: ``peak_rss_mb`` (the child's high-water resident set,
 VmHWM, read from /proc while it runs), ``secs``, ``x_real_time`` (recording seconds per
-second of the command);
+second of the command); for identify and report, which read only a window of the recording
+(their ``--duration``, 10 and 20 s by default), also ``window_s`` and
+``x_window_real_time`` (window seconds per second: what their speed is on the samples they
+process);
 ``rss_long_over_short`` (the goal: ≤ 1.2, memory that does not grow with the recording, and
 ≤ 1 GB) and, as the same-run baseline for the timing figures, ``read_secs``: reading every
 frame of the recording (the floor any offline tool pays) and ``ratio`` = secs / read_secs.
@@ -38,6 +43,9 @@ from microforce.record.reader import read_messages
 from microforce.record.writer import SessionWriter
 
 COMMANDS = ("identify", "estimate", "export", "report")
+FORCE_MODELS = ("switch", "piecewise", "random-walk", "smooth", "smoother")
+DEFAULT_COMMANDS = ("identify", "estimate", "estimate:random-walk", "export", "report")
+WINDOW_SECS = {"identify": 10.0, "report": 20.0}  # their default --duration
 MB = 1 << 20
 
 
@@ -46,13 +54,16 @@ def parse(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--short-minutes", type=float, default=2.0)
     parser.add_argument("--long-minutes", type=float, default=20.0)
     parser.add_argument(
-        "--commands", default=",".join(COMMANDS), help=f"comma-separated, of {COMMANDS}"
+        "--commands",
+        default=",".join(DEFAULT_COMMANDS),
+        help=f"comma-separated, of {COMMANDS} and estimate:MODEL (MODEL of {FORCE_MODELS})",
     )
     parser.add_argument("--keep", metavar="DIR", help="keep the recordings in DIR")
     args = parser.parse_args(argv)
     wanted = tuple(c for c in args.commands.split(",") if c)
-    if not wanted or any(c not in COMMANDS for c in wanted):
-        raise ConfigError(f"--commands: a comma-separated choice of {', '.join(COMMANDS)}")
+    known = COMMANDS + tuple(f"estimate:{m}" for m in FORCE_MODELS)
+    if not wanted or any(c not in known for c in wanted):
+        raise ConfigError(f"--commands: a comma-separated choice of {', '.join(known)}")
     args.commands = wanted
     if not 0 < args.short_minutes < args.long_minutes <= 24 * 60:
         raise ConfigError("--short-minutes must be positive and below --long-minutes")
@@ -88,6 +99,10 @@ def write_recording(path: Path, minutes: float) -> int:
 
 
 def _argv(command: str, source: Path, out: Path) -> list[str]:
+    if command.startswith("estimate:"):
+        model = command.split(":", 1)[1]
+        extra = ["--smoother"] if model == "smoother" else ["--force-model", model]
+        return ["estimate", "--input", str(source), "--output", str(out / "est.mcap"), *extra]
     return {
         "identify": ["identify", str(source), "--json"],
         "estimate": ["estimate", "--input", str(source), "--output", str(out / "est.mcap")],
@@ -129,6 +144,10 @@ def measure(command: str, source: Path, workdir: Path, recording_secs: float) ->
         "secs": round(secs, 2),
         "x_real_time": round(recording_secs / secs, 1),
     }
+    window = WINDOW_SECS.get(command)
+    if window is not None:
+        result["window_s"] = min(window, recording_secs)
+        result["x_window_real_time"] = round(min(window, recording_secs) / secs, 2)
     if proc.returncode != 0:
         lines = stderr.decode(errors="replace").strip().splitlines()
         result["error"] = lines[-1] if lines else ""

@@ -20,10 +20,11 @@ Re-estimates the recording offline with the estimator's own filter
 Every figure is a 200 dpi PNG and an SVG of the same name (`visualize.report_figures`), its
 times counted from the input step. The numbers are computed apart from their rendering
 (`visualize.report_data`); how each is computed is in docs/calibration.md and in
-`compute`'s docstring. The whole session is needed at once (the offline estimate and the
-spectra run over it): the report holds one sensor's adc and truth samples and their
-estimates, about 100 bytes per sample (2.5 MB per second at 25 kHz); cut a long recording
-to the part to report on with ``microforce filter --start S --end S`` first.
+`compute`'s docstring. The report covers one window of the session, ``--start`` (default 0,
+seconds from its first adc sample) for ``--duration`` (default `DEFAULT_WINDOW_SECS` or the
+rest, at most `MAX_WINDOW_SECS`): the offline estimates and the spectra need the whole window
+at once, so it is read chunk by chunk and only the window is kept (reading stops past it):
+memory and time depend on the window, never on the recording's length.
 """
 
 from __future__ import annotations
@@ -47,6 +48,11 @@ from microforce.visualize.report_data import (
 )
 from microforce.visualize.report_figures import CAPTIONS, FIGURES, render
 
+# The window reported on: the estimates, spectra and figures hold ~400 bytes per sample
+# (a 20 s window at 25 kHz peaks near 300 MB); a paper-style step session is seconds long.
+DEFAULT_WINDOW_SECS = 20.0
+MAX_WINDOW_SECS = 60.0
+
 __all__ = ["FIGURES", "ReportData", "Series", "compute", "render", "table_rows", "write_html"]
 
 
@@ -59,9 +65,20 @@ class ReportConfig:
     step_at_s: float | None = None
     static_window_s: tuple[float, float] | None = None
     cutoffs_hz: tuple[float, ...] = DEFAULT_CUTOFFS_HZ
+    start_s: float = 0.0
+    duration_s: float | None = None
     as_json: bool = False
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.start_s) and self.start_s >= 0):
+            raise ConfigError("--start must be a non-negative number of seconds")
+        if self.duration_s is not None and not (
+            math.isfinite(self.duration_s) and 0 < self.duration_s <= MAX_WINDOW_SECS
+        ):
+            raise ConfigError(
+                f"--duration must be a positive number of seconds, at most {MAX_WINDOW_SECS:g} "
+                "(the report's memory grows with its window); pick the window with --start"
+            )
         if self.step_at_s is not None and not (
             math.isfinite(self.step_at_s) and self.step_at_s >= 0
         ):
@@ -122,6 +139,21 @@ def parse_args(argv: list[str] | None) -> ReportConfig:
         metavar="HZ,HZ,...",
         help="low-pass cut-offs compared with the Kalman estimator",
     )
+    parser.add_argument(
+        "--start",
+        type=float,
+        default=0.0,
+        metavar="SECS",
+        help="window start (from the first adc sample)",
+    )
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="SECS",
+        help=f"window length (default {DEFAULT_WINDOW_SECS:g} s or the rest, at most "
+        f"{MAX_WINDOW_SECS:g} s): memory and time are bounded by the window, not the recording",
+    )
     parser.add_argument("--json", action="store_true", help="print the numbers as one JSON object")
     args = parser.parse_args(argv)
     return ReportConfig(
@@ -132,6 +164,8 @@ def parse_args(argv: list[str] | None) -> ReportConfig:
         step_at_s=args.step_at,
         static_window_s=args.static,
         cutoffs_hz=args.cutoffs,
+        start_s=args.start,
+        duration_s=args.duration,
         as_json=args.json,
     )
 
@@ -200,7 +234,10 @@ def run(config: ReportConfig) -> int:
 def _run(config: ReportConfig) -> int:
     from microforce.estimate.sysid import read_session
 
-    session = read_session(config.recording, config.sensor)
+    duration_s = DEFAULT_WINDOW_SECS if config.duration_s is None else config.duration_s
+    session = read_session(
+        config.recording, config.sensor, start_s=config.start_s, duration_s=duration_s
+    )
     if session.clipped_frames:
         raise ConfigError(f"{config.recording}: {session.clipped_frames} adc frames clipped")
     if config.model is not None:
@@ -230,6 +267,9 @@ def _run(config: ReportConfig) -> int:
     figures = render(data, config.output_dir)
     page = write_html(data, config.output_dir, figures)
     numbers = data.to_dict()
+    # The window reported on, in seconds from the recording's first adc sample (the step
+    # and static windows above are counted from its start).
+    numbers["window_s"] = [config.start_s, config.start_s + data.t_s.size * data.period_s]
     numbers["figures"] = [p.name for p in figures]
     numbers["html"] = page.name
     (config.output_dir / "report.json").write_text(

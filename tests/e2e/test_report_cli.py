@@ -89,3 +89,26 @@ def test_the_whole_workflow_identify_characterize_tare_report(
     numbers = json.loads(result.stdout)
     assert numbers["model"] == "haddab2009+identified"
     check_report(out, numbers)
+
+
+def test_report_covers_only_its_window_of_a_longer_session(
+    launcher: Launcher, tmp_path: Path
+) -> None:
+    """`--start`/`--duration` pick the window reported on (times counted from its start,
+    stated as `window_s`); a window longer than the bound is a usage error (exit 2)."""
+    recording = write_recording(
+        tmp_path / "long.mcap", 2.0, voltage=parse_profile("step:15@1.05"), seed=62
+    )
+    out = tmp_path / "report"
+    result = launcher.run(
+        "report", str(recording), "-o", str(out), "--start", "1", "--duration", "0.8", "--json"
+    )
+    assert result.returncode == 0, result.stderr
+    numbers = json.loads(result.stdout)
+    assert numbers["n_samples"] == 20_000
+    assert_allclose(numbers["window_s"], [1.0, 1.8])
+    assert_allclose(numbers["step_at_s"], 0.05, atol=1e-3)  # 1.05 s, from the window's start
+    assert numbers["noise_reduction"] >= 40
+    refused = launcher.run("report", str(recording), "-o", str(out), "--duration", "61")
+    assert refused.returncode == 2
+    assert "--duration" in refused.stderr.strip().splitlines()[-1]
