@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from microforce.bus import keys
 from microforce.bus.errors import ConfigError, RecordingError
@@ -264,6 +265,34 @@ def reestimate(
     adapt: AdaptSettings | None = None,
 ) -> Summary:
     """Re-estimate `input_path` into `output_path` (see the module docstring)."""
+    # One BLAS thread: the block recursions' products are small, and OpenBLAS's threads made
+    # them (the RTS smoother's backward pass above all) 2-4x slower on a busy 2-core machine.
+    with threadpool_limits(limits=1):
+        return _reestimate(
+            input_path,
+            output_path,
+            model=model,
+            mode=mode,
+            smoother=smoother,
+            random_walk_n2_per_sample=random_walk_n2_per_sample,
+            force_model=force_model,
+            lag_ms=lag_ms,
+            adapt=adapt,
+        )
+
+
+def _reestimate(
+    input_path: Path,
+    output_path: Path,
+    *,
+    model: Model | None,
+    mode: str,
+    smoother: bool,
+    random_walk_n2_per_sample: float | None,
+    force_model: str | None,
+    lag_ms: float,
+    adapt: AdaptSettings | None,
+) -> Summary:
     info = read_info(input_path)
     metadata = read_metadata(input_path)
     sensors = _adc_sensors(info)

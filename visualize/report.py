@@ -35,6 +35,8 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from threadpoolctl import threadpool_limits
+
 from microforce.bus.cli import parser_for
 from microforce.bus.errors import ConfigError
 from microforce.bus.model import Model, load_model, paper_model
@@ -227,7 +229,9 @@ def recording_model(path: Path, sensor: str) -> Model | None:
 def run(config: ReportConfig) -> int:
     from microforce.bus.progress import busy
 
-    with busy("report"):
+    # One BLAS thread: the offline estimates' block products are small, and OpenBLAS's
+    # threads only slow them on a busy machine (estimate/recording.py says by how much).
+    with busy("report"), threadpool_limits(limits=1):
         return _run(config)
 
 
