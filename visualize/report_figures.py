@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 from scipy import signal
 
 from microforce.visualize.report_data import TRANSIENT_SECS, ReportData
@@ -77,6 +78,31 @@ def _save(fig: Any, path: Path) -> None:
     fig.savefig(path, format="png", dpi=PNG_DPI)
 
 
+MAX_LINE_POINTS = 8000
+"""Points drawn per line at most (`envelope`): a 6-inch figure at 200 dpi is 1200 pixels."""
+
+
+def envelope(
+    t: npt.NDArray[np.float64], y: npt.NDArray[np.float64], max_points: int = MAX_LINE_POINTS
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """What a line plot of (t, y) shows, in at most about `max_points` points: each bucket
+    of consecutive samples as its minimum and maximum, in time order. The drawing is the
+    same (every extreme kept, a bucket is under a pixel wide); drawing every sample of a 20 s
+    window (500 000 per line) was three quarters of the report's time."""
+    n = y.size
+    if n <= max_points:
+        return t, y
+    k = -(-n // (max_points // 2))  # samples per bucket
+    m = n // k
+    yb, tb = y[: m * k].reshape(m, k), t[: m * k].reshape(m, k)
+    lo, hi = yb.argmin(axis=1), yb.argmax(axis=1)
+    first, second = np.minimum(lo, hi), np.maximum(lo, hi)
+    rows = np.arange(m)
+    tt = np.column_stack([tb[rows, first], tb[rows, second]]).ravel()
+    yy = np.column_stack([yb[rows, first], yb[rows, second]]).ravel()
+    return np.concatenate([tt, t[m * k :]]), np.concatenate([yy, y[m * k :]])
+
+
 def _origin_s(data: ReportData) -> float:
     """Times are shown from the input step (from the session's start without one)."""
     return 0.0 if data.step is None else data.step * data.period_s
@@ -91,23 +117,20 @@ def _deflection_axes(
 ) -> None:
     t = (data.t_s[index] - _origin_s(data)) * scale
     ax.plot(
-        t,
-        data.measured.deflection_m[index] * 1e6,
+        *envelope(t, data.measured.deflection_m[index] * 1e6),
         color=COLOURS["measured"],
         lw=0.6,
         label="measured (raw gauge)",
     )
     ax.plot(
-        t,
-        data.kalman.deflection_m[index] * 1e6,
+        *envelope(t, data.kalman.deflection_m[index] * 1e6),
         color=COLOURS["kalman"],
         lw=1.2,
         label="estimated (Kalman)",
     )
     if data.truth_m is not None:
         ax.plot(
-            t,
-            data.truth_m[index] * 1e6,
+            *envelope(t, data.truth_m[index] * 1e6),
             color=COLOURS["truth"],
             lw=0.9,
             ls="--",
@@ -160,10 +183,10 @@ def render(data: ReportData, output_dir: Path) -> list[Path]:
     t_ms = (data.t_s[data.static] - _origin_s(data)) * 1e3
     fig = _figure(7.0, 5.0)
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
-    ax1.plot(t_ms, raw_noise * 1e6, color=COLOURS["measured"], lw=0.5)
+    ax1.plot(*envelope(t_ms, raw_noise * 1e6), color=COLOURS["measured"], lw=0.5)
     ax1.set_ylabel("measured − true (µm)")
     ax1.set_title(f"Measurement noise (σ = {np.std(raw_noise) * 1e9:.1f} nm)")
-    ax2.plot(t_ms, est_noise * 1e9, color=COLOURS["kalman"], lw=0.8)
+    ax2.plot(*envelope(t_ms, est_noise * 1e9), color=COLOURS["kalman"], lw=0.8)
     ax2.set_ylabel("estimated − true (nm)")
     ax2.set_xlabel(time_label(data, "ms"))
     ax2.set_title(f"Kalman estimate's error (σ = {np.std(est_noise) * 1e9:.3g} nm)")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from microforce.acquire.profiles import parse_profile
@@ -32,3 +33,23 @@ def test_without_truth_the_noise_is_judged_against_its_own_mean(tmp_path: Path) 
     assert "truth" not in write_html(data, tmp_path, paths).read_text()
     with pytest.raises(ConfigError, match="static window"):
         compute(paper_model(), session.v_in_v, session.v_out_v, static_window_s=(0.5, 0.501))
+
+
+def test_the_plotted_envelope_keeps_every_extreme_in_time_order() -> None:
+    """A line of 500 000 samples is drawn from at most ~8000 points: each bucket's minimum
+    and maximum, in time order, so the global extremes, the first and last samples' times
+    and the drawn range are those of the whole line; a short line is drawn as it is."""
+    from microforce.visualize.report_figures import MAX_LINE_POINTS, envelope
+
+    rng = np.random.default_rng(8)
+    t = np.arange(500_003, dtype=np.float64) * 4e-5
+    y = rng.standard_normal(t.size)
+    y[123_457] = 9.0  # a spike a plot must not lose
+    tt, yy = envelope(t, y)
+    assert yy.size <= MAX_LINE_POINTS + 200
+    assert np.all(np.diff(tt) >= 0)
+    assert yy.max() == 9.0 and yy.min() == y.min()
+    assert tt[0] <= t[125] and tt[-1] == t[-1]
+    assert set(yy).issubset(set(y))
+    short_t, short_y = envelope(t[:100], y[:100])
+    assert short_t is not None and np.array_equal(short_y, y[:100])
