@@ -123,7 +123,18 @@ class Report:
         }
 
     def lost_text(self) -> str:
+        damage = [
+            f"{count} {what}"
+            for count, what in (
+                (self.damaged_chunks, "damaged chunk(s)"),
+                (self.damaged_records, "damaged record(s)"),
+                (self.messages_without_channel, "message(s) of a lost channel"),
+            )
+            if count
+        ]
         if self.complete:
+            if damage:
+                return "lost: " + ", ".join(damage) + " (the file was otherwise complete)"
             return "nothing lost: the file was complete"
         parts = [f"{self.bytes_lost} bytes after the last complete record"]
         if self.cut_record:
@@ -131,12 +142,7 @@ class Report:
         if self.cut_span_ns is not None and self.last_log_time_ns is not None:
             missing_s = max(0, self.cut_span_ns[1] - self.last_log_time_ns) / 1e9
             parts.append(f"{missing_s:.3f} s of the cut chunk's span")
-        if self.damaged_chunks:
-            parts.append(f"{self.damaged_chunks} damaged chunk(s)")
-        if self.damaged_records:
-            parts.append(f"{self.damaged_records} damaged record(s)")
-        if self.messages_without_channel:
-            parts.append(f"{self.messages_without_channel} message(s) of a lost channel")
+        parts += damage
         parts.append(
             "and whatever the writer had not flushed when it died (microforce record "
             "flushes every second)"

@@ -101,6 +101,7 @@ def test_recover_salvages_the_chunks_after_a_damaged_first_chunk(
     path.write_bytes(data)
     report = recover(path, tmp_path / "fixed.mcap")
     assert report.damaged_chunks == 1
+    assert "1 damaged chunk(s)" in report.lost_text()
     assert report.messages_without_channel == 0
     assert report.restored_channels == {
         "microforce/s1/adc": "the summary" if finished else "its payload"
