@@ -324,7 +324,9 @@ def _check_names(
     return sensor, tuple(names)
 
 
-_VARYING = struct.Struct("<HQq")  # flags, seq, t0_ns: the header bytes 6..24
+VARYING = struct.Struct("<HQq")
+"""flags, seq and t0_ns: the header bytes 6..24, all that differs between consecutive frames
+of a stream that keeps its shape."""
 
 
 class HeaderDecoder:
@@ -353,7 +355,7 @@ class HeaderDecoder:
             and payload[24 : last.header_len] == self._tail
             and payload[:6] == self._head
         ):
-            flags, seq, t0_ns = _VARYING.unpack_from(payload, 6)
+            flags, seq, t0_ns = VARYING.unpack_from(payload, 6)
             return FrameHeader(
                 last.sensor,
                 seq,
