@@ -6,10 +6,9 @@ filtered together: their states and sub-blocks become the rows of the block recu
 products (`BlockLti.run_stacked`), so S sensors cost the filter's dozen numpy calls once, not
 S times, and each product is big enough to run at the BLAS's speed; the lag's FIRs likewise
 (`lag.push_steady_stacked`). The model check and the release then run per sensor on views of
-the result. Every other sensor (starting up,
-after a gap, a step-detecting model, `--adapt`) is filtered on its own, as before. The
-estimates are each sensor's own pass's, to rounding (the products sum in another order):
-tests/unit/test_batch.py.
+the result. Every other sensor (starting up, after a gap, a step-detecting model, `--adapt`)
+is filtered on its own, as before. The estimates are each sensor's own pass's, to rounding
+(the products sum in another order): tests/unit/test_batch.py.
 
 The products of a stack are large enough for OpenBLAS to split them over threads, which on a
 busy machine costs far more than it saves (measured on the 2-core development machine: a
@@ -32,7 +31,8 @@ from microforce.estimate.runner import process_stacked
 
 FloatArray = npt.NDArray[np.float64]
 STACK_LIMIT = 32
-"""Sensors per stacked pass (the products' size, ∝ sensors, stays in cache)."""
+"""Sensors per stacked pass: the products' cost per sensor levels off by 8-32 sensors and
+rises past it (measured on the development machine with one BLAS thread, 8 to 100)."""
 
 
 def single_threaded_blas() -> None:
