@@ -376,16 +376,21 @@ def run(argv: list[str]) -> dict[str, Any]:
              "--seed", "1", *acq_net],
             "acquire",
         )  # fmt: skip
+        slices = {"acquire": acquire, "estimate": est, "router": router, "receiver": recv,
+                  **{f"baseline_{n}_receiver": r[0] for n, r in baseline_runs.items()}}  # fmt: skip
         meter = CpuMeter({"acquire": acquire, "estimate": est, "router": router,
                           "receiver": recv, **{f"baseline_{n}_sender": snd for n, snd in
                                                zip(baseline_nets, senders, strict=False)},
                           **{f"baseline_{n}_receiver": run[0] for n, run in
                              baseline_runs.items() if during}})  # fmt: skip
         started = time.monotonic()
+        slice_us: dict[str, float | None] = {}
         while acquire.poll() is None:
             if time.monotonic() > started + args.secs + 120:
                 raise ConfigError("bench: acquire did not end")
             meter.sample(time.monotonic() - started)
+            if not slice_us and time.monotonic() > started + args.warmup_secs:  # all set up
+                slice_us = {name: _slice_us(p.pid) for name, p in slices.items()}
             time.sleep(CPU_SAMPLE_SECS)
         deadline = time.monotonic() + 30
         while (recv.poll() is None or adc_recv.poll() is None) and time.monotonic() < deadline:
@@ -451,6 +456,9 @@ def run(argv: list[str]) -> dict[str, Any]:
         "cpu_per_frame_us": {k: v[0] for k, v in cpu.items()},
         "cpu_cores": {k: v[1] for k, v in cpu.items()},
         "hop_paths": HOP_PATHS[args.topology],
+        # Each process's scheduler slice (µs; Linux's /proc/PID/sched): the live path's and
+        # the baselines' ask for 100 (bus.process.short_slice), the default is ~1400 here.
+        "slice_us": slice_us,
         # The adc frames, received on ops from the router (what a recorder gets): acquire's
         # pacing and one router hop.
         "adc_beyond_frame_p50_ms": round(adc_p50, 4),
@@ -508,6 +516,17 @@ class CpuMeter:
         return out
 
 
+def _slice_us(pid: int) -> float | None:
+    """A process's main-thread scheduler slice (µs), where the kernel shows it."""
+    try:
+        for line in Path(f"/proc/{pid}/sched").read_text().splitlines():
+            if line.startswith("se.slice"):
+                return round(int(line.split(":")[1]) / 1e3, 1)
+    except (OSError, ValueError):
+        pass
+    return None
+
+
 def _force_payload_size(frame_ms: float) -> int:
     from microforce.bus.frame import Frame, encode_frame
 
@@ -534,15 +553,14 @@ def _wait_status(hosts: Hosts, netns: bool, connect: list[str], process: str) ->
 def _helper(argv: list[str]) -> int:
     import zenoh
 
-    from microforce.bus.frame import decode_header
-    from microforce.bus.process import Stopper, StopRequested
+    from microforce.bus.frame import HeaderDecoder
+    from microforce.bus.process import Stopper, StopRequested, short_slice
     from microforce.bus.session import (
         add_zenoh_arguments,
         flush,
         open_session,
         zenoh_options_from_args,
     )
-    from microforce.bus.stamps import Hops, read_stamps
 
     parser = argparse.ArgumentParser(prog="deploy.bench")
     parser.add_argument("role", choices=("send", "receive", "open"))
@@ -557,6 +575,8 @@ def _helper(argv: list[str]) -> int:
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
     stopper = Stopper().install()
+    # The controller, and the raw hops of the baselines, schedule as the live path does.
+    short_slice()
     with open_session(zenoh_options_from_args(args)) as session:
         if args.role == "open":
             return 0 if list(session.info.routers_zid()) else 1
@@ -578,7 +598,11 @@ def _helper(argv: list[str]) -> int:
                 time.sleep(0.02)
         sub = session.declare_subscriber(args.key, zenoh.handlers.FifoChannel(65536))
         print("ready", flush=True)
-        rows: list[str] = []
+        # Per frame, only what must be read then (its receipt time, its validated header's
+        # seq and t0, its stamps): the hops are worked out after the run, so the receiver,
+        # the controller of the figure, costs the machine little more than its receive.
+        received: list[tuple[int, int, int, bytes | None]] = []
+        headers = HeaderDecoder()
         count = 0
         # A blocking receive (not a polling loop, which would take the CPU the pipeline
         # needs); SIGTERM, or the alarm at --secs, ends it.
@@ -595,23 +619,40 @@ def _helper(argv: list[str]) -> int:
                 payload = sample.payload.to_bytes()
                 count += 1
                 if args.raw:
-                    rows.append(str(now - STAMP.unpack_from(payload)[0]))
+                    received.append((now, STAMP.unpack_from(payload)[0], 0, None))
                     continue
-                header = decode_header(payload)
+                header = headers.decode(payload)
                 attachment = sample.attachment
-                stamps = read_stamps(None if attachment is None else attachment.to_bytes())
-                hops = Hops.of(stamps, frame_end_ns=header.t0_ns + args.frame_ns, received_ns=now)
-                split = (hops.pacing, hops.to_estimator, hops.estimator, hops.to_consumer)
-                if stamps is not None and not stamps.estimator_put_ns:  # an adc frame
-                    split = (stamps.source_put_ns - header.t0_ns - args.frame_ns, None, None,
-                             None)  # fmt: skip
-                cells = " ".join(str(MISSING if v is None else v) for v in split)
-                rows.append(f"{header.seq} {hops.total} {cells}")
+                received.append(
+                    (now, header.seq, header.t0_ns, None if attachment is None else
+                     attachment.to_bytes())
+                )  # fmt: skip
         finally:
             assert args.out is not None
-            args.out.write_text("\n".join(rows) + "\n")
+            args.out.write_text("\n".join(_rows(received, raw=args.raw, frame_ns=args.frame_ns)))
             sub.undeclare()
     return 0
+
+
+def _rows(
+    received: list[tuple[int, int, int, bytes | None]], *, raw: bool, frame_ns: int
+) -> list[str]:
+    """The receiver's rows from what it noted per frame: raw, each put -> receive (ns);
+    else seq, total, then each hop (`_read_rows`)."""
+    from microforce.bus.stamps import Hops, read_stamps
+
+    if raw:
+        return [str(now - sent) for now, sent, _, _ in received] + [""]
+    rows = []
+    for now, seq, t0_ns, attachment in received:
+        stamps = read_stamps(attachment)
+        hops = Hops.of(stamps, frame_end_ns=t0_ns + frame_ns, received_ns=now)
+        split = (hops.pacing, hops.to_estimator, hops.estimator, hops.to_consumer)
+        if stamps is not None and not stamps.estimator_put_ns:  # an adc frame
+            split = (stamps.source_put_ns - t0_ns - frame_ns, None, None, None)
+        cells = " ".join(str(MISSING if v is None else v) for v in split)
+        rows.append(f"{seq} {hops.total} {cells}")
+    return [*rows, ""]
 
 
 if __name__ == "__main__":

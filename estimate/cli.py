@@ -36,6 +36,7 @@ from microforce.bus.stamps import derived_stamps, source_put_ns
 from microforce.bus.status import SensorStatus
 from microforce.bus.window import Window
 from microforce.estimate.adapt import AdaptSettings
+from microforce.estimate.batch import single_threaded_blas
 from microforce.estimate.core import Accumulator, Estimates, SensorEstimator
 from microforce.estimate.design import MODES
 from microforce.estimate.estimator import Estimator
@@ -308,6 +309,7 @@ class LiveEstimator:
         self.lag_s = Window()  # end of the adc frame's samples -> force publication
         self.rejected_keys = 0
         self._sensor_by_key: dict[str, str | None] = {}
+        self._one_sensor = config.sensor if config.sensor != "*" else None
         self.busy_secs = 0.0  # main-thread time spent on adc frames
         self.published_frames = 0
         self._busy_mark = (time.monotonic(), 0.0)
@@ -396,7 +398,8 @@ class LiveEstimator:
         received_wall_ns = time.time_ns()
         taken: dict[str, list[Accepted]] = {}
         for sample in samples:
-            sensor = self._sensor_of(str(sample.key_expr))
+            # One sensor: its key is the subscription's own (no key to read and parse).
+            sensor = self._one_sensor or self._sensor_of(str(sample.key_expr))
             if sensor is None:
                 self.rejected_keys += 1
                 continue
@@ -410,12 +413,14 @@ class LiveEstimator:
                 source_ns = source_put_ns(None if attachment is None else attachment.to_bytes())
                 one.times.append((accepted.frame.seq, source_ns, received_wall_ns))
                 taken.setdefault(sensor, []).append(accepted)
-        for sensor, frames in taken.items():
+        # Latency figures leave out the start-up phase; sensors that can share a pass are
+        # filtered in one (estimate/batch.py).
+        steady_before = {sensor: self.sensors[sensor].estimator.converged for sensor in taken}
+        for sensor, released in self.estimator.filter_many(taken).items():
             one = self.sensors[sensor]
             est = one.estimator
-            steady = est.converged  # latency figures leave out the start-up phase
-            released = self.estimator.filter(sensor, frames)  # none or more, with a lag
-            for estimates in released:
+            steady = steady_before[sensor]
+            for estimates in released:  # none or more, with a lag
                 self.publish(one, estimates)
                 if steady:
                     last = estimates.deflection
@@ -584,7 +589,9 @@ def _pending(acc: Accumulator) -> ControlCall:
 
 def run_live(config: EstimateConfig) -> int:
     sensors = [] if config.sensor == "*" else [config.sensor]
-    with Node(PROCESS, config.zenoh, sensors=sensors) as node:
+    single_threaded_blas()  # stacked passes of many sensors (estimate/batch.py)
+    # One sensor: a control loop's live path (a short slice, like its express force).
+    with Node(PROCESS, config.zenoh, sensors=sensors, live_path=bool(sensors)) as node:
         live = LiveEstimator(config, node)
         for sensor in sensors:
             live.sensor(sensor)  # publishers and status from the start (up waits for it)

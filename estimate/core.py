@@ -95,6 +95,19 @@ class Accumulator:
 
 
 @dataclass
+class Prepared:
+    """A run of frames checked and queued, its samples ready for the pipeline's push."""
+
+    frames: list[Frame]
+    link: Link
+    estimates: list[Estimates]  # released before the push (a reset, a bridge)
+    reset: bool
+    bridged: int
+    u: FloatArray
+    z: FloatArray
+
+
+@dataclass
 class _Queued:
     frame: Frame
     start: int  # the pipeline's index of its first sample
@@ -116,6 +129,7 @@ class SensorEstimator:
     _restart: bool = field(default=False, init=False)
     _queue: deque[_Queued] = field(default_factory=deque, init=False)
     _chunks: deque[tuple[int, FloatArray, FloatArray]] = field(default_factory=deque, init=False)
+    _chunks_end: int = field(default=0, init=False)  # the sample after the last chunk's
     _buffer_start: int = field(default=0, init=False)
     _step_onsets: list[int] = field(default_factory=list, init=False)
     _pending: list[Accumulator] = field(default_factory=list, init=False)
@@ -177,12 +191,18 @@ class SensorEstimator:
         frames its own, at one call's overhead instead of one per frame."""
         if not run:
             return Batch((), False)
+        prepared = self.prepare_run(run)
+        return self.finish(prepared, self.pipeline.push(prepared.u, prepared.z))
+
+    def prepare_run(self, run: list[Accepted]) -> Prepared:
+        """`process_run` up to the pipeline's push (which estimate/batch.py may do for
+        several sensors in one pass), then `finish`."""
         assert all(one.continuity.follows for one in run[1:]), "a run of frames that follow"
         continuity = run[0].continuity
         if self._restart:
             self._restart = False
             continuity = Continuity(Link.FIRST)
-        return self._filter([one.frame for one in run], continuity)
+        return self._prepare([one.frame for one in run], continuity)
 
     def process_frame(self, frame: Frame) -> Batch | Rejection:
         """Check (with the estimator's own intake) and filter one adc frame; a rejected frame
@@ -199,7 +219,7 @@ class SensorEstimator:
         accepted = self.own_intake.accept(payload)
         return None if accepted is None else self.process(accepted)
 
-    def _filter(self, frames: list[Frame], continuity: Continuity) -> Batch:
+    def _prepare(self, frames: list[Frame], continuity: Continuity) -> Prepared:
         p = self.pipeline
         resets_before = p.resets
         link = continuity.link
@@ -235,8 +255,12 @@ class SensorEstimator:
         else:
             u = np.concatenate(inputs)
             z = self.design.measurement_m(np.concatenate([f.channels["v_out_v"] for f in frames]))
-        released = p.push(u, z)
-        self._last_u = inputs[-1]
+        return Prepared(frames, link, estimates, reset, bridged, u, z)
+
+    def finish(self, prepared: Prepared, released: Released) -> Batch:
+        """What the pipeline released for a prepared run: the derived frames now complete."""
+        frames, link, estimates = prepared.frames, prepared.link, prepared.estimates
+        self._last_u = np.ascontiguousarray(frames[-1].channels["v_in_v"], dtype=np.float64)
         self._feed_commands(released)
         estimates += self._collect(released)
         if self.adapter is not None:
@@ -246,7 +270,7 @@ class SensorEstimator:
                 swapped = self.adapter.feed_and_poll(self, frame, wait=self.adapt_in_line)
                 if swapped is not None:
                     estimates += swapped.estimates
-        return Batch(tuple(estimates), reset, bridged)
+        return Batch(tuple(estimates), prepared.reset, prepared.bridged)
 
     def close(self) -> None:
         """Stop the adaptation worker, if any (the estimator is stopping)."""
@@ -264,12 +288,12 @@ class SensorEstimator:
         covered. The released pieces are kept as they came (no copy while a frame is made of
         one piece, as without a lag)."""
         if released.count:
-            end = self._buffer_start + sum(v.shape[0] for _s, v, _g in self._chunks)
             if not self._chunks:
                 self._buffer_start = released.start
             else:
-                assert released.start == end, (released.start, end)
+                assert released.start == self._chunks_end, (released.start, self._chunks_end)
             self._chunks.append((released.start, released.values, released.sigmas))
+            self._chunks_end = released.start + released.count
         self._step_onsets += released.steps
         out: list[Estimates] = []
         while self._queue:
@@ -278,6 +302,8 @@ class SensorEstimator:
             if head.start < self._buffer_start:  # lost in a reset before it was released
                 self._queue.popleft()
                 continue
+            if not self._chunks or head.start + n > self._chunks_end:
+                break  # not all in yet
             piece = self._take(head.start, n)
             if piece is None:
                 break

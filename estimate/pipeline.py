@@ -351,13 +351,37 @@ class Pipeline:
 
     def _push_single(self, u: FloatArray, z: FloatArray) -> Released:
         """One filter (random-walk, smooth, deflection): no guards, no weights, no mixture."""
+        return self.release_single(self.members[0].runner.process(u, z), u)
+
+    def stack_key(self, n: int) -> object | None:
+        """What pipelines must share to filter their next `n` samples in one stacked pass
+        (estimate/batch.py): the steady-state engine, the lag and n; None if this one
+        cannot (not a single steady-state filter now)."""
+        if not self.started or len(self.members) != 1:
+            return None
         m = self.members[0]
-        out = m.runner.process(u, z)
+        runner = m.runner
+        if runner.x_prior is None or not runner.converged or not runner.engine.lti.stackable(n):
+            return None
+        return (runner.engine, m.line.gains, n)
+
+    def release_single(
+        self,
+        out: FilterOutput,
+        u: FloatArray,
+        lagged: tuple[FloatArray, FloatArray] | None = None,
+    ) -> Released:
+        """The rest of `_push_single` once its one filter has run over the samples (here or
+        in a stacked pass): the model check, the lag (`lagged`: done in a stacked pass too),
+        the release."""
+        m = self.members[0]
         n = int(u.size)
         self.last_check_innovations = self.last_innovations = out.innovation_m
         self.check_design = m.design
         self._check_changed(self.check.update(out.innovation_m, 1.0 / math.sqrt(m.S)))
-        values, sigmas = m.line.push_steady(out.values, out.innovation_m)
+        if lagged is None:
+            lagged = m.line.push_steady(out.values, out.innovation_m)
+        values, sigmas = lagged
         self._last_u = float(u[-1])
         self.index += n
         start = self.out_index
@@ -399,8 +423,10 @@ class Pipeline:
         # Release the samples whose look-ahead is complete, member by member.
         parts = []
         for m, out in zip(self.members, outs, strict=True):
-            values, sigmas = m.line.push(out.values, out.sigmas, out.innovation_m, steady)
-            parts.append((values, sigmas))
+            if out.steady_start == 0:  # every member is steady-state once started
+                parts.append(m.line.push_steady(out.values, out.innovation_m))
+            else:
+                parts.append(m.line.push(out.values, out.sigmas, out.innovation_m, steady))
         count = parts[0][0].shape[0]
         m_abs = self.out_index + np.arange(count)
         at = m_abs + self.lag - k0  # the sample each estimate is made after (in this block)
@@ -463,15 +489,11 @@ class Pipeline:
             history = np.concatenate([m.history, out.innovation_m])
             offset = history.size - n  # index in history of the block's first sample
             if m.detector is not None and steps_out is not None:
-                sums = np.zeros(evals.size)
-                for e_i, e in enumerate(evals.tolist()):
-                    if fallback[e]:
-                        continue  # its weight is 0 there anyway
-                    first_i = max(0, offset + e + 1 - w)
-                    samples = self.index + (np.arange(first_i, offset + e + 1) - offset)
-                    fit = m.detector.innovation_fit(samples, int(e), steps_out)
-                    r = history[first_i : offset + e + 1] - fit
-                    sums[e_i] = float(r @ r)
+                # Its innovations net of the corrections known at each evaluation (a
+                # fallback's weight is 0 anyway: skipped).
+                sums = m.detector.residual_sums(
+                    history, self.index - offset, evals, ~fallback[evals], window=w, out=steps_out
+                )
                 counts = np.minimum(offset + evals + 1, w)
             else:
                 cs = np.concatenate([[0.0], np.cumsum(history**2)])

@@ -2,7 +2,8 @@
 
 The gain sequence of a linear time-invariant filter does not depend on the data, so from a
 given prior it is computed once (`Schedule`: the design's start-up one from P0, or one from
-the covariance a bridged gap left) and replayed sample by sample; once it has converged
+the covariance a bridged gap left) and applied a block at a time (a prefix scan of the
+per-sample affine maps, `KalmanRunner._time_varying`); once it has converged
 (`Design.switch_tol`) the filter is the steady-state one, a fixed linear recursion run a
 whole frame at a time (`BlockLti`). The tables both phases use depend only on the design (or
 the schedule) and the output rows: they are built once and kept in weak caches keyed by the
@@ -16,6 +17,7 @@ added to the process noise), then the filter runs time-varying from that covaria
 from __future__ import annotations
 
 import weakref
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -145,6 +147,11 @@ class KalmanRunner:
         self._steady = False
 
     @property
+    def engine(self) -> Engine:
+        """The steady-state engine (shared by every runner of this design and rows)."""
+        return self._engine
+
+    @property
     def schedule(self) -> Schedule:
         return self.design.schedule if self._schedule is None else self._schedule
 
@@ -244,27 +251,59 @@ class KalmanRunner:
         sigmas: FloatArray,
         innovation: FloatArray,
     ) -> FloatArray:
-        """filterpy's update/predict, sample by sample, with the precomputed gains.
+        """filterpy's update/predict with the precomputed gains, for a whole block at once.
 
         Per sample k, with K = K(k) (all data-independent, so precomputed per schedule):
             y = z - H x⁻;  x = x⁻ + K y;  out = rows x;  x⁻ = A x + B u
-        folded into one matrix M(k) applied to [x⁻; z; u], giving [out; y; next x⁻].
+        folded into one matrix M(k) applied to [x⁻; z; u], giving [out; y; next x⁻]. The
+        state recursion x⁻(k+1) = F(k) x⁻(k) + G(k) w(k) (F, G blocks of M(k)) is an affine
+        map per sample; their compositions from the block's start are a prefix scan
+        (Hillis–Steele: log2(N) batched products), so no per-sample Python runs; then every
+        output is M(k) applied at once.
         """
         schedule = self.schedule
         steps = tv_steps(self.design, schedule, self.rows)
         n, q = self.design.n, self._q
         assert self.x_prior is not None
-        v = np.empty(n + 2)
-        v[:n] = self.x_prior
         k0 = self.k
         count = u.shape[0]
-        for i in range(count):
-            v[n] = z[i]
-            v[n + 1] = u[i]
-            r = steps[k0 + i] @ v
-            values[i] = r[:q]
-            innovation[i] = r[q]
-            v[:n] = r[q + 1 :]
+        M = steps[k0 : k0 + count]  # (N, q + 1 + n, n + 2)
+        w = np.stack([z, u], axis=1)  # (N, 2)
+        F = M[:, q + 1 :, :n]
+        P = F.copy()  # P[i] ∘ c[i]: the map from x⁻(0) to x⁻(i + 1)
+        c = np.einsum("kij,kj->ki", M[:, q + 1 :, n:], w)
+        d = 1
+        while d < count:
+            c[d:] += np.einsum("kij,kj->ki", P[d:], c[:-d])
+            P[d:] = P[d:] @ P[:-d]
+            d *= 2
+        x = np.empty((count + 1, n))
+        x[0] = self.x_prior
+        x[1:] = np.einsum("kij,j->ki", P, self.x_prior) + c
+        r = np.einsum("kij,kj->ki", M[:, : q + 1, :n], x[:-1])
+        r += np.einsum("kij,kj->ki", M[:, : q + 1, n:], w)
+        values[:count] = r[:, :q]
+        innovation[:count] = r[:, q]
         sigmas[:count] = row_sigmas(self.rows, schedule.P_post[k0 : k0 + count])
         self.k += count
-        return v[:n].copy()
+        return x[count].copy()
+
+
+def process_stacked(
+    runners: Sequence[KalmanRunner], us: Sequence[FloatArray], zs: Sequence[FloatArray]
+) -> list[FilterOutput]:
+    """`process` of converged runners sharing one engine, each over a block of the same
+    (`BlockLti.stackable`) length, in one stacked pass (`BlockLti.run_stacked`): the same
+    estimates as one by one, to rounding."""
+    first = runners[0]
+    P0 = np.stack([r.x_prior for r in runners if r.x_prior is not None])
+    assert P0.shape[0] == len(runners), "every runner has a state"
+    Y, ends = first.engine.lti.run_stacked(P0, (np.stack(zs), np.stack(us)))
+    N = Y.shape[1]
+    q = first.rows.shape[0]
+    outs = []
+    for runner, y, end in zip(runners, Y, ends, strict=True):
+        runner.x_prior = end
+        runner.k += N
+        outs.append(FilterOutput(y[:, :q], runner._steady_block(N), y[:, q], 0))
+    return outs

@@ -225,7 +225,11 @@ class StepDetector:
         self.confirm = max(CONFIRM, lag)
         self.k = 0  # absolute index of the next sample
         self.min_onset = 0
-        self._carry: dict[int, float] = {}  # C(k-1, j) of the coarse onsets j still in reach
+        # C(k-1, j) of the coarse onsets still in reach: j = _carry_first + STRIDE i (the
+        # coarse onsets are the multiples of STRIDE, so a segment's are a slice of them).
+        self._carry = np.zeros(0)
+        self._carry_first = 0
+        self._buffers = [np.zeros(0), np.zeros(0)]
         self._refine: dict[int, float] = {}  # C(k-1, j) of a pending alarm's onsets
         self._history = np.zeros(0)  # the last WINDOW + REFINE residuals, up to sample k-1
         self._pend_prev = np.zeros(2 * REFINE + 1)  # the pending candidates' shares, last sample
@@ -274,7 +278,7 @@ class StepDetector:
             )
         )
         self.pending = None
-        self._carry = {}
+        self._carry = np.zeros(0)
         self._refine = {}
         self.min_onset = onset + 1
 
@@ -282,7 +286,7 @@ class StepDetector:
         """Forget everything (a reset, a gap, a swapped design): the next sample is `at`."""
         self.k = at
         self.min_onset = at
-        self._carry = {}
+        self._carry = np.zeros(0)
         self._refine = {}
         self._history = np.zeros(0)
         self.corrections = []
@@ -350,6 +354,28 @@ class StepDetector:
             C[r] += start
         return C
 
+    def _scratch(self, which: int, shape: tuple[int, ...]) -> FloatArray:
+        """A contiguous (rows, n) array over scratch buffer `which` (its contents left over
+        from before: every caller overwrites it whole)."""
+        size = int(np.prod(shape))
+        buffer = self._buffers[which]
+        if buffer.size < size:
+            buffer = self._buffers[which] = np.empty(size)
+        return buffer[:size].reshape(shape)
+
+    def _carried(self, first_onset: int, count: int) -> FloatArray:
+        """The carried sums of the `count` coarse onsets from `first_onset` on (0 for one
+        not carried)."""
+        carried = np.zeros(count)
+        if self._carry.size:
+            shift = (first_onset - self._carry_first) // STRIDE
+            src = self._carry[max(shift, 0) :]
+            dst = max(-shift, 0)
+            take = min(src.size, count - dst)
+            if take > 0:
+                carried[dst : dst + take] = src[:take]
+        return carried
+
     def process(self, nu: FloatArray, *, quiet: BoolArray | None = None) -> StepOutput:
         """Run the detector over the innovations ν of the next len(ν) samples.
 
@@ -411,11 +437,14 @@ class StepDetector:
         first_onset = k0 - WINDOW + phase
         rho_t, inv_info = self._table(phase, n)
         onset_abs = first_onset + STRIDE * np.arange(rho_t.shape[0])
-        C = np.cumsum(rho_t * residual[None, :], axis=1)
-        carried = np.array([self._carry.get(int(j), 0.0) for j in onset_abs])
-        C += carried[:, None]
-        T = C * C * inv_info
-        T[onset_abs < self.min_onset] = 0.0
+        # In two buffers kept from segment to segment: tables this size are otherwise new
+        # pages to fault in every segment, which costs as much as the arithmetic.
+        C = np.multiply(rho_t, residual[None, :], out=self._scratch(0, rho_t.shape))
+        np.cumsum(C, axis=1, out=C)
+        C += self._carried(first_onset, onset_abs.size)[:, None]
+        T = np.multiply(C, C, out=self._scratch(1, rho_t.shape))
+        T *= inv_info
+        T[: int(np.searchsorted(onset_abs, self.min_onset))] = 0.0
         end = n
         event: tuple[str, int, int] | None = None
         p = self.pending
@@ -483,10 +512,9 @@ class StepDetector:
             out.b_live[span] = b_live[:end]
             out.var_live[span] = 1.0 / info[:end]
         # Carry the sums (and the residuals) to the sample after the segment.
-        keep = onset_abs >= k0 + end - WINDOW
-        self._carry = {
-            int(j): float(c) for j, c in zip(onset_abs[keep], C[keep, end - 1], strict=True)
-        }
+        kept = int(np.searchsorted(onset_abs, k0 + end - WINDOW))
+        self._carry = C[kept:, end - 1].copy()
+        self._carry_first = first_onset + STRIDE * kept
         self._history = np.concatenate([self._history, residual[:end]])[-(WINDOW + REFINE) :]
         if live is not None and C_live is not None:
             live.C = float(C_live[end - 1])
@@ -521,7 +549,7 @@ class StepDetector:
         self.found.append((onset, detected_at))
         self.corrections.append(correction)
         self.pending = None
-        self._carry = {}
+        self._carry = np.zeros(0)
         self._refine = {}
         self.min_onset = onset + 1
         self.steps += 1
@@ -566,6 +594,56 @@ class StepDetector:
             values += np.einsum("crq,cr->cq", phi, out.pend_wb[at])
         add(out.pend_onset[at], np.zeros(m.size), out.var_pend[at])
         return values, var
+
+    def residual_sums(
+        self,
+        history: FloatArray,
+        first_abs: int,
+        evals: npt.NDArray[np.int64],
+        use: BoolArray,
+        *,
+        window: int,
+        out: StepOutput,
+    ) -> FloatArray:
+        """Σ r² over the `window` samples up to each evaluation e (an index into `out`'s
+        block), r = ν minus what the corrections known after e predict there
+        (`innovation_fit`); `history` holds ν from absolute sample `first_abs` on; 0 where
+        not `use`. All evaluations at once: the onsets any of them knows, their ρ over the
+        span the windows cover, one product with each evaluation's amplitudes."""
+        sig = self.sig
+        sums = np.zeros(evals.size)
+        ev = evals[use]
+        if ev.size == 0:
+            return sums
+        hi = ev + (out.start - first_abs + 1)  # each window's end (exclusive), in `history`
+        lo = np.maximum(hi - window, 0)
+        at_abs = out.start + ev
+        onsets_cols: list[npt.NDArray[np.int64]] = []
+        b_cols: list[FloatArray] = []
+        for c in self.corrections:
+            if c.frozen_b is not None:
+                known = at_abs >= c.frozen_at
+                onsets_cols.append(np.where(known, c.onset, -1))
+                b_cols.append(np.where(known, c.frozen_b, 0.0))
+        on = np.column_stack([*onsets_cols, out.live_onset[ev], out.pend_candidates[ev]])
+        b = np.column_stack([*b_cols, out.b_live[ev], out.pend_wb[ev]])
+        valid = (on >= 0) & (b != 0.0)
+        span_lo, span_hi = int(lo.min()), int(hi.max())
+        h = history[span_lo:span_hi]
+        if np.any(valid):
+            onsets, inverse = np.unique(on[valid], return_inverse=True)
+            coef = np.zeros((ev.size, onsets.size))
+            np.add.at(coef, (np.nonzero(valid)[0], inverse), b[valid])
+            ages = (first_abs + np.arange(span_lo, span_hi))[None, :] - onsets[:, None]
+            inside = (ages >= 0) & (ages < sig.length)
+            rho = np.where(inside, sig.rho[np.clip(ages, 0, sig.length - 1)], 0.0)
+            r = h[None, :] - coef @ rho  # (evaluations, span)
+        else:
+            r = np.broadcast_to(h, (ev.size, h.size))
+        index = np.arange(span_lo, span_hi)[None, :]
+        inside_window = (index >= lo[:, None]) & (index < hi[:, None])
+        sums[use] = np.sum(np.where(inside_window, r * r, 0.0), axis=1)
+        return sums
 
     def innovation_fit(
         self, samples: npt.NDArray[np.int64], at: int, out: StepOutput
