@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
+from threadpoolctl import threadpool_limits
 
 from microforce.acquire.frontend import FrontEnd, FrontEndConfig
 from microforce.acquire.profiles import parse_profile
@@ -83,7 +84,10 @@ def test_offline_copies_everything_and_replaces_the_derived_channels(
     ]
     u = np.concatenate([f.channels["v_in_v"] for f in adc])
     v = np.concatenate([f.channels["v_out_v"] for f in adc])
-    expected = estimate_arrays(paper_model(), u, v, smoother=smoother)
+    # One BLAS thread, as the command runs (estimate/recording.py): with several, the
+    # smoother's matrix products sum in another order (~1e-9 relative apart).
+    with threadpool_limits(limits=1):
+        expected = estimate_arrays(paper_model(), u, v, smoother=smoother)
     for stream, channel in (("deflection", "deflection_m"), ("force", "force_n")):
         frames = [m.frame() for m in after if m.key == keys.stream_key("s1", stream)]
         assert [f.seq for f in frames] == [f.seq for f in adc]
