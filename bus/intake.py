@@ -232,6 +232,12 @@ class Intake:
         self.rejection: tuple[str, str] | None = None
         """(reason, detail) of the last frame rejected (for a caller that reports it)."""
 
+    def _reject(self, reason: str, detail: str) -> None:
+        """Count a rejected frame under `reason` (logged by the stats) and keep it as the
+        last rejection."""
+        self.stats.reject(reason, detail)
+        self.rejection = (reason, detail)
+
     def accept(self, payload: bytes | bytearray | memoryview) -> Accepted | None:
         """Decode and accept one payload; None if it was rejected (counted and logged)."""
         try:
@@ -239,8 +245,7 @@ class Intake:
             # seq, t0 and flags read (its names are not checked again, frame after frame).
             frame = frame_of(payload, self._headers.decode(payload))
         except FrameError as error:
-            self.stats.reject("malformed", str(error))
-            self.rejection = ("malformed", str(error))
+            self._reject("malformed", str(error))
             return None
         return self.accept_frame(frame)
 
@@ -248,16 +253,14 @@ class Intake:
         """Accept an already decoded frame (offline readers); None if it was rejected."""
         if frame.sensor != self.sensor:
             detail = f"seq {frame.seq}: a frame of sensor {frame.sensor!r} on {self.sensor}'s key"
-            self.stats.reject("sensor", detail)
-            self.rejection = ("sensor", detail)
+            self._reject("sensor", detail)
             return None
         problem = self.problem(frame)
         if problem is not None:
             reason, detail = problem
-            self.rejection = (reason, f"seq {frame.seq}: {detail}")
-            self.stats.reject(reason, f"seq {frame.seq}: {detail}")
             self.stats.skip(frame.seq)
             self.tracker.skip(frame)
+            self._reject(reason, f"seq {frame.seq}: {detail}")
             return None
         self.stats.observe(frame.seq, frame.n_samples)
         continuity = self.tracker.place(frame)
@@ -273,13 +276,11 @@ class Intake:
         try:
             header = self._headers.decode(payload)
         except FrameError as error:
-            self.stats.reject("malformed", str(error))
-            self.rejection = ("malformed", str(error))
+            self._reject("malformed", str(error))
             return None
         if header.sensor != self.sensor:
             detail = f"seq {header.seq}: a frame of sensor {header.sensor!r} on {self.sensor}'s key"
-            self.stats.reject("sensor", detail)
-            self.rejection = ("sensor", detail)
+            self._reject("sensor", detail)
             return None
         t0_ns = header.t0_ns
         if (
@@ -288,10 +289,9 @@ class Intake:
             or self._checks_more
         ) and (problem := self.problem(header)) is not None:
             reason, detail = problem
-            self.rejection = (reason, f"seq {header.seq}: {detail}")
-            self.stats.reject(reason, f"seq {header.seq}: {detail}")
             self.stats.skip(header.seq)
             self.tracker.skip(header)
+            self._reject(reason, f"seq {header.seq}: {detail}")
             return None
         self.stats.observe(header.seq, header.n_samples)
         continuity = self.tracker.place(header)
