@@ -238,6 +238,22 @@ class Intake:
         self.stats.reject(reason, detail)
         self.rejection = (reason, detail)
 
+    def _refuse(self, frame: Timed, problem: tuple[str, str]) -> None:
+        """A frame that decoded but fails a check: its seq is no gap, its place in the
+        stream is skipped, and it is counted under the problem's reason."""
+        reason, detail = problem
+        self.stats.skip(frame.seq)
+        self.tracker.skip(frame)
+        self._reject(reason, f"seq {frame.seq}: {detail}")
+
+    def _place(self, frame: Timed) -> Continuity:
+        """Count an accepted frame and place it in the stream (a clock step is counted)."""
+        self.stats.observe(frame.seq, frame.n_samples)
+        continuity = self.tracker.place(frame)
+        if continuity.link is Link.CLOCK:
+            self.stats.clock_step(frame.seq, continuity.t0_error_ns)
+        return continuity
+
     def accept(self, payload: bytes | bytearray | memoryview) -> Accepted | None:
         """Decode and accept one payload; None if it was rejected (counted and logged)."""
         try:
@@ -257,15 +273,9 @@ class Intake:
             return None
         problem = self.problem(frame)
         if problem is not None:
-            reason, detail = problem
-            self.stats.skip(frame.seq)
-            self.tracker.skip(frame)
-            self._reject(reason, f"seq {frame.seq}: {detail}")
+            self._refuse(frame, problem)
             return None
-        self.stats.observe(frame.seq, frame.n_samples)
-        continuity = self.tracker.place(frame)
-        if continuity.link is Link.CLOCK:
-            self.stats.clock_step(frame.seq, continuity.t0_error_ns)
+        continuity = self._place(frame)
         return Accepted(frame, continuity)
 
     def accept_header(self, payload: bytes) -> tuple[FrameHeader, Continuity] | None:
@@ -288,15 +298,9 @@ class Intake:
             or t0_ns + header.n_samples * header.period_ns > INT64_MAX
             or self._checks_more
         ) and (problem := self.problem(header)) is not None:
-            reason, detail = problem
-            self.stats.skip(header.seq)
-            self.tracker.skip(header)
-            self._reject(reason, f"seq {header.seq}: {detail}")
+            self._refuse(header, problem)
             return None
-        self.stats.observe(header.seq, header.n_samples)
-        continuity = self.tracker.place(header)
-        if continuity.link is Link.CLOCK:
-            self.stats.clock_step(header.seq, continuity.t0_error_ns)
+        continuity = self._place(header)
         return header, continuity
 
     def accept_times(self, payload: bytes) -> tuple[int, int, int] | None:
