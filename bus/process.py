@@ -30,6 +30,7 @@ from types import FrameType
 from typing import Any
 
 import zenoh
+from threadpoolctl import threadpool_limits
 
 from microforce.bus import keys
 from microforce.bus.errors import MicroforceError
@@ -157,6 +158,16 @@ def precise_timers() -> None:
 SHORT_SLICE_NS = 100_000
 """The scheduler slice a live-path process asks for: Linux's shortest (0.1 ms)."""
 _SCHED_ATTR = struct.Struct("<IIQiIQQQII")  # struct sched_attr (VER1), linux/sched/types.h
+
+
+def one_blas_thread() -> threadpool_limits:
+    """Limit the BLAS to one thread: called, for the rest of the process; in a `with`, for
+    its block. Our products are small or stacked block passes, and on a busy 2-core machine
+    OpenBLAS's threads made them 2-50× slower than one thread (estimate/batch.py, offline
+    estimate, report)."""
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 _SYS_SCHED_SETATTR = {"x86_64": 314, "aarch64": 274}
 
 

@@ -13,7 +13,8 @@ is filtered on its own, as before. The estimates are each sensor's own pass's, t
 The products of a stack are large enough for OpenBLAS to split them over threads, which on a
 busy machine costs far more than it saves (measured on the 2-core development machine: a
 stacked pass of 16 sensors 8-50× slower with two BLAS threads than with one); a process that
-filters many sensors calls `single_threaded_blas()` once (`microforce estimate` does).
+filters many sensors calls `microforce.bus.process.one_blas_thread()` once (`microforce
+estimate` does).
 """
 
 from __future__ import annotations
@@ -33,13 +34,6 @@ FloatArray = npt.NDArray[np.float64]
 STACK_LIMIT = 32
 """Sensors per stacked pass: the products' cost per sensor levels off by 8-32 sensors and
 rises past it (measured on the development machine with one BLAS thread, 8 to 100)."""
-
-
-def single_threaded_blas() -> None:
-    """Limit the BLAS to one thread in this process (see the module docstring)."""
-    from threadpoolctl import threadpool_limits
-
-    threadpool_limits(limits=1, user_api="blas")
 
 
 def push_stacked(

@@ -251,9 +251,9 @@ class _Stacked:
 
 
 def _stacked_sensors(warmup: list[Any], steady: list[Any]) -> _Stacked:
-    from microforce.estimate.batch import single_threaded_blas
+    from microforce.bus.process import one_blas_thread
 
-    single_threaded_blas()  # as the live estimator runs (estimate/batch.py)
+    one_blas_thread()  # as the live estimator runs (estimate/batch.py)
     return _Stacked(warmup, steady)
 
 

@@ -30,13 +30,12 @@ from microforce.bus.frame import encode_frame
 from microforce.bus.intake import Accepted
 from microforce.bus.model import Model, load_model
 from microforce.bus.node import Node
-from microforce.bus.process import host_name, run_main
+from microforce.bus.process import host_name, one_blas_thread, run_main
 from microforce.bus.session import ZenohOptions, add_zenoh_arguments, zenoh_options_from_args
 from microforce.bus.stamps import derived_stamps, source_put_ns
 from microforce.bus.status import SensorStatus
 from microforce.bus.window import Window
 from microforce.estimate.adapt import AdaptSettings
-from microforce.estimate.batch import single_threaded_blas
 from microforce.estimate.core import Accumulator, Estimates, SensorEstimator
 from microforce.estimate.design import MODES
 from microforce.estimate.estimator import Estimator
@@ -589,7 +588,7 @@ def _pending(acc: Accumulator) -> ControlCall:
 
 def run_live(config: EstimateConfig) -> int:
     sensors = [] if config.sensor == "*" else [config.sensor]
-    single_threaded_blas()  # stacked passes of many sensors (estimate/batch.py)
+    one_blas_thread()  # stacked passes of many sensors (estimate/batch.py)
     # One sensor: a control loop's live path (a short slice, like its express force).
     with Node(PROCESS, config.zenoh, sensors=sensors, live_path=bool(sensors)) as node:
         live = LiveEstimator(config, node)

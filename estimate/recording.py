@@ -30,13 +30,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from microforce.bus import keys
 from microforce.bus.errors import ConfigError, RecordingError
 from microforce.bus.frame import Frame, encode_frame
 from microforce.bus.intake import Intake, Link
 from microforce.bus.model import Model, paper_model
+from microforce.bus.process import one_blas_thread
 from microforce.bus.status import StreamStats
 from microforce.estimate.adapt import AdaptSettings
 from microforce.estimate.core import ADC_CHANNELS, Batch, Rejection, SensorEstimator, derived_frame
@@ -267,7 +267,7 @@ def reestimate(
     """Re-estimate `input_path` into `output_path` (see the module docstring)."""
     # One BLAS thread: the block recursions' products are small, and OpenBLAS's threads made
     # them (the RTS smoother's backward pass above all) 2-4x slower on a busy 2-core machine.
-    with threadpool_limits(limits=1):
+    with one_blas_thread():
         return _reestimate(
             input_path,
             output_path,

@@ -35,12 +35,10 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from threadpoolctl import threadpool_limits
-
 from microforce.bus.cli import parser_for
 from microforce.bus.errors import ConfigError
 from microforce.bus.model import Model, load_model, paper_model
-from microforce.bus.process import run_main
+from microforce.bus.process import one_blas_thread, run_main
 from microforce.visualize.report_data import (
     DEFAULT_CUTOFFS_HZ,
     ReportData,
@@ -231,7 +229,7 @@ def run(config: ReportConfig) -> int:
 
     # One BLAS thread: the offline estimates' block products are small, and OpenBLAS's
     # threads only slow them on a busy machine (estimate/recording.py says by how much).
-    with busy("report"), threadpool_limits(limits=1):
+    with busy("report"), one_blas_thread():
         return _run(config)
 
 

@@ -11,13 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
-from threadpoolctl import threadpool_limits
 
 from microforce.acquire.frontend import FrontEnd, FrontEndConfig
 from microforce.acquire.profiles import parse_profile
 from microforce.bus import keys
 from microforce.bus.frame import FLAG_FORCE_STEP, Frame, encode_frame
 from microforce.bus.model import model_from_json, paper_model
+from microforce.bus.process import one_blas_thread
 from microforce.estimate.offline import estimate_arrays
 from microforce.record.reader import read_messages, read_metadata
 from microforce.record.writer import SessionWriter
@@ -86,7 +86,7 @@ def test_offline_copies_everything_and_replaces_the_derived_channels(
     v = np.concatenate([f.channels["v_out_v"] for f in adc])
     # One BLAS thread, as the command runs (estimate/recording.py): with several, the
     # smoother's matrix products sum in another order (~1e-9 relative apart).
-    with threadpool_limits(limits=1):
+    with one_blas_thread():
         expected = estimate_arrays(paper_model(), u, v, smoother=smoother)
     for stream, channel in (("deflection", "deflection_m"), ("force", "force_n")):
         frames = [m.frame() for m in after if m.key == keys.stream_key("s1", stream)]
