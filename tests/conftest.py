@@ -19,6 +19,7 @@ from typing import Any
 import pytest
 
 from microforce.bus.localrouter import free_port, port_open
+from microforce.bus.watch import StatusWatch
 
 __all__ = ["free_port", "port_open"]  # re-exported: tests import them from here
 
@@ -160,6 +161,17 @@ def cli(capsys: pytest.CaptureFixture[str]) -> Cli:
         return CliResult(code, captured.out, captured.err)
 
     return run
+
+
+def status_dicts(watch: StatusWatch, sensor: str = "s1") -> Callable[[str], dict[str, Any]]:
+    """`process` -> its newest status for `sensor` from `watch`, as a dict ({} before the
+    first)."""
+
+    def latest(process: str) -> dict[str, Any]:
+        found = watch.latest(process, sensor)
+        return found.to_dict() if found is not None else {}
+
+    return latest
 
 
 def stop_procs(procs: list[Proc]) -> None:

@@ -10,15 +10,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import soundfile
-import zenoh
 from nptdms import ChannelObject, TdmsWriter
 from numpy.testing import assert_array_equal
 
 from microforce.bus import keys
-from microforce.bus.messages import Status
 from microforce.bus.session import ZenohOptions, open_session
+from microforce.bus.watch import StatusWatch
 from microforce.record.reader import read_messages
-from tests.conftest import Launcher, Router, wait_until
+from tests.conftest import Launcher, Router, status_dicts, wait_until
 
 pytestmark = pytest.mark.e2e
 RATE_HZ = 25_000
@@ -27,31 +26,16 @@ N = RATE_HZ * SECONDS
 ADC_KEY = keys.stream_key("s1", keys.ADC)
 
 
-class Watch:
-    """The latest status of each process for sensor s1, from a real subscription."""
-
-    def __init__(self, session: zenoh.Session) -> None:
-        self._sub = session.declare_subscriber(
-            keys.status_key("s1", "*"), zenoh.handlers.FifoChannel(1024)
-        )
-        self.latest: dict[str, dict] = {}
-
-    def __call__(self, process: str) -> dict:
-        sample = self._sub.try_recv()
-        while sample is not None:
-            message = Status.from_json(sample.payload.to_bytes()).to_dict()
-            self.latest[message["process"]] = message
-            sample = self._sub.try_recv()
-        return self.latest.get(process, {})
-
-
 def record_source(
     launcher: Launcher, router: Router, output: Path, frames: int, *acquire_args: str
 ) -> tuple[Path, dict, float]:
     """Record the adc key while `acquire` runs with `acquire_args`; return the recording, the
     acquire's final status and the acquire's wall time from start to exit."""
-    with open_session(ZenohOptions(mode="client", connect=(router.endpoint,))) as session:
-        watch = Watch(session)
+    with (
+        open_session(ZenohOptions(mode="client", connect=(router.endpoint,))) as session,
+        StatusWatch(session, keys.status_key("s1", "*")) as statuses,
+    ):
+        watch = status_dicts(statuses)
         recorder = launcher.start(
             "record", "-o", str(output), "--key", ADC_KEY, "--connect", router.endpoint
         )

@@ -11,17 +11,16 @@ from typing import Any
 
 import numpy as np
 import pytest
-import zenoh
 from nptdms import ChannelObject, TdmsWriter
 from numpy.testing import assert_allclose
 
 from microforce.acquire.profiles import parse_profile
 from microforce.bus import keys
-from microforce.bus.messages import Status
 from microforce.bus.session import ZenohOptions, open_session
+from microforce.bus.watch import StatusWatch
 from microforce.record import load
 from microforce.visualize.synthetic import read_rrd
-from tests.conftest import Launcher, Router, wait_until
+from tests.conftest import Launcher, Router, status_dicts, wait_until
 from tests.e2e.test_file_source_cli import record_source
 from tests.unit.test_identify import write_recording
 
@@ -90,22 +89,6 @@ def test_identify_and_characterize_find_the_same_in_the_file_sources_recording(
         assert_allclose(file_noise[name], sim_noise[name], rtol=1e-12, err_msg=name)
 
 
-class Statuses:
-    def __init__(self, session: zenoh.Session) -> None:
-        self._sub = session.declare_subscriber(
-            keys.status_key("s1", "*"), zenoh.handlers.FifoChannel(4096)
-        )
-        self.latest: dict[str, dict[str, Any]] = {}
-
-    def __call__(self, process: str) -> dict[str, Any]:
-        sample = self._sub.try_recv()
-        while sample is not None:
-            message = Status.from_json(sample.payload.to_bytes()).to_dict()
-            self.latest[message["process"]] = message
-            sample = self._sub.try_recv()
-        return self.latest.get(process, {})
-
-
 def test_every_consumer_works_on_a_file_source_without_truth(
     launcher: Launcher, router: Router, tmp_path: Path
 ) -> None:
@@ -115,8 +98,11 @@ def test_every_consumer_works_on_a_file_source_without_truth(
     source = write_tdms(tmp_path / "lab.tdms", *adc_samples(sim))
     live_mcap, live_rrd = tmp_path / "live.mcap", tmp_path / "live.rrd"
     net = ["--connect", router.endpoint]
-    with open_session(ZenohOptions(mode="client", connect=(router.endpoint,))) as session:
-        status = Statuses(session)
+    with (
+        open_session(ZenohOptions(mode="client", connect=(router.endpoint,))) as session,
+        StatusWatch(session, keys.status_key("s1", "*")) as statuses,
+    ):
+        status = status_dicts(statuses)
         estimate = launcher.start("estimate", "--sensor", "s1", *net)
         recorder = launcher.start("record", "-o", str(live_mcap), "--sensor", "s1", *net)
         viewer = launcher.start("visualize", "--sensor", "s1", "--save", str(live_rrd), *net)
