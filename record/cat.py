@@ -86,12 +86,7 @@ def line(message: RecordedMessage, origin_ns: int) -> str:
 
 def write(config: CatConfig, out: TextIO) -> int:
     info = read_info(config.source)
-    missing = [k for k in config.keys if k not in info.counts]
-    if missing:
-        raise ConfigError(
-            f"--key {missing[0]}: not in {config.source} "
-            f"(its keys: {', '.join(sorted(info.counts))})"
-        )
+    info.check_keys(config.keys, config.source)
     try:
         origin: int | None = publish_span(config.source, info)[0]
     except RecordingError:  # no frames: times from the first message

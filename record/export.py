@@ -301,12 +301,7 @@ def _frames(messages: Iterable[RecordedMessage], summary: Summary) -> Iterable[t
 def run(config: ExportConfig) -> int:
     info = read_info(config.source)
     wanted = list(config.keys) or None
-    missing = [k for k in config.keys if k not in info.counts]
-    if missing:
-        raise ConfigError(
-            f"--key {missing[0]}: not in {config.source} "
-            f"(its keys: {', '.join(sorted(info.counts))})"
-        )
+    info.check_keys(config.keys, config.source)
     if config.format == "foxglove":
         from microforce.record.foxglove_export import export_foxglove
 

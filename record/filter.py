@@ -80,12 +80,7 @@ def parse_args(argv: list[str] | None) -> FilterConfig:
 
 def run(config: FilterConfig) -> int:
     info = read_info(config.source)
-    missing = [k for k in config.keys if k not in info.counts]
-    if missing:
-        raise ConfigError(
-            f"--key {missing[0]}: not in {config.source} "
-            f"(its keys: {', '.join(sorted(info.counts))})"
-        )
+    info.check_keys(config.keys, config.source)
     origin, _origin_log, _end = publish_span(config.source, info)
     first_log = info.start_log_ns or 0
     start_ns = round(config.start_secs * 1e9)

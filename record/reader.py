@@ -19,7 +19,7 @@ import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 
-from microforce.bus.errors import FrameError, RecordingError
+from microforce.bus.errors import ConfigError, FrameError, RecordingError
 from microforce.bus.frame import Frame, decode_frame
 from microforce.record.layout import (
     FRAME_ENCODING,
@@ -188,6 +188,14 @@ class RecordingInfo:
     counts: dict[str, int]
     start_log_ns: int | None
     end_log_ns: int | None
+
+    def check_keys(self, wanted: Iterable[str], source: str | Path) -> None:
+        """ConfigError naming the first `--key` of `wanted` the recording does not hold."""
+        missing = [k for k in wanted if k not in self.counts]
+        if missing:
+            raise ConfigError(
+                f"--key {missing[0]}: not in {source} (its keys: {', '.join(sorted(self.counts))})"
+            )
 
 
 def read_info(path: str | Path) -> RecordingInfo:
