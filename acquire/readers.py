@@ -331,7 +331,8 @@ class TimeIndex:
         if self._first is None:
             self._first = t[0].item()
         offset = t - self._first  # int64 stays exact for t_ns
-        return np.rint(offset / self.period).astype(np.int64)
+        indices: npt.NDArray[np.int64] = np.rint(offset / self.period).astype(np.int64)
+        return indices
 
     def rewind(self) -> None:
         self._first = None

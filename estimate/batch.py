@@ -82,7 +82,7 @@ def filter_together(work: Sequence[tuple[SensorEstimator, list[Accepted]]]) -> l
             )
             released.update(zip(chunk, outs, strict=True))
     for i in alone:
-        released[i] = work[i][0].pipeline.push(prepared[i].u, prepared[i].z)
+        released[i] = work[i][0].pipeline.push(prepared[i].u, prepared[i].z, prepared[i].release_to)
     return [
         est.finish(prep, released[i])
         for i, ((est, _run), prep) in enumerate(zip(work, prepared, strict=True))

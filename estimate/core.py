@@ -105,6 +105,7 @@ class Prepared:
     bridged: int
     u: FloatArray
     z: FloatArray
+    release_to: int  # release only before this sample: whole frames (`Pipeline.push`)
 
 
 @dataclass
@@ -133,6 +134,7 @@ class SensorEstimator:
     _buffer_start: int = field(default=0, init=False)
     _step_onsets: list[int] = field(default_factory=list, init=False)
     _pending: list[Accumulator] = field(default_factory=list, init=False)
+    _sigma_tiles: dict[tuple[float, ...], FloatArray] = field(default_factory=dict, init=False)
     _last_u: FloatArray | None = field(default=None, init=False)
     adapter: Adapter | None = field(default=None, init=False)
 
@@ -182,7 +184,83 @@ class SensorEstimator:
 
     def process(self, accepted: Accepted) -> Batch:
         """Filter one frame an intake accepted, as it follows the last one."""
+        if accepted.continuity.link is Link.NEXT and self.steady_path():
+            return self._process_steady(accepted.frame)
         return self.process_run([accepted])
+
+    def steady_path(self) -> bool:
+        """Whether the next frame that follows takes the steady path (`_process_steady`): one
+        steady-state filter, every estimate released so far in whole frames, no command,
+        restart or adaptation pending."""
+        p = self.pipeline
+        return (
+            not self._restart
+            and not self._pending
+            and self.adapter is None
+            and not self._chunks
+            and not self._step_onsets
+            and (not self._queue or self._queue[0].start == p.out_index)
+            and p.steady_ready()
+        )
+
+    def _process_steady(self, frame: Frame) -> Batch:
+        """`process_run` of one frame on the steady path: the filter, its lag and the model
+        check in one compiled call (`Pipeline.push_steady`), released in whole frames, each
+        derived frame's channels views of the result."""
+        p = self.pipeline
+        start = p.index
+        n = frame.n_samples
+        self._queue.append(_Queued(frame, start))
+        self.frames += 1
+        c = np.ascontiguousarray  # the kernel is compiled for contiguous float64 arrays
+        u = c(frame.channels["v_in_v"], dtype=np.float64)
+        first = p.out_index
+        release_to = self._release_to(start + n)
+        values, sigmas = p.push_steady(
+            c(frame.channels["v_out_v"], dtype=np.float64), u, release_to - first
+        )
+        self._last_u = u
+        out = []
+        queue = self._queue
+        while queue and queue[0].start + queue[0].frame.n_samples <= release_to:
+            head = queue.popleft()
+            a = head.start - first
+            out.append(
+                self._steady_estimates(head.frame, values[:, a : a + head.frame.n_samples], sigmas)
+            )
+        self._buffer_start = release_to
+        return Batch(tuple(out), False)
+
+    def _release_to(self, end: int) -> int:
+        """The end of the last queued frame whose estimates are complete once the samples
+        before `end` are in (each needs the lag's samples after it), or where the release
+        stands if none."""
+        p = self.pipeline
+        limit = end - p.lag
+        release_to = p.out_index
+        for queued in self._queue:
+            frame_end = queued.start + queued.frame.n_samples
+            if frame_end > limit:
+                break
+            release_to = frame_end
+        return max(release_to, p.out_index)
+
+    def _steady_estimates(self, frame: Frame, values: FloatArray, sigmas: FloatArray) -> Estimates:
+        """The derived frames of `frame` from its estimates (q, n) and each output's σ."""
+        n = frame.n_samples
+        key = (n, *sigmas.tolist())
+        tiles = self._sigma_tiles.get(key)
+        if tiles is None:
+            tiles = np.repeat(sigmas[:, None], n, axis=1)
+            tiles.flags.writeable = False  # shared by every frame of this length and σ
+            if len(self._sigma_tiles) >= 16:
+                self._sigma_tiles.clear()
+            self._sigma_tiles[key] = tiles
+        deflection = derived_frame(frame, {"deflection_m": values[0], "sigma_m": tiles[0]})
+        if values.shape[0] == 1:
+            return Estimates(deflection, None)
+        force = values[1] - self.offset_n if self.offset_n else values[1]
+        return Estimates(deflection, derived_frame(frame, {"force_n": force, "sigma_n": tiles[1]}))
 
     def process_run(self, run: list[Accepted]) -> Batch:
         """Filter frames an intake accepted that arrived together, each following the one
@@ -192,7 +270,9 @@ class SensorEstimator:
         if not run:
             return Batch((), False)
         prepared = self.prepare_run(run)
-        return self.finish(prepared, self.pipeline.push(prepared.u, prepared.z))
+        return self.finish(
+            prepared, self.pipeline.push(prepared.u, prepared.z, prepared.release_to)
+        )
 
     def prepare_run(self, run: list[Accepted]) -> Prepared:
         """`process_run` up to the pipeline's push (which estimate/batch.py may do for
@@ -255,7 +335,9 @@ class SensorEstimator:
         else:
             u = np.concatenate(inputs)
             z = self.design.measurement_m(np.concatenate([f.channels["v_out_v"] for f in frames]))
-        return Prepared(frames, link, estimates, reset, bridged, u, z)
+        return Prepared(
+            frames, link, estimates, reset, bridged, u, z, self._release_to(p.index + u.size)
+        )
 
     def finish(self, prepared: Prepared, released: Released) -> Batch:
         """What the pipeline released for a prepared run: the derived frames now complete."""

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from microforce.estimate import kernels
 from microforce.estimate.design import Design, row_sigmas
 
 FloatArray = npt.NDArray[np.float64]
@@ -34,6 +35,7 @@ class LagGains:
     taps: FloatArray  # (L, q): taps[i-1, r] multiplies ν(k+i) for row r
     sigmas: FloatArray  # (L + 1, q): σ of each row with j = 0..L samples of look-ahead
     state_taps: FloatArray  # (L, n): W_i itself (for the covariance of corrections)
+    taps_t: FloatArray  # (q, L): taps transposed, each row's contiguous (the compiled FIR)
 
 
 _GAINS: weakref.WeakKeyDictionary[Design, dict[tuple[bytes, int], LagGains]] = (
@@ -64,6 +66,7 @@ def lag_gains(d: Design, rows: FloatArray, lag: int) -> LagGains:
             taps=np.ascontiguousarray(W @ rows.T),
             sigmas=row_sigmas(rows, np.array(P)),
             state_taps=W,
+            taps_t=np.ascontiguousarray((W @ rows.T).T),
         )
         per_design[key] = found
     return found
@@ -146,10 +149,59 @@ class LagLine:
         self._steady = np.zeros(0, dtype=bool)
         self._tiles: dict[tuple[int, int], FloatArray] = {}
         self._all_steady = False  # every held sample steady-state (the fast path's test)
+        # The compiled steady path's buffers (`steady_buffers`): while `_buffered` is not
+        # None the held samples are their first `_buffered` rows, not `_rows` etc.
+        self._buffered: int | None = None
+        self._buf_rows = np.zeros((0, q))
+        self._buf_nu = np.zeros(0)
 
     @property
     def held(self) -> int:
+        if self._buffered is not None:
+            return self._buffered
         return int(self._innovations.size)
+
+    def steady_buffers(self, n: int) -> tuple[FloatArray, FloatArray, int] | None:
+        """Buffers (rows (cap, q), innovations (cap,)) with the held samples at their start
+        and room for n more, and how many are held: for the compiled steady path
+        (`kernels.steady_frame`), which writes the new samples after them, releases some and
+        moves the rest to the start (`kept` says how many). None unless every held sample
+        ran the steady-state filter."""
+        h = self._buffered
+        if h is None:
+            held = self.steady_held()
+            if held is None:
+                return None
+            h = int(held[1].size)
+            self._grow(h + n, held)
+            self._buffered = h
+        elif self._buf_nu.size < h + n:
+            self._grow(h + n, (self._buf_rows[:h], self._buf_nu[:h]))
+        return self._buf_rows, self._buf_nu, h
+
+    def _grow(self, need: int, held: tuple[FloatArray, FloatArray]) -> None:
+        rows, nu = held
+        h = nu.size
+        if self._buf_nu.size < need:
+            cap = max(2 * need, 1024)
+            buf_rows = np.empty((cap, self._buf_rows.shape[1]))
+            buf_nu = np.empty(cap)
+            buf_rows[:h] = rows
+            buf_nu[:h] = nu
+            self._buf_rows, self._buf_nu = buf_rows, buf_nu
+        else:
+            self._buf_rows[:h] = rows
+            self._buf_nu[:h] = nu
+
+    def steady(self) -> bool:
+        """Whether every held sample ran the steady-state filter."""
+        if self._buffered is None and not self._all_steady:
+            self._all_steady = bool(self._steady.all())
+        return self._buffered is not None or self._all_steady
+
+    def kept(self, held: int) -> None:
+        """The compiled steady path left `held` samples at the buffers' start."""
+        self._buffered = held
 
     def push(
         self,
@@ -157,17 +209,22 @@ class LagLine:
         sigmas: FloatArray,
         innovations: FloatArray,
         steady: npt.NDArray[np.bool_],
+        limit: int | None = None,
     ) -> tuple[FloatArray, FloatArray]:
         """Add N samples (posterior rows, their σ, innovations, whether each ran the
         steady-state filter); return (values, sigmas) of the oldest held ones whose L
-        following samples are now in. Samples of the time-varying phase (not `steady`) are
-        released unsmoothed, with their own σ."""
+        following samples are now in (at most `limit` of them: the caller releases whole
+        frames). Samples of the time-varying phase (not `steady`) are released unsmoothed,
+        with their own σ."""
         L = self.gains.lag
+        self._sync()
         all_rows = np.concatenate([self._rows, rows])
         all_sig = np.concatenate([self._sigmas, sigmas])
         all_nu = np.concatenate([self._innovations, innovations])
         all_steady = np.concatenate([self._steady, steady])
         count = max(0, all_nu.size - L)
+        if limit is not None:
+            count = max(0, min(count, limit))
         values, sig = self._release(all_rows, all_sig, all_nu, all_steady, count, full=True)
         self._rows = all_rows[count:].copy()
         self._sigmas = all_sig[count:].copy()
@@ -177,26 +234,70 @@ class LagLine:
         return values, sig
 
     def push_steady(
-        self, rows: FloatArray, innovations: FloatArray
+        self, rows: FloatArray, innovations: FloatArray, limit: int | None = None
     ) -> tuple[FloatArray, FloatArray]:
-        """`push` for steady-state samples only: the fast path (a few numpy calls, the σ a
+        """`push` for steady-state samples only: the fast path (one compiled call, the σ a
         shared read-only array)."""
         L = self.gains.lag
         n = innovations.size
-        if L == 0 and self.held == 0:
+        self._sync()
+        if L == 0 and self.held == 0 and limit is None:
             return rows, self._sigma_tile(n, 0)
+        held = self.steady_held()
+        if held is None or self.held + n <= L:
+            return self.push(
+                rows, self._sigma_tile(n, 0), innovations, np.ones(n, dtype=bool), limit
+            )
+        count = self.held + n - L
+        if limit is not None:
+            count = max(0, min(count, limit))
+        c = np.ascontiguousarray  # the kernel is compiled for contiguous arrays only
+        values, all_rows, all_nu = kernels.lag_release(
+            self.gains.taps_t, *held, c(rows), c(innovations), count
+        )
+        self.keep_steady(all_rows[count:], all_nu[count:])
+        return values.T, self._sigma_tile(count, L)
+
+    def steady_held(self) -> tuple[FloatArray, FloatArray] | None:
+        """The held posterior rows and innovations (contiguous) if every held sample ran the
+        steady-state filter, else None: a compiled filter-and-lag carries on from them."""
+        self._sync()
         if not self._all_steady:
             self._all_steady = bool(self._steady.all())
-        if not self._all_steady or self.held + n <= L:
-            return self.push(rows, self._sigma_tile(n, 0), innovations, np.ones(n, dtype=bool))
-        all_nu = np.concatenate([self._innovations, innovations])
-        count = all_nu.size - L
-        # One stream: np.correlate per row costs fewer calls than the block product.
-        return self._release_steady(rows, all_nu, fir(all_nu, self.gains.taps, count))
+            if not self._all_steady:
+                return None
+        rows, nu = self._rows, self._innovations
+        if not (rows.flags.c_contiguous and nu.flags.c_contiguous):
+            rows, nu = self._rows, self._innovations = (
+                np.ascontiguousarray(rows),
+                np.ascontiguousarray(nu),
+            )
+        return rows, nu
+
+    def keep_steady(self, rows: FloatArray, innovations: FloatArray) -> None:
+        """Hold these samples next, all of the steady-state filter (their σ and steady flags
+        are implied until `push` or `drain` needs them: `_sync`)."""
+        self._rows = rows
+        self._innovations = innovations
+        self._all_steady = True
+
+    def _sync(self) -> None:
+        """The held samples as arrays of their own (out of the steady path's buffers), and
+        their σ and steady flags as long as they are (`keep_steady` leaves them implied)."""
+        h = self._buffered
+        if h is not None:
+            self._rows = self._buf_rows[:h].copy()
+            self._innovations = self._buf_nu[:h].copy()
+            self._buffered = None
+            self._all_steady = True
+        if self._all_steady and self._steady.shape[0] != self.held:
+            self._sigmas = np.array(self._sigma_tile(self.held, 0))
+            self._steady = np.ones(self.held, dtype=bool)
 
     def stackable(self) -> bool:
         """Whether `push_steady_stacked` takes this line (it holds the whole lag, steady)."""
         L = self.gains.lag
+        self._sync()
         if not self._all_steady:
             self._all_steady = bool(self._steady.all())
         return L > 0 and self.held == L and self._all_steady
@@ -208,20 +309,16 @@ class LagLine:
         count = all_nu.size - L
         all_rows = np.concatenate([self._rows, rows])
         values = all_rows[:count] + smoothing
-        self._rows = all_rows[count:]
-        self._innovations = all_nu[count:]
-        if self._sigmas.shape[0] != L:
-            self._sigmas = np.asarray(self._sigma_tile(L, 0))
-            self._steady = np.ones(L, dtype=bool)
+        self.keep_steady(all_rows[count:], all_nu[count:])
         return values, self._sigma_tile(count, L)
 
     def _sigma_tile(self, n: int, lag: int) -> FloatArray:
         """The steady σ of every row for n samples with `lag` samples of look-ahead (a shared
-        read-only array)."""
+        read-only array, column-major: each row's σ a contiguous column)."""
         key = (n, lag)
         found = self._tiles.get(key)
         if found is None:
-            found = np.tile(self.gains.sigmas[lag], (n, 1))
+            found = np.asfortranarray(np.tile(self.gains.sigmas[lag], (n, 1)))
             found.flags.writeable = False
             if len(self._tiles) < 16:
                 self._tiles[key] = found
@@ -229,6 +326,7 @@ class LagLine:
 
     def drain(self) -> tuple[FloatArray, FloatArray]:
         """Release every held sample with the look-ahead there is (a stream's end, a gap)."""
+        self._sync()
         count = self.held
         values, sigmas = self._release(
             self._rows, self._sigmas, self._innovations, self._steady, count, full=False

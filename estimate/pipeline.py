@@ -46,6 +46,7 @@ import numpy.typing as npt
 
 from microforce.bus.errors import ConfigError
 from microforce.bus.model import Model
+from microforce.estimate import kernels
 from microforce.estimate.design import Design, ForceSpec, check_mode, design, transfer_state
 from microforce.estimate.lag import LagLine, lag_gains
 from microforce.estimate.modelcheck import ModelCheck
@@ -247,8 +248,10 @@ class Pipeline:
         return self.index - self.out_index
 
     # --- the data path -------------------------------------------------------------------
-    def push(self, u: FloatArray, z: FloatArray) -> Released:
-        """Filter the next len(u) samples; release every estimate now complete."""
+    def push(self, u: FloatArray, z: FloatArray, release_to: int | None = None) -> Released:
+        """Filter the next len(u) samples; release every estimate now complete (with one
+        filter, only those before the absolute index `release_to`, if given: the caller
+        publishes whole frames, and a release that ends on a frame's end costs it no copy)."""
         n = int(u.size)
         released = Released.empty(self.out_index, self.q)
         if n == 0:
@@ -262,6 +265,8 @@ class Pipeline:
             return released
         if self._reseed_due:
             self._reseed()
+        if len(self.members) == 1:
+            return released.extend(self._push_single(u, z, release_to))
         return released.extend(self._push_members(u, z))
 
     def _release_primary(self, out: FilterOutput, n: int) -> Released:
@@ -307,7 +312,8 @@ class Pipeline:
         if excess == 0.0 or sigmas.size == 0:
             return sigmas
         extra = excess * self.check_design.innovation_var_m2 * self._row_scale**2
-        return np.sqrt(sigmas**2 + extra[None, :])
+        inflated: FloatArray = np.sqrt(sigmas**2 + extra[None, :])
+        return inflated
 
     def _hand_over(self) -> Released:
         """The primary has converged: the members take over from its state."""
@@ -349,9 +355,69 @@ class Pipeline:
         self._last_u = float(u[-1])
         return np.asarray(ks <= until, dtype=bool)
 
-    def _push_single(self, u: FloatArray, z: FloatArray) -> Released:
+    def _push_single(self, u: FloatArray, z: FloatArray, release_to: int | None = None) -> Released:
         """One filter (random-walk, smooth, deflection): no guards, no weights, no mixture."""
-        return self.release_single(self.members[0].runner.process(u, z), u)
+        limit = None if release_to is None else release_to - self.out_index
+        return self.release_single(self.members[0].runner.process(u, z), u, limit=limit)
+
+    def steady_ready(self) -> bool:
+        """Whether `push_steady` takes the next samples: one filter, steady-state, its lag
+        line holding steady-state samples only."""
+        if not self.started or len(self.members) != 1:
+            return False
+        m = self.members[0]
+        return m.runner.x_prior is not None and m.runner.converged and m.line.steady()
+
+    def push_steady(
+        self, v_out_v: FloatArray, u: FloatArray, release: int
+    ) -> tuple[FloatArray, FloatArray]:
+        """`push` when `steady_ready`, from the raw output voltage, releasing the next
+        `release` samples (at most the held and new ones but the lag): the measurement, the
+        filter and the lag in one compiled call (`kernels.steady_frame`), the model check.
+        Returns the values (q, release), each output's row contiguous, and each output's σ
+        (q,), the same for every sample released."""
+        m = self.members[0]
+        runner, line = m.runner, m.line
+        n = int(u.size)
+        buffers = line.steady_buffers(n)
+        assert buffers is not None and runner.x_prior is not None
+        rows, nu, held = buffers
+        x = runner.x_prior
+        if not (x.flags.c_contiguous and x.flags.writeable):
+            x = runner.x_prior = np.array(x)
+        values = np.empty((self.q, release))
+        innovations = np.empty(n)
+        model = self.model
+        line.kept(
+            kernels.steady_frame(
+                runner.engine.packed,
+                line.gains.taps_t,
+                x,
+                rows,
+                nu,
+                held,
+                v_out_v,
+                u,
+                model.offset_v,
+                1.0 / model.volts_per_m,
+                release,
+                values,
+                innovations,
+            )
+        )
+        runner.k += n
+        self.last_check_innovations = self.last_innovations = innovations
+        self.check_design = m.design
+        self._check_changed(self.check.update(innovations, 1.0 / math.sqrt(m.S)))
+        self._last_u = float(u[-1])
+        self.index += n
+        self.out_index += release
+        sigmas = line.gains.sigmas[line.gains.lag]
+        excess = self.check.excess()
+        if excess:
+            extra = excess * self.check_design.innovation_var_m2 * self._row_scale**2
+            sigmas = np.sqrt(sigmas**2 + extra)
+        return values, sigmas
 
     def stack_key(self, n: int) -> object | None:
         """What pipelines must share to filter their next `n` samples in one stacked pass
@@ -370,6 +436,8 @@ class Pipeline:
         out: FilterOutput,
         u: FloatArray,
         lagged: tuple[FloatArray, FloatArray] | None = None,
+        *,
+        limit: int | None = None,
     ) -> Released:
         """The rest of `_push_single` once its one filter has run over the samples (here or
         in a stacked pass): the model check, the lag (`lagged`: done in a stacked pass too),
@@ -380,7 +448,7 @@ class Pipeline:
         self.check_design = m.design
         self._check_changed(self.check.update(out.innovation_m, 1.0 / math.sqrt(m.S)))
         if lagged is None:
-            lagged = m.line.push_steady(out.values, out.innovation_m)
+            lagged = m.line.push_steady(out.values, out.innovation_m, limit)
         values, sigmas = lagged
         self._last_u = float(u[-1])
         self.index += n

@@ -5,9 +5,11 @@ given prior it is computed once (`Schedule`: the design's start-up one from P0, 
 the covariance a bridged gap left) and applied a block at a time (a prefix scan of the
 per-sample affine maps, `KalmanRunner._time_varying`); once it has converged
 (`Design.switch_tol`) the filter is the steady-state one, a fixed linear recursion run a
-whole frame at a time (`BlockLti`). The tables both phases use depend only on the design (or
-the schedule) and the output rows: they are built once and kept in weak caches keyed by the
-design, shared by every sensor (frozen designs hold no mutable state).
+whole frame at a time in one compiled call (`Engine.run`, estimate/kernels.py; many
+sensors' blocks at once as stacked products, `BlockLti.run_stacked`). The tables both
+phases use depend only on the design (or the schedule) and the output rows: they are built
+once and kept in weak caches keyed by the design, shared by every sensor (frozen designs
+hold no mutable state).
 
 A gap of G missing samples is bridged by `KalmanRunner.bridge`: the state and covariance are
 predicted through it in closed form (the input held at its last value, its recent variance
@@ -23,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from microforce.estimate import kernels
 from microforce.estimate.blocklti import BlockLti
 from microforce.estimate.design import Design, Schedule, gain_schedule, row_sigmas
 
@@ -49,6 +52,13 @@ class Engine:
 
     lti: BlockLti
     steady_sigmas: FloatArray
+    packed: FloatArray  # [[Ā, Ḡ], [C̄, D̄]]: the recursion in one array (kernels.steady_frame)
+
+    def run(self, x: FloatArray, z: FloatArray, u: FloatArray) -> tuple[FloatArray, ...]:
+        """(posterior rows (N, q), innovations (N,), the prior after) from the prior x: one
+        compiled call (estimate/kernels.py)."""
+        c = np.ascontiguousarray  # the kernel is compiled for contiguous arrays only
+        return kernels.steady_run(self.packed, c(x), c(z), c(u))
 
 
 _ENGINES: weakref.WeakKeyDictionary[Design, dict[tuple[bytes, int], Engine]] = (
@@ -73,7 +83,11 @@ def engine_for(d: Design, rows: FloatArray, block: int) -> Engine:
         Dbar[-1, 0] = 1.0
         Abar = d.A @ I_KH
         Gbar = np.column_stack([d.A @ d.K, d.B[:, 0]])
-        found = Engine(BlockLti(Abar, Gbar, Cbar, Dbar, block=block), row_sigmas(rows, d.P_post))
+        found = Engine(
+            BlockLti(Abar, Gbar, Cbar, Dbar, block=block),
+            row_sigmas(rows, d.P_post),
+            np.ascontiguousarray(np.block([[Abar, Gbar], [Cbar, Dbar]])),
+        )
         per_design[key] = found
     return found
 
@@ -219,10 +233,10 @@ class KalmanRunner:
         N = u.shape[0]
         q = self._q
         if self.x_prior is not None and self.converged:
-            # Converged: the whole block in one go, no copies.
-            Y, self.x_prior = self._engine.lti.run(self.x_prior, (z, u))
+            # Converged: the whole block in one compiled call.
+            rows, nu, self.x_prior = self._engine.run(self.x_prior, z, u)
             self.k += N
-            return FilterOutput(Y[:, :q], self._steady_block(N), Y[:, q], 0)
+            return FilterOutput(rows, self._steady_block(N), nu, 0)
         d = self.design
         if self.x_prior is None:
             self.x_prior = d.initial_state(float(u[0]))
@@ -236,9 +250,9 @@ class KalmanRunner:
         i = min(N, M - self.k)
         self.x_prior = self._time_varying(u[:i], z[:i], values, sigmas, innovation)
         if i < N:
-            Y, self.x_prior = self._engine.lti.run(self.x_prior, (z[i:], u[i:]))
-            values[i:] = Y[:, :q]
-            innovation[i:] = Y[:, q]
+            rows, nu, self.x_prior = self._engine.run(self.x_prior, z[i:], u[i:])
+            values[i:] = rows
+            innovation[i:] = nu
             sigmas[i:] = self._engine.steady_sigmas
             self.k += N - i
         return FilterOutput(values, sigmas, innovation, i)

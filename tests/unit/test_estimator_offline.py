@@ -61,7 +61,10 @@ def test_runs_are_cut_at_gaps_and_rejections_and_estimated_from_a_reset(tmp_path
         got = np.concatenate(
             [f.channels["deflection_m"] for f in out if f.seq in {r.seq for r in run}]
         )
-        assert_allclose(got, expected["deflection_m"], rtol=1e-12, atol=1e-22)
+        # To rounding of the signal's scale: matrix products sum in another order with
+        # another BLAS thread count (the recording path uses one), near-zero samples differ.
+        scale = float(np.max(np.abs(expected["deflection_m"])))
+        assert_allclose(got, expected["deflection_m"], rtol=1e-12, atol=1e-12 * scale)
     assert "microforce.estimate" in read_metadata(target)
 
 

@@ -1,0 +1,202 @@
+"""Compiled per-sample recursions: the steady-state filter and its fixed lag, one call a frame.
+
+The steady-state Kalman filter is a fixed linear recursion (estimate/runner.py), its fixed-lag
+smoother an FIR on the innovations (estimate/lag.py). As numpy over whole blocks each takes a
+dozen calls per frame, and at 250 samples a frame those calls, not the arithmetic, are the
+cost; here each is one compiled call (numba). The recursion is packed in one array,
+M = [[Ā, Ḡ], [C̄, D̄]] ((n + q + 1, n + 2)): per sample, with w = [z, u],
+
+    y = C̄ x + D̄ w   (the q posterior rows, then the innovation z - H x)
+    x ← Ā x + Ḡ w   (x the prior)
+
+- `steady_run`: the recursion over a block (any caller of `KalmanRunner.process`);
+- `lag_release`: the fixed lag over held and new samples (`LagLine.push_steady`);
+- `steady_frame`: the measurement, the recursion and the lag over one frame, in place in
+  buffers the caller keeps (the estimator's steady path, `Pipeline.push_steady`).
+
+The FIR's sums may be reordered (vectorised); results equal the numpy formulation to
+rounding (tests/unit/test_kernels.py). Kernels take positional arguments only (numba's
+dispatch) and contiguous float64 arrays: the callers make sure of it, since another layout
+would compile another specialisation on the spot. They are compiled once per machine and
+cached beside this file; `make setup` compiles them ahead (`warm_up`), so that no process
+stalls on its first steady frame.
+"""
+# ruff: noqa: PLR0917
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+from numba import njit
+
+FloatArray = npt.NDArray[np.float64]
+
+_FAST = {"reassoc", "contract"}
+"""Sums may be reordered and fused (vectorised): rounding differs; no finite-math assumption."""
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST)
+def _fir(
+    taps_t: FloatArray, rows: FloatArray, nu: FloatArray, release: int, values: FloatArray
+) -> None:  # pragma: no cover - compiled
+    """values[r, m] = rows[m, r] + Σ_{i=1..L} taps_t[r, i-1] ν(m + i), m < release."""
+    q, lag = taps_t.shape
+    if q == 2:  # force mode: both rows in one pass over the innovations
+        t0 = taps_t[0]
+        t1 = taps_t[1]
+        for m in range(release):
+            s0 = rows[m, 0]
+            s1 = rows[m, 1]
+            for i in range(lag):
+                v = nu[m + 1 + i]
+                s0 += t0[i] * v
+                s1 += t1[i] * v
+            values[0, m] = s0
+            values[1, m] = s1
+        return
+    for r in range(q):
+        t = taps_t[r]
+        for m in range(release):
+            s = rows[m, r]
+            for i in range(lag):
+                s += t[i] * nu[m + 1 + i]
+            values[r, m] = s
+
+
+@njit(cache=True, nogil=True)
+def _recursion(
+    M: FloatArray,
+    x: FloatArray,
+    z: FloatArray,
+    u: FloatArray,
+    rows: FloatArray,
+    nu: FloatArray,
+    at: int,
+) -> None:  # pragma: no cover - compiled
+    """The recursion over z, u from the prior x (updated in place): sample k's posterior
+    rows into rows[at + k], its innovation into nu[at + k]."""
+    n = M.shape[1] - 2
+    q = M.shape[0] - n - 1
+    nxt = np.empty(n)
+    for k in range(z.shape[0]):
+        zk = z[k]
+        uk = u[k]
+        for r in range(q + 1):
+            row = n + r
+            s = M[row, n] * zk + M[row, n + 1] * uk
+            for j in range(n):
+                s += M[row, j] * x[j]
+            if r < q:
+                rows[at + k, r] = s
+            else:
+                nu[at + k] = s
+        for i in range(n):
+            s = M[i, n] * zk + M[i, n + 1] * uk
+            for j in range(n):
+                s += M[i, j] * x[j]
+            nxt[i] = s
+        for i in range(n):
+            x[i] = nxt[i]
+
+
+@njit(cache=True, nogil=True)
+def steady_run(
+    M: FloatArray, x0: FloatArray, z: FloatArray, u: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:  # pragma: no cover - compiled
+    """(posterior rows (N, q), innovations (N,), the prior after) from the prior x0."""
+    n = M.shape[1] - 2
+    q = M.shape[0] - n - 1
+    rows = np.empty((z.shape[0], q))
+    nu = np.empty(z.shape[0])
+    x = x0.copy()
+    _recursion(M, x, z, u, rows, nu, 0)
+    return rows, nu, x
+
+
+@njit(cache=True, nogil=True)
+def lag_release(
+    taps_t: FloatArray,
+    held_rows: FloatArray,
+    held_nu: FloatArray,
+    rows: FloatArray,
+    nu: FloatArray,
+    release: int,
+) -> tuple[FloatArray, FloatArray, FloatArray]:  # pragma: no cover - compiled
+    """The held samples then the new ones (posterior rows, innovations) as one sequence:
+    (its first `release` samples smoothed, (q, release); the sequence's rows; innovations)."""
+    h = held_nu.shape[0]
+    total = h + nu.shape[0]
+    all_rows = np.empty((total, rows.shape[1]))
+    all_nu = np.empty(total)
+    all_rows[:h] = held_rows
+    all_rows[h:] = rows
+    all_nu[:h] = held_nu
+    all_nu[h:] = nu
+    values = np.empty((rows.shape[1], release))
+    _fir(taps_t, all_rows, all_nu, release, values)
+    return values, all_rows, all_nu
+
+
+@njit(cache=True, nogil=True)
+def steady_frame(
+    M: FloatArray,
+    taps_t: FloatArray,
+    x: FloatArray,
+    rows: FloatArray,
+    nu: FloatArray,
+    held: int,
+    v_out: FloatArray,
+    v_in: FloatArray,
+    offset_v: float,
+    m_per_v: float,
+    release: int,
+    values: FloatArray,
+    innovations: FloatArray,
+) -> int:  # pragma: no cover - compiled
+    """One frame of the steady path, in place: x the prior (updated); rows (cap, q) and nu
+    (cap,) hold the `held` samples not yet released at their start, and the new ones are
+    written after them (cap >= held + len(v_in)); z = (v_out - offset_v) m_per_v, u = v_in.
+    The first `release` samples are smoothed into values (q, release), the new samples'
+    innovations copied to `innovations`; the samples not released are moved to the
+    buffers' start and their count returned."""
+    count = v_in.shape[0]
+    z = np.empty(count)
+    for k in range(count):
+        z[k] = (v_out[k] - offset_v) * m_per_v
+    _recursion(M, x, z, v_in, rows, nu, held)
+    innovations[:] = nu[held : held + count]
+    _fir(taps_t, rows, nu, release, values)
+    total = held + count
+    rest: int = total - release
+    rows[:rest] = rows[release:total].copy()
+    nu[:rest] = nu[release:total].copy()
+    return rest
+
+
+def warm_up() -> None:
+    """Compile every kernel (or load it from the cache) for the types the estimator uses."""
+    M = np.zeros((5, 4))
+    M[:2, :2] = 0.5 * np.eye(2)
+    taps_t = np.zeros((2, 3))
+    x, z, u = np.zeros(2), np.ones(4), np.ones(4)
+    steady_run(M, x, z, u)
+    lag_release(taps_t, np.zeros((3, 2)), np.zeros(3), np.zeros((4, 2)), z, 4)
+    steady_frame(
+        M,
+        taps_t,
+        x,
+        np.zeros((8, 2)),
+        np.zeros(8),
+        3,
+        z,
+        u,
+        0.0,
+        1.0,
+        4,
+        np.zeros((2, 4)),
+        np.zeros(4),
+    )
+
+
+if __name__ == "__main__":
+    warm_up()

@@ -1,0 +1,120 @@
+"""The compiled kernels (estimate/kernels.py) compute what the numpy formulation computes, to
+rounding, and the estimator's steady path gives the frames its general path gives."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from microforce.acquire.frontend import FrontEnd, FrontEndConfig
+from microforce.acquire.profiles import parse_profile
+from microforce.bus.model import paper_model
+from microforce.estimate import kernels
+from microforce.estimate.core import Estimates, new_estimator
+from microforce.estimate.design import design
+from microforce.estimate.lag import fir, lag_gains
+from microforce.estimate.runner import engine_for
+
+pytestmark = pytest.mark.unit
+
+
+def close(actual: np.ndarray, expected: np.ndarray) -> None:
+    """Equal to rounding at the signal's scale."""
+    scale = float(np.max(np.abs(expected), initial=0.0))
+    assert_allclose(actual, expected, rtol=1e-12, atol=1e-12 * scale)
+
+
+@pytest.mark.parametrize("mode", ["force", "deflection"])
+@pytest.mark.parametrize("lag", [0, 1, 50, 700])
+def test_steady_frame_is_the_block_recursion_then_the_fir(mode: str, lag: int) -> None:
+    d = design(paper_model(), mode)
+    engine = engine_for(d, d.rows, 50)
+    g = lag_gains(d, d.rows, lag)
+    rng = np.random.default_rng(lag)
+    q = d.rows.shape[0]
+    held, count = lag + 30, 250
+    held_rows, held_nu = rng.normal(size=(held, q)), rng.normal(size=held) * 1e-7
+    v_out, u = rng.normal(size=count), rng.normal(size=count)
+    x0 = rng.normal(size=d.n) * 1e-7
+    m = d.model
+    z = d.measurement_m(v_out)
+    # The numpy formulation: the block recursion, then the FIR over held + new.
+    Y, x_end = engine.lti.run(x0, (z, u))
+    all_rows = np.concatenate([held_rows, Y[:, :q]])
+    all_nu = np.concatenate([held_nu, Y[:, q]])
+    release = held + count - lag
+    expected = all_rows[:release] + fir(all_nu, g.taps, release)
+
+    rows_buf, nu_buf = np.empty((held + count + 5, q)), np.empty(held + count + 5)
+    rows_buf[:held], nu_buf[:held] = held_rows, held_nu
+    x = x0.copy()
+    values, innovations = np.empty((q, release)), np.empty(count)
+    rest = kernels.steady_frame(engine.packed, g.taps_t, x, rows_buf, nu_buf, held, v_out, u,
+                                m.offset_v, 1.0 / m.volts_per_m, release, values,
+                                innovations)  # fmt: skip
+    close(values.T, expected)
+    close(x, x_end)
+    close(innovations, Y[:, q])
+    assert rest == lag
+    close(rows_buf[:rest], all_rows[release:])
+    close(nu_buf[:rest], all_nu[release:])
+
+    rows, nu, x_run = kernels.steady_run(engine.packed, x0, z, u)
+    close(rows, Y[:, :q])
+    close(nu, Y[:, q])
+    close(x_run, x_end)
+    smoothed, _rows, seq_nu = kernels.lag_release(g.taps_t, held_rows, held_nu, rows, nu,
+                                                     release)  # fmt: skip
+    close(smoothed.T, expected)
+    close(seq_nu, all_nu)
+
+
+def frames_of(seed: int, n: int) -> list:  # type: ignore[type-arg]
+    config = FrontEndConfig(voltage=parse_profile("step:15@0.05"),
+                            force=parse_profile("step:1e-3@0.2"), seed=seed,
+                            frame_samples=250)  # fmt: skip
+    return [adc for adc, _ in FrontEnd(config, start_ns=10**18).next_block(n)]
+
+
+def channels(estimates: list[Estimates]) -> dict[str, np.ndarray]:
+    out: dict[str, list[np.ndarray]] = {}
+    for e in estimates:
+        for frame in (e.deflection, e.force):
+            if frame is not None:
+                for name, values in frame.channels.items():
+                    out.setdefault(name, []).append(values)
+    return {name: np.concatenate(parts) for name, parts in out.items()}
+
+
+@pytest.mark.parametrize(
+    ("mode", "force_model", "lag"),
+    [("force", "random-walk", 50), ("force", "random-walk", 0), ("force", "smooth", 300),
+     ("deflection", None, 50)],
+)  # fmt: skip
+def test_the_steady_path_gives_the_general_paths_frames(
+    mode: str, force_model: str | None, lag: int
+) -> None:
+    """Frame by frame (the steady path once converged) against runs of one frame (always the
+    general path), across a start-up, a bridged gap and the end of the stream."""
+    frames = [f for f in frames_of(3, 120) if f.seq not in (60, 61)]
+    fast = new_estimator("s1", paper_model(), mode, force_model=force_model, lag_samples=lag)
+    general = new_estimator("s1", paper_model(), mode, force_model=force_model, lag_samples=lag)
+    got: list[Estimates] = []
+    want: list[Estimates] = []
+    steady_frames = 0
+    for frame in frames:
+        steady_frames += fast.steady_path()
+        got += fast.process_frame(frame).estimates  # type: ignore[union-attr]
+        accepted = general.own_intake.accept_frame(frame)
+        assert accepted is not None
+        want += general.process_run([accepted]).estimates
+    got += fast.flush().estimates
+    want += general.flush().estimates
+    assert steady_frames >= 30  # the steady path did run (after the start-up and the gap)
+    assert [e.deflection.seq for e in got] == [e.deflection.seq for e in want]
+    assert [e.deflection.seq for e in got] == [f.seq for f in frames]
+    a, b = channels(got), channels(want)
+    assert a.keys() == b.keys()
+    for name in a:
+        close(a[name], b[name])
