@@ -162,8 +162,8 @@ _SCHED_ATTR = struct.Struct("<IIQiIQQQII")  # struct sched_attr (VER1), linux/sc
 
 def one_blas_thread() -> threadpool_limits:
     """Limit the BLAS to one thread: called, for the rest of the process; in a `with`, for
-    its block. Our products are small or stacked block passes, and on a busy 2-core machine
-    OpenBLAS's threads made them 2-50× slower than one thread (estimate/batch.py, offline
+    its block. Our products are small or block passes, and on a busy 2-core machine
+    OpenBLAS's threads made them 2-50× slower than one thread (the live estimator, offline
     estimate, report)."""
     return threadpool_limits(limits=1, user_api="blas")
 

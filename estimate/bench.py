@@ -8,8 +8,8 @@ Figures (units in the names; baselines measured in the same run, these machines 
   predict/update loop on the same data; ``ratio`` (goal >= 200). ``by_model``: the same for
   each force model and lag (`CONFIGS`); ``piecewise_samples_per_s`` and
   ``switch_samples_per_s`` (the default) with the 2 ms lag.
-- ``stacked``: `STACKED_SENSORS` random-walk sensors (2 ms lag) whose frames arrive together,
-  filtered in stacked passes (estimate/batch.py) through their intakes: samples/s of all of
+- ``many_sensors``: `MANY_SENSORS` random-walk sensors (2 ms lag) whose frames arrive
+  together, each through its intake and its steady path: samples/s of all of
   them per process, against the same filterpy baseline (``ratio``).
 - ``startup_samples_per_s``: the time-varying start-up phase (a prefix scan, precomputed gains).
 - ``sensors_sustained`` (with `TRIAL_FORCE_MODEL` and a 2 ms lag): the largest N of 25 kHz
@@ -132,7 +132,7 @@ def frame_path(seconds: float, baseline_samples: int, rounds: int = 5) -> dict[s
         estimators[name] = e
     steady = frames[warm + 20 :]
 
-    stack = _stacked_sensors(frames[: warm + 20], steady)
+    many = _many_sensors(frames[: warm + 20], steady)
 
     d = est.design
     u = np.concatenate([f.channels["v_in_v"] for f in frames])[:baseline_samples]
@@ -146,9 +146,9 @@ def frame_path(seconds: float, baseline_samples: int, rounds: int = 5) -> dict[s
     per_loop = max(1, u.size // rounds)
     ours_s: dict[str, list[float]] = {name: [] for name in CONFIGS}
     theirs_s = []
-    stacked_s: list[float] = []
+    many_s: list[float] = []
     for r in range(rounds):
-        stacked_s.append(stack.time_round(r, rounds))
+        many_s.append(many.time_round(r, rounds))
         for name, e in estimators.items():
             t = time.perf_counter()
             for frame in steady[r * per_frame : (r + 1) * per_frame]:
@@ -172,12 +172,12 @@ def frame_path(seconds: float, baseline_samples: int, rounds: int = 5) -> dict[s
     }
     for figures in by_model.values():
         figures["ratio"] = round(figures["samples_per_s"] / baseline, 1)
-    stacked = {
-        "sensors": STACKED_SENSORS,
-        "samples_per_s": round(1.0 / min(stacked_s)),
-        "ratio": round(1.0 / min(stacked_s) / baseline, 1),
-        "us_per_sample": round(1e6 * min(stacked_s), 4),
-        "median_ratio": round(float(np.median(theirs_s) / np.median(stacked_s)), 1),
+    many_sensors = {
+        "sensors": MANY_SENSORS,
+        "samples_per_s": round(1.0 / min(many_s)),
+        "ratio": round(1.0 / min(many_s) / baseline, 1),
+        "us_per_sample": round(1e6 * min(many_s), 4),
+        "median_ratio": round(float(np.median(theirs_s) / np.median(many_s)), 1),
         "with": "--force-model random-walk --lag-ms 2",
     }
     head = by_model[next(iter(CONFIGS))]
@@ -193,19 +193,19 @@ def frame_path(seconds: float, baseline_samples: int, rounds: int = 5) -> dict[s
         "by_model": by_model,
         "piecewise_samples_per_s": by_model["piecewise_lag2ms"]["samples_per_s"],
         "switch_samples_per_s": by_model["switch_lag2ms"]["samples_per_s"],
-        "stacked": stacked,
+        "many_sensors": many_sensors,
         "startup_samples_per_s": round(warm * FRAME / startup_s),
         "startup_samples": startup,
     }
 
 
-STACKED_SENSORS = 100
+MANY_SENSORS = 100
 
 
-class _Stacked:
-    """STACKED_SENSORS random-walk sensors (2 ms lag), one frame each per step, filtered
-    together as the live shell does when their frames arrive together
-    (`batch.filter_together`, through each sensor's intake)."""
+class _ManySensors:
+    """MANY_SENSORS random-walk sensors (2 ms lag), one frame each per step, filtered as the
+    live shell does when their frames arrive together (each through its intake, then
+    `SensorEstimator.process_frames`)."""
 
     def __init__(self, warmup: list[Any], steady: list[Any]) -> None:
         from microforce.bus.model import paper_model
@@ -214,7 +214,7 @@ class _Stacked:
         self.estimators = [
             new_estimator(f"b{i:03d}", paper_model(), "force", force_model="random-walk",
                           lag_samples=50)
-            for i in range(STACKED_SENSORS)
+            for i in range(MANY_SENSORS)
         ]  # fmt: skip
         self.steady = steady
         for frame in warmup:
@@ -222,9 +222,7 @@ class _Stacked:
 
     def _step(self, frame: Any) -> None:
         from microforce.bus.frame import trusted_frame
-        from microforce.estimate.batch import filter_together
 
-        work = []
         for est in self.estimators:
             relabelled = trusted_frame(
                 sensor=est.sensor,
@@ -236,25 +234,24 @@ class _Stacked:
             )
             accepted = est.own_intake.accept_frame(relabelled)
             assert accepted is not None
-            work.append((est, [accepted]))
-        filter_together(work)
+            est.process_frames([accepted])
 
     def time_round(self, r: int, rounds: int) -> float:
         """Seconds per sample (per sensor) over round r's frames (a tenth of the frame
-        path's: each is STACKED_SENSORS frames)."""
+        path's: each is MANY_SENSORS frames)."""
         per = max(1, len(self.steady) // rounds // 10)
         frames = self.steady[r * per : (r + 1) * per]
         t = time.perf_counter()
         for frame in frames:
             self._step(frame)
-        return (time.perf_counter() - t) / (len(frames) * FRAME * STACKED_SENSORS)
+        return (time.perf_counter() - t) / (len(frames) * FRAME * MANY_SENSORS)
 
 
-def _stacked_sensors(warmup: list[Any], steady: list[Any]) -> _Stacked:
+def _many_sensors(warmup: list[Any], steady: list[Any]) -> _ManySensors:
     from microforce.bus.process import one_blas_thread
 
-    one_blas_thread()  # as the live estimator runs (estimate/batch.py)
-    return _Stacked(warmup, steady)
+    one_blas_thread()  # as the live estimator runs
+    return _ManySensors(warmup, steady)
 
 
 # --- through Zenoh ---------------------------------------------------------------------------

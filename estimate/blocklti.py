@@ -101,29 +101,6 @@ class BlockLti:
             parts.append(Y)
         return np.concatenate(parts), p
 
-    def stackable(self, count: int) -> bool:
-        """Whether `run_stacked` takes blocks of `count` samples (whole sub-blocks, one
-        chunk)."""
-        return 0 < count <= MAX_SUB_BLOCKS * self.L and count % self.L == 0
-
-    def run_stacked(
-        self, P0: FloatArray, inputs: tuple[FloatArray, ...]
-    ) -> tuple[FloatArray, FloatArray]:
-        """`run` for S streams at once: P0 (S, n) their states, each input channel (S, N)
-        (N `stackable`); returns the outputs (S, N, q) and the end states (S, n). The same
-        products as `run`, each over the S streams' sub-blocks stacked as rows, so S streams
-        cost a dozen numpy calls, not a dozen each."""
-        L, q, n = self.L, self.q, self.n
-        S, N = inputs[0].shape
-        nb = N // L
-        # (S, nb, m L): each stream's sub-blocks, channel-major within each (as in `_run`).
-        Wb = np.concatenate([x.reshape(S, nb, L) for x in inputs], axis=2)
-        Phi, PsiS = self._between_blocks(nb)
-        starts = P0 @ Phi.T + Wb.reshape(S, -1) @ PsiS.T  # (S, (nb + 1) n)
-        Y = Wb.reshape(S * nb, -1) @ self._Tt  # zero-state responses, (S nb, L q)
-        Y += starts[:, : nb * n].reshape(S * nb, n) @ self._Ot
-        return Y.reshape(S, N, q), starts[:, nb * n :]
-
     def _run(
         self, p0: FloatArray, inputs: tuple[FloatArray, ...], N: int
     ) -> tuple[FloatArray, FloatArray]:

@@ -412,8 +412,7 @@ class LiveEstimator:
                 source_ns = source_put_ns(None if attachment is None else attachment.to_bytes())
                 one.times.append((accepted.frame.seq, source_ns, received_wall_ns))
                 taken.setdefault(sensor, []).append(accepted)
-        # Latency figures leave out the start-up phase; sensors that can share a pass are
-        # filtered in one (estimate/batch.py).
+        # Latency figures leave out the start-up phase.
         steady_before = {sensor: self.sensors[sensor].estimator.converged for sensor in taken}
         for sensor, released in self.estimator.filter_many(taken).items():
             one = self.sensors[sensor]
@@ -588,7 +587,7 @@ def _pending(acc: Accumulator) -> ControlCall:
 
 def run_live(config: EstimateConfig) -> int:
     sensors = [] if config.sensor == "*" else [config.sensor]
-    one_blas_thread()  # stacked passes of many sensors (estimate/batch.py)
+    one_blas_thread()  # small products (start-up, gaps, swaps): threads would only cost
     # One sensor: a control loop's live path (a short slice, like its express force).
     with Node(PROCESS, config.zenoh, sensors=sensors, live_path=bool(sensors)) as node:
         live = LiveEstimator(config, node)

@@ -188,6 +188,18 @@ class SensorEstimator:
             return self._process_steady(accepted.frame)
         return self.process_run([accepted])
 
+    def process_frames(self, run: list[Accepted]) -> Batch:
+        """`process_run`, on the steady path frame by frame where it applies (the live
+        shell's entry: a sensor's frames that arrived together)."""
+        if run and run[0].continuity.link is Link.NEXT and self.steady_path():
+            if len(run) == 1:
+                return self._process_steady(run[0].frame)
+            estimates: list[Estimates] = []
+            for one in run:
+                estimates += self._process_steady(one.frame).estimates
+            return Batch(tuple(estimates), False)
+        return self.process_run(run)
+
     def steady_path(self) -> bool:
         """Whether the next frame that follows takes the steady path (`_process_steady`): one
         steady-state filter, every estimate released so far in whole frames, no command,
@@ -275,8 +287,7 @@ class SensorEstimator:
         )
 
     def prepare_run(self, run: list[Accepted]) -> Prepared:
-        """`process_run` up to the pipeline's push (which estimate/batch.py may do for
-        several sensors in one pass), then `finish`."""
+        """`process_run` up to the pipeline's push, then `finish`."""
         assert all(one.continuity.follows for one in run[1:]), "a run of frames that follow"
         continuity = run[0].continuity
         if self._restart:

@@ -15,11 +15,12 @@ It is the live `microforce estimate` without Zenoh: that process is this class i
 own intake (the checks and the continuity rule of `bus.intake`; a rejected frame is counted
 in that sensor's `stats` and yields nothing) and its own `SensorEstimator`. `feed_many` takes
 frames that arrived together: with the random-walk force model (or in deflection mode) each
-sensor's consecutive frames are filtered in one pass of its pipeline (`runs`), the same
-estimates at one call's overhead, which is how an estimator that fell behind catches up. The
-step-detecting models (`switch`, `piecewise`) and `adapt` filter them one by one: their
-estimates depend on how the samples are cut (weights and hand-overs at the pushes' bounds),
-and the same adc frames must give the same force frames however they arrived.
+sensor's consecutive frames are filtered on its steady path, one compiled call a frame (or,
+before the filter has converged, in one pass of its pipeline, `runs`), which is how an
+estimator that fell behind catches up. The step-detecting models (`switch`, `piecewise`)
+and `adapt` filter them one by one: their estimates depend on how the samples are cut
+(weights and hand-overs at the pushes' bounds), and the same adc frames must give the same
+force frames however they arrived.
 """
 
 from __future__ import annotations
@@ -35,7 +36,6 @@ from microforce.bus.keys import check_sensor
 from microforce.bus.model import Model, load_model
 from microforce.bus.status import StreamStats
 from microforce.estimate.adapt import AdaptSettings
-from microforce.estimate.batch import filter_together
 from microforce.estimate.core import Batch, Estimates, SensorEstimator, new_estimator
 from microforce.estimate.design import MODES
 from microforce.estimate.pipeline import FORCE_MODELS
@@ -182,31 +182,15 @@ class Estimator:
         return out
 
     def filter_many(self, taken: dict[str, list[Accepted]]) -> dict[str, list[Estimates]]:
-        """`filter` for several sensors' accepted frames: the sensors whose frames form one
-        run and whose filters can share a pass go through one stacked pass
-        (estimate/batch.py: many sensors' frames that arrived together, the same estimates);
-        the others one by one."""
-        out: dict[str, list[Estimates]] = {}
-        work: list[tuple[str, list[Accepted]]] = []
-        for name, frames in taken.items():
-            cut = runs(frames, max_samples=self.max_run_samples)
-            if len(cut) == 1:
-                work.append((name, cut[0]))
-            else:
-                out[name] = self.filter(name, frames)
-        sensors = [self._sensors[name].estimator for name, _run in work]
-        results = filter_together(list(zip(sensors, [run for _n, run in work], strict=True)))
-        for (name, run), est, result in zip(work, sensors, results, strict=True):
-            self._warn_restart(name, est, run, result)
-            out[name] = list(result.estimates)
-        return out
+        """`filter` for several sensors' accepted frames (those that arrived together)."""
+        return {name: self.filter(name, frames) for name, frames in taken.items()}
 
     def filter(self, name: str, frames: list[Accepted]) -> list[Estimates]:
         """Frames of sensor `name` its intake accepted, in order, filtered a run at a time."""
         est = self._sensors[name].estimator
         out: list[Estimates] = []
         for run in runs(frames, max_samples=self.max_run_samples):
-            result = est.process_run(run)
+            result = est.process_frames(run)
             self._warn_restart(name, est, run, result)
             out += result.estimates
         return out

@@ -72,28 +72,6 @@ def lag_gains(d: Design, rows: FloatArray, lag: int) -> LagGains:
     return found
 
 
-FIR_BLOCK = 50
-"""The block FIR's output sub-block (samples): each is one row of one matrix product."""
-MAX_BLOCK_LAG = 1000
-"""Longer lags use np.correlate per row (the block FIR's table grows with the lag)."""
-_FIR_TABLES: weakref.WeakKeyDictionary[LagGains, FloatArray] = weakref.WeakKeyDictionary()
-
-
-def _fir_table(g: LagGains) -> FloatArray:
-    """(FIR_BLOCK + L - 1, q FIR_BLOCK): row j, column r FIR_BLOCK + m holds taps[j - m, r]
-    for 0 <= j - m < L: a sub-block's outputs from the FIR_BLOCK + L - 1 innovations after
-    its first sample."""
-    found = _FIR_TABLES.get(g)
-    if found is None:
-        L, q = g.taps.shape
-        B = FIR_BLOCK
-        table = np.zeros((B + L - 1, q, B))
-        for m in range(B):
-            table[m : m + L, :, m] = g.taps
-        found = _FIR_TABLES[g] = np.ascontiguousarray(table.reshape(B + L - 1, q * B))
-    return found
-
-
 def fir(innovations: FloatArray, taps: FloatArray, count: int) -> FloatArray:
     """Σ_{i=1..L} taps[i-1] ν(m+i) for m = 0..count-1, every row: (count, q).
 
@@ -110,30 +88,6 @@ def fir(innovations: FloatArray, taps: FloatArray, count: int) -> FloatArray:
     for r in range(q):
         out[:, r] = np.correlate(nu, taps[:, r], mode="valid")
     return out
-
-
-def fir_stacked(innovations: FloatArray, g: LagGains, count: int) -> FloatArray:
-    """`fir` of S streams at once, as matrix products: innovations (S, ≥ count + L) holding
-    each stream's ν(0 ..); returns (S, count, q). The outputs are cut into sub-blocks of
-    FIR_BLOCK samples, each the product of the FIR_BLOCK + L - 1 innovations after it with one
-    table (`_fir_table`): all the streams' sub-blocks in one product (the same sums as `fir`,
-    to rounding, in a third of its time per stream)."""
-    L, q = g.taps.shape
-    S = innovations.shape[0]
-    if L == 0 or L > MAX_BLOCK_LAG:
-        return np.stack([fir(nu, g.taps, count) for nu in innovations])
-    B = FIR_BLOCK
-    nb = -(-count // B)
-    width = nb * B + L - 1  # ν(1 ..) that the sub-blocks read
-    nu = innovations[:, 1 : 1 + width]
-    if nu.shape[1] < width or nu.strides[1] != 8:
-        padded = np.zeros((S, width))
-        padded[:, : nu.shape[1]] = nu
-        nu = padded
-    rows = np.lib.stride_tricks.as_strided(nu, (S, nb, B + L - 1), (nu.strides[0], 8 * B, 8))
-    y = rows.reshape(S * nb, B + L - 1) @ _fir_table(g)  # (S nb, q B)
-    out = y.reshape(S, nb, q, B).transpose(0, 1, 3, 2).reshape(S, nb * B, q)
-    return out[:, :count]
 
 
 class LagLine:
@@ -294,24 +248,6 @@ class LagLine:
             self._sigmas = np.array(self._sigma_tile(self.held, 0))
             self._steady = np.ones(self.held, dtype=bool)
 
-    def stackable(self) -> bool:
-        """Whether `push_steady_stacked` takes this line (it holds the whole lag, steady)."""
-        L = self.gains.lag
-        self._sync()
-        if not self._all_steady:
-            self._all_steady = bool(self._steady.all())
-        return L > 0 and self.held == L and self._all_steady
-
-    def _release_steady(
-        self, rows: FloatArray, all_nu: FloatArray, smoothing: FloatArray
-    ) -> tuple[FloatArray, FloatArray]:
-        L = self.gains.lag
-        count = all_nu.size - L
-        all_rows = np.concatenate([self._rows, rows])
-        values = all_rows[:count] + smoothing
-        self.keep_steady(all_rows[count:], all_nu[count:])
-        return values, self._sigma_tile(count, L)
-
     def _sigma_tile(self, n: int, lag: int) -> FloatArray:
         """The steady σ of every row for n samples with `lag` samples of look-ahead (a shared
         read-only array, column-major: each row's σ a contiguous column)."""
@@ -369,20 +305,3 @@ class LagLine:
             ahead = np.minimum(nu.size - 1 - np.arange(count), L)
             sigmas[smooth] = g.sigmas[ahead[smooth]]
         return values, sigmas
-
-
-def push_steady_stacked(
-    lines: list[LagLine], rows: list[FloatArray], innovations: list[FloatArray]
-) -> list[tuple[FloatArray, FloatArray]]:
-    """`LagLine.push_steady` of lines of one `LagGains` (each `stackable`) with as many new
-    samples each, their FIRs in one product (`fir_stacked`)."""
-    g = lines[0].gains
-    L = g.lag
-    held = np.stack([line._innovations for line in lines])  # (S, L)
-    nu = np.concatenate([held, np.stack(innovations)], axis=1)  # (S, L + N)
-    count = nu.shape[1] - L
-    smoothing = fir_stacked(nu, g, count)
-    return [
-        line._release_steady(r, nu_s, sm)
-        for line, r, nu_s, sm in zip(lines, rows, nu, smoothing, strict=True)
-    ]

@@ -419,18 +419,6 @@ class Pipeline:
             sigmas = np.sqrt(sigmas**2 + extra)
         return values, sigmas
 
-    def stack_key(self, n: int) -> object | None:
-        """What pipelines must share to filter their next `n` samples in one stacked pass
-        (estimate/batch.py): the steady-state engine, the lag and n; None if this one
-        cannot (not a single steady-state filter now)."""
-        if not self.started or len(self.members) != 1:
-            return None
-        m = self.members[0]
-        runner = m.runner
-        if runner.x_prior is None or not runner.converged or not runner.engine.lti.stackable(n):
-            return None
-        return (runner.engine, m.line.gains, n)
-
     def release_single(
         self,
         out: FilterOutput,
@@ -439,9 +427,8 @@ class Pipeline:
         *,
         limit: int | None = None,
     ) -> Released:
-        """The rest of `_push_single` once its one filter has run over the samples (here or
-        in a stacked pass): the model check, the lag (`lagged`: done in a stacked pass too),
-        the release."""
+        """The rest of `_push_single` once its one filter has run over the samples: the model
+        check, the lag (`lagged`: already applied), the release."""
         m = self.members[0]
         n = int(u.size)
         self.last_check_innovations = self.last_innovations = out.innovation_m

@@ -5,9 +5,8 @@ given prior it is computed once (`Schedule`: the design's start-up one from P0, 
 the covariance a bridged gap left) and applied a block at a time (a prefix scan of the
 per-sample affine maps, `KalmanRunner._time_varying`); once it has converged
 (`Design.switch_tol`) the filter is the steady-state one, a fixed linear recursion run a
-whole frame at a time in one compiled call (`Engine.run`, estimate/kernels.py; many
-sensors' blocks at once as stacked products, `BlockLti.run_stacked`). The tables both
-phases use depend only on the design (or the schedule) and the output rows: they are built
+whole frame at a time in one compiled call (`Engine.run`, estimate/kernels.py). The tables
+both phases use depend only on the design (or the schedule) and the output rows: they are built
 once and kept in weak caches keyed by the design, shared by every sensor (frozen designs
 hold no mutable state).
 
@@ -19,7 +18,6 @@ added to the process noise), then the filter runs time-varying from that covaria
 from __future__ import annotations
 
 import weakref
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -301,23 +299,3 @@ class KalmanRunner:
         sigmas[:count] = row_sigmas(self.rows, schedule.P_post[k0 : k0 + count])
         self.k += count
         return x[count].copy()
-
-
-def process_stacked(
-    runners: Sequence[KalmanRunner], us: Sequence[FloatArray], zs: Sequence[FloatArray]
-) -> list[FilterOutput]:
-    """`process` of converged runners sharing one engine, each over a block of the same
-    (`BlockLti.stackable`) length, in one stacked pass (`BlockLti.run_stacked`): the same
-    estimates as one by one, to rounding."""
-    first = runners[0]
-    P0 = np.stack([r.x_prior for r in runners if r.x_prior is not None])
-    assert P0.shape[0] == len(runners), "every runner has a state"
-    Y, ends = first.engine.lti.run_stacked(P0, (np.stack(zs), np.stack(us)))
-    N = Y.shape[1]
-    q = first.rows.shape[0]
-    outs = []
-    for runner, y, end in zip(runners, Y, ends, strict=True):
-        runner.x_prior = end
-        runner.k += N
-        outs.append(FilterOutput(y[:, :q], runner._steady_block(N), y[:, q], 0))
-    return outs

@@ -1,6 +1,7 @@
-"""Many sensors' frames filtered together in stacked passes (estimate/batch.py) give each
-sensor the estimates its own frame-by-frame pass gives, to rounding, whatever mix of force
-models, lags, gaps and start-ups arrives together; and stacking does happen."""
+"""Frames fed together to the in-process estimator (`Estimator.feed_many`, as the live shell
+does: several sensors', several of a sensor's) give each sensor the estimates its own
+frame-by-frame pass gives, to rounding, whatever mix of force models, lags, gaps and start-ups
+arrives together."""
 
 from __future__ import annotations
 
@@ -13,8 +14,6 @@ from microforce.acquire.profiles import parse_profile
 from microforce.bus.frame import Frame
 from microforce.bus.model import paper_model
 from microforce.estimate import Estimator
-from microforce.estimate.batch import filter_together
-from microforce.estimate.blocklti import BlockLti
 from microforce.estimate.core import Estimates, new_estimator
 
 pytestmark = pytest.mark.unit
@@ -44,9 +43,7 @@ def dropped(i: int, k: int) -> bool:
     return i == 1 and k in (25, 26)
 
 
-def test_stacked_passes_give_every_sensor_its_own_estimates(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
+def test_a_mix_of_models_lags_and_gaps_fed_together_gives_each_sensor_its_own_estimates() -> None:
     frames = [sensor_frames(i) for i in range(SENSORS)]
     reference: list[list[Estimates]] = []
     for i in range(SENSORS):
@@ -57,30 +54,18 @@ def test_stacked_passes_give_every_sensor_its_own_estimates(
                 got += est.process_frame(frame).estimates  # type: ignore[union-attr]
         reference.append(got + list(est.flush().estimates))
 
-    stacked_sizes: list[int] = []
-    original = BlockLti.run_stacked
-
-    def counting(self: BlockLti, P0: np.ndarray, inputs: tuple[np.ndarray, ...]):  # type: ignore[no-untyped-def]
-        stacked_sizes.append(int(P0.shape[0]))
-        return original(self, P0, inputs)
-
-    monkeypatch.setattr(BlockLti, "run_stacked", counting)
-    ests = [new_estimator(f"s{i}", paper_model(), "force", **settings_of(i))  # type: ignore[arg-type]
-            for i in range(SENSORS)]  # fmt: skip
+    estimators = {}
+    for i in range(SENSORS):
+        options = settings_of(i)
+        estimators[f"s{i}"] = Estimator(force_model=str(options["force_model"]),
+                                        lag_ms=int(options["lag_samples"]) * 0.04)  # type: ignore[call-overload]  # fmt: skip
     together: dict[str, list[Estimates]] = {f"s{i}": [] for i in range(SENSORS)}
-    for k in range(FRAMES):
-        work = []
-        for i, est in enumerate(ests):
-            if not dropped(i, k):
-                accepted = est.own_intake.accept_frame(frames[i][k])
-                assert accepted is not None
-                work.append((est, [accepted]))
-        for (est, _run), batch in zip(work, filter_together(work), strict=True):
-            together[est.sensor] += batch.estimates
-    for est in ests:
-        together[est.sensor] += est.flush().estimates
-
-    assert stacked_sizes and max(stacked_sizes) == 2, stacked_sizes  # the two random-walk pairs
+    for k in range(0, FRAMES, 3):  # three frames of each sensor at a time
+        for i in range(SENSORS):
+            kept = [frames[i][j] for j in range(k, min(k + 3, FRAMES)) if not dropped(i, j)]
+            together[f"s{i}"] += estimators[f"s{i}"].feed_many(kept)
+    for name, estimator in estimators.items():
+        together[name] += estimator.flush()
     for i in range(SENSORS):
         ours, ref = together[f"s{i}"], reference[i]
         assert [e.deflection.seq for e in ours] == [e.deflection.seq for e in ref]
