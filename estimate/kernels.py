@@ -12,7 +12,9 @@ M = [[Ā, Ḡ], [C̄, D̄]] ((n + q + 1, n + 2)): per sample, with w = [z, u],
 - `steady_run`: the recursion over a block (any caller of `KalmanRunner.process`);
 - `lag_release`: the fixed lag over held and new samples (`LagLine.push_steady`);
 - `steady_frame`: the measurement, the recursion and the lag over one frame, in place in
-  buffers the caller keeps (the estimator's steady path, `Pipeline.push_steady`).
+  buffers the caller keeps (the estimator's steady path, `Pipeline.push_steady`);
+- `lag_products`, `ljung_box`: the model check's sums of squares and lagged products of a
+  block, and its verdict's statistics (estimate/modelcheck.py).
 
 The FIR's sums may be reordered (vectorised); results equal the numpy formulation to
 rounding (tests/unit/test_kernels.py). Kernels take positional arguments only (numba's
@@ -171,6 +173,38 @@ def steady_frame(
     rows[:rest] = rows[release:total].copy()
     nu[:rest] = nu[release:total].copy()
     return rest
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST)
+def lag_products(tail: FloatArray, e: FloatArray, lags: int) -> FloatArray:  # pragma: no cover
+    """[Σ e², Σ e(k) e(k-1), ..., Σ e(k) e(k-lags)] over the new samples e, each paired with
+    the one `l` before it in tail + e (tail: the samples before e, at most `lags`)."""
+    t = tail.shape[0]
+    count = e.shape[0]
+    out = np.empty(lags + 1)
+    for lag in range(lags + 1):
+        s = 0.0
+        for k in range(min(lag, count)):  # paired with the tail, where it reaches
+            if t + k - lag >= 0:
+                s += e[k] * tail[t + k - lag]
+        for k in range(lag, count):
+            s += e[k] * e[k - lag]
+        out[lag] = s
+    return out
+
+
+@njit(cache=True, nogil=True)
+def ljung_box(
+    sum_sq: float, sums: FloatArray, count: int
+) -> tuple[float, float]:  # pragma: no cover - compiled
+    """(Ljung–Box's Q, the largest |ρ_l|) from Σν², Σ ν(k)ν(k-l), l = 1..len(sums)."""
+    q = 0.0
+    max_rho = 0.0
+    for i in range(sums.shape[0]):
+        rho = sums[i] / max(sum_sq, 1e-300)
+        q += rho * rho / max(count - (i + 1), 1)
+        max_rho = max(max_rho, abs(rho))
+    return count * (count + 2) * q, max_rho
 
 
 def warm_up() -> None:

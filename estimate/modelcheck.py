@@ -13,7 +13,7 @@ and says ``white`` when Q is below its 1 - `ALPHA` quantile or no |ρ_l| exceeds
 innovations on a constant force, which its model does not describe exactly, have |ρ_1| up to
 ~0.067), and ``ok`` when white and |nis_ratio - 1| ≤ `NIS_TOL`. A failing window starts an
 *episode*, which ends only after `RECOVER_S` of passing windows. The sums are kept per block
-(one dot product per lag), so the check costs a few numpy calls per frame.
+(one compiled call, `kernels.lag_products`), so the check costs a few numpy calls per frame.
 
 During an episode, the σ the estimator publishes is no longer its error bar: the excess
 innovation variance measured, (nis_ratio - 1) S, is what the model fails to predict, and a
@@ -26,7 +26,6 @@ deflection), until the episode ends (`Pipeline` applies it). A warning is logged
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -34,14 +33,16 @@ import numpy as np
 import numpy.typing as npt
 from scipy import stats
 
+from microforce.estimate import kernels
+
 FloatArray = npt.NDArray[np.float64]
 WINDOW_S = 0.2
 LAGS = 10
 ALPHA = 1e-6
 NIS_TOL = 0.15
 MATERIAL_RHO = 0.08
-JUDGE_EVERY_S = 0.04
-"""The window is judged at most every 40 ms of samples (its sums are kept every block)."""
+JUDGE_EVERY_S = 0.1
+"""The window is judged at most every 100 ms of samples (its sums are kept every block)."""
 RECOVER_S = 1.0
 """An episode ends after this long of windows that pass (a model error shows most in
 transients, while the bias it leaves lasts)."""
@@ -79,10 +80,7 @@ class CheckResult:
 def judge(sum_sq: float, sums_lag: FloatArray, count: int) -> CheckResult:
     """The verdict from Σν²/S, Σ ν(k)ν(k-l)/S (l = 1..LAGS) over `count` samples."""
     nis = sum_sq / count
-    # Ten numbers: Python floats (numpy's per-call cost would be most of the check's).
-    rho = [float(s) / max(sum_sq, 1e-300) for s in sums_lag]
-    q = count * (count + 2) * math.fsum(r * r / max(count - k, 1) for k, r in enumerate(rho, 1))
-    max_rho = max(abs(r) for r in rho)
+    q, max_rho = kernels.ljung_box(sum_sq, sums_lag, count)
     white = q <= Q_LIMIT or max_rho <= MATERIAL_RHO
     ok = white and abs(nis - 1.0) <= NIS_TOL
     return CheckResult(nis, white, ok, q, max_rho, count)
@@ -146,23 +144,12 @@ class ModelCheck:
         return self._fold(e)
 
     def _fold(self, e: FloatArray) -> str | None:
-        t = self._tail.size
-        ext = np.concatenate([self._tail, e])
-        if t == LAGS and e.size >= LAGS:
-            # corr[j] = Σ_i e(i) ext(i + j): the lag is t - j, so lags 1..LAGS are j = t-1..0.
-            sums = np.correlate(ext, e, mode="valid")[LAGS - 1 :: -1][:LAGS].copy()
+        products = kernels.lag_products(self._tail, e, LAGS)  # one compiled call
+        sq, sums = float(products[0]), products[1:]
+        if e.size >= LAGS:
+            self._tail = e[-LAGS:].copy()
         else:
-            sums = np.empty(LAGS)
-            for lag in range(1, LAGS + 1):
-                first = max(t, lag)  # new samples only, each paired with the one `lag` before
-                pairs = ext.size - first
-                sums[lag - 1] = (
-                    float(ext[first:] @ ext[first - lag : first - lag + pairs])
-                    if pairs > 0
-                    else 0.0
-                )
-        sq = float(e @ e)
-        self._tail = ext[-LAGS:].copy()
+            self._tail = np.concatenate([self._tail, e])[-LAGS:]
         self._blocks.append((e.size, sq, sums))
         self._count += e.size
         self._sum_sq += sq

@@ -118,3 +118,15 @@ def test_the_steady_path_gives_the_general_paths_frames(
     assert a.keys() == b.keys()
     for name in a:
         close(a[name], b[name])
+
+
+@pytest.mark.parametrize(("tail", "count"), [(10, 2500), (3, 5), (0, 40), (10, 4)])
+def test_lag_products_pair_each_new_sample_with_the_ones_before_it(tail: int, count: int) -> None:
+    rng = np.random.default_rng(tail + count)
+    before, e = rng.normal(size=tail), rng.normal(size=count)
+    ext = np.concatenate([before, e])
+    expected = [
+        sum(ext[tail + k] * ext[tail + k - lag] for k in range(count) if tail + k - lag >= 0)
+        for lag in range(11)
+    ]
+    close(kernels.lag_products(before, e, 10), np.array(expected))
