@@ -554,14 +554,14 @@ def derived_frame(adc: Frame, channels: dict[str, FloatArray], *, flags: int = 0
     tests/unit/test_estimator_core.py checks it equals a validated Frame.
     """
     frame = object.__new__(Frame)
-    put = object.__setattr__
-    put(frame, "sensor", adc.sensor)
-    put(frame, "seq", adc.seq)
-    put(frame, "t0_ns", adc.t0_ns)
-    put(frame, "period_ns", adc.period_ns)
-    put(frame, "channels", MappingProxyType(channels))
-    put(frame, "flags", flags)
-    put(frame, "n_samples", adc.n_samples)
+    fields = frame.__dict__  # a frozen dataclass's fields, set once here
+    fields["sensor"] = adc.sensor
+    fields["seq"] = adc.seq
+    fields["t0_ns"] = adc.t0_ns
+    fields["period_ns"] = adc.period_ns
+    fields["channels"] = MappingProxyType(channels)
+    fields["flags"] = flags
+    fields["n_samples"] = adc.n_samples
     return frame
 
 
