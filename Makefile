@@ -9,9 +9,9 @@ $(BIN)/microforce: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev]'
-	# Compile the estimator's kernels now (numba caches them): no process stalls on its first
-	# steady frame, no test waits for a compiler.
-	$(BIN)/python -m microforce.estimate.kernels
+	# Compile the estimator's kernels now (numba caches them): no process or test waits for
+	# a compiler later.
+	$(BIN)/python -c 'import microforce.estimate.kernels'
 	touch $(BIN)/microforce
 
 setup: $(BIN)/microforce

@@ -134,7 +134,9 @@ class SensorEstimator:
     _buffer_start: int = field(default=0, init=False)
     _step_onsets: list[int] = field(default_factory=list, init=False)
     _pending: list[Accumulator] = field(default_factory=list, init=False)
-    _sigma_tiles: dict[tuple[float, ...], FloatArray] = field(default_factory=dict, init=False)
+    _sigma_tiles: dict[tuple[int, tuple[float, ...]], FloatArray] = field(
+        default_factory=dict, init=False
+    )
     _last_u: FloatArray | None = field(default=None, init=False)
     adapter: Adapter | None = field(default=None, init=False)
 
@@ -257,13 +259,15 @@ class SensorEstimator:
             release_to = frame_end
         return max(release_to, p.out_index)
 
-    def _steady_estimates(self, frame: Frame, values: FloatArray, sigmas: FloatArray) -> Estimates:
+    def _steady_estimates(
+        self, frame: Frame, values: FloatArray, sigmas: tuple[float, ...]
+    ) -> Estimates:
         """The derived frames of `frame` from its estimates (q, n) and each output's σ."""
         n = frame.n_samples
-        key = (n, *sigmas.tolist())
+        key = (n, sigmas)
         tiles = self._sigma_tiles.get(key)
         if tiles is None:
-            tiles = np.repeat(sigmas[:, None], n, axis=1)
+            tiles = np.repeat(np.array(sigmas)[:, None], n, axis=1)
             tiles.flags.writeable = False  # shared by every frame of this length and σ
             if len(self._sigma_tiles) >= 16:
                 self._sigma_tiles.clear()

@@ -20,8 +20,8 @@ The FIR's sums may be reordered (vectorised); results equal the numpy formulatio
 rounding (tests/unit/test_kernels.py). Kernels take positional arguments only (numba's
 dispatch) and contiguous float64 arrays: the callers make sure of it, since another layout
 would compile another specialisation on the spot. They are compiled once per machine and
-cached beside this file; `make setup` compiles them ahead (`warm_up`), so that no process
-stalls on its first steady frame.
+cached beside this file: `make setup` imports this module once, so that every later
+import only loads them.
 """
 # ruff: noqa: PLR0917
 
@@ -29,9 +29,19 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
-from numba import njit
+from numba import njit, types
 
 FloatArray = npt.NDArray[np.float64]
+
+# Explicit signatures: compiled (or loaded from the cache) at import, for inputs writable or
+# not (a frame decoded from a payload is a read-only view of it), contiguous only; any
+# other argument is a TypeError, never a compilation on the spot in a live process.
+_IN1 = types.Array(types.float64, 1, "C", readonly=True)
+_IN2 = types.Array(types.float64, 2, "C", readonly=True)
+_OUT1 = types.float64[::1]
+_OUT2 = types.float64[:, ::1]
+_INT = types.int64
+_F8 = types.float64
 
 _FAST = {"reassoc", "contract"}
 """Sums may be reordered and fused (vectorised): rounding differs; no finite-math assumption."""
@@ -101,7 +111,7 @@ def _recursion(
             x[i] = nxt[i]
 
 
-@njit(cache=True, nogil=True)
+@njit(types.Tuple((_OUT2, _OUT1, _OUT1))(_IN2, _IN1, _IN1, _IN1), cache=True, nogil=True)
 def steady_run(
     M: FloatArray, x0: FloatArray, z: FloatArray, u: FloatArray
 ) -> tuple[FloatArray, FloatArray, FloatArray]:  # pragma: no cover - compiled
@@ -115,7 +125,8 @@ def steady_run(
     return rows, nu, x
 
 
-@njit(cache=True, nogil=True)
+@njit(types.Tuple((_OUT2, _OUT2, _OUT1))(_IN2, _IN2, _IN1, _IN2, _IN1, _INT), cache=True,
+      nogil=True)  # fmt: skip
 def lag_release(
     taps_t: FloatArray,
     held_rows: FloatArray,
@@ -139,7 +150,8 @@ def lag_release(
     return values, all_rows, all_nu
 
 
-@njit(cache=True, nogil=True)
+@njit(_INT(_IN2, _IN2, _OUT1, _OUT2, _OUT1, _INT, _IN1, _IN1, _F8, _F8, _INT, _OUT2, _OUT1),
+      cache=True, nogil=True)  # fmt: skip
 def steady_frame(
     M: FloatArray,
     taps_t: FloatArray,
@@ -175,7 +187,7 @@ def steady_frame(
     return rest
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST)
+@njit(_OUT1(_IN1, _IN1, _INT), cache=True, nogil=True, fastmath=_FAST)
 def lag_products(tail: FloatArray, e: FloatArray, lags: int) -> FloatArray:  # pragma: no cover
     """[Σ e², Σ e(k) e(k-1), ..., Σ e(k) e(k-lags)] over the new samples e, each paired with
     the one `l` before it in tail + e (tail: the samples before e, at most `lags`)."""
@@ -193,7 +205,7 @@ def lag_products(tail: FloatArray, e: FloatArray, lags: int) -> FloatArray:  # p
     return out
 
 
-@njit(cache=True, nogil=True)
+@njit(types.UniTuple(_F8, 2)(_F8, _IN1, _INT), cache=True, nogil=True)
 def ljung_box(
     sum_sq: float, sums: FloatArray, count: int
 ) -> tuple[float, float]:  # pragma: no cover - compiled
@@ -205,32 +217,3 @@ def ljung_box(
         q += rho * rho / max(count - (i + 1), 1)
         max_rho = max(max_rho, abs(rho))
     return count * (count + 2) * q, max_rho
-
-
-def warm_up() -> None:
-    """Compile every kernel (or load it from the cache) for the types the estimator uses."""
-    M = np.zeros((5, 4))
-    M[:2, :2] = 0.5 * np.eye(2)
-    taps_t = np.zeros((2, 3))
-    x, z, u = np.zeros(2), np.ones(4), np.ones(4)
-    steady_run(M, x, z, u)
-    lag_release(taps_t, np.zeros((3, 2)), np.zeros(3), np.zeros((4, 2)), z, 4)
-    steady_frame(
-        M,
-        taps_t,
-        x,
-        np.zeros((8, 2)),
-        np.zeros(8),
-        3,
-        z,
-        u,
-        0.0,
-        1.0,
-        4,
-        np.zeros((2, 4)),
-        np.zeros(4),
-    )
-
-
-if __name__ == "__main__":
-    warm_up()

@@ -195,6 +195,7 @@ class Pipeline:
         self._last_steps: StepOutput | None = None
         self._fallback = False
         self._reseed_due = False
+        self._steady_consts: tuple[object, float, float, tuple[float, ...]] | None = None
 
     # --- construction --------------------------------------------------------------------
     def _build(self, model: Model) -> None:
@@ -370,14 +371,24 @@ class Pipeline:
 
     def push_steady(
         self, v_out_v: FloatArray, u: FloatArray, release: int
-    ) -> tuple[FloatArray, FloatArray]:
+    ) -> tuple[FloatArray, tuple[float, ...]]:
         """`push` when `steady_ready`, from the raw output voltage, releasing the next
         `release` samples (at most the held and new ones but the lag): the measurement, the
         filter and the lag in one compiled call (`kernels.steady_frame`), the model check.
-        Returns the values (q, release), each output's row contiguous, and each output's σ
-        (q,), the same for every sample released."""
+        Returns the values (q, release), each output's row contiguous, and each output's σ,
+        the same for every sample released."""
         m = self.members[0]
         runner, line = m.runner, m.line
+        consts = self._steady_consts
+        if consts is None or consts[0] is not line.gains:
+            g = line.gains
+            consts = self._steady_consts = (
+                g,
+                1.0 / self.model.volts_per_m,
+                1.0 / math.sqrt(m.S),
+                tuple(g.sigmas[g.lag].tolist()),
+            )
+        _gains, m_per_v, check_scale, steady_sigmas = consts
         n = int(u.size)
         buffers = line.steady_buffers(n)
         assert buffers is not None and runner.x_prior is not None
@@ -387,7 +398,6 @@ class Pipeline:
             x = runner.x_prior = np.array(x)
         values = np.empty((self.q, release))
         innovations = np.empty(n)
-        model = self.model
         line.kept(
             kernels.steady_frame(
                 runner.engine.packed,
@@ -398,8 +408,8 @@ class Pipeline:
                 held,
                 v_out_v,
                 u,
-                model.offset_v,
-                1.0 / model.volts_per_m,
+                self.model.offset_v,
+                m_per_v,
                 release,
                 values,
                 innovations,
@@ -408,16 +418,18 @@ class Pipeline:
         runner.k += n
         self.last_check_innovations = self.last_innovations = innovations
         self.check_design = m.design
-        self._check_changed(self.check.update(innovations, 1.0 / math.sqrt(m.S)))
+        change = self.check.update(innovations, check_scale)
+        if change is not None:
+            self._check_changed(change)
         self._last_u = float(u[-1])
         self.index += n
         self.out_index += release
-        sigmas = line.gains.sigmas[line.gains.lag]
         excess = self.check.excess()
         if excess:
             extra = excess * self.check_design.innovation_var_m2 * self._row_scale**2
-            sigmas = np.sqrt(sigmas**2 + extra)
-        return values, sigmas
+            inflated = np.sqrt(np.square(steady_sigmas) + extra)
+            return values, tuple(inflated.tolist())
+        return values, steady_sigmas
 
     def release_single(
         self,
