@@ -111,6 +111,62 @@ def _recursion(
             x[i] = nxt[i]
 
 
+@njit(cache=True, nogil=True, fastmath=_FAST)
+def _modal_recursion(
+    modal: FloatArray,
+    x: FloatArray,
+    z: FloatArray,
+    u: FloatArray,
+    rows: FloatArray,
+    nu: FloatArray,
+    at: int,
+) -> None:  # pragma: no cover - compiled
+    """`_recursion` in the modal coordinates of Ā (`modal_form`): Ā's real Jordan blocks are
+    1×1 or 2×2, so each state's step reads itself and at most one partner (2 products
+    where the dense step has n); x is converted in and out."""
+    n = modal.shape[1] - 2
+    q = modal.shape[0] - 2 * n - 6
+    # Rows (`runner.modal_form`): d, o, partner, g_z, g_u (the step of each state, in the
+    # first n columns); [C̄ T, D̄] (q + 1 rows); T, then T⁻¹ (n rows each, n columns).
+    d = modal[0]
+    o = modal[1]
+    g_z = modal[3]
+    g_u = modal[4]
+    out_at = 5
+    t_at = out_at + q + 1
+    xi = np.empty(n)
+    for i in range(n):
+        s = 0.0
+        for j in range(n):
+            s += modal[t_at + n + i, j] * x[j]  # T⁻¹ x
+        xi[i] = s
+    partner = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        partner[i] = int(modal[2, i])
+    nxt = np.empty(n)
+    for k in range(z.shape[0]):
+        zk = z[k]
+        uk = u[k]
+        for r in range(q + 1):
+            row = out_at + r
+            s = modal[row, n] * zk + modal[row, n + 1] * uk
+            for j in range(n):
+                s += modal[row, j] * xi[j]
+            if r < q:
+                rows[at + k, r] = s
+            else:
+                nu[at + k] = s
+        for i in range(n):
+            nxt[i] = d[i] * xi[i] + o[i] * xi[partner[i]] + g_z[i] * zk + g_u[i] * uk
+        for i in range(n):
+            xi[i] = nxt[i]
+    for i in range(n):
+        s = 0.0
+        for j in range(n):
+            s += modal[t_at + i, j] * xi[j]  # T ξ
+        x[i] = s
+
+
 @njit(types.Tuple((_OUT2, _OUT1, _OUT1))(_IN2, _IN1, _IN1, _IN1), cache=True, nogil=True)
 def steady_run(
     M: FloatArray, x0: FloatArray, z: FloatArray, u: FloatArray
@@ -150,10 +206,11 @@ def lag_release(
     return values, all_rows, all_nu
 
 
-@njit(_INT(_IN2, _IN2, _OUT1, _OUT2, _OUT1, _INT, _IN1, _IN1, _F8, _F8, _INT, _OUT2, _OUT1),
-      cache=True, nogil=True)  # fmt: skip
+@njit(_INT(_IN2, _IN2, _IN2, _OUT1, _OUT2, _OUT1, _INT, _IN1, _IN1, _F8, _F8, _INT, _OUT2,
+           _OUT1), cache=True, nogil=True)  # fmt: skip
 def steady_frame(
     M: FloatArray,
+    modal: FloatArray,
     taps_t: FloatArray,
     x: FloatArray,
     rows: FloatArray,
@@ -167,7 +224,8 @@ def steady_frame(
     values: FloatArray,
     innovations: FloatArray,
 ) -> int:  # pragma: no cover - compiled
-    """One frame of the steady path, in place: x the prior (updated); rows (cap, q) and nu
+    """One frame of the steady path, in place (the recursion in `modal` coordinates unless
+    that is empty): x the prior (updated); rows (cap, q) and nu
     (cap,) hold the `held` samples not yet released at their start, and the new ones are
     written after them (cap >= held + len(v_in)); z = (v_out - offset_v) m_per_v, u = v_in.
     The first `release` samples are smoothed into values (q, release), the new samples'
@@ -177,7 +235,10 @@ def steady_frame(
     z = np.empty(count)
     for k in range(count):
         z[k] = (v_out[k] - offset_v) * m_per_v
-    _recursion(M, x, z, v_in, rows, nu, held)
+    if modal.shape[0] > 0:
+        _modal_recursion(modal, x, z, v_in, rows, nu, held)
+    else:
+        _recursion(M, x, z, v_in, rows, nu, held)
     innovations[:] = nu[held : held + count]
     _fir(taps_t, rows, nu, release, values)
     total = held + count

@@ -401,6 +401,7 @@ class Pipeline:
         line.kept(
             kernels.steady_frame(
                 runner.engine.packed,
+                runner.engine.modal,
                 line.gains.taps_t,
                 x,
                 rows,

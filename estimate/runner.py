@@ -51,6 +51,7 @@ class Engine:
     lti: BlockLti
     steady_sigmas: FloatArray
     packed: FloatArray  # [[Ā, Ḡ], [C̄, D̄]]: the recursion in one array (kernels.steady_frame)
+    modal: FloatArray  # the same in Ā's modal coordinates (`modal_form`), or empty
 
     def run(self, x: FloatArray, z: FloatArray, u: FloatArray) -> tuple[FloatArray, ...]:
         """(posterior rows (N, q), innovations (N,), the prior after) from the prior x: one
@@ -85,9 +86,74 @@ def engine_for(d: Design, rows: FloatArray, block: int) -> Engine:
             BlockLti(Abar, Gbar, Cbar, Dbar, block=block),
             row_sigmas(rows, d.P_post),
             np.ascontiguousarray(np.block([[Abar, Gbar], [Cbar, Dbar]])),
+            modal_form(Abar, Gbar, Cbar, Dbar),
         )
         per_design[key] = found
     return found
+
+
+MODAL_COND = 1e3
+"""The largest condition number of the modal basis for which the steady path runs in modal
+coordinates (its rounding error grows with it; above, the dense recursion)."""
+
+
+def modal_form(A: FloatArray, G: FloatArray, C: FloatArray, D: FloatArray) -> FloatArray:
+    """The recursion x ← A x + G w, y = C x + D w in A's real modal coordinates ξ = T⁻¹ x,
+    where A is block diagonal with 1×1 and 2×2 (complex pair) blocks: each state's step
+    reads at most one other (2 products where the dense step has n). Packed for
+    `kernels.steady_frame` (rows: d, o, partner, g_z, g_u; [C T, D]; T; T⁻¹); empty (0, n+2)
+    when A has a repeated eigenvalue or the basis is ill-conditioned (then the dense one)."""
+    n, q1 = A.shape[0], C.shape[0]
+    none = np.zeros((0, n + 2))
+    w, V = np.linalg.eig(A)
+    cols: list[FloatArray] = []
+    blocks: list[int] = []
+    used = np.zeros(n, dtype=bool)
+    for k in np.argsort(-np.abs(w), kind="stable"):
+        if used[k]:
+            continue
+        if abs(w[k].imag) <= 1e-12 * max(1.0, abs(w[k])):
+            cols.append(V[:, k].real)
+            blocks.append(1)
+            used[k] = True
+            continue
+        rest = [j for j in range(n) if not used[j] and j != k]
+        if not rest:
+            return none
+        j = min(rest, key=lambda j: abs(w[j] - np.conj(w[k])))
+        v = V[:, k] if w[k].imag > 0 else V[:, j]
+        cols += [v.real, v.imag]
+        blocks.append(2)
+        used[[k, j]] = True
+    T = np.column_stack(cols)
+    if not np.all(np.isfinite(T)) or np.linalg.cond(T) > MODAL_COND:
+        return none
+    T_inv = np.linalg.inv(T)
+    Lam = T_inv @ A @ T
+    packed = np.zeros((5 + q1 + 2 * n, n + 2))
+    i = 0
+    for size in blocks:
+        packed[0, i] = Lam[i, i]
+        packed[2, i] = i
+        if size == 2:
+            packed[1, i], packed[2, i] = Lam[i, i + 1], i + 1
+            packed[0, i + 1], packed[1, i + 1], packed[2, i + 1] = (
+                Lam[i + 1, i + 1],
+                Lam[i + 1, i],
+                i,
+            )
+        i += size
+    off = Lam.copy()
+    for r in range(n):
+        off[r, r] = 0.0
+        off[r, int(packed[2, r])] = 0.0
+    if np.max(np.abs(off)) > 1e-12 * max(1.0, float(np.max(np.abs(Lam)))):
+        return none  # not block diagonal after all (a defective A)
+    packed[3:5, :n] = (T_inv @ G).T
+    packed[5 : 5 + q1] = np.hstack([C @ T, D])
+    packed[5 + q1 : 5 + q1 + n, :n] = T
+    packed[5 + q1 + n :, :n] = T_inv
+    return np.ascontiguousarray(packed)
 
 
 def tv_steps(d: Design, schedule: Schedule, rows: FloatArray) -> FloatArray:

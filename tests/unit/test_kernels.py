@@ -25,11 +25,16 @@ def close(actual: np.ndarray, expected: np.ndarray) -> None:
     assert_allclose(actual, expected, rtol=1e-12, atol=1e-12 * scale)
 
 
+@pytest.mark.parametrize("coordinates", ["modal", "dense"])
 @pytest.mark.parametrize("mode", ["force", "deflection"])
 @pytest.mark.parametrize("lag", [0, 1, 50, 700])
-def test_steady_frame_is_the_block_recursion_then_the_fir(mode: str, lag: int) -> None:
+def test_steady_frame_is_the_block_recursion_then_the_fir(
+    coordinates: str, mode: str, lag: int
+) -> None:
     d = design(paper_model(), mode)
     engine = engine_for(d, d.rows, 50)
+    assert engine.modal.shape[0] > 0  # the paper's sensor has distinct, well-spread modes
+    modal = engine.modal if coordinates == "modal" else np.zeros((0, d.n + 2))
     g = lag_gains(d, d.rows, lag)
     rng = np.random.default_rng(lag)
     q = d.rows.shape[0]
@@ -50,8 +55,8 @@ def test_steady_frame_is_the_block_recursion_then_the_fir(mode: str, lag: int) -
     rows_buf[:held], nu_buf[:held] = held_rows, held_nu
     x = x0.copy()
     values, innovations = np.empty((q, release)), np.empty(count)
-    rest = kernels.steady_frame(engine.packed, g.taps_t, x, rows_buf, nu_buf, held, v_out, u,
-                                m.offset_v, 1.0 / m.volts_per_m, release, values,
+    rest = kernels.steady_frame(engine.packed, modal, g.taps_t, x, rows_buf, nu_buf, held,
+                                v_out, u, m.offset_v, 1.0 / m.volts_per_m, release, values,
                                 innovations)  # fmt: skip
     close(values.T, expected)
     close(x, x_end)
@@ -118,6 +123,17 @@ def test_the_steady_path_gives_the_general_paths_frames(
     assert a.keys() == b.keys()
     for name in a:
         close(a[name], b[name])
+
+
+def test_a_defective_recursion_has_no_modal_form() -> None:
+    """A Jordan block (a repeated eigenvalue, as an integrated random walk has) is not
+    diagonalisable: the dense recursion is used."""
+    from microforce.estimate.runner import modal_form
+
+    A = np.array([[0.9, 1.0], [0.0, 0.9]])
+    G, C, D = np.ones((2, 2)), np.ones((2, 2)), np.zeros((2, 2))
+    assert modal_form(A, G, C, D).shape == (0, 4)
+    assert modal_form(np.diag([0.9, 0.5]), G, C, D).shape[0] > 0
 
 
 @pytest.mark.parametrize(("tail", "count"), [(10, 2500), (3, 5), (0, 40), (10, 4)])
