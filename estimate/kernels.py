@@ -75,6 +75,32 @@ def _fir(
             values[r, m] = s
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _outputs(
+    M: FloatArray,
+    first: int,
+    q: int,
+    x: FloatArray,
+    zk: float,
+    uk: float,
+    rows: FloatArray,
+    nu: FloatArray,
+    k: int,
+) -> None:  # pragma: no cover - compiled
+    """One sample's outputs from rows first .. first + q of M ([C, D]): its q posterior rows
+    into rows[k], its innovation into nu[k]."""
+    n = M.shape[1] - 2
+    for r in range(q + 1):
+        row = first + r
+        s = M[row, n] * zk + M[row, n + 1] * uk
+        for j in range(n):
+            s += M[row, j] * x[j]
+        if r < q:
+            rows[k, r] = s
+        else:
+            nu[k] = s
+
+
 @njit(cache=True, nogil=True)
 def _recursion(
     M: FloatArray,
@@ -93,15 +119,7 @@ def _recursion(
     for k in range(z.shape[0]):
         zk = z[k]
         uk = u[k]
-        for r in range(q + 1):
-            row = n + r
-            s = M[row, n] * zk + M[row, n + 1] * uk
-            for j in range(n):
-                s += M[row, j] * x[j]
-            if r < q:
-                rows[at + k, r] = s
-            else:
-                nu[at + k] = s
+        _outputs(M, n, q, x, zk, uk, rows, nu, at + k)
         for i in range(n):
             s = M[i, n] * zk + M[i, n + 1] * uk
             for j in range(n):
@@ -147,15 +165,7 @@ def _modal_recursion(
     for k in range(z.shape[0]):
         zk = z[k]
         uk = u[k]
-        for r in range(q + 1):
-            row = out_at + r
-            s = modal[row, n] * zk + modal[row, n + 1] * uk
-            for j in range(n):
-                s += modal[row, j] * xi[j]
-            if r < q:
-                rows[at + k, r] = s
-            else:
-                nu[at + k] = s
+        _outputs(modal, out_at, q, xi, zk, uk, rows, nu, at + k)
         for i in range(n):
             nxt[i] = d[i] * xi[i] + o[i] * xi[partner[i]] + g_z[i] * zk + g_u[i] * uk
         for i in range(n):
