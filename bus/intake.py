@@ -359,9 +359,11 @@ class Intake:
         if self.require_finite and isinstance(frame, Frame):
             for name in self.require or tuple(frame.channels):
                 finite = np.isfinite(frame.channels[name])
-                if not finite.all():  # (numpy's errstate around a sum cost more, per frame)
-                    bad = int(np.count_nonzero(~finite))
-                    return "non_finite", f"{bad} NaN/inf sample(s) in {name}"
+                # (ndarray.all() is a Python wrapper, and numpy's errstate around a sum cost
+                # more: a count is one call.)
+                good = np.count_nonzero(finite)
+                if good != finite.size:
+                    return "non_finite", f"{finite.size - good} NaN/inf sample(s) in {name}"
         return None
 
     def restart(self) -> None:
