@@ -43,6 +43,7 @@ import numpy.typing as npt
 
 from microforce.estimate.design import Design
 from microforce.estimate.lag import lag_gains
+from microforce.estimate.steps_kernels import coarse_scan, step_residuals
 
 FloatArray = npt.NDArray[np.float64]
 ArrayOrFloat = TypeVar("ArrayOrFloat", float, FloatArray)
@@ -229,7 +230,6 @@ class StepDetector:
         # coarse onsets are the multiples of STRIDE, so a segment's are a slice of them).
         self._carry = np.zeros(0)
         self._carry_first = 0
-        self._buffers = [np.zeros(0), np.zeros(0)]
         self._refine: dict[int, float] = {}  # C(k-1, j) of a pending alarm's onsets
         self._history = np.zeros(0)  # the last WINDOW + REFINE residuals, up to sample k-1
         self._pend_prev = np.zeros(2 * REFINE + 1)  # the pending candidates' shares, last sample
@@ -239,8 +239,16 @@ class StepDetector:
         self.revoked = 0
         self.found: deque[tuple[int, int]] = deque(maxlen=64)
         """(onset, detected_at) of the latest confirmed steps."""
-        self._tables: dict[int, tuple[FloatArray, FloatArray]] = {}
-        self._table_n = 0
+        # ρ/S and 1/I per age (1/I only where a candidate is tested): the kernels' tables.
+        self._rho_over_S = np.ascontiguousarray(self.sig.rho / self.sig.S)
+        ages = np.arange(self.sig.length)
+        tested = (ages >= MIN_AGE) & (ages < min(WINDOW, self.sig.length))
+        self._inv_info = np.where(tested, 1.0 / np.maximum(self.sig.info, 1e-300), 0.0)
+        self._max_age = min(WINDOW, self.sig.length)
+        self._quiet_none = np.zeros(0, dtype=bool)
+        self.segments = 0
+        self.longest_segment = 0
+        """Segments processed, and the longest (at most `MAX_SEGMENT` samples)."""
 
     # --- corrections -------------------------------------------------------------------
     def live(self) -> Correction | None:
@@ -299,30 +307,6 @@ class StepDetector:
             self.corrections.pop(0)
 
     # --- the block path ----------------------------------------------------------------
-    def _table(self, phase: int, n: int) -> tuple[FloatArray, FloatArray]:
-        """ρ(age)/S and 1/I(age) for the coarse onsets (every STRIDE samples, the first
-        `phase` samples after k0 - WINDOW) against samples k0 .. k0+n-1: data-independent,
-        built once per phase for the longest n seen and sliced."""
-        found = self._tables.get(phase)
-        if found is None or self._table_n < n:
-            size = max(n, self._table_n, 256)
-            if size > self._table_n:
-                self._tables = {}
-                self._table_n = size
-            sig = self.sig
-            onsets = np.arange(-WINDOW + phase, size, STRIDE)
-            ages = np.arange(size)[None, :] - onsets[:, None]
-            clipped = np.clip(ages, 0, sig.length - 1)
-            inside = (ages >= 0) & (ages < sig.length)
-            rho = np.where(inside, sig.rho[clipped] / sig.S, 0.0)
-            valid = (ages >= MIN_AGE) & (ages < min(WINDOW, sig.length))
-            inv_info = np.where(valid, 1.0 / np.maximum(sig.info[clipped], 1e-300), 0.0)
-            found = (np.ascontiguousarray(rho), np.ascontiguousarray(inv_info))
-            self._tables[phase] = found
-        rho, inv_info = found
-        rows = -(-(WINDOW - phase + n) // STRIDE)  # coarse onsets up to k0 + n - 1
-        return rho[:rows, :n], inv_info[:rows, :n]
-
     def _refine_sums(self, onsets: npt.NDArray[np.int64], residual: FloatArray) -> FloatArray:
         """C(k, j) for onsets j (absolute) against the samples k0 .. k0+n-1 of `residual`,
         starting from the carried sums (or, for an onset new to the set, from the residual
@@ -354,14 +338,11 @@ class StepDetector:
             C[r] += start
         return C
 
-    def _scratch(self, which: int, shape: tuple[int, ...]) -> FloatArray:
-        """A contiguous (rows, n) array over scratch buffer `which` (its contents left over
-        from before: every caller overwrites it whole)."""
-        size = int(np.prod(shape))
-        buffer = self._buffers[which]
-        if buffer.size < size:
-            buffer = self._buffers[which] = np.empty(size)
-        return buffer[:size].reshape(shape)
+    def _no_quiet(self, n: int) -> BoolArray:
+        found = self._quiet_none
+        if found.size < n:
+            found = self._quiet_none = np.zeros(n, dtype=bool)
+        return found[:n]
 
     def _carried(self, first_onset: int, count: int) -> FloatArray:
         """The carried sums of the `count` coarse onsets from `first_onset` on (0 for one
@@ -407,60 +388,62 @@ class StepDetector:
         """Process samples from `start` until the block's end or the next event (an alarm, a
         confirmation); return where to continue."""
         sig = self.sig
-        S = sig.S
         k0 = self.k
-        nu = nu_block[start : start + MAX_SEGMENT]  # bounded tables, whatever the frame
+        nu = np.ascontiguousarray(nu_block[start : start + MAX_SEGMENT])  # bounded pieces
         n = nu.size
-        ks = k0 + np.arange(n)
-        # ν' = ν minus the frozen corrections; the live one's b̂ is fitted on ν'.
-        nu_net = nu.copy()
-        for c in self.corrections:
-            if c.frozen_b is not None:
-                ages = ks - c.onset
-                ok = (ages >= 0) & (ages < sig.length)
-                nu_net[ok] -= sig.rho[ages[ok]] * c.frozen_b
-        residual = nu_net.copy()
+        self.segments += 1
+        self.longest_segment = max(self.longest_segment, n)
+        # The residual r = ν minus the frozen corrections minus the live one's b̂ as known
+        # after the sample before; the live one's b̂ is fitted on ν minus the frozen ones.
+        frozen = [c for c in self.corrections if c.frozen_b is not None]
         live = self.live()
-        C_live: FloatArray | None = None
-        if live is not None:
-            ages = ks - live.onset
-            inside = (ages >= 0) & (ages < sig.length)
-            rho_l = np.where(inside, sig.rho[np.clip(ages, 0, sig.length - 1)], 0.0)
-            C_live = live.C + np.cumsum(rho_l * nu_net) / S
-            info = sig.info[np.clip(ages, 0, sig.length - 1)] + live.prior_info
-            info = np.maximum(info, 1e-300)
-            b_live = shrink(C_live, info, live.detected)
-            b_before = np.concatenate([[self.b_hat(live, k0 - 1)[0]], b_live[:-1]])
-            residual -= rho_l * b_before
+        residual = np.empty(n)
+        C_live = np.empty(n)
+        b_live = np.empty(n)
+        var_live = np.empty(n)
+        step_residuals(
+            nu,
+            k0,
+            sig.rho,
+            sig.info,
+            sig.S,
+            np.array([c.onset for c in frozen], dtype=np.int64),
+            np.array([c.frozen_b for c in frozen], dtype=np.float64),
+            -1 if live is None else live.onset,
+            0.0 if live is None else live.C,
+            0.0 if live is None else live.prior_info,
+            live is not None and live.detected,
+            0.0 if live is None else self.b_hat(live, k0 - 1)[0],
+            SHRINK,
+            residual,
+            C_live,
+            b_live,
+            var_live,
+        )
         # Candidate statistics for the coarse onsets in the window, on the residuals.
         phase = (-(k0 - WINDOW)) % STRIDE
         first_onset = k0 - WINDOW + phase
-        rho_t, inv_info = self._table(phase, n)
-        onset_abs = first_onset + STRIDE * np.arange(rho_t.shape[0])
-        # In two buffers kept from segment to segment: tables this size are otherwise new
-        # pages to fault in every segment, which costs as much as the arithmetic.
-        C = np.multiply(rho_t, residual[None, :], out=self._scratch(0, rho_t.shape))
-        np.cumsum(C, axis=1, out=C)
-        C += self._carried(first_onset, onset_abs.size)[:, None]
-        T = np.multiply(C, C, out=self._scratch(1, rho_t.shape))
-        T *= inv_info
-        T[: int(np.searchsorted(onset_abs, self.min_onset))] = 0.0
+        rows = -(-(WINDOW - phase + n) // STRIDE)  # coarse onsets up to k0 + n - 1
+        carried = self._carried(first_onset, rows)
+        C_end = np.empty(rows)
         end = n
         event: tuple[str, int, int] | None = None
         p = self.pending
         if p is None:
-            hits = T.max(axis=0) > TRACK_THRESHOLD
-            if quiet is not None:
-                hits &= ~quiet[start : start + n]
-            if np.any(hits):
-                i = int(np.argmax(hits))
-                end = i + 1
-                event = ("alarm", i, int(onset_abs[int(np.argmax(T[:, i]))]))
+            no_alarm = self._no_quiet(n) if quiet is None else quiet[start : start + n]
+            end, hit, onset = coarse_scan(
+                residual, n, k0, first_onset, STRIDE, carried, self._rho_over_S,
+                self._inv_info, MIN_AGE, self._max_age, self.min_onset, TRACK_THRESHOLD,
+                no_alarm, True, C_end,
+            )  # fmt: skip
+            if hit >= 0:
+                event = ("alarm", hit, onset)
         else:
             # The pending alarm's onset, sample by sample: a posterior over the onsets within
             # ±REFINE of the alarm's that are old enough by then (∝ exp(T/2)); its most
             # likely one decides detection and confirmation, the estimate uses them all (an
             # onset one sample off costs ~28 µN over 50 ms; the mixture hedges).
+            ks = k0 + np.arange(n)
             onsets_r = p.candidates
             C_r = self._refine_sums(onsets_r, residual)
             ages_r = ks[None, :] - onsets_r[:, None]
@@ -501,22 +484,28 @@ class StepDetector:
             self._pend_prev = wb[-1].copy()
             p.onset = int(onsets_r[pick[end - 1]])
             self._refine = {int(j): float(C_r[r, end - 1]) for r, j in enumerate(onsets_r)}
+            coarse_scan(
+                residual, end, k0, first_onset, STRIDE, carried, self._rho_over_S,
+                self._inv_info, MIN_AGE, self._max_age, self.min_onset, TRACK_THRESHOLD,
+                self._no_quiet(n), False, C_end,
+            )  # fmt: skip
         # Per-sample records up to `end`.
         span = slice(start, start + end)
         out.residual[span] = residual[:end]
         if p is None:
             out.net[span] = residual[:end]
             self._pend_prev = np.zeros(2 * REFINE + 1)
-        if live is not None and C_live is not None:
+        if live is not None:
             out.live_onset[span] = live.onset
             out.b_live[span] = b_live[:end]
-            out.var_live[span] = 1.0 / info[:end]
-        # Carry the sums (and the residuals) to the sample after the segment.
-        kept = int(np.searchsorted(onset_abs, k0 + end - WINDOW))
-        self._carry = C[kept:, end - 1].copy()
+            out.var_live[span] = var_live[:end]
+        # Carry the sums (and the residuals) to the sample after the segment: the onsets
+        # still inside the window.
+        kept = min(rows, max(0, -(-(k0 + end - WINDOW - first_onset) // STRIDE)))
+        self._carry = C_end[kept:].copy()
         self._carry_first = first_onset + STRIDE * kept
         self._history = np.concatenate([self._history, residual[:end]])[-(WINDOW + REFINE) :]
-        if live is not None and C_live is not None:
+        if live is not None:
             live.C = float(C_live[end - 1])
         self.k = k0 + end
         if event is not None:
