@@ -51,6 +51,7 @@ from microforce.estimate.lag import LagLine, lag_gains
 from microforce.estimate.modelcheck import ModelCheck
 from microforce.estimate.runner import FilterOutput, KalmanRunner
 from microforce.estimate.steps import REFERENCE_Q_N2, StepDetector, StepOutput
+from microforce.estimate.steps_kernels import run_members
 
 log = logging.getLogger("microforce")
 FloatArray = npt.NDArray[np.float64]
@@ -150,6 +151,54 @@ class Member:
         self.history = np.zeros(0)  # the last WEIGHT_WINDOW innovations
 
 
+class _MemberStack:
+    """The members' steady-state filters stacked for `steps_kernels.run_members` (each
+    padded to the largest state, using its own ns[m] states)."""
+
+    def __init__(self, members: list[Member]) -> None:
+        lti = [m.runner.engine.lti for m in members]
+        self.ns = np.array([t.n for t in lti], dtype=np.int64)
+        n, p = int(self.ns.max()), lti[0].q
+        M = len(members)
+        self.A = np.zeros((M, n, n))
+        self.G = np.zeros((M, n, 2))
+        self.C = np.zeros((M, p, n))
+        self.D = np.zeros((M, p, 2))
+        for i, t in enumerate(lti):
+            self.A[i, : t.n, : t.n] = t.Abar
+            self.G[i, : t.n] = t.Gbar
+            self.C[i, :, : t.n] = t.Cbar
+            self.D[i] = t.Dbar
+        self.At = np.ascontiguousarray(self.A.transpose(0, 2, 1))
+        self.Ct = np.ascontiguousarray(self.C.transpose(0, 2, 1))
+        self.q = p - 1
+        self.sigmas = [m.runner.engine.steady_sigmas for m in members]
+        self._tiles: dict[int, list[FloatArray]] = {}
+
+    def run(self, runners: list[KalmanRunner], u: FloatArray, z: FloatArray) -> list[FilterOutput]:
+        M, N = len(runners), int(u.size)
+        X = np.zeros((M, self.A.shape[1]))
+        for i, r in enumerate(runners):
+            assert r.x_prior is not None
+            X[i, : self.ns[i]] = r.x_prior
+        V = np.empty((M, N, self.q))
+        NU = np.empty((M, N))
+        run_members(self.At, self.G, self.Ct, self.D, self.ns, X, z, u, V, NU)
+        tiles = self._tiles.get(N)
+        if tiles is None:
+            tiles = [np.tile(s, (N, 1)) for s in self.sigmas]
+            for t in tiles:
+                t.flags.writeable = False
+            if len(self._tiles) < 16:
+                self._tiles[N] = tiles
+        outs = []
+        for i, r in enumerate(runners):
+            r.x_prior = X[i, : self.ns[i]].copy()
+            r.k += N
+            outs.append(FilterOutput(V[i], tiles[i], NU[i], 0))
+        return outs
+
+
 def _member_specs(settings: Settings, model: Model) -> list[tuple[str, ForceSpec | None, bool]]:
     """(name, force model, detects steps) of each member; None: the primary itself."""
     if settings.mode == "deflection" or settings.force_model == "random-walk":
@@ -211,6 +260,7 @@ class Pipeline:
                 d = design(model, s.mode, force=spec)
                 self.members.append(Member(name, d, self.lag, s.block, steps=steps))
         self.shared = self.members == [primary]
+        self._stack = _MemberStack(self.members) if len(self.members) > 1 else None
         self.started = False
         self.q = self.primary_design.rows.shape[0]
         # Per metre of unexplained deflection: metres of deflection, newtons of static force.
@@ -393,7 +443,7 @@ class Pipeline:
             return self._push_single(u, z)
         n = int(u.size)
         k0 = self.index
-        outs = [m.runner.process(u, z) for m in self.members]
+        outs = self._run_members(u, z)
         steady = np.ones(n, dtype=bool)
         guard = self._guard(u)
         cluster = self._cluster_mask(n)
@@ -445,6 +495,15 @@ class Pipeline:
         self.out_index += count
         confirmed = [c.onset for c in steps_out.confirmed] if steps_out is not None else []
         return Released(start, values, self._inflate(sigmas), confirmed)
+
+    def _run_members(self, u: FloatArray, z: FloatArray) -> list[FilterOutput]:
+        """Every member's filter over the samples: in one compiled pass when all are
+        steady-state (after the hand-over they are), else each runner on its own."""
+        stack = self._stack
+        runners = [m.runner for m in self.members]
+        if stack is None or not all(r.x_prior is not None and r.converged for r in runners):
+            return [r.process(u, z) for r in runners]
+        return stack.run(runners, np.ascontiguousarray(u), np.ascontiguousarray(z))
 
     def _mix(
         self, parts: list[tuple[FloatArray, FloatArray]], weights: FloatArray | None

@@ -88,7 +88,8 @@ SIGNATURE_TOL = 1e-3
 """A correction is dropped once its signatures are below this fraction of their peak."""
 MAX_CORRECTIONS = 8
 MAX_SEGMENT = 1024
-"""Longer frames are taken this many samples at a time (the candidate table is ∝ its square)."""
+"""Longer frames are taken this many samples at a time (the per-segment arrays, a pending
+alarm's (2 REFINE + 1, n) sums among them, stay bounded)."""
 
 
 @dataclass(frozen=True, eq=False)

@@ -28,25 +28,31 @@ IntArray = npt.NDArray[np.int64]
 
 @njit(cache=True)
 def run_members(
-    A: FloatArray,
+    At: FloatArray,
     G: FloatArray,
-    C: FloatArray,
+    Ct: FloatArray,
     D: FloatArray,
     ns: IntArray,
     X: FloatArray,
     z: FloatArray,
     u: FloatArray,
-    Y: FloatArray,
+    V: FloatArray,
+    NU: FloatArray,
 ) -> None:
-    """M steady-state filters over the same samples: A (M, n, n), G (M, n, 2), C (M, p, n),
-    D (M, p, 2) (member m uses its first ns[m] states), X (M, n) the priors (updated to the
-    ones after the last sample), Y (M, N, p) the outputs."""
+    """M steady-state filters over the same samples, transposed: At[m, j, i] = Āᵢⱼ (n × n),
+    G (M, n, 2), Ct[m, j, r] = C̄ᵣⱼ (q + 1 outputs), D (M, q + 1, 2); member m uses its first
+    ns[m] states. X (M, n) the priors (updated to those after the last sample); out: V (M, N,
+    q) the output rows, NU (M, N) the innovations (the last output).
+
+    The products run column by column (x⁻' += Āᵢⱼ xⱼ for every i): independent sums, not
+    one dependent chain per row."""
     M = X.shape[0]
-    p = C.shape[1]
+    q = V.shape[2]
     N = z.size
     nmax = X.shape[1]
     x = np.empty(nmax)
     nxt = np.empty(nmax)
+    out = np.empty(q + 1)
     for m in range(M):
         n = ns[m]
         for j in range(n):
@@ -54,16 +60,19 @@ def run_members(
         for k in range(N):
             zk = z[k]
             uk = u[k]
-            for r in range(p):
-                s = D[m, r, 0] * zk + D[m, r, 1] * uk
-                for j in range(n):
-                    s += C[m, r, j] * x[j]
-                Y[m, k, r] = s
+            for r in range(q + 1):
+                out[r] = D[m, r, 0] * zk + D[m, r, 1] * uk
             for i in range(n):
-                s = G[m, i, 0] * zk + G[m, i, 1] * uk
-                for j in range(n):
-                    s += A[m, i, j] * x[j]
-                nxt[i] = s
+                nxt[i] = G[m, i, 0] * zk + G[m, i, 1] * uk
+            for j in range(n):
+                xj = x[j]
+                for r in range(q + 1):
+                    out[r] += Ct[m, j, r] * xj
+                for i in range(n):
+                    nxt[i] += At[m, j, i] * xj
+            for r in range(q):
+                V[m, k, r] = out[r]
+            NU[m, k] = out[q]
             for i in range(n):
                 x[i] = nxt[i]
         for j in range(n):
@@ -152,27 +161,32 @@ def coarse_scan(
     rows = carried.size
     L = rho_over_S.size
     sums = np.zeros(rows)
+    # Row r's onset is first_onset + stride r, its age at sample k base - stride r
+    # (base = k - first_onset): the rows that gather ρ (0 ≤ age < L) and those tested
+    # (min_age ≤ age < max_age, onset ≥ min_onset) are contiguous ranges.
+    lo_onset = max(0, -(-(min_onset - first_onset) // stride))
     for i in range(count):
-        k = k0 + i
-        r_i = residual[i]
+        base = k0 + i - first_onset
+        x = residual[i]
+        lo = 0 if base < L else (base - L) // stride + 1
+        hi = min(rows, base // stride + 1) if base >= 0 else 0
+        for r in range(lo, hi):
+            sums[r] += rho_over_S[base - stride * r] * x
+        if not look:
+            continue
+        lo = max(lo_onset, (base - max_age) // stride + 1)
+        hi = min(rows, (base - min_age) // stride + 1) if base >= min_age else 0
         best = 0.0
-        best_row = -1
-        for r in range(rows):
-            a = k - (first_onset + stride * r)
-            if a < 0:
-                break
-            if a < L:
-                sums[r] += rho_over_S[a] * r_i
-            if look and a >= min_age and a < max_age and first_onset + stride * r >= min_onset:
+        for r in range(lo, hi):
+            c = sums[r] + carried[r]
+            best = max(best, c * c * inv_info[base - stride * r])
+        if best > threshold and not quiet[i]:
+            for r in range(lo, hi):
                 c = sums[r] + carried[r]
-                t = c * c * inv_info[a]
-                if t > best:
-                    best = t
-                    best_row = r
-        if look and best > threshold and not quiet[i]:
-            for r in range(rows):
-                C_end[r] = sums[r] + carried[r]
-            return i + 1, i, first_onset + stride * best_row
+                if c * c * inv_info[base - stride * r] == best:
+                    for q in range(rows):
+                        C_end[q] = sums[q] + carried[q]
+                    return i + 1, i, first_onset + stride * r
     for r in range(rows):
         C_end[r] = sums[r] + carried[r]
     return count, -1, -1

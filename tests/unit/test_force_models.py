@@ -252,7 +252,8 @@ def test_a_design_swap_carries_the_state_over() -> None:
 
 def test_a_frame_of_a_second_goes_through_the_step_detector_in_bounded_pieces() -> None:
     """One 25 000-sample push (a 1 s frame): the detector works through it in 1024-sample
-    segments (its candidate table is ∝ the segment's square), and still finds the step."""
+    segments (its per-segment arrays stay bounded whatever the frame), and still finds the
+    step."""
     model = paper_model()
     sim = simulate(1.2, force="step:1e-3@0.7", seed=41)
     p = Pipeline(model, Settings(force_model="piecewise"))
@@ -261,4 +262,4 @@ def test_a_frame_of_a_second_goes_through_the_step_detector_in_bounded_pieces() 
     released = p.push(sim["v_in_v"][5000:], z[5000:])
     assert released.count == z.size - 5000
     assert p.force_steps == 1
-    assert max(t[0].size for t in p.detector._tables.values()) <= 2048 * 1280  # type: ignore[union-attr]
+    assert p.detector is not None and p.detector.longest_segment == 1024
