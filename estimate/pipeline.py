@@ -51,7 +51,7 @@ from microforce.estimate.lag import LagLine, lag_gains
 from microforce.estimate.modelcheck import ModelCheck
 from microforce.estimate.runner import FilterOutput, KalmanRunner
 from microforce.estimate.steps import REFERENCE_Q_N2, StepDetector, StepOutput
-from microforce.estimate.steps_kernels import run_members
+from microforce.estimate.steps_kernels import mix, run_members, window_sums
 
 log = logging.getLogger("microforce")
 FloatArray = npt.NDArray[np.float64]
@@ -512,10 +512,10 @@ class Pipeline:
             return parts[0]
         V = np.stack([p[0] for p in parts])  # (M, count, q)
         Sg = np.stack([p[1] for p in parts])
-        w = weights.T[:, :, None]  # (M, count, 1)
-        mean = np.sum(w * V, axis=0)
-        var = np.sum(w * (Sg**2 + (V - mean[None]) ** 2), axis=0)
-        return mean, np.sqrt(var)
+        mean = np.empty(V.shape[1:])
+        sigma = np.empty(V.shape[1:])
+        mix(V, Sg, np.ascontiguousarray(weights), mean, sigma)
+        return mean, sigma
 
     # --- weights ------------------------------------------------------------------------
     def _block_weights(
@@ -555,11 +555,9 @@ class Pipeline:
                 )
                 counts = np.minimum(offset + evals + 1, w)
             else:
-                cs = np.concatenate([[0.0], np.cumsum(history**2)])
-                hi = offset + evals + 1
-                lo = np.maximum(hi - w, 0)
-                sums = cs[hi] - cs[lo]
-                counts = hi - lo
+                sums = np.empty(evals.size)
+                counts = np.empty(evals.size, dtype=np.int64)
+                window_sums(history, offset + evals + 1, w, sums, counts)
             LL[:, i] = -0.5 * (sums / m.S + counts * math.log(m.S))
             m.history = history[-w:].copy()
         if self.detector_member is not None:

@@ -43,6 +43,7 @@ import numpy.typing as npt
 
 from microforce.estimate.design import Design
 from microforce.estimate.lag import lag_gains
+from microforce.estimate import steps_kernels as kernels
 from microforce.estimate.steps_kernels import coarse_scan, step_residuals
 
 FloatArray = npt.NDArray[np.float64]
@@ -240,11 +241,12 @@ class StepDetector:
         self.revoked = 0
         self.found: deque[tuple[int, int]] = deque(maxlen=64)
         """(onset, detected_at) of the latest confirmed steps."""
-        # ρ/S and 1/I per age (1/I only where a candidate is tested): the kernels' tables.
-        self._rho_over_S = np.ascontiguousarray(self.sig.rho / self.sig.S)
+        # ρ/S and 1/I per age (1/I only where a candidate is tested), as the scan reads them.
         ages = np.arange(self.sig.length)
         tested = (ages >= MIN_AGE) & (ages < min(WINDOW, self.sig.length))
-        self._inv_info = np.where(tested, 1.0 / np.maximum(self.sig.info, 1e-300), 0.0)
+        inv_info = np.where(tested, 1.0 / np.maximum(self.sig.info, 1e-300), 0.0)
+        self._rho_over_S = kernels.by_phase(self.sig.rho / self.sig.S, STRIDE)
+        self._inv_info = kernels.by_phase(inv_info, STRIDE)
         self._max_age = min(WINDOW, self.sig.length)
         self._quiet_none = np.zeros(0, dtype=bool)
         self.segments = 0
@@ -554,36 +556,33 @@ class StepDetector:
         lag (φ_L); else they are the posterior (φ, at a drain)."""
         sig = self.sig
         q = sig.post.shape[1]
-        values = np.zeros((m.size, q))
-        var = np.zeros((m.size, q))
+        values = np.empty((m.size, q))
+        var = np.empty((m.size, q))
         if m.size == 0:
             return values, var
         table, offset = (sig.smooth, sig.lag) if full else (sig.post, 0)
-        at_abs = out.start + at
-
-        def add(onsets: npt.NDArray[np.int64], b: FloatArray, bv: FloatArray) -> None:
-            d = m - onsets + offset
-            ok = (onsets >= 0) & (d >= 0) & (d < table.shape[0])
-            if np.any(ok):
-                phi = table[d[ok]]
-                values[ok] += phi * b[ok, None]
-                var[ok] += phi * phi * bv[ok, None]
-
-        for c in self.corrections:
-            if c.frozen_b is not None:
-                frozen = at_abs >= c.frozen_at
-                onsets = np.where(frozen, c.onset, -1)
-                add(onsets, np.full(m.size, c.frozen_b), np.full(m.size, c.frozen_var))
-        add(out.live_onset[at], out.b_live[at], out.var_live[at])
-        # The pending alarm: every candidate onset with its share (variance at the likeliest).
-        cand = out.pend_candidates[at]  # (count, R)
-        d = m[:, None] - cand + offset
-        ok = (cand >= 0) & (d >= 0) & (d < table.shape[0])
-        if np.any(ok):
-            phi = np.where(ok[:, :, None], table[np.clip(d, 0, table.shape[0] - 1)], 0.0)
-            values += np.einsum("crq,cr->cq", phi, out.pend_wb[at])
-        add(out.pend_onset[at], np.zeros(m.size), out.var_pend[at])
+        onsets, b, bv, frozen_at = self._frozen()
+        kernels.correction_terms(
+            np.ascontiguousarray(m, dtype=np.int64),
+            np.ascontiguousarray(at, dtype=np.int64),
+            out.start, table, offset, onsets, b, bv, frozen_at,
+            out.live_onset, out.b_live, out.var_live,
+            out.pend_candidates, out.pend_wb, out.pend_onset, out.var_pend,
+            values, var,
+        )  # fmt: skip
         return values, var
+
+    def _frozen(
+        self,
+    ) -> tuple[npt.NDArray[np.int64], FloatArray, FloatArray, npt.NDArray[np.int64]]:
+        """The frozen corrections as arrays: onsets, b̂, var(b̂), the sample they froze at."""
+        frozen = [c for c in self.corrections if c.frozen_b is not None]
+        return (
+            np.array([c.onset for c in frozen], dtype=np.int64),
+            np.array([c.frozen_b for c in frozen], dtype=np.float64),
+            np.array([c.frozen_var for c in frozen], dtype=np.float64),
+            np.array([c.frozen_at for c in frozen], dtype=np.int64),
+        )
 
     def residual_sums(
         self,
@@ -598,41 +597,15 @@ class StepDetector:
         """Σ r² over the `window` samples up to each evaluation e (an index into `out`'s
         block), r = ν minus what the corrections known after e predict there
         (`innovation_fit`); `history` holds ν from absolute sample `first_abs` on; 0 where
-        not `use`. All evaluations at once: the onsets any of them knows, their ρ over the
-        span the windows cover, one product with each evaluation's amplitudes."""
-        sig = self.sig
-        sums = np.zeros(evals.size)
-        ev = evals[use]
-        if ev.size == 0:
-            return sums
-        hi = ev + (out.start - first_abs + 1)  # each window's end (exclusive), in `history`
-        lo = np.maximum(hi - window, 0)
-        at_abs = out.start + ev
-        onsets_cols: list[npt.NDArray[np.int64]] = []
-        b_cols: list[FloatArray] = []
-        for c in self.corrections:
-            if c.frozen_b is not None:
-                known = at_abs >= c.frozen_at
-                onsets_cols.append(np.where(known, c.onset, -1))
-                b_cols.append(np.where(known, c.frozen_b, 0.0))
-        on = np.column_stack([*onsets_cols, out.live_onset[ev], out.pend_candidates[ev]])
-        b = np.column_stack([*b_cols, out.b_live[ev], out.pend_wb[ev]])
-        valid = (on >= 0) & (b != 0.0)
-        span_lo, span_hi = int(lo.min()), int(hi.max())
-        h = history[span_lo:span_hi]
-        if np.any(valid):
-            onsets, inverse = np.unique(on[valid], return_inverse=True)
-            coef = np.zeros((ev.size, onsets.size))
-            np.add.at(coef, (np.nonzero(valid)[0], inverse), b[valid])
-            ages = (first_abs + np.arange(span_lo, span_hi))[None, :] - onsets[:, None]
-            inside = (ages >= 0) & (ages < sig.length)
-            rho = np.where(inside, sig.rho[np.clip(ages, 0, sig.length - 1)], 0.0)
-            r = h[None, :] - coef @ rho  # (evaluations, span)
-        else:
-            r = np.broadcast_to(h, (ev.size, h.size))
-        index = np.arange(span_lo, span_hi)[None, :]
-        inside_window = (index >= lo[:, None]) & (index < hi[:, None])
-        sums[use] = np.sum(np.where(inside_window, r * r, 0.0), axis=1)
+        not `use`."""
+        sums = np.empty(evals.size)
+        onsets, b, _, frozen_at = self._frozen()
+        kernels.residual_sums(
+            np.ascontiguousarray(history), first_abs, out.start,
+            np.ascontiguousarray(evals, dtype=np.int64), np.ascontiguousarray(use), window,
+            self.sig.rho, onsets, b, frozen_at, out.live_onset, out.b_live,
+            out.pend_candidates, out.pend_wb, sums,
+        )  # fmt: skip
         return sums
 
     def innovation_fit(

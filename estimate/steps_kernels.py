@@ -57,24 +57,32 @@ def run_members(
         n = ns[m]
         for j in range(n):
             x[j] = X[m, j]
+        xs = x[:n]
+        nx = nxt[:n]
+        G0 = G[m, :n, 0]
+        G1 = G[m, :n, 1]
+        D0 = D[m, :, 0]
+        D1 = D[m, :, 1]
         for k in range(N):
             zk = z[k]
             uk = u[k]
             for r in range(q + 1):
-                out[r] = D[m, r, 0] * zk + D[m, r, 1] * uk
+                out[r] = D0[r] * zk + D1[r] * uk
             for i in range(n):
-                nxt[i] = G[m, i, 0] * zk + G[m, i, 1] * uk
+                nx[i] = G0[i] * zk + G1[i] * uk
             for j in range(n):
-                xj = x[j]
+                xj = xs[j]
+                c_j = Ct[m, j]
+                a_j = At[m, j, :n]
                 for r in range(q + 1):
-                    out[r] += Ct[m, j, r] * xj
+                    out[r] += c_j[r] * xj
                 for i in range(n):
-                    nxt[i] += At[m, j, i] * xj
+                    nx[i] += a_j[i] * xj
             for r in range(q):
                 V[m, k, r] = out[r]
             NU[m, k] = out[q]
             for i in range(n):
-                x[i] = nxt[i]
+                xs[i] = nx[i]
         for j in range(n):
             X[m, j] = x[j]
 
@@ -132,6 +140,18 @@ def step_residuals(
             residual[i] = v
 
 
+def by_phase(table: FloatArray, stride: int) -> FloatArray:
+    """`table` (per age) laid out for `coarse_scan`: out[c, j] = table[c + stride (T - 1 - j)],
+    T = ⌈size / stride⌉ (0 past its end), so that the onsets of one scan, whose ages at a sample
+    fall `stride` apart, read consecutive entries of one row."""
+    T = -(-table.size // stride)
+    out = np.zeros((stride, T))
+    for c in range(stride):
+        column = table[c::stride]
+        out[c, T - column.size :] = column[::-1]
+    return out
+
+
 @njit(cache=True)
 def coarse_scan(
     residual: FloatArray,
@@ -152,41 +172,225 @@ def coarse_scan(
 ) -> tuple[int, int, int]:
     """C(k, j) = carried(j) + Σ ρ(i - j)/S r(i) over the samples k0 .. of `residual` (at most
     `count`) for the coarse onsets j = first_onset + stride r (r < carried.size), and
-    T = C² / I(k - j) (`inv_info` = 1/I; onsets aged min_age .. max_age - 1 and from
-    min_onset on; else 0).
+    T = C² / I(k - j) (onsets aged min_age .. max_age - 1 and from min_onset on; else 0).
+    `rho_over_S` and `inv_info` (1/I, 0 where untested) are laid out `by_phase`.
 
     `look`: stop at the first sample (not `quiet`) where max_j T > threshold. Returns (the
     samples processed, that sample's index or -1, the onset of its largest T or -1); C_end
     holds each onset's C after the last sample processed."""
     rows = carried.size
-    L = rho_over_S.size
+    T = rho_over_S.shape[1]
+    L = stride * T
     sums = np.zeros(rows)
+    t_row = np.zeros(rows)
     # Row r's onset is first_onset + stride r, its age at sample k base - stride r
-    # (base = k - first_onset): the rows that gather ρ (0 ≤ age < L) and those tested
+    # (base = k - first_onset ≥ 0), entry off + r of phase row base mod stride
+    # (off = T - 1 - base // stride). The rows that gather ρ (age < L) and those tested
     # (min_age ≤ age < max_age, onset ≥ min_onset) are contiguous ranges.
     lo_onset = max(0, -(-(min_onset - first_onset) // stride))
     for i in range(count):
         base = k0 + i - first_onset
         x = residual[i]
+        c = base % stride
+        off = T - 1 - base // stride
         lo = 0 if base < L else (base - L) // stride + 1
-        hi = min(rows, base // stride + 1) if base >= 0 else 0
-        for r in range(lo, hi):
-            sums[r] += rho_over_S[base - stride * r] * x
+        hi = min(rows, base // stride + 1)
+        # (Loops over views from 0: numba's indices with an offset are not vectorised.)
+        gathered = sums[lo:hi]
+        rho_c = rho_over_S[c, off + lo : off + hi]
+        for r in range(gathered.size):
+            gathered[r] += rho_c[r] * x
         if not look:
             continue
         lo = max(lo_onset, (base - max_age) // stride + 1)
         hi = min(rows, (base - min_age) // stride + 1) if base >= min_age else 0
-        best = 0.0
-        for r in range(lo, hi):
-            c = sums[r] + carried[r]
-            best = max(best, c * c * inv_info[base - stride * r])
+        if hi <= lo:
+            continue
+        tested = sums[lo:hi]
+        carried_t = carried[lo:hi]
+        inv_c = inv_info[c, off + lo : off + hi]
+        t = t_row[: hi - lo]
+        for r in range(t.size):
+            v = tested[r] + carried_t[r]
+            t[r] = v * v * inv_c[r]
+        # The largest T: four running maxima (no one dependent chain), then theirs.
+        b0 = b1 = b2 = b3 = 0.0
+        r = 0
+        while r + 4 <= t.size:
+            b0 = t[r] if t[r] > b0 else b0
+            b1 = t[r + 1] if t[r + 1] > b1 else b1
+            b2 = t[r + 2] if t[r + 2] > b2 else b2
+            b3 = t[r + 3] if t[r + 3] > b3 else b3
+            r += 4
+        while r < t.size:
+            b0 = t[r] if t[r] > b0 else b0
+            r += 1
+        best = max(max(b0, b1), max(b2, b3))
         if best > threshold and not quiet[i]:
-            for r in range(lo, hi):
-                c = sums[r] + carried[r]
-                if c * c * inv_info[base - stride * r] == best:
+            for r in range(t.size):
+                if t[r] == best:
                     for q in range(rows):
                         C_end[q] = sums[q] + carried[q]
-                    return i + 1, i, first_onset + stride * r
+                    return i + 1, i, first_onset + stride * (lo + r)
     for r in range(rows):
         C_end[r] = sums[r] + carried[r]
     return count, -1, -1
+
+
+@njit(cache=True)
+def correction_terms(
+    m: IntArray,
+    at: IntArray,
+    start: int,
+    table: FloatArray,
+    offset: int,
+    frozen_onsets: IntArray,
+    frozen_b: FloatArray,
+    frozen_var: FloatArray,
+    frozen_at: IntArray,
+    live_onset: IntArray,
+    b_live: FloatArray,
+    var_live: FloatArray,
+    pend_candidates: IntArray,
+    pend_wb: FloatArray,
+    pend_onset: IntArray,
+    var_pend: FloatArray,
+    values: FloatArray,
+    var: FloatArray,
+) -> None:
+    """The corrections' terms φ(m - j + offset) b̂ (values) and φ² var(b̂) (var) for each
+    estimate m[s], with what was known after block sample at[s] (absolute start + at[s]):
+    the frozen corrections (from their frozen_at on), the live one, the pending alarm's
+    candidates (each with its share of b̂; the variance at its likeliest onset)."""
+    T, q = table.shape
+    for s in range(m.size):
+        a = at[s]
+        for r in range(q):
+            values[s, r] = 0.0
+            var[s, r] = 0.0
+        for c in range(frozen_onsets.size):
+            if start + a >= frozen_at[c]:
+                d = m[s] - frozen_onsets[c] + offset
+                if d >= 0 and d < T:
+                    for r in range(q):
+                        phi = table[d, r]
+                        values[s, r] += phi * frozen_b[c]
+                        var[s, r] += phi * phi * frozen_var[c]
+        j = live_onset[a]
+        if j >= 0:
+            d = m[s] - j + offset
+            if d >= 0 and d < T:
+                for r in range(q):
+                    phi = table[d, r]
+                    values[s, r] += phi * b_live[a]
+                    var[s, r] += phi * phi * var_live[a]
+        for c in range(pend_candidates.shape[1]):
+            j = pend_candidates[a, c]
+            if j >= 0:
+                d = m[s] - j + offset
+                if d >= 0 and d < T:
+                    for r in range(q):
+                        values[s, r] += table[d, r] * pend_wb[a, c]
+        j = pend_onset[a]
+        if j >= 0:
+            d = m[s] - j + offset
+            if d >= 0 and d < T:
+                for r in range(q):
+                    phi = table[d, r]
+                    var[s, r] += phi * phi * var_pend[a]
+
+
+@njit(cache=True)
+def residual_sums(
+    history: FloatArray,
+    first_abs: int,
+    start: int,
+    evals: IntArray,
+    use: npt.NDArray[np.bool_],
+    window: int,
+    rho: FloatArray,
+    frozen_onsets: IntArray,
+    frozen_b: FloatArray,
+    frozen_at: IntArray,
+    live_onset: IntArray,
+    b_live: FloatArray,
+    pend_candidates: IntArray,
+    pend_wb: FloatArray,
+    sums: FloatArray,
+) -> None:
+    """Σ r² over the `window` samples up to each evaluation e (block index; `history` holds
+    ν from absolute sample first_abs on, the block from start), r = ν minus what the
+    corrections known after e predict (ρ(i - j) b̂ each); 0 where not `use`."""
+    L = rho.size
+    R = pend_candidates.shape[1]
+    nf = frozen_onsets.size
+    onsets = np.empty(nf + 1 + R, dtype=np.int64)
+    coef = np.empty(nf + 1 + R)
+    for e in range(evals.size):
+        sums[e] = 0.0
+        if not use[e]:
+            continue
+        ev = evals[e]
+        hi = ev + (start - first_abs + 1)
+        lo = max(hi - window, 0)
+        count = 0
+        for c in range(nf):
+            if start + ev >= frozen_at[c] and frozen_b[c] != 0.0:
+                onsets[count] = frozen_onsets[c]
+                coef[count] = frozen_b[c]
+                count += 1
+        if live_onset[ev] >= 0 and b_live[ev] != 0.0:
+            onsets[count] = live_onset[ev]
+            coef[count] = b_live[ev]
+            count += 1
+        for c in range(R):
+            if pend_candidates[ev, c] >= 0 and pend_wb[ev, c] != 0.0:
+                onsets[count] = pend_candidates[ev, c]
+                coef[count] = pend_wb[ev, c]
+                count += 1
+        total = 0.0
+        for i in range(lo, hi):
+            r = history[i]
+            k = first_abs + i
+            for c in range(count):
+                a = k - onsets[c]
+                if a >= 0 and a < L:
+                    r -= coef[c] * rho[a]
+            total += r * r
+        sums[e] = total
+
+
+@njit(cache=True)
+def window_sums(
+    history: FloatArray, ends: IntArray, window: int, sums: FloatArray, counts: IntArray
+) -> None:
+    """Σ history[i]² over the `window` samples before each end (exclusive), and how many."""
+    cs = np.empty(history.size + 1)
+    cs[0] = 0.0
+    acc = 0.0
+    for i in range(history.size):
+        acc += history[i] * history[i]
+        cs[i + 1] = acc
+    for e in range(ends.size):
+        hi = ends[e]
+        lo = max(hi - window, 0)
+        sums[e] = cs[hi] - cs[lo]
+        counts[e] = hi - lo
+
+
+@njit(cache=True)
+def mix(V: FloatArray, Sg: FloatArray, W: FloatArray, mean: FloatArray, sigma: FloatArray) -> None:
+    """The mixture of M members' estimates: V, Sg (M, count, q) values and σ, W (count, M)
+    weights; mean = Σ wᵢ x̂ᵢ, sigma = √(Σ wᵢ (σᵢ² + (x̂ᵢ - mean)²))."""
+    M, count, q = V.shape
+    for s in range(count):
+        for r in range(q):
+            mu = 0.0
+            for i in range(M):
+                mu += W[s, i] * V[i, s, r]
+            v = 0.0
+            for i in range(M):
+                dev = V[i, s, r] - mu
+                v += W[s, i] * (Sg[i, s, r] * Sg[i, s, r] + dev * dev)
+            mean[s, r] = mu
+            sigma[s, r] = np.sqrt(v)
