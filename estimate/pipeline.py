@@ -51,7 +51,13 @@ from microforce.estimate.lag import LagLine, lag_gains
 from microforce.estimate.modelcheck import ModelCheck
 from microforce.estimate.runner import FilterOutput, KalmanRunner
 from microforce.estimate.steps import REFERENCE_Q_N2, StepDetector, StepOutput
-from microforce.estimate.steps_kernels import mix, run_members, window_sums
+from microforce.estimate.steps_kernels import (
+    guard_mask,
+    member_weights,
+    mix,
+    published_innovations,
+    run_members,
+)
 
 log = logging.getLogger("microforce")
 FloatArray = npt.NDArray[np.float64]
@@ -148,7 +154,6 @@ class Member:
         self.line = LagLine(lag_gains(d, d.rows, lag))
         self.detector = StepDetector(d, lag) if steps else None
         self.S = d.innovation_var_m2
-        self.history = np.zeros(0)  # the last WEIGHT_WINDOW innovations
 
 
 class _MemberStack:
@@ -240,6 +245,7 @@ class Pipeline:
         self._last_alarm = -(10**12)
         self._last_u: float | None = None
         self._weights: FloatArray = np.full(len(self.members), 1.0 / len(self.members))
+        self._check_weights = self._weights.copy()
         self._last_steps: StepOutput | None = None
         self._fallback = False
         self._reseed_due = False
@@ -261,6 +267,10 @@ class Pipeline:
                 self.members.append(Member(name, d, self.lag, s.block, steps=steps))
         self.shared = self.members == [primary]
         self._stack = _MemberStack(self.members) if len(self.members) > 1 else None
+        # Each member's last WEIGHT_WINDOW innovations (the first _history_len[i] of row i).
+        self._history = np.zeros((len(self.members), WEIGHT_WINDOW))
+        self._history_len = np.zeros(len(self.members), dtype=np.int64)
+        self._S = np.array([m.S for m in self.members])
         self.started = False
         self.q = self.primary_design.rows.shape[0]
         # Per metre of unexplained deflection: metres of deflection, newtons of static force.
@@ -372,12 +382,13 @@ class Pipeline:
             if m is self.primary:
                 continue
             m.runner.start_converged(transfer_state(self.primary_design, m.design, x))
-            m.history = np.zeros(0)
             if m.detector is not None:
                 m.detector.restart(self.index)
                 m.detector.reseed(self.index, sigma_f**2)
+        self._history_len[:] = 0
         self.check.restart()
         self._weights = np.full(len(self.members), 1.0 / len(self.members))
+        self._check_weights = self._weights.copy()
         return drained
 
     def _drain_line(self, member: Member) -> Released:
@@ -388,16 +399,14 @@ class Pipeline:
 
     def _guard(self, u: FloatArray) -> BoolArray:
         """Samples inside a voltage transient's hold time (see `GUARD_STEP_V`)."""
-        n = u.size
         previous = self._last_u if self._last_u is not None else float(u[0])
-        jumps = np.abs(np.diff(np.concatenate([[previous], u]))) > GUARD_STEP_V
-        hold = round(GUARD_HOLD_S * self.rate_hz)
-        ks = self.index + np.arange(n)
-        until = np.where(jumps, ks + hold, -1)
-        until = np.maximum.accumulate(np.concatenate([[self._guard_until], until]))[1:]
-        self._guard_until = int(until[-1])
+        mask = np.empty(u.size, dtype=bool)
+        self._guard_until = guard_mask(
+            u, previous, self.index, GUARD_STEP_V, round(GUARD_HOLD_S * self.rate_hz),
+            self._guard_until, mask,
+        )  # fmt: skip
         self._last_u = float(u[-1])
-        return np.asarray(ks <= until, dtype=bool)
+        return mask
 
     def _push_single(self, u: FloatArray, z: FloatArray) -> Released:
         """One filter (random-walk, smooth, deflection): no guards, no weights, no mixture."""
@@ -455,18 +464,22 @@ class Pipeline:
             cluster = self._cluster_events(steps_out, n, cluster)
             self._last_steps = steps_out
         fallback = guard | cluster
-        # The model check watches the step filter's residuals (its innovations net of the
-        # steps it found: a force step is no model error) and the fallback's innovations
-        # where it falls back; a single filter's own innovations otherwise.
+        # The members' weights after each sample (evaluated whether or not any estimate is
+        # released now: the weights and their innovation windows follow every sample).
+        before = self._check_weights
+        per_sample, check_weights = self._block_weights(outs, steps_out, fallback, n)
+        # The model check watches the innovations of the member that best describes the
+        # data: at each sample, the one with the largest weight when it was predicted,
+        # the step filter not excluded during a fallback (its innovations net of the steps
+        # it found, shadow ones included: a force step is no model error). A single
+        # filter's own innovations otherwise.
         stream = None
         if steps_out is not None and dm is not None:
-            cm = self.check_member
-            i_cm = self.members.index(cm)
-            stream = np.where(
-                fallback,
-                outs[i_cm].innovation_m / math.sqrt(cm.S),
-                steps_out.net / math.sqrt(dm.S),
-            )
+            stream = np.empty(n)
+            published_innovations(
+                np.stack([out.innovation_m for out in outs]), self._S, self.members.index(dm),
+                steps_out.net, before, check_weights, stream,
+            )  # fmt: skip
         self.check_update(
             self.check_member, outs[self.members.index(self.check_member)], steady, stream
         )
@@ -487,8 +500,7 @@ class Pipeline:
             corr, corr_var = dm.detector.correction_terms(m_abs, at, steps_out, full=True)
             values, sigmas = parts[i_dm]
             parts[i_dm] = (values + corr, np.sqrt(sigmas**2 + corr_var))
-        weights = self._block_weights(outs, steps_out, fallback, n)[at] if count else None
-        values, sigmas = self._mix(parts, weights)
+        values, sigmas = self._mix(parts, per_sample[at] if count else None)
         self._track_fallback(fallback, n)
         self.index += n
         start = self.out_index
@@ -524,55 +536,42 @@ class Pipeline:
         steps_out: StepOutput | None,
         fallback: BoolArray,
         n: int,
-    ) -> FloatArray:
-        """The members' weights after each sample of the block, (n, M)."""
+    ) -> tuple[FloatArray, FloatArray]:
+        """The members' weights after each sample of the block, (n, M), and the same
+        without the fallback's exclusion of the step filter (which member is the best
+        model of the data: the one the model check watches)."""
         M = len(self.members)
         if M == 1:
-            return np.ones((n, 1))
+            return np.ones((n, 1)), np.ones((n, 1))
         if self.settings.force_model == "piecewise":
             # The step filter, or the random-walk one while it falls back: no mixture.
             hard = np.zeros((n, M))
             hard[:, 0] = ~fallback
             hard[:, 1] = fallback
-            self._weights = hard[-1].copy()
-            return hard
-        w = WEIGHT_WINDOW
+            self._weights = self._check_weights = hard[-1].copy()
+            return hard, hard
         # Evaluated after every WEIGHT_EVERY-th sample (absolute: the same whatever the
         # frames), so a recording re-estimated in other pieces gives the same weights.
         first = (-(self.index + 1)) % WEIGHT_EVERY
         evals = np.arange(first, n, WEIGHT_EVERY)
         if evals.size == 0:
-            return np.tile(self._weights, (n, 1))
-        LL = np.empty((evals.size, M))
-        for i, (m, out) in enumerate(zip(self.members, outs, strict=True)):
-            history = np.concatenate([m.history, out.innovation_m])
-            offset = history.size - n  # index in history of the block's first sample
-            if m.detector is not None and steps_out is not None:
-                # Its innovations net of the corrections known at each evaluation (a
-                # fallback's weight is 0 anyway: skipped).
-                sums = m.detector.residual_sums(
-                    history, self.index - offset, evals, ~fallback[evals], window=w, out=steps_out
-                )
-                counts = np.minimum(offset + evals + 1, w)
-            else:
-                sums = np.empty(evals.size)
-                counts = np.empty(evals.size, dtype=np.int64)
-                window_sums(history, offset + evals + 1, w, sums, counts)
-            LL[:, i] = -0.5 * (sums / m.S + counts * math.log(m.S))
-            m.history = history[-w:].copy()
-        if self.detector_member is not None:
-            i_dm = self.members.index(self.detector_member)
-            LL[fallback[evals], i_dm] = -np.inf
-        LL *= WEIGHT_TEMPERATURE
-        LL -= LL.max(axis=1, keepdims=True)
-        W = np.exp(LL)
-        W /= W.sum(axis=1, keepdims=True)
-        # Each sample gets the weights of the last evaluation at or before it (before this
-        # block's first one: the previous block's last).
-        last = np.searchsorted(evals, np.arange(n), side="right") - 1
-        per_sample = np.where(last[:, None] >= 0, W[np.maximum(last, 0)], self._weights[None, :])
-        self._weights = W[-1].copy()
-        return np.asarray(per_sample, dtype=np.float64)
+            return np.tile(self._weights, (n, 1)), np.tile(self._check_weights, (n, 1))
+        dm = self.detector_member
+        assert dm is not None and dm.detector is not None and steps_out is not None
+        d = dm.detector
+        onsets, b, _, frozen_at = d.frozen_arrays()
+        per_sample, check = np.empty((n, M)), np.empty((n, M))
+        last, check_last = np.empty(M), np.empty(M)
+        member_weights(
+            self._history, self._history_len, np.stack([out.innovation_m for out in outs]),
+            self._S, evals, WEIGHT_WINDOW, WEIGHT_TEMPERATURE, self._weights,
+            self.members.index(dm), np.ascontiguousarray(fallback[evals]), self.index,
+            d.sig.rho, onsets, b, frozen_at, steps_out.live_onset, steps_out.b_live,
+            steps_out.pend_candidates, steps_out.pend_wb, per_sample, last,
+            self._check_weights, check, check_last,
+        )  # fmt: skip
+        self._weights, self._check_weights = last, check_last
+        return per_sample, check
 
     # --- guards -------------------------------------------------------------------------
     def _cluster_mask(self, n: int) -> BoolArray:
@@ -630,8 +629,11 @@ class Pipeline:
         assert x is not None
         dm.runner.start_converged(transfer_state(source.design, dm.design, x))
         sigma_f = float(source.design.steady_sigmas()[-1])
+        # The state it restarts from carries every force step so far: the corrections of
+        # the steps found before go (kept, they would count those steps twice).
+        dm.detector.restart(self.index)
         dm.detector.reseed(self.index, sigma_f**2)
-        dm.history = np.zeros(0)
+        self._history_len[self.members.index(dm)] = 0
 
     # --- gaps, resets, swaps ---------------------------------------------------------------
     def drain(self) -> Released:
@@ -705,8 +707,8 @@ class Pipeline:
         self._fallback = False
         self._reseed_due = False
         self.check.restart()
+        self._history_len[:] = 0
         for m in self.members:
-            m.history = np.zeros(0)
             if m.detector is not None:
                 m.detector.restart(self.index)
 

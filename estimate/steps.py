@@ -41,9 +41,9 @@ from typing import TypeVar
 import numpy as np
 import numpy.typing as npt
 
+from microforce.estimate import steps_kernels as kernels
 from microforce.estimate.design import Design
 from microforce.estimate.lag import lag_gains
-from microforce.estimate import steps_kernels as kernels
 from microforce.estimate.steps_kernels import coarse_scan, step_residuals
 
 FloatArray = npt.NDArray[np.float64]
@@ -186,6 +186,7 @@ class Correction:
     frozen_at: int = -1  # from this sample on, b̂ is frozen_b
     detected: bool = True
     detected_at: int = -1  # the sample at which its statistic crossed THRESHOLD
+    shadow: bool = False  # a step of a quiet stretch: fitted, not published
 
 
 @dataclass
@@ -198,6 +199,7 @@ class Pending:
     onset: int
     candidates: npt.NDArray[np.int64]  # the onsets its posterior spreads over
     detected: int | None = None
+    shadow: bool = False  # raised where steps are not published (see `StepDetector.process`)
 
 
 @dataclass
@@ -248,7 +250,6 @@ class StepDetector:
         self._rho_over_S = kernels.by_phase(self.sig.rho / self.sig.S, STRIDE)
         self._inv_info = kernels.by_phase(inv_info, STRIDE)
         self._max_age = min(WINDOW, self.sig.length)
-        self._quiet_none = np.zeros(0, dtype=bool)
         self.segments = 0
         self.longest_segment = 0
         """Segments processed, and the longest (at most `MAX_SEGMENT` samples)."""
@@ -341,12 +342,6 @@ class StepDetector:
             C[r] += start
         return C
 
-    def _no_quiet(self, n: int) -> BoolArray:
-        found = self._quiet_none
-        if found.size < n:
-            found = self._quiet_none = np.zeros(n, dtype=bool)
-        return found[:n]
-
     def _carried(self, first_onset: int, count: int) -> FloatArray:
         """The carried sums of the `count` coarse onsets from `first_onset` on (0 for one
         not carried)."""
@@ -363,8 +358,11 @@ class StepDetector:
     def process(self, nu: FloatArray, *, quiet: BoolArray | None = None) -> StepOutput:
         """Run the detector over the innovations ν of the next len(ν) samples.
 
-        `quiet` marks samples where no alarm may be raised (a voltage transient, a fallback):
-        the statistics still run, so an alarm raised before such a stretch is confirmed.
+        `quiet` marks samples where no step is published (a voltage transient, a fallback):
+        an alarm raised there is a *shadow* one, followed and confirmed like any other (its
+        correction fitted, so that the residuals stay those of the best model of the data,
+        which the model check watches) but not counted, listed or kept in `found`; an alarm
+        raised before such a stretch is confirmed and published as usual.
         """
         self._trim()
         N = nu.size
@@ -431,16 +429,17 @@ class StepDetector:
         C_end = np.empty(rows)
         end = n
         event: tuple[str, int, int] | None = None
+        shadow = False
         p = self.pending
         if p is None:
-            no_alarm = self._no_quiet(n) if quiet is None else quiet[start : start + n]
             end, hit, onset = coarse_scan(
                 residual, n, k0, first_onset, STRIDE, carried, self._rho_over_S,
                 self._inv_info, MIN_AGE, self._max_age, self.min_onset, TRACK_THRESHOLD,
-                no_alarm, True, C_end,
+                True, C_end,
             )  # fmt: skip
             if hit >= 0:
                 event = ("alarm", hit, onset)
+                shadow = quiet is not None and bool(quiet[start + hit])
         else:
             # The pending alarm's onset, sample by sample: a posterior over the onsets within
             # ±REFINE of the alarm's that are old enough by then (∝ exp(T/2)); its most
@@ -490,7 +489,7 @@ class StepDetector:
             coarse_scan(
                 residual, end, k0, first_onset, STRIDE, carried, self._rho_over_S,
                 self._inv_info, MIN_AGE, self._max_age, self.min_onset, TRACK_THRESHOLD,
-                self._no_quiet(n), False, C_end,
+                False, C_end,
             )  # fmt: skip
         # Per-sample records up to `end`.
         span = slice(start, start + end)
@@ -516,17 +515,25 @@ class StepDetector:
             if kind == "alarm":
                 candidates = np.arange(onset - REFINE, onset + REFINE + 1)
                 self.pending = Pending(
-                    alarm=k0 + i, alarm_onset=onset, onset=onset, candidates=candidates
+                    alarm=k0 + i,
+                    alarm_onset=onset,
+                    onset=onset,
+                    candidates=candidates,
+                    shadow=shadow,
                 )
                 self._refine = {}
                 self._pend_prev = np.zeros(2 * REFINE + 1)
-                out.alarms.append(k0 + i)
+                if not shadow:
+                    out.alarms.append(k0 + i)
             elif kind == "confirm":
-                out.confirmed.append(self._confirm())
+                correction = self._confirm()
+                if not correction.shadow:
+                    out.confirmed.append(correction)
             else:
+                assert p is not None
                 self.pending = None  # not a step after all: nothing is kept
                 self._refine = {}
-                self.revoked += 1
+                self.revoked += not p.shadow
         return start + end
 
     def _confirm(self) -> Correction:
@@ -536,15 +543,19 @@ class StepDetector:
         onset = self.pending.onset
         detected_at = self.pending.detected if self.pending.detected is not None else self.k
         C_on = self._refine.get(onset, 0.0)
+        shadow = self.pending.shadow
         self._freeze_live(self.k)
-        correction = Correction(onset=onset, created=self.k, C=C_on, detected_at=detected_at)
-        self.found.append((onset, detected_at))
+        correction = Correction(
+            onset=onset, created=self.k, C=C_on, detected_at=detected_at, shadow=shadow
+        )
+        if not shadow:
+            self.found.append((onset, detected_at))
+            self.steps += 1
         self.corrections.append(correction)
         self.pending = None
         self._carry = np.zeros(0)
         self._refine = {}
         self.min_onset = onset + 1
-        self.steps += 1
         return correction
 
     def correction_terms(
@@ -561,7 +572,7 @@ class StepDetector:
         if m.size == 0:
             return values, var
         table, offset = (sig.smooth, sig.lag) if full else (sig.post, 0)
-        onsets, b, bv, frozen_at = self._frozen()
+        onsets, b, bv, frozen_at = self.frozen_arrays()
         kernels.correction_terms(
             np.ascontiguousarray(m, dtype=np.int64),
             np.ascontiguousarray(at, dtype=np.int64),
@@ -572,7 +583,7 @@ class StepDetector:
         )  # fmt: skip
         return values, var
 
-    def _frozen(
+    def frozen_arrays(
         self,
     ) -> tuple[npt.NDArray[np.int64], FloatArray, FloatArray, npt.NDArray[np.int64]]:
         """The frozen corrections as arrays: onsets, b̂, var(b̂), the sample they froze at."""
@@ -599,7 +610,7 @@ class StepDetector:
         (`innovation_fit`); `history` holds ν from absolute sample `first_abs` on; 0 where
         not `use`."""
         sums = np.empty(evals.size)
-        onsets, b, _, frozen_at = self._frozen()
+        onsets, b, _, frozen_at = self.frozen_arrays()
         kernels.residual_sums(
             np.ascontiguousarray(history), first_abs, out.start,
             np.ascontiguousarray(evals, dtype=np.int64), np.ascontiguousarray(use), window,

@@ -1,3 +1,4 @@
+# ruff: noqa: PLR0917  (numba kernels take their arrays positionally: njit has no keyword-only parameters)
 """Compiled kernels of the multi-member force models (`piecewise`, `switch`): numba, no Python
 per sample.
 
@@ -12,8 +13,9 @@ compiled once per machine and kept in numba's cache):
 - `coarse_scan`: the GLR statistics of the coarse candidate onsets, C(k, j) += ρ(k - j) r(k)/S,
   T = C²/I(k - j), up to the first alarm;
 - `correction_terms`: the corrections' contribution to each released estimate;
-- `residual_sums` and `window_sums`: the innovations' squares over the weight window;
-- `mix`: the mixture of the members' estimates.
+- `member_weights` (with `residual_sums`): the members' weights from their innovations over
+  the weight window;
+- `mix`: the mixture of the members' estimates; `guard_mask`: the voltage-transient guard.
 """
 
 from __future__ import annotations
@@ -127,10 +129,7 @@ def step_residuals(
             Cl = live_C + s / S
             ac = min(max(a, 0), L - 1)
             info = max(info_table[ac] + live_prior_info, 1e-300)
-            if live_detected:
-                b = Cl * Cl * Cl / (info * (Cl * Cl + shrink_k * info))
-            else:
-                b = Cl / info
+            b = Cl * Cl * Cl / (info * (Cl * Cl + shrink_k * info)) if live_detected else Cl / info
             residual[i] = v - rl * b_before
             C_live[i] = Cl
             b_live[i] = b
@@ -166,7 +165,6 @@ def coarse_scan(
     max_age: int,
     min_onset: int,
     threshold: float,
-    quiet: npt.NDArray[np.bool_],
     look: bool,
     C_end: FloatArray,
 ) -> tuple[int, int, int]:
@@ -175,7 +173,7 @@ def coarse_scan(
     T = C² / I(k - j) (onsets aged min_age .. max_age - 1 and from min_onset on; else 0).
     `rho_over_S` and `inv_info` (1/I, 0 where untested) are laid out `by_phase`.
 
-    `look`: stop at the first sample (not `quiet`) where max_j T > threshold. Returns (the
+    `look`: stop at the first sample where max_j T > threshold. Returns (the
     samples processed, that sample's index or -1, the onset of its largest T or -1); C_end
     holds each onset's C after the last sample processed."""
     rows = carried.size
@@ -225,8 +223,8 @@ def coarse_scan(
         while r < t.size:
             b0 = t[r] if t[r] > b0 else b0
             r += 1
-        best = max(max(b0, b1), max(b2, b3))
-        if best > threshold and not quiet[i]:
+        best = max(b0, b1, b2, b3)
+        if best > threshold:
             for r in range(t.size):
                 if t[r] == best:
                     for q in range(rows):
@@ -361,24 +359,6 @@ def residual_sums(
 
 
 @njit(cache=True)
-def window_sums(
-    history: FloatArray, ends: IntArray, window: int, sums: FloatArray, counts: IntArray
-) -> None:
-    """Σ history[i]² over the `window` samples before each end (exclusive), and how many."""
-    cs = np.empty(history.size + 1)
-    cs[0] = 0.0
-    acc = 0.0
-    for i in range(history.size):
-        acc += history[i] * history[i]
-        cs[i + 1] = acc
-    for e in range(ends.size):
-        hi = ends[e]
-        lo = max(hi - window, 0)
-        sums[e] = cs[hi] - cs[lo]
-        counts[e] = hi - lo
-
-
-@njit(cache=True)
 def mix(V: FloatArray, Sg: FloatArray, W: FloatArray, mean: FloatArray, sigma: FloatArray) -> None:
     """The mixture of M members' estimates: V, Sg (M, count, q) values and σ, W (count, M)
     weights; mean = Σ wᵢ x̂ᵢ, sigma = √(Σ wᵢ (σᵢ² + (x̂ᵢ - mean)²))."""
@@ -394,3 +374,162 @@ def mix(V: FloatArray, Sg: FloatArray, W: FloatArray, mean: FloatArray, sigma: F
                 v += W[s, i] * (Sg[i, s, r] * Sg[i, s, r] + dev * dev)
             mean[s, r] = mu
             sigma[s, r] = np.sqrt(v)
+
+
+@njit(cache=True)
+def member_weights(
+    hist: FloatArray,
+    hist_len: IntArray,
+    NU: FloatArray,
+    S: FloatArray,
+    evals: IntArray,
+    window: int,
+    temperature: float,
+    previous: FloatArray,
+    det: int,
+    excluded: npt.NDArray[np.bool_],
+    index: int,
+    rho: FloatArray,
+    frozen_onsets: IntArray,
+    frozen_b: FloatArray,
+    frozen_at: IntArray,
+    live_onset: IntArray,
+    b_live: FloatArray,
+    pend_candidates: IntArray,
+    pend_wb: FloatArray,
+    per_sample: FloatArray,
+    last: FloatArray,
+    check_previous: FloatArray,
+    check_per_sample: FloatArray,
+    check_last: FloatArray,
+) -> None:
+    """The members' weights after each sample of a block of n (`Pipeline._block_weights`).
+
+    hist (M, window) and hist_len: each member's last innovations before the block (updated
+    to the last `window` after it); NU (M, n) the block's; S (M,) their variances. At each
+    evaluation e (block index) a member's log-likelihood is -½ (Σ ν²/S + count log S) over
+    the `window` samples up to e; for member `det` (the step filter, -1: none) ν net of the
+    corrections known then (`residual_sums`; index: the block's first absolute sample) and
+    -∞ where `excluded` (a fallback). Tempered by `temperature`, normalised; each sample
+    gets the weights of the last evaluation at or before it (`previous` before the first);
+    out: per_sample (n, M), last (M,) the last evaluation's; check_per_sample and
+    check_last the same without the exclusion (from check_previous): which member is the
+    best model of the data, that the model check watches."""
+    M, W = hist.shape
+    n = NU.shape[1]
+    E = evals.size
+    LL = np.empty((E, M))
+    sums = np.empty(E)
+    for m in range(M):
+        length = hist_len[m]
+        total = length + n
+        cat = np.empty(total)
+        cat[:length] = hist[m, :length]
+        cat[length:] = NU[m]
+        if m == det:
+            use = np.ones(E, dtype=np.bool_)
+            residual_sums(
+                cat, index - length, index, evals, use, window, rho, frozen_onsets, frozen_b,
+                frozen_at, live_onset, b_live, pend_candidates, pend_wb, sums,
+            )  # fmt: skip
+        else:
+            cs = np.empty(total + 1)
+            cs[0] = 0.0
+            acc = 0.0
+            for i in range(total):
+                acc += cat[i] * cat[i]
+                cs[i + 1] = acc
+            for e in range(E):
+                hi = length + evals[e] + 1
+                sums[e] = cs[hi] - cs[max(hi - window, 0)]
+        log_S = np.log(S[m])
+        for e in range(E):
+            hi = length + evals[e] + 1
+            count = hi - max(hi - window, 0)
+            LL[e, m] = -0.5 * (sums[e] / S[m] + count * log_S)
+        keep = min(total, W)
+        hist[m, :keep] = cat[total - keep :]
+        hist_len[m] = keep
+    LLc = LL.copy()
+    for e in range(E):
+        if det >= 0 and excluded[e]:
+            LL[e, det] = -np.inf
+    _spread(LL, evals, temperature, previous, per_sample, last)
+    _spread(LLc, evals, temperature, check_previous, check_per_sample, check_last)
+
+
+@njit(cache=True)
+def _spread(
+    LL: FloatArray,
+    evals: IntArray,
+    temperature: float,
+    previous: FloatArray,
+    per_sample: FloatArray,
+    last: FloatArray,
+) -> None:
+    """Weights ∝ exp(temperature LL) at each evaluation, then per sample (the last
+    evaluation at or before it, `previous` before the first)."""
+    E, M = LL.shape
+    n = per_sample.shape[0]
+    Wt = np.empty((E, M))
+    for e in range(E):
+        top = -np.inf
+        for m in range(M):
+            LL[e, m] *= temperature
+            top = max(top, LL[e, m])
+        total_w = 0.0
+        for m in range(M):
+            Wt[e, m] = np.exp(LL[e, m] - top)
+            total_w += Wt[e, m]
+        for m in range(M):
+            Wt[e, m] /= total_w
+    e = -1
+    for s in range(n):
+        while e + 1 < E and evals[e + 1] <= s:
+            e += 1
+        for m in range(M):
+            per_sample[s, m] = previous[m] if e < 0 else Wt[e, m]
+    for m in range(M):
+        last[m] = Wt[E - 1, m]
+
+
+@njit(cache=True)
+def guard_mask(
+    u: FloatArray, previous: float, index: int, step_v: float, hold: int, until: int,
+    mask: npt.NDArray[np.bool_],
+) -> int:  # fmt: skip
+    """Samples inside a voltage transient's hold: an input change of more than step_v from
+    one sample to the next holds for `hold` samples after it (`until`: the last sample held
+    before this block, absolute). Returns the last held sample after the block."""
+    last = previous
+    for i in range(u.size):
+        if abs(u[i] - last) > step_v:
+            until = max(until, index + i + hold)
+        last = u[i]
+        mask[i] = index + i <= until
+    return until
+
+
+@njit(cache=True)
+def published_innovations(
+    NU: FloatArray,
+    S: FloatArray,
+    det: int,
+    net: FloatArray,
+    before: FloatArray,
+    weights: FloatArray,
+    out: FloatArray,
+) -> None:
+    """ν/√S of the member published at each sample: the largest weight when the sample was
+    predicted (`before` for the block's first, weights[s - 1] after; the first of equals);
+    member `det`'s innovations are taken net of its corrections (`net`). NU (M, n)."""
+    M, n = NU.shape
+    for s in range(n):
+        best = 0
+        for m in range(1, M):
+            w_m = before[m] if s == 0 else weights[s - 1, m]
+            w_b = before[best] if s == 0 else weights[s - 1, best]
+            if w_m > w_b:
+                best = m
+        value = net[s] if best == det else NU[best, s]
+        out[s] = value / np.sqrt(S[best])
