@@ -180,7 +180,9 @@ class _MemberStack:
         self.sigmas = [m.runner.engine.steady_sigmas for m in members]
         self._tiles: dict[int, list[FloatArray]] = {}
 
-    def run(self, runners: list[KalmanRunner], u: FloatArray, z: FloatArray) -> list[FilterOutput]:
+    def run(
+        self, runners: list[KalmanRunner], u: FloatArray, z: FloatArray
+    ) -> tuple[list[FilterOutput], FloatArray]:
         M, N = len(runners), int(u.size)
         X = np.zeros((M, self.A.shape[1]))
         for i, r in enumerate(runners):
@@ -201,7 +203,7 @@ class _MemberStack:
             r.x_prior = X[i, : self.ns[i]].copy()
             r.k += N
             outs.append(FilterOutput(V[i], tiles[i], NU[i], 0))
-        return outs
+        return outs, NU
 
 
 def _member_specs(settings: Settings, model: Model) -> list[tuple[str, ForceSpec | None, bool]]:
@@ -452,7 +454,7 @@ class Pipeline:
             return self._push_single(u, z)
         n = int(u.size)
         k0 = self.index
-        outs = self._run_members(u, z)
+        outs, NU = self._run_members(u, z)
         steady = np.ones(n, dtype=bool)
         guard = self._guard(u)
         cluster = self._cluster_mask(n)
@@ -467,7 +469,7 @@ class Pipeline:
         # The members' weights after each sample (evaluated whether or not any estimate is
         # released now: the weights and their innovation windows follow every sample).
         before = self._check_weights
-        per_sample, check_weights = self._block_weights(outs, steps_out, fallback, n)
+        per_sample, check_weights = self._block_weights(NU, steps_out, fallback, n)
         # The model check watches the innovations of the member that best describes the
         # data: at each sample, the one with the largest weight when it was predicted,
         # the step filter not excluded during a fallback (its innovations net of the steps
@@ -477,7 +479,7 @@ class Pipeline:
         if steps_out is not None and dm is not None:
             stream = np.empty(n)
             published_innovations(
-                np.stack([out.innovation_m for out in outs]), self._S, self.members.index(dm),
+                NU, self._S, self.members.index(dm),
                 steps_out.net, before, check_weights, stream,
             )  # fmt: skip
         self.check_update(
@@ -508,13 +510,15 @@ class Pipeline:
         confirmed = [c.onset for c in steps_out.confirmed] if steps_out is not None else []
         return Released(start, values, self._inflate(sigmas), confirmed)
 
-    def _run_members(self, u: FloatArray, z: FloatArray) -> list[FilterOutput]:
-        """Every member's filter over the samples: in one compiled pass when all are
-        steady-state (after the hand-over they are), else each runner on its own."""
+    def _run_members(self, u: FloatArray, z: FloatArray) -> tuple[list[FilterOutput], FloatArray]:
+        """Every member's filter over the samples, and their innovations (M, n): in one
+        compiled pass when all are steady-state (after the hand-over they are), else each
+        runner on its own."""
         stack = self._stack
         runners = [m.runner for m in self.members]
         if stack is None or not all(r.x_prior is not None and r.converged for r in runners):
-            return [r.process(u, z) for r in runners]
+            outs = [r.process(u, z) for r in runners]
+            return outs, np.stack([out.innovation_m for out in outs])
         return stack.run(runners, np.ascontiguousarray(u), np.ascontiguousarray(z))
 
     def _mix(
@@ -532,12 +536,13 @@ class Pipeline:
     # --- weights ------------------------------------------------------------------------
     def _block_weights(
         self,
-        outs: list[FilterOutput],
+        NU: FloatArray,
         steps_out: StepOutput | None,
         fallback: BoolArray,
         n: int,
     ) -> tuple[FloatArray, FloatArray]:
-        """The members' weights after each sample of the block, (n, M), and the same
+        """The members' weights after each sample of the block (NU: their innovations,
+        (M, n)), (n, M), and the same
         without the fallback's exclusion of the step filter (which member is the best
         model of the data: the one the model check watches)."""
         M = len(self.members)
@@ -563,11 +568,10 @@ class Pipeline:
         per_sample, check = np.empty((n, M)), np.empty((n, M))
         last, check_last = np.empty(M), np.empty(M)
         member_weights(
-            self._history, self._history_len, np.stack([out.innovation_m for out in outs]),
-            self._S, evals, WEIGHT_WINDOW, WEIGHT_TEMPERATURE, self._weights,
-            self.members.index(dm), np.ascontiguousarray(fallback[evals]), self.index,
-            d.sig.rho, onsets, b, frozen_at, steps_out.live_onset, steps_out.b_live,
-            steps_out.pend_candidates, steps_out.pend_wb, per_sample, last,
+            self._history, self._history_len, NU, self._S, evals, WEIGHT_WINDOW,
+            WEIGHT_TEMPERATURE, self._weights, self.members.index(dm),
+            np.ascontiguousarray(fallback[evals]), self.index, d.sig.rho, onsets, b, frozen_at,
+            steps_out.live_onset, steps_out.b_live, steps_out.pend_candidates, steps_out.pend_wb, per_sample, last,
             self._check_weights, check, check_last,
         )  # fmt: skip
         self._weights, self._check_weights = last, check_last
@@ -575,11 +579,15 @@ class Pipeline:
 
     # --- guards -------------------------------------------------------------------------
     def _cluster_mask(self, n: int) -> BoolArray:
+        if self._cluster_until < self.index:
+            return np.zeros(n, dtype=bool)
         ks = self.index + np.arange(n)
         return np.asarray(ks <= self._cluster_until, dtype=bool)
 
     def _cluster_events(self, out: StepOutput, n: int, mask: BoolArray) -> BoolArray:
         """Update the cluster state with this block's alarms and confirmations."""
+        if not out.alarms and not out.confirmed:
+            return mask
         cluster_len = round(CLUSTER_S * self.rate_hz)
         quiet = round(QUIET_S * self.rate_hz)
         ks = self.index + np.arange(n)

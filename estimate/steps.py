@@ -238,6 +238,9 @@ class StepDetector:
         self._history = np.zeros(0)  # the last WINDOW + REFINE residuals, up to sample k-1
         self._pend_prev = np.zeros(2 * REFINE + 1)  # the pending candidates' shares, last sample
         self.corrections: list[Correction] = []
+        self._frozen_key: list[tuple[int, int, float | None]] = []
+        none = np.zeros(0, dtype=np.int64)
+        self._frozen_cache = (none, np.zeros(0), np.zeros(0), none)
         self.pending: Pending | None = None
         self.steps = 0
         self.revoked = 0
@@ -396,7 +399,7 @@ class StepDetector:
         self.longest_segment = max(self.longest_segment, n)
         # The residual r = ν minus the frozen corrections minus the live one's b̂ as known
         # after the sample before; the live one's b̂ is fitted on ν minus the frozen ones.
-        frozen = [c for c in self.corrections if c.frozen_b is not None]
+        frozen_onsets, frozen_b, _, _ = self.frozen_arrays()
         live = self.live()
         residual = np.empty(n)
         C_live = np.empty(n)
@@ -408,8 +411,8 @@ class StepDetector:
             sig.rho,
             sig.info,
             sig.S,
-            np.array([c.onset for c in frozen], dtype=np.int64),
-            np.array([c.frozen_b for c in frozen], dtype=np.float64),
+            frozen_onsets,
+            frozen_b,
             -1 if live is None else live.onset,
             0.0 if live is None else live.C,
             0.0 if live is None else live.prior_info,
@@ -586,14 +589,19 @@ class StepDetector:
     def frozen_arrays(
         self,
     ) -> tuple[npt.NDArray[np.int64], FloatArray, FloatArray, npt.NDArray[np.int64]]:
-        """The frozen corrections as arrays: onsets, b̂, var(b̂), the sample they froze at."""
+        """The frozen corrections as arrays: onsets, b̂, var(b̂), the sample they froze at
+        (rebuilt only when they change)."""
         frozen = [c for c in self.corrections if c.frozen_b is not None]
-        return (
-            np.array([c.onset for c in frozen], dtype=np.int64),
-            np.array([c.frozen_b for c in frozen], dtype=np.float64),
-            np.array([c.frozen_var for c in frozen], dtype=np.float64),
-            np.array([c.frozen_at for c in frozen], dtype=np.int64),
-        )
+        key = [(c.onset, c.frozen_at, c.frozen_b) for c in frozen]
+        if key != self._frozen_key:
+            self._frozen_key = key
+            self._frozen_cache = (
+                np.array([c.onset for c in frozen], dtype=np.int64),
+                np.array([c.frozen_b for c in frozen], dtype=np.float64),
+                np.array([c.frozen_var for c in frozen], dtype=np.float64),
+                np.array([c.frozen_at for c in frozen], dtype=np.int64),
+            )
+        return self._frozen_cache
 
     def residual_sums(
         self,
