@@ -571,8 +571,8 @@ class Pipeline:
             self._history, self._history_len, NU, self._S, evals, WEIGHT_WINDOW,
             WEIGHT_TEMPERATURE, self._weights, self.members.index(dm),
             np.ascontiguousarray(fallback[evals]), self.index, d.sig.rho, onsets, b, frozen_at,
-            steps_out.live_onset, steps_out.b_live, steps_out.pend_candidates, steps_out.pend_wb, per_sample, last,
-            self._check_weights, check, check_last,
+            steps_out.live_onset, steps_out.b_live, steps_out.pend_candidates,
+            steps_out.pend_wb, per_sample, last, self._check_weights, check, check_last,
         )  # fmt: skip
         self._weights, self._check_weights = last, check_last
         return per_sample, check
