@@ -564,14 +564,14 @@ class Pipeline:
         dm = self.detector_member
         assert dm is not None and dm.detector is not None and steps_out is not None
         d = dm.detector
-        onsets, b, _, frozen_at = d.frozen_arrays()
+        onsets, b, _, frozen_at, until = d.frozen_arrays()
         per_sample, check = np.empty((n, M)), np.empty((n, M))
         last, check_last = np.empty(M), np.empty(M)
         member_weights(
             self._history, self._history_len, NU, self._S, evals, WEIGHT_WINDOW,
             WEIGHT_TEMPERATURE, self._weights, self.members.index(dm),
-            np.ascontiguousarray(fallback[evals]), self.index, d.sig.rho, onsets, b, frozen_at,
-            steps_out.live_onset, steps_out.b_live, steps_out.pend_candidates,
+            np.ascontiguousarray(fallback[evals]), self.index, d.sig.rho, onsets, b,
+            frozen_at, until, steps_out.live_onset, steps_out.b_live, steps_out.pend_candidates,
             steps_out.pend_wb, per_sample, last, self._check_weights, check, check_last,
         )  # fmt: skip
         self._weights, self._check_weights = last, check_last
@@ -638,8 +638,8 @@ class Pipeline:
         dm.runner.start_converged(transfer_state(source.design, dm.design, x))
         sigma_f = float(source.design.steady_sigmas()[-1])
         # The state it restarts from carries every force step so far: the corrections of
-        # the steps found before go (kept, they would count those steps twice).
-        dm.detector.restart(self.index)
+        # the steps found before end here (kept on, they would count those steps twice).
+        dm.detector.end_corrections(self.index)
         dm.detector.reseed(self.index, sigma_f**2)
         self._history_len[self.members.index(dm)] = 0
 

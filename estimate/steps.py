@@ -187,6 +187,7 @@ class Correction:
     detected: bool = True
     detected_at: int = -1  # the sample at which its statistic crossed THRESHOLD
     shadow: bool = False  # a step of a quiet stretch: fitted, not published
+    until: int = 2**62  # it applies to the samples before this one (see `end_corrections`)
 
 
 @dataclass
@@ -238,9 +239,9 @@ class StepDetector:
         self._history = np.zeros(0)  # the last WINDOW + REFINE residuals, up to sample k-1
         self._pend_prev = np.zeros(2 * REFINE + 1)  # the pending candidates' shares, last sample
         self.corrections: list[Correction] = []
-        self._frozen_key: list[tuple[int, int, float | None]] = []
+        self._frozen_key: list[tuple[int, int, float | None, int]] = []
         none = np.zeros(0, dtype=np.int64)
-        self._frozen_cache = (none, np.zeros(0), np.zeros(0), none)
+        self._frozen_cache = (none, np.zeros(0), np.zeros(0), none, none)
         self.pending: Pending | None = None
         self.steps = 0
         self.revoked = 0
@@ -296,6 +297,14 @@ class StepDetector:
         self._carry = np.zeros(0)
         self._refine = {}
         self.min_onset = onset + 1
+
+    def end_corrections(self, at: int) -> None:
+        """The reference filter restarts at sample `at` from another filter's state, which
+        carries every step so far: the corrections apply to the samples before `at` only
+        (estimates still held for the lag among them)."""
+        self._freeze_live(at)
+        for c in self.corrections:
+            c.until = min(c.until, at)
 
     def restart(self, at: int) -> None:
         """Forget everything (a reset, a gap, a swapped design): the next sample is `at`."""
@@ -399,7 +408,7 @@ class StepDetector:
         self.longest_segment = max(self.longest_segment, n)
         # The residual r = ν minus the frozen corrections minus the live one's b̂ as known
         # after the sample before; the live one's b̂ is fitted on ν minus the frozen ones.
-        frozen_onsets, frozen_b, _, _ = self.frozen_arrays()
+        frozen_onsets, frozen_b, _, _, frozen_until = self.frozen_arrays()
         live = self.live()
         residual = np.empty(n)
         C_live = np.empty(n)
@@ -413,6 +422,7 @@ class StepDetector:
             sig.S,
             frozen_onsets,
             frozen_b,
+            frozen_until,
             -1 if live is None else live.onset,
             0.0 if live is None else live.C,
             0.0 if live is None else live.prior_info,
@@ -575,11 +585,11 @@ class StepDetector:
         if m.size == 0:
             return values, var
         table, offset = (sig.smooth, sig.lag) if full else (sig.post, 0)
-        onsets, b, bv, frozen_at = self.frozen_arrays()
+        onsets, b, bv, frozen_at, until = self.frozen_arrays()
         kernels.correction_terms(
             np.ascontiguousarray(m, dtype=np.int64),
             np.ascontiguousarray(at, dtype=np.int64),
-            out.start, table, offset, onsets, b, bv, frozen_at,
+            out.start, table, offset, onsets, b, bv, frozen_at, until,
             out.live_onset, out.b_live, out.var_live,
             out.pend_candidates, out.pend_wb, out.pend_onset, out.var_pend,
             values, var,
@@ -588,11 +598,14 @@ class StepDetector:
 
     def frozen_arrays(
         self,
-    ) -> tuple[npt.NDArray[np.int64], FloatArray, FloatArray, npt.NDArray[np.int64]]:
-        """The frozen corrections as arrays: onsets, b̂, var(b̂), the sample they froze at
+    ) -> tuple[
+        npt.NDArray[np.int64], FloatArray, FloatArray, npt.NDArray[np.int64], npt.NDArray[np.int64]
+    ]:
+        """The frozen corrections as arrays: onsets, b̂, var(b̂), the sample they froze at,
+        the sample they apply until
         (rebuilt only when they change)."""
         frozen = [c for c in self.corrections if c.frozen_b is not None]
-        key = [(c.onset, c.frozen_at, c.frozen_b) for c in frozen]
+        key = [(c.onset, c.frozen_at, c.frozen_b, c.until) for c in frozen]
         if key != self._frozen_key:
             self._frozen_key = key
             self._frozen_cache = (
@@ -600,6 +613,7 @@ class StepDetector:
                 np.array([c.frozen_b for c in frozen], dtype=np.float64),
                 np.array([c.frozen_var for c in frozen], dtype=np.float64),
                 np.array([c.frozen_at for c in frozen], dtype=np.int64),
+                np.array([c.until for c in frozen], dtype=np.int64),
             )
         return self._frozen_cache
 
@@ -615,39 +629,14 @@ class StepDetector:
     ) -> FloatArray:
         """Σ r² over the `window` samples up to each evaluation e (an index into `out`'s
         block), r = ν minus what the corrections known after e predict there
-        (`innovation_fit`); `history` holds ν from absolute sample `first_abs` on; 0 where
+        (ρ(i - j) b̂ each); `history` holds ν from absolute sample `first_abs` on; 0 where
         not `use`."""
         sums = np.empty(evals.size)
-        onsets, b, _, frozen_at = self.frozen_arrays()
+        onsets, b, _, frozen_at, until = self.frozen_arrays()
         kernels.residual_sums(
             np.ascontiguousarray(history), first_abs, out.start,
             np.ascontiguousarray(evals, dtype=np.int64), np.ascontiguousarray(use), window,
-            self.sig.rho, onsets, b, frozen_at, out.live_onset, out.b_live,
+            self.sig.rho, onsets, b, frozen_at, until, out.live_onset, out.b_live,
             out.pend_candidates, out.pend_wb, sums,
         )  # fmt: skip
         return sums
-
-    def innovation_fit(
-        self, samples: npt.NDArray[np.int64], at: int, out: StepOutput
-    ) -> FloatArray:
-        """Σ over the corrections known after sample `at` (index into `out`) of ρ(i - j) b̂:
-        what they predict in the innovations of samples i (absolute)."""
-        sig = self.sig
-        fit = np.zeros(samples.size)
-        at_abs = out.start + at
-
-        def add(onset: int, b: float) -> None:
-            if onset < 0:
-                return
-            ages = samples - onset
-            ok = (ages >= 0) & (ages < sig.length)
-            fit[ok] += sig.rho[ages[ok]] * b
-
-        for c in self.corrections:
-            if c.frozen_b is not None and at_abs >= c.frozen_at:
-                add(c.onset, c.frozen_b)
-        add(int(out.live_onset[at]), float(out.b_live[at]))
-        for onset, share in zip(out.pend_candidates[at], out.pend_wb[at], strict=True):
-            if share != 0.0:
-                add(int(onset), float(share))
-        return fit

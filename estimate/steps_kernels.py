@@ -98,6 +98,7 @@ def step_residuals(
     S: float,
     frozen_onsets: IntArray,
     frozen_b: FloatArray,
+    frozen_until: IntArray,
     live_onset: int,
     live_C: float,
     live_prior_info: float,
@@ -110,7 +111,8 @@ def step_residuals(
     var_live: FloatArray,
 ) -> None:
     """r = ν - Σ_frozen ρ(k - j) b - ρ(k - j_live) b̂_live(k - 1), and the live correction's
-    C, b̂ (shrunk if detected) and variance after each sample (live_onset < 0: none)."""
+    C, b̂ (shrunk if detected) and variance after each sample (live_onset < 0: none); a
+    frozen correction applies to the samples before its `frozen_until`."""
     n = nu.size
     L = rho.size
     s = 0.0
@@ -120,7 +122,7 @@ def step_residuals(
         v = nu[i]
         for c in range(frozen_onsets.size):
             a = k - frozen_onsets[c]
-            if a >= 0 and a < L:
+            if a >= 0 and a < L and k < frozen_until[c]:
                 v -= rho[a] * frozen_b[c]
         if live_onset >= 0:
             a = k - live_onset
@@ -246,6 +248,7 @@ def correction_terms(
     frozen_b: FloatArray,
     frozen_var: FloatArray,
     frozen_at: IntArray,
+    frozen_until: IntArray,
     live_onset: IntArray,
     b_live: FloatArray,
     var_live: FloatArray,
@@ -258,7 +261,8 @@ def correction_terms(
 ) -> None:
     """The corrections' terms φ(m - j + offset) b̂ (values) and φ² var(b̂) (var) for each
     estimate m[s], with what was known after block sample at[s] (absolute start + at[s]):
-    the frozen corrections (from their frozen_at on), the live one, the pending alarm's
+    the frozen corrections (from their frozen_at on, for estimates before their
+    frozen_until), the live one, the pending alarm's
     candidates (each with its share of b̂; the variance at its likeliest onset)."""
     T, q = table.shape
     for s in range(m.size):
@@ -267,7 +271,7 @@ def correction_terms(
             values[s, r] = 0.0
             var[s, r] = 0.0
         for c in range(frozen_onsets.size):
-            if start + a >= frozen_at[c]:
+            if start + a >= frozen_at[c] and m[s] < frozen_until[c]:
                 d = m[s] - frozen_onsets[c] + offset
                 if d >= 0 and d < T:
                     for r in range(q):
@@ -310,6 +314,7 @@ def residual_sums(
     frozen_onsets: IntArray,
     frozen_b: FloatArray,
     frozen_at: IntArray,
+    frozen_until: IntArray,
     live_onset: IntArray,
     b_live: FloatArray,
     pend_candidates: IntArray,
@@ -323,7 +328,9 @@ def residual_sums(
     R = pend_candidates.shape[1]
     nf = frozen_onsets.size
     onsets = np.empty(nf + 1 + R, dtype=np.int64)
+    ends = np.empty(nf + 1 + R, dtype=np.int64)
     coef = np.empty(nf + 1 + R)
+    never = np.int64(2) ** 62
     for e in range(evals.size):
         sums[e] = 0.0
         if not use[e]:
@@ -335,15 +342,18 @@ def residual_sums(
         for c in range(nf):
             if start + ev >= frozen_at[c] and frozen_b[c] != 0.0:
                 onsets[count] = frozen_onsets[c]
+                ends[count] = frozen_until[c]
                 coef[count] = frozen_b[c]
                 count += 1
         if live_onset[ev] >= 0 and b_live[ev] != 0.0:
             onsets[count] = live_onset[ev]
+            ends[count] = never
             coef[count] = b_live[ev]
             count += 1
         for c in range(R):
             if pend_candidates[ev, c] >= 0 and pend_wb[ev, c] != 0.0:
                 onsets[count] = pend_candidates[ev, c]
+                ends[count] = never
                 coef[count] = pend_wb[ev, c]
                 count += 1
         total = 0.0
@@ -352,7 +362,7 @@ def residual_sums(
             k = first_abs + i
             for c in range(count):
                 a = k - onsets[c]
-                if a >= 0 and a < L:
+                if a >= 0 and a < L and k < ends[c]:
                     r -= coef[c] * rho[a]
             total += r * r
         sums[e] = total
@@ -393,6 +403,7 @@ def member_weights(
     frozen_onsets: IntArray,
     frozen_b: FloatArray,
     frozen_at: IntArray,
+    frozen_until: IntArray,
     live_onset: IntArray,
     b_live: FloatArray,
     pend_candidates: IntArray,
@@ -430,7 +441,7 @@ def member_weights(
             use = np.ones(E, dtype=np.bool_)
             residual_sums(
                 cat, index - length, index, evals, use, window, rho, frozen_onsets, frozen_b,
-                frozen_at, live_onset, b_live, pend_candidates, pend_wb, sums,
+                frozen_at, frozen_until, live_onset, b_live, pend_candidates, pend_wb, sums,
             )  # fmt: skip
         else:
             cs = np.empty(total + 1)
