@@ -179,15 +179,22 @@ class _MemberStack:
         self.q = p - 1
         self.sigmas = [m.runner.engine.steady_sigmas for m in members]
         self._tiles: dict[int, list[FloatArray]] = {}
+        self.X = np.zeros((M, n))
+        self._views: list[FloatArray | None] = [None] * M
 
     def run(
         self, runners: list[KalmanRunner], u: FloatArray, z: FloatArray
     ) -> tuple[list[FilterOutput], FloatArray]:
         M, N = len(runners), int(u.size)
-        X = np.zeros((M, self.A.shape[1]))
+        X = self.X
+        # Each runner's prior is a view of its row of X, which the kernel updates in place
+        # (a runner given another state since, by start_converged or its own pass, is
+        # copied in again).
         for i, r in enumerate(runners):
-            assert r.x_prior is not None
-            X[i, : self.ns[i]] = r.x_prior
+            if r.x_prior is not self._views[i]:
+                assert r.x_prior is not None
+                X[i, : self.ns[i]] = r.x_prior
+                r.x_prior = self._views[i] = X[i, : self.ns[i]]
         V = np.empty((M, N, self.q))
         NU = np.empty((M, N))
         run_members(self.At, self.G, self.Ct, self.D, self.ns, X, z, u, V, NU)
@@ -200,7 +207,6 @@ class _MemberStack:
                 self._tiles[N] = tiles
         outs = []
         for i, r in enumerate(runners):
-            r.x_prior = X[i, : self.ns[i]].copy()
             r.k += N
             outs.append(FilterOutput(V[i], tiles[i], NU[i], 0))
         return outs, NU

@@ -235,7 +235,7 @@ class StepDetector:
         # coarse onsets are the multiples of STRIDE, so a segment's are a slice of them).
         self._carry = np.zeros(0)
         self._carry_first = 0
-        self._refine: dict[int, float] = {}  # C(k-1, j) of a pending alarm's onsets
+        self._refine: FloatArray | None = None  # C(k-1, j) of the pending alarm's candidates
         self._history = np.zeros(0)  # the last WINDOW + REFINE residuals, up to sample k-1
         self._pend_prev = np.zeros(2 * REFINE + 1)  # the pending candidates' shares, last sample
         self.corrections: list[Correction] = []
@@ -295,7 +295,7 @@ class StepDetector:
         )
         self.pending = None
         self._carry = np.zeros(0)
-        self._refine = {}
+        self._refine = None
         self.min_onset = onset + 1
 
     def end_corrections(self, at: int) -> None:
@@ -311,7 +311,7 @@ class StepDetector:
         self.k = at
         self.min_onset = at
         self._carry = np.zeros(0)
-        self._refine = {}
+        self._refine = None
         self._history = np.zeros(0)
         self.corrections = []
         self.pending = None
@@ -325,33 +325,15 @@ class StepDetector:
     # --- the block path ----------------------------------------------------------------
     def _refine_sums(self, onsets: npt.NDArray[np.int64], residual: FloatArray) -> FloatArray:
         """C(k, j) for onsets j (absolute) against the samples k0 .. k0+n-1 of `residual`,
-        starting from the carried sums (or, for an onset new to the set, from the residual
-        history): (len(onsets), n)."""
-        sig = self.sig
-        k0 = self.k
-        n = residual.size
-        ages = (k0 + np.arange(n))[None, :] - onsets[:, None]
-        inside = (ages >= 0) & (ages < sig.length)
-        rho = np.where(inside, sig.rho[np.clip(ages, 0, sig.length - 1)] / sig.S, 0.0)
-        C = np.cumsum(rho * residual[None, :], axis=1)
-        h = self._history
-        for r, j in enumerate(onsets):
-            start = self._refine.get(int(j))
-            if start is None:  # Σ over the history from j to k0 - 1
-                first = int(j) - (k0 - h.size)
-                if first < h.size:
-                    seg = h[max(first, 0) :]
-                    a = np.arange(max(first, 0), h.size) - first
-                    ok = (a >= 0) & (a < sig.length)
-                    start = (
-                        float(
-                            np.sum(np.where(ok, sig.rho[np.clip(a, 0, sig.length - 1)], 0.0) * seg)
-                        )
-                        / sig.S
-                    )
-                else:
-                    start = 0.0
-            C[r] += start
+        starting from the carried sums (or, at a new alarm, from the residual history):
+        (len(onsets), n)."""
+        C = np.empty((onsets.size, residual.size))
+        carried = self._refine
+        kernels.refine_sums(
+            onsets, np.ascontiguousarray(residual), self.k, self.sig.rho, self.sig.S,
+            self._history, carried is not None,
+            carried if carried is not None else np.zeros(onsets.size), C,
+        )  # fmt: skip
         return C
 
     def _carried(self, first_onset: int, count: int) -> FloatArray:
@@ -498,7 +480,7 @@ class StepDetector:
             out.net[span] = residual[:end] - np.sum(rho_now * wb_prev, axis=1)
             self._pend_prev = wb[-1].copy()
             p.onset = int(onsets_r[pick[end - 1]])
-            self._refine = {int(j): float(C_r[r, end - 1]) for r, j in enumerate(onsets_r)}
+            self._refine = C_r[:, end - 1].copy()
             coarse_scan(
                 residual, end, k0, first_onset, STRIDE, carried, self._rho_over_S,
                 self._inv_info, MIN_AGE, self._max_age, self.min_onset, TRACK_THRESHOLD,
@@ -534,7 +516,7 @@ class StepDetector:
                     candidates=candidates,
                     shadow=shadow,
                 )
-                self._refine = {}
+                self._refine = None
                 self._pend_prev = np.zeros(2 * REFINE + 1)
                 if not shadow:
                     out.alarms.append(k0 + i)
@@ -545,7 +527,7 @@ class StepDetector:
             else:
                 assert p is not None
                 self.pending = None  # not a step after all: nothing is kept
-                self._refine = {}
+                self._refine = None
                 self.revoked += not p.shadow
         return start + end
 
@@ -555,7 +537,8 @@ class StepDetector:
         assert self.pending is not None
         onset = self.pending.onset
         detected_at = self.pending.detected if self.pending.detected is not None else self.k
-        C_on = self._refine.get(onset, 0.0)
+        refine = self._refine
+        C_on = 0.0 if refine is None else float(refine[onset - self.pending.candidates[0]])
         shadow = self.pending.shadow
         self._freeze_live(self.k)
         correction = Correction(
@@ -567,7 +550,7 @@ class StepDetector:
         self.corrections.append(correction)
         self.pending = None
         self._carry = np.zeros(0)
-        self._refine = {}
+        self._refine = None
         self.min_onset = onset + 1
         return correction
 

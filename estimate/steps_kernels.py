@@ -544,3 +544,40 @@ def published_innovations(
                 best = m
         value = net[s] if best == det else NU[best, s]
         out[s] = value / np.sqrt(S[best])
+
+
+@njit(cache=True)
+def refine_sums(
+    onsets: IntArray,
+    residual: FloatArray,
+    k0: int,
+    rho: FloatArray,
+    S: float,
+    history: FloatArray,
+    carried: bool,
+    start: FloatArray,
+    C: FloatArray,
+) -> None:
+    """C(k, j) = C(k0 - 1, j) + Σ ρ(i - j)/S r(i) over the samples k0 .. of `residual` for
+    the pending alarm's candidate onsets j: from `start` if `carried`, else from the
+    residual `history` (its last sample is k0 - 1). C (len(onsets), n)."""
+    L = rho.size
+    n = residual.size
+    first_abs = k0 - history.size
+    for r in range(onsets.size):
+        j = onsets[r]
+        if carried:
+            c0 = start[r]
+        else:
+            acc = 0.0
+            for i in range(max(j - first_abs, 0), history.size):
+                a = first_abs + i - j
+                if a < L:
+                    acc += rho[a] * history[i]
+            c0 = acc / S
+        acc = 0.0
+        for i in range(n):
+            a = k0 + i - j
+            if a >= 0 and a < L:
+                acc += rho[a] / S * residual[i]
+            C[r, i] = acc + c0
