@@ -56,6 +56,7 @@ from microforce.estimate.steps_kernels import (
     member_weights,
     mix,
     published_innovations,
+    release_mix,
     run_members,
 )
 
@@ -291,6 +292,10 @@ class Pipeline:
             else (self.members[names.index("smooth")] if "smooth" in names else primary)
         )
         self.detector_member = next((m for m in self.members if m.detector is not None), None)
+        self._i_dm = -1 if self.detector_member is None else names.index(self.detector_member.name)
+        self._i_cm = (
+            names.index(self.check_member.name) if self.check_member in self.members else -1
+        )
         self.last_check_innovations = np.zeros(0)
         """The steady-state innovations the model check saw in the last push (characterize)."""
         self.check_design = self.check_member.design
@@ -467,8 +472,7 @@ class Pipeline:
         steps_out: StepOutput | None = None
         dm = self.detector_member
         if dm is not None and dm.detector is not None:
-            i_dm = self.members.index(dm)
-            steps_out = dm.detector.process(outs[i_dm].innovation_m, quiet=guard | cluster)
+            steps_out = dm.detector.process(NU[self._i_dm], quiet=guard | cluster)
             cluster = self._cluster_events(steps_out, n, cluster)
             self._last_steps = steps_out
         fallback = guard | cluster
@@ -485,12 +489,9 @@ class Pipeline:
         if steps_out is not None and dm is not None:
             stream = np.empty(n)
             published_innovations(
-                NU, self._S, self.members.index(dm),
-                steps_out.net, before, check_weights, stream,
+                NU, self._S, self._i_dm, steps_out.net, before, check_weights, stream
             )  # fmt: skip
-        self.check_update(
-            self.check_member, outs[self.members.index(self.check_member)], steady, stream
-        )
+        self.check_update(self.check_member, outs[self._i_cm], steady, stream)
         # Release the samples whose look-ahead is complete, member by member.
         parts = []
         for m, out in zip(self.members, outs, strict=True):
@@ -499,22 +500,46 @@ class Pipeline:
             else:
                 parts.append(m.line.push(out.values, out.sigmas, out.innovation_m, steady))
         count = parts[0][0].shape[0]
-        m_abs = self.out_index + np.arange(count)
-        at = m_abs + self.lag - k0  # the sample each estimate is made after (in this block)
-        at = np.clip(at, 0, n - 1)
-        if steps_out is not None and dm is not None:
-            i_dm = self.members.index(dm)
-            assert dm.detector is not None
-            corr, corr_var = dm.detector.correction_terms(m_abs, at, steps_out, full=True)
-            values, sigmas = parts[i_dm]
-            parts[i_dm] = (values + corr, np.sqrt(sigmas**2 + corr_var))
-        values, sigmas = self._mix(parts, per_sample[at] if count else None)
+        if steps_out is not None and dm is not None and dm.detector is not None:
+            values, sigmas = self._release(
+                parts, per_sample, detector=dm.detector, steps_out=steps_out, k0=k0
+            )
+        else:
+            at = np.clip(self.out_index + np.arange(count) + self.lag - k0, 0, n - 1)
+            values, sigmas = self._mix(parts, per_sample[at] if count else None)
         self._track_fallback(fallback, n)
         self.index += n
         start = self.out_index
         self.out_index += count
         confirmed = [c.onset for c in steps_out.confirmed] if steps_out is not None else []
         return Released(start, values, self._inflate(sigmas), confirmed)
+
+    def _release(
+        self,
+        parts: list[tuple[FloatArray, FloatArray]],
+        weights: FloatArray,
+        *,
+        detector: StepDetector,
+        steps_out: StepOutput,
+        k0: int,
+    ) -> tuple[FloatArray, FloatArray]:
+        """The estimates released now: the step filter's plus its corrections (each as
+        known after the sample it is made after, with the whole lag), then the mixture
+        with the weights after that sample (`steps_kernels.release_mix`)."""
+        count = parts[0][0].shape[0]
+        mean, sigma = np.empty((count, self.q)), np.empty((count, self.q))
+        if count == 0:
+            return mean, sigma
+        sig = detector.sig
+        onsets, b, bv, frozen_at, until = detector.frozen_arrays()
+        release_mix(
+            np.stack([p[0] for p in parts]), np.stack([p[1] for p in parts]), weights,
+            self._i_dm, self.out_index, self.lag, k0, steps_out.start, sig.smooth, sig.lag,
+            onsets, b, bv, frozen_at, until, steps_out.live_onset, steps_out.b_live,
+            steps_out.var_live, steps_out.pend_candidates, steps_out.pend_wb,
+            steps_out.pend_onset, steps_out.var_pend, mean, sigma,
+        )  # fmt: skip
+        return mean, sigma
 
     def _run_members(self, u: FloatArray, z: FloatArray) -> tuple[list[FilterOutput], FloatArray]:
         """Every member's filter over the samples, and their innovations (M, n): in one

@@ -581,3 +581,69 @@ def refine_sums(
             if a >= 0 and a < L:
                 acc += rho[a] / S * residual[i]
             C[r, i] = acc + c0
+
+
+@njit(cache=True)
+def release_mix(
+    V: FloatArray,
+    Sg: FloatArray,
+    W: FloatArray,
+    det: int,
+    first: int,
+    lag: int,
+    k0: int,
+    start: int,
+    table: FloatArray,
+    offset: int,
+    frozen_onsets: IntArray,
+    frozen_b: FloatArray,
+    frozen_var: FloatArray,
+    frozen_at: IntArray,
+    frozen_until: IntArray,
+    live_onset: IntArray,
+    b_live: FloatArray,
+    var_live: FloatArray,
+    pend_candidates: IntArray,
+    pend_wb: FloatArray,
+    pend_onset: IntArray,
+    var_pend: FloatArray,
+    mean: FloatArray,
+    sigma: FloatArray,
+) -> None:
+    """The released estimates of samples first .. first + count - 1 (absolute; count =
+    V.shape[1]) of a block of n that starts at k0: member `det`'s (the step filter's) plus
+    its corrections as known after sample m + lag (`correction_terms`, the block's StepOutput
+    from `start`), then the mixture with the weights after that sample (W (n, M))."""
+    M, count, q = V.shape
+    n = W.shape[0]
+    m = np.empty(count, dtype=np.int64)
+    at = np.empty(count, dtype=np.int64)
+    for s in range(count):
+        m[s] = first + s
+        at[s] = min(max(first + s + lag - k0, 0), n - 1)
+    values = np.empty((count, q))
+    var = np.empty((count, q))
+    correction_terms(
+        m, at, start, table, offset, frozen_onsets, frozen_b, frozen_var, frozen_at,
+        frozen_until, live_onset, b_live, var_live, pend_candidates, pend_wb, pend_onset,
+        var_pend, values, var,
+    )  # fmt: skip
+    for s in range(count):
+        a = at[s]
+        for r in range(q):
+            mu = 0.0
+            for i in range(M):
+                x = V[i, s, r] + values[s, r] if i == det else V[i, s, r]
+                mu += W[a, i] * x
+            v = 0.0
+            for i in range(M):
+                if i == det:
+                    x = V[i, s, r] + values[s, r]
+                    s2 = Sg[i, s, r] * Sg[i, s, r] + var[s, r]
+                else:
+                    x = V[i, s, r]
+                    s2 = Sg[i, s, r] * Sg[i, s, r]
+                dev = x - mu
+                v += W[a, i] * (s2 + dev * dev)
+            mean[s, r] = mu
+            sigma[s, r] = np.sqrt(v)
