@@ -22,7 +22,8 @@ examples use other ones. Sections (``--only NAME``, repeatable):
   the least-squares bound 245 µN/√N for the same N), the detection delay of the 1 mN steps
   above, and false steps on F = 0 over ``--false-seconds`` (default 100 s) with V = 0,
   with 15 V steps (a 7.5 V square wave at 2 Hz; three such runs) and with a 5 V PRBS.
-- ``model_check``: ok on matched data (5 seeds: F = 0; a 1 mN step; a 15 V step; a PRBS),
+- ``model_check``: ok on matched data (5 seeds: F = 0; a 1 mN step; a 15 V step; a PRBS;
+  a 1 mN step under a 10 V PRBS, as in ``bench offline``'s recording; a 50 Hz sine),
   per force model and in deflection mode; on plants with resonance × 1.02, damping × 1.5
   and gain × 1.05 under a PRBS (and a 15 V step): when the check first fails, and the ratio
   RMS(error) / RMS(published σ) over the failing stretch.
@@ -365,6 +366,8 @@ def section_model_check(seeds: list[int]) -> dict[str, Any]:
         "1mN_step": {"force": "step:1e-3@0.5"},
         "15V_step": {"voltage": "step:15@0.5"},
         "prbs_5V": {"voltage": "prbs:5"},
+        "1mN_step_prbs_10V": {"force": "step:1e-3@0.5", "voltage": "prbs:10"},
+        "sine_50Hz": {"force": "sine:5e-4:50"},
     }
     estimators: dict[str, dict[str, Any]] = {
         "switch": {"force_model": "switch"},

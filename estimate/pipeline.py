@@ -28,11 +28,15 @@ re-evaluated every `WEIGHT_EVERY` samples: the mean Σ wᵢ x̂ᵢ, the variance
 logged) during a voltage transient (`GUARD_STEP_V`, for `GUARD_HOLD_S`: a model error there
 would look like force steps) and an alarm cluster (`CLUSTER_STEPS` steps within
 `CLUSTER_S`, until `QUIET_S` without an alarm: the force is not piecewise constant); after
-one it is restarted from the best other member (a reseed).
+one it is restarted from the best other member (a reseed; the steps found during it are
+fitted but not published: shadow steps, estimate/steps.py).
 
-Every member is smoothed with the same fixed lag (estimate/lag.py), and the model check
-(estimate/modelcheck.py) watches one member's innovations: the primary in random-walk and
-piecewise mode, the fast one in switch mode, the smooth one in smooth mode.
+Every member is smoothed with the same fixed lag (estimate/lag.py). The model check
+(estimate/modelcheck.py) watches the innovations of the member that best describes the
+data: the filter itself with one member; with several, at each sample the one with the
+largest weight when the sample was predicted, the step filter included during a fallback
+(its innovations net of the steps it found, shadow ones too). The multi-member per-sample
+work runs in compiled kernels (estimate/steps_kernels.py).
 """
 
 from __future__ import annotations

@@ -24,11 +24,15 @@ reference filter's plus φ(k - ĵ) b̂(k), with b̂ refined by every further sam
 reference filter restarted from the refined onset with the force's prior opened, in closed
 form (the signatures are the restart's effect), so no per-sample Python runs. An older
 correction is frozen (its b̂ kept) when a newer one is confirmed; a correction is dropped
-once its signatures have died out (`SIGNATURE_SAMPLES`). A *reseed* is a correction at a
-chosen sample with a prior on b (after the filter was started from another filter's state).
+once its signatures have died out (`SIGNATURE_TOL`). A *reseed* is a correction at a
+chosen sample with a prior on b (after the filter was started from another filter's state,
+which carries the steps found before: their corrections end there, `end_corrections`).
+Where steps are not published (`process`'s `quiet`: a fallback) an alarm is a *shadow* one:
+followed, confirmed and fitted like any other, not counted or listed.
 
-Everything runs per block with numpy; an alarm or a confirmation inside a block splits it
-there (a few numpy calls more), never into single samples.
+The per-sample recursions are compiled kernels (estimate/steps_kernels.py), called per
+block; an alarm or a confirmation inside a block splits it there, never into single
+samples.
 """
 
 from __future__ import annotations
