@@ -28,11 +28,15 @@ re-evaluated every `WEIGHT_EVERY` samples: the mean Σ wᵢ x̂ᵢ, the variance
 logged) during a voltage transient (`GUARD_STEP_V`, for `GUARD_HOLD_S`: a model error there
 would look like force steps) and an alarm cluster (`CLUSTER_STEPS` steps within
 `CLUSTER_S`, until `QUIET_S` without an alarm: the force is not piecewise constant); after
-one it is restarted from the best other member (a reseed).
+one it is restarted from the best other member (a reseed; the steps found during it are
+fitted but not published: shadow steps, estimate/steps.py).
 
-Every member is smoothed with the same fixed lag (estimate/lag.py), and the model check
-(estimate/modelcheck.py) watches one member's innovations: the primary in random-walk and
-piecewise mode, the fast one in switch mode, the smooth one in smooth mode.
+Every member is smoothed with the same fixed lag (estimate/lag.py). The model check
+(estimate/modelcheck.py) watches the innovations of the member that best describes the
+data: the filter itself with one member; with several, at each sample the one with the
+largest weight when the sample was predicted, the step filter included during a fallback
+(its innovations net of the steps it found, shadow ones too). The multi-member per-sample
+work runs in compiled kernels (estimate/steps_kernels.py).
 """
 
 from __future__ import annotations
@@ -52,6 +56,14 @@ from microforce.estimate.lag import LagLine, lag_gains
 from microforce.estimate.modelcheck import ModelCheck
 from microforce.estimate.runner import FilterOutput, KalmanRunner
 from microforce.estimate.steps import REFERENCE_Q_N2, StepDetector, StepOutput
+from microforce.estimate.steps_kernels import (
+    guard_mask,
+    member_weights,
+    mix,
+    published_innovations,
+    release_mix,
+    run_members,
+)
 
 log = logging.getLogger("microforce")
 FloatArray = npt.NDArray[np.float64]
@@ -148,7 +160,62 @@ class Member:
         self.line = LagLine(lag_gains(d, d.rows, lag))
         self.detector = StepDetector(d, lag) if steps else None
         self.S = d.innovation_var_m2
-        self.history = np.zeros(0)  # the last WEIGHT_WINDOW innovations
+
+
+class _MemberStack:
+    """The members' steady-state filters stacked for `steps_kernels.run_members` (each
+    padded to the largest state, using its own ns[m] states)."""
+
+    def __init__(self, members: list[Member]) -> None:
+        lti = [m.runner.engine.lti for m in members]
+        self.ns = np.array([t.n for t in lti], dtype=np.int64)
+        n, p = int(self.ns.max()), lti[0].q
+        M = len(members)
+        self.A = np.zeros((M, n, n))
+        self.G = np.zeros((M, n, 2))
+        self.C = np.zeros((M, p, n))
+        self.D = np.zeros((M, p, 2))
+        for i, t in enumerate(lti):
+            self.A[i, : t.n, : t.n] = t.Abar
+            self.G[i, : t.n] = t.Gbar
+            self.C[i, :, : t.n] = t.Cbar
+            self.D[i] = t.Dbar
+        self.At = np.ascontiguousarray(self.A.transpose(0, 2, 1))
+        self.Ct = np.ascontiguousarray(self.C.transpose(0, 2, 1))
+        self.q = p - 1
+        self.sigmas = [m.runner.engine.steady_sigmas for m in members]
+        self._tiles: dict[int, list[FloatArray]] = {}
+        self.X = np.zeros((M, n))
+        self._views: list[FloatArray | None] = [None] * M
+
+    def run(
+        self, runners: list[KalmanRunner], u: FloatArray, z: FloatArray
+    ) -> tuple[list[FilterOutput], FloatArray]:
+        M, N = len(runners), int(u.size)
+        X = self.X
+        # Each runner's prior is a view of its row of X, which the kernel updates in place
+        # (a runner given another state since, by start_converged or its own pass, is
+        # copied in again).
+        for i, r in enumerate(runners):
+            if r.x_prior is not self._views[i]:
+                assert r.x_prior is not None
+                X[i, : self.ns[i]] = r.x_prior
+                r.x_prior = self._views[i] = X[i, : self.ns[i]]
+        V = np.empty((M, N, self.q))
+        NU = np.empty((M, N))
+        run_members(self.At, self.G, self.Ct, self.D, self.ns, X, z, u, V, NU)
+        tiles = self._tiles.get(N)
+        if tiles is None:
+            tiles = [np.tile(s, (N, 1)) for s in self.sigmas]
+            for t in tiles:
+                t.flags.writeable = False
+            if len(self._tiles) < 16:
+                self._tiles[N] = tiles
+        outs = []
+        for i, r in enumerate(runners):
+            r.k += N
+            outs.append(FilterOutput(V[i], tiles[i], NU[i], 0))
+        return outs, NU
 
 
 def _member_specs(settings: Settings, model: Model) -> list[tuple[str, ForceSpec | None, bool]]:
@@ -192,6 +259,7 @@ class Pipeline:
         self._last_alarm = -(10**12)
         self._last_u: float | None = None
         self._weights: FloatArray = np.full(len(self.members), 1.0 / len(self.members))
+        self._check_weights = self._weights.copy()
         self._last_steps: StepOutput | None = None
         self._fallback = False
         self._reseed_due = False
@@ -213,6 +281,11 @@ class Pipeline:
                 d = design(model, s.mode, force=spec)
                 self.members.append(Member(name, d, self.lag, s.block, steps=steps))
         self.shared = self.members == [primary]
+        self._stack = _MemberStack(self.members) if len(self.members) > 1 else None
+        # Each member's last WEIGHT_WINDOW innovations (the first _history_len[i] of row i).
+        self._history = np.zeros((len(self.members), WEIGHT_WINDOW))
+        self._history_len = np.zeros(len(self.members), dtype=np.int64)
+        self._S = np.array([m.S for m in self.members])
         self.started = False
         self.q = self.primary_design.rows.shape[0]
         # Per metre of unexplained deflection: metres of deflection, newtons of static force.
@@ -225,6 +298,10 @@ class Pipeline:
             else (self.members[names.index("smooth")] if "smooth" in names else primary)
         )
         self.detector_member = next((m for m in self.members if m.detector is not None), None)
+        self._i_dm = -1 if self.detector_member is None else names.index(self.detector_member.name)
+        self._i_cm = (
+            names.index(self.check_member.name) if self.check_member in self.members else -1
+        )
         self.last_check_innovations = np.zeros(0)
         """The steady-state innovations the model check saw in the last push (characterize)."""
         self.check_design = self.check_member.design
@@ -329,12 +406,13 @@ class Pipeline:
             if m is self.primary:
                 continue
             m.runner.start_converged(transfer_state(self.primary_design, m.design, x))
-            m.history = np.zeros(0)
             if m.detector is not None:
                 m.detector.restart(self.index)
                 m.detector.reseed(self.index, sigma_f**2)
+        self._history_len[:] = 0
         self.check.restart()
         self._weights = np.full(len(self.members), 1.0 / len(self.members))
+        self._check_weights = self._weights.copy()
         return drained
 
     def _drain_line(self, member: Member) -> Released:
@@ -345,16 +423,14 @@ class Pipeline:
 
     def _guard(self, u: FloatArray) -> BoolArray:
         """Samples inside a voltage transient's hold time (see `GUARD_STEP_V`)."""
-        n = u.size
         previous = self._last_u if self._last_u is not None else float(u[0])
-        jumps = np.abs(np.diff(np.concatenate([[previous], u]))) > GUARD_STEP_V
-        hold = round(GUARD_HOLD_S * self.rate_hz)
-        ks = self.index + np.arange(n)
-        until = np.where(jumps, ks + hold, -1)
-        until = np.maximum.accumulate(np.concatenate([[self._guard_until], until]))[1:]
-        self._guard_until = int(until[-1])
+        mask = np.empty(u.size, dtype=bool)
+        self._guard_until = guard_mask(
+            u, previous, self.index, GUARD_STEP_V, round(GUARD_HOLD_S * self.rate_hz),
+            self._guard_until, mask,
+        )  # fmt: skip
         self._last_u = float(u[-1])
-        return np.asarray(ks <= until, dtype=bool)
+        return mask
 
     def _push_single(self, u: FloatArray, z: FloatArray, release_to: int | None = None) -> Released:
         """One filter (random-walk, smooth, deflection): no guards, no weights, no mixture."""
@@ -461,33 +537,33 @@ class Pipeline:
             return self._push_single(u, z)
         n = int(u.size)
         k0 = self.index
-        outs = [m.runner.process(u, z) for m in self.members]
+        outs, NU = self._run_members(u, z)
         steady = np.ones(n, dtype=bool)
         guard = self._guard(u)
         cluster = self._cluster_mask(n)
         steps_out: StepOutput | None = None
         dm = self.detector_member
         if dm is not None and dm.detector is not None:
-            i_dm = self.members.index(dm)
-            steps_out = dm.detector.process(outs[i_dm].innovation_m, quiet=guard | cluster)
+            steps_out = dm.detector.process(NU[self._i_dm], quiet=guard | cluster)
             cluster = self._cluster_events(steps_out, n, cluster)
             self._last_steps = steps_out
         fallback = guard | cluster
-        # The model check watches the step filter's residuals (its innovations net of the
-        # steps it found: a force step is no model error) and the fallback's innovations
-        # where it falls back; a single filter's own innovations otherwise.
+        # The members' weights after each sample (evaluated whether or not any estimate is
+        # released now: the weights and their innovation windows follow every sample).
+        before = self._check_weights
+        per_sample, check_weights = self._block_weights(NU, steps_out, fallback, n)
+        # The model check watches the innovations of the member that best describes the
+        # data: at each sample, the one with the largest weight when it was predicted,
+        # the step filter not excluded during a fallback (its innovations net of the steps
+        # it found, shadow ones included: a force step is no model error). A single
+        # filter's own innovations otherwise.
         stream = None
         if steps_out is not None and dm is not None:
-            cm = self.check_member
-            i_cm = self.members.index(cm)
-            stream = np.where(
-                fallback,
-                outs[i_cm].innovation_m / math.sqrt(cm.S),
-                steps_out.net / math.sqrt(dm.S),
-            )
-        self.check_update(
-            self.check_member, outs[self.members.index(self.check_member)], steady, stream
-        )
+            stream = np.empty(n)
+            published_innovations(
+                NU, self._S, self._i_dm, steps_out.net, before, check_weights, stream
+            )  # fmt: skip
+        self.check_update(self.check_member, outs[self._i_cm], steady, stream)
         # Release the samples whose look-ahead is complete, member by member.
         parts = []
         for m, out in zip(self.members, outs, strict=True):
@@ -496,23 +572,57 @@ class Pipeline:
             else:
                 parts.append(m.line.push(out.values, out.sigmas, out.innovation_m, steady))
         count = parts[0][0].shape[0]
-        m_abs = self.out_index + np.arange(count)
-        at = m_abs + self.lag - k0  # the sample each estimate is made after (in this block)
-        at = np.clip(at, 0, n - 1)
-        if steps_out is not None and dm is not None:
-            i_dm = self.members.index(dm)
-            assert dm.detector is not None
-            corr, corr_var = dm.detector.correction_terms(m_abs, at, steps_out, full=True)
-            values, sigmas = parts[i_dm]
-            parts[i_dm] = (values + corr, np.sqrt(sigmas**2 + corr_var))
-        weights = self._block_weights(outs, steps_out, fallback, n)[at] if count else None
-        values, sigmas = self._mix(parts, weights)
+        if steps_out is not None and dm is not None and dm.detector is not None:
+            values, sigmas = self._release(
+                parts, per_sample, detector=dm.detector, steps_out=steps_out, k0=k0
+            )
+        else:
+            at = np.clip(self.out_index + np.arange(count) + self.lag - k0, 0, n - 1)
+            values, sigmas = self._mix(parts, per_sample[at] if count else None)
         self._track_fallback(fallback, n)
         self.index += n
         start = self.out_index
         self.out_index += count
         confirmed = [c.onset for c in steps_out.confirmed] if steps_out is not None else []
         return Released(start, values, self._inflate(sigmas), confirmed)
+
+    def _release(
+        self,
+        parts: list[tuple[FloatArray, FloatArray]],
+        weights: FloatArray,
+        *,
+        detector: StepDetector,
+        steps_out: StepOutput,
+        k0: int,
+    ) -> tuple[FloatArray, FloatArray]:
+        """The estimates released now: the step filter's plus its corrections (each as
+        known after the sample it is made after, with the whole lag), then the mixture
+        with the weights after that sample (`steps_kernels.release_mix`)."""
+        count = parts[0][0].shape[0]
+        mean, sigma = np.empty((count, self.q)), np.empty((count, self.q))
+        if count == 0:
+            return mean, sigma
+        sig = detector.sig
+        onsets, b, bv, frozen_at, until = detector.frozen_arrays()
+        release_mix(
+            np.stack([p[0] for p in parts]), np.stack([p[1] for p in parts]), weights,
+            self._i_dm, self.out_index, self.lag, k0, steps_out.start, sig.smooth, sig.lag,
+            onsets, b, bv, frozen_at, until, steps_out.live_onset, steps_out.b_live,
+            steps_out.var_live, steps_out.pend_candidates, steps_out.pend_wb,
+            steps_out.pend_onset, steps_out.var_pend, mean, sigma,
+        )  # fmt: skip
+        return mean, sigma
+
+    def _run_members(self, u: FloatArray, z: FloatArray) -> tuple[list[FilterOutput], FloatArray]:
+        """Every member's filter over the samples, and their innovations (M, n): in one
+        compiled pass when all are steady-state (after the hand-over they are), else each
+        runner on its own."""
+        stack = self._stack
+        runners = [m.runner for m in self.members]
+        if stack is None or not all(r.x_prior is not None and r.converged for r in runners):
+            outs = [r.process(u, z) for r in runners]
+            return outs, np.stack([out.innovation_m for out in outs])
+        return stack.run(runners, np.ascontiguousarray(u), np.ascontiguousarray(z))
 
     def _mix(
         self, parts: list[tuple[FloatArray, FloatArray]], weights: FloatArray | None
@@ -521,77 +631,66 @@ class Pipeline:
             return parts[0]
         V = np.stack([p[0] for p in parts])  # (M, count, q)
         Sg = np.stack([p[1] for p in parts])
-        w = weights.T[:, :, None]  # (M, count, 1)
-        mean = np.sum(w * V, axis=0)
-        var = np.sum(w * (Sg**2 + (V - mean[None]) ** 2), axis=0)
-        return mean, np.sqrt(var)
+        mean = np.empty(V.shape[1:])
+        sigma = np.empty(V.shape[1:])
+        mix(V, Sg, np.ascontiguousarray(weights), mean, sigma)
+        return mean, sigma
 
     # --- weights ------------------------------------------------------------------------
     def _block_weights(
         self,
-        outs: list[FilterOutput],
+        NU: FloatArray,
         steps_out: StepOutput | None,
         fallback: BoolArray,
         n: int,
-    ) -> FloatArray:
-        """The members' weights after each sample of the block, (n, M)."""
+    ) -> tuple[FloatArray, FloatArray]:
+        """The members' weights after each sample of the block (NU: their innovations,
+        (M, n)), (n, M), and the same
+        without the fallback's exclusion of the step filter (which member is the best
+        model of the data: the one the model check watches)."""
         M = len(self.members)
         if M == 1:
-            return np.ones((n, 1))
+            return np.ones((n, 1)), np.ones((n, 1))
         if self.settings.force_model == "piecewise":
             # The step filter, or the random-walk one while it falls back: no mixture.
             hard = np.zeros((n, M))
             hard[:, 0] = ~fallback
             hard[:, 1] = fallback
-            self._weights = hard[-1].copy()
-            return hard
-        w = WEIGHT_WINDOW
+            self._weights = self._check_weights = hard[-1].copy()
+            return hard, hard
         # Evaluated after every WEIGHT_EVERY-th sample (absolute: the same whatever the
         # frames), so a recording re-estimated in other pieces gives the same weights.
         first = (-(self.index + 1)) % WEIGHT_EVERY
         evals = np.arange(first, n, WEIGHT_EVERY)
         if evals.size == 0:
-            return np.tile(self._weights, (n, 1))
-        LL = np.empty((evals.size, M))
-        for i, (m, out) in enumerate(zip(self.members, outs, strict=True)):
-            history = np.concatenate([m.history, out.innovation_m])
-            offset = history.size - n  # index in history of the block's first sample
-            if m.detector is not None and steps_out is not None:
-                # Its innovations net of the corrections known at each evaluation (a
-                # fallback's weight is 0 anyway: skipped).
-                sums = m.detector.residual_sums(
-                    history, self.index - offset, evals, ~fallback[evals], window=w, out=steps_out
-                )
-                counts = np.minimum(offset + evals + 1, w)
-            else:
-                cs = np.concatenate([[0.0], np.cumsum(history**2)])
-                hi = offset + evals + 1
-                lo = np.maximum(hi - w, 0)
-                sums = cs[hi] - cs[lo]
-                counts = hi - lo
-            LL[:, i] = -0.5 * (sums / m.S + counts * math.log(m.S))
-            m.history = history[-w:].copy()
-        if self.detector_member is not None:
-            i_dm = self.members.index(self.detector_member)
-            LL[fallback[evals], i_dm] = -np.inf
-        LL *= WEIGHT_TEMPERATURE
-        LL -= LL.max(axis=1, keepdims=True)
-        W = np.exp(LL)
-        W /= W.sum(axis=1, keepdims=True)
-        # Each sample gets the weights of the last evaluation at or before it (before this
-        # block's first one: the previous block's last).
-        last = np.searchsorted(evals, np.arange(n), side="right") - 1
-        per_sample = np.where(last[:, None] >= 0, W[np.maximum(last, 0)], self._weights[None, :])
-        self._weights = W[-1].copy()
-        return np.asarray(per_sample, dtype=np.float64)
+            return np.tile(self._weights, (n, 1)), np.tile(self._check_weights, (n, 1))
+        dm = self.detector_member
+        assert dm is not None and dm.detector is not None and steps_out is not None
+        d = dm.detector
+        onsets, b, _, frozen_at, until = d.frozen_arrays()
+        per_sample, check = np.empty((n, M)), np.empty((n, M))
+        last, check_last = np.empty(M), np.empty(M)
+        member_weights(
+            self._history, self._history_len, NU, self._S, evals, WEIGHT_WINDOW,
+            WEIGHT_TEMPERATURE, self._weights, self.members.index(dm),
+            np.ascontiguousarray(fallback[evals]), self.index, d.sig.rho, onsets, b,
+            frozen_at, until, steps_out.live_onset, steps_out.b_live, steps_out.pend_candidates,
+            steps_out.pend_wb, per_sample, last, self._check_weights, check, check_last,
+        )  # fmt: skip
+        self._weights, self._check_weights = last, check_last
+        return per_sample, check
 
     # --- guards -------------------------------------------------------------------------
     def _cluster_mask(self, n: int) -> BoolArray:
+        if self._cluster_until < self.index:
+            return np.zeros(n, dtype=bool)
         ks = self.index + np.arange(n)
         return np.asarray(ks <= self._cluster_until, dtype=bool)
 
     def _cluster_events(self, out: StepOutput, n: int, mask: BoolArray) -> BoolArray:
         """Update the cluster state with this block's alarms and confirmations."""
+        if not out.alarms and not out.confirmed:
+            return mask
         cluster_len = round(CLUSTER_S * self.rate_hz)
         quiet = round(QUIET_S * self.rate_hz)
         ks = self.index + np.arange(n)
@@ -641,8 +740,11 @@ class Pipeline:
         assert x is not None
         dm.runner.start_converged(transfer_state(source.design, dm.design, x))
         sigma_f = float(source.design.steady_sigmas()[-1])
+        # The state it restarts from carries every force step so far: the corrections of
+        # the steps found before end here (kept on, they would count those steps twice).
+        dm.detector.end_corrections(self.index)
         dm.detector.reseed(self.index, sigma_f**2)
-        dm.history = np.zeros(0)
+        self._history_len[self.members.index(dm)] = 0
 
     # --- gaps, resets, swaps ---------------------------------------------------------------
     def drain(self) -> Released:
@@ -716,8 +818,8 @@ class Pipeline:
         self._fallback = False
         self._reseed_due = False
         self.check.restart()
+        self._history_len[:] = 0
         for m in self.members:
-            m.history = np.zeros(0)
             if m.detector is not None:
                 m.detector.restart(self.index)
 

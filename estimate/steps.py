@@ -24,11 +24,15 @@ reference filter's plus φ(k - ĵ) b̂(k), with b̂ refined by every further sam
 reference filter restarted from the refined onset with the force's prior opened, in closed
 form (the signatures are the restart's effect), so no per-sample Python runs. An older
 correction is frozen (its b̂ kept) when a newer one is confirmed; a correction is dropped
-once its signatures have died out (`SIGNATURE_SAMPLES`). A *reseed* is a correction at a
-chosen sample with a prior on b (after the filter was started from another filter's state).
+once its signatures have died out (`SIGNATURE_TOL`). A *reseed* is a correction at a
+chosen sample with a prior on b (after the filter was started from another filter's state,
+which carries the steps found before: their corrections end there, `end_corrections`).
+Where steps are not published (`process`'s `quiet`: a fallback) an alarm is a *shadow* one:
+followed, confirmed and fitted like any other, not counted or listed.
 
-Everything runs per block with numpy; an alarm or a confirmation inside a block splits it
-there (a few numpy calls more), never into single samples.
+The per-sample recursions are compiled kernels (estimate/steps_kernels.py), called per
+block; an alarm or a confirmation inside a block splits it there, never into single
+samples.
 """
 
 from __future__ import annotations
@@ -41,8 +45,10 @@ from typing import TypeVar
 import numpy as np
 import numpy.typing as npt
 
+from microforce.estimate import steps_kernels as kernels
 from microforce.estimate.design import Design
 from microforce.estimate.lag import lag_gains
+from microforce.estimate.steps_kernels import coarse_scan, step_residuals
 
 FloatArray = npt.NDArray[np.float64]
 ArrayOrFloat = TypeVar("ArrayOrFloat", float, FloatArray)
@@ -87,7 +93,8 @@ SIGNATURE_TOL = 1e-3
 """A correction is dropped once its signatures are below this fraction of their peak."""
 MAX_CORRECTIONS = 8
 MAX_SEGMENT = 1024
-"""Longer frames are taken this many samples at a time (the candidate table is ∝ its square)."""
+"""Longer frames are taken this many samples at a time (the per-segment arrays, a pending
+alarm's (2 REFINE + 1, n) sums among them, stay bounded)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -183,6 +190,8 @@ class Correction:
     frozen_at: int = -1  # from this sample on, b̂ is frozen_b
     detected: bool = True
     detected_at: int = -1  # the sample at which its statistic crossed THRESHOLD
+    shadow: bool = False  # a step of a quiet stretch: fitted, not published
+    until: int = 2**62  # it applies to the samples before this one (see `end_corrections`)
 
 
 @dataclass
@@ -195,6 +204,7 @@ class Pending:
     onset: int
     candidates: npt.NDArray[np.int64]  # the onsets its posterior spreads over
     detected: int | None = None
+    shadow: bool = False  # raised where steps are not published (see `StepDetector.process`)
 
 
 @dataclass
@@ -229,18 +239,28 @@ class StepDetector:
         # coarse onsets are the multiples of STRIDE, so a segment's are a slice of them).
         self._carry = np.zeros(0)
         self._carry_first = 0
-        self._buffers = [np.zeros(0), np.zeros(0)]
-        self._refine: dict[int, float] = {}  # C(k-1, j) of a pending alarm's onsets
+        self._refine: FloatArray | None = None  # C(k-1, j) of the pending alarm's candidates
         self._history = np.zeros(0)  # the last WINDOW + REFINE residuals, up to sample k-1
         self._pend_prev = np.zeros(2 * REFINE + 1)  # the pending candidates' shares, last sample
         self.corrections: list[Correction] = []
+        self._frozen_key: list[tuple[int, int, float | None, int]] = []
+        none = np.zeros(0, dtype=np.int64)
+        self._frozen_cache = (none, np.zeros(0), np.zeros(0), none, none)
         self.pending: Pending | None = None
         self.steps = 0
         self.revoked = 0
         self.found: deque[tuple[int, int]] = deque(maxlen=64)
         """(onset, detected_at) of the latest confirmed steps."""
-        self._tables: dict[int, tuple[FloatArray, FloatArray]] = {}
-        self._table_n = 0
+        # ρ/S and 1/I per age (1/I only where a candidate is tested), as the scan reads them.
+        ages = np.arange(self.sig.length)
+        tested = (ages >= MIN_AGE) & (ages < min(WINDOW, self.sig.length))
+        inv_info = np.where(tested, 1.0 / np.maximum(self.sig.info, 1e-300), 0.0)
+        self._rho_over_S = kernels.by_phase(self.sig.rho / self.sig.S, STRIDE)
+        self._inv_info = kernels.by_phase(inv_info, STRIDE)
+        self._max_age = min(WINDOW, self.sig.length)
+        self.segments = 0
+        self.longest_segment = 0
+        """Segments processed, and the longest (at most `MAX_SEGMENT` samples)."""
 
     # --- corrections -------------------------------------------------------------------
     def live(self) -> Correction | None:
@@ -279,15 +299,23 @@ class StepDetector:
         )
         self.pending = None
         self._carry = np.zeros(0)
-        self._refine = {}
+        self._refine = None
         self.min_onset = onset + 1
+
+    def end_corrections(self, at: int) -> None:
+        """The reference filter restarts at sample `at` from another filter's state, which
+        carries every step so far: the corrections apply to the samples before `at` only
+        (estimates still held for the lag among them)."""
+        self._freeze_live(at)
+        for c in self.corrections:
+            c.until = min(c.until, at)
 
     def restart(self, at: int) -> None:
         """Forget everything (a reset, a gap, a swapped design): the next sample is `at`."""
         self.k = at
         self.min_onset = at
         self._carry = np.zeros(0)
-        self._refine = {}
+        self._refine = None
         self._history = np.zeros(0)
         self.corrections = []
         self.pending = None
@@ -299,69 +327,18 @@ class StepDetector:
             self.corrections.pop(0)
 
     # --- the block path ----------------------------------------------------------------
-    def _table(self, phase: int, n: int) -> tuple[FloatArray, FloatArray]:
-        """ρ(age)/S and 1/I(age) for the coarse onsets (every STRIDE samples, the first
-        `phase` samples after k0 - WINDOW) against samples k0 .. k0+n-1: data-independent,
-        built once per phase for the longest n seen and sliced."""
-        found = self._tables.get(phase)
-        if found is None or self._table_n < n:
-            size = max(n, self._table_n, 256)
-            if size > self._table_n:
-                self._tables = {}
-                self._table_n = size
-            sig = self.sig
-            onsets = np.arange(-WINDOW + phase, size, STRIDE)
-            ages = np.arange(size)[None, :] - onsets[:, None]
-            clipped = np.clip(ages, 0, sig.length - 1)
-            inside = (ages >= 0) & (ages < sig.length)
-            rho = np.where(inside, sig.rho[clipped] / sig.S, 0.0)
-            valid = (ages >= MIN_AGE) & (ages < min(WINDOW, sig.length))
-            inv_info = np.where(valid, 1.0 / np.maximum(sig.info[clipped], 1e-300), 0.0)
-            found = (np.ascontiguousarray(rho), np.ascontiguousarray(inv_info))
-            self._tables[phase] = found
-        rho, inv_info = found
-        rows = -(-(WINDOW - phase + n) // STRIDE)  # coarse onsets up to k0 + n - 1
-        return rho[:rows, :n], inv_info[:rows, :n]
-
     def _refine_sums(self, onsets: npt.NDArray[np.int64], residual: FloatArray) -> FloatArray:
         """C(k, j) for onsets j (absolute) against the samples k0 .. k0+n-1 of `residual`,
-        starting from the carried sums (or, for an onset new to the set, from the residual
-        history): (len(onsets), n)."""
-        sig = self.sig
-        k0 = self.k
-        n = residual.size
-        ages = (k0 + np.arange(n))[None, :] - onsets[:, None]
-        inside = (ages >= 0) & (ages < sig.length)
-        rho = np.where(inside, sig.rho[np.clip(ages, 0, sig.length - 1)] / sig.S, 0.0)
-        C = np.cumsum(rho * residual[None, :], axis=1)
-        h = self._history
-        for r, j in enumerate(onsets):
-            start = self._refine.get(int(j))
-            if start is None:  # Σ over the history from j to k0 - 1
-                first = int(j) - (k0 - h.size)
-                if first < h.size:
-                    seg = h[max(first, 0) :]
-                    a = np.arange(max(first, 0), h.size) - first
-                    ok = (a >= 0) & (a < sig.length)
-                    start = (
-                        float(
-                            np.sum(np.where(ok, sig.rho[np.clip(a, 0, sig.length - 1)], 0.0) * seg)
-                        )
-                        / sig.S
-                    )
-                else:
-                    start = 0.0
-            C[r] += start
+        starting from the carried sums (or, at a new alarm, from the residual history):
+        (len(onsets), n)."""
+        C = np.empty((onsets.size, residual.size))
+        carried = self._refine
+        kernels.refine_sums(
+            onsets, np.ascontiguousarray(residual), self.k, self.sig.rho, self.sig.S,
+            self._history, carried is not None,
+            carried if carried is not None else np.zeros(onsets.size), C,
+        )  # fmt: skip
         return C
-
-    def _scratch(self, which: int, shape: tuple[int, ...]) -> FloatArray:
-        """A contiguous (rows, n) array over scratch buffer `which` (its contents left over
-        from before: every caller overwrites it whole)."""
-        size = int(np.prod(shape))
-        buffer = self._buffers[which]
-        if buffer.size < size:
-            buffer = self._buffers[which] = np.empty(size)
-        return buffer[:size].reshape(shape)
 
     def _carried(self, first_onset: int, count: int) -> FloatArray:
         """The carried sums of the `count` coarse onsets from `first_onset` on (0 for one
@@ -379,8 +356,11 @@ class StepDetector:
     def process(self, nu: FloatArray, *, quiet: BoolArray | None = None) -> StepOutput:
         """Run the detector over the innovations ν of the next len(ν) samples.
 
-        `quiet` marks samples where no alarm may be raised (a voltage transient, a fallback):
-        the statistics still run, so an alarm raised before such a stretch is confirmed.
+        `quiet` marks samples where no step is published (a voltage transient, a fallback):
+        an alarm raised there is a *shadow* one, followed and confirmed like any other (its
+        correction fitted, so that the residuals stay those of the best model of the data,
+        which the model check watches) but not counted, listed or kept in `found`; an alarm
+        raised before such a stretch is confirmed and published as usual.
         """
         self._trim()
         N = nu.size
@@ -407,60 +387,64 @@ class StepDetector:
         """Process samples from `start` until the block's end or the next event (an alarm, a
         confirmation); return where to continue."""
         sig = self.sig
-        S = sig.S
         k0 = self.k
-        nu = nu_block[start : start + MAX_SEGMENT]  # bounded tables, whatever the frame
+        nu = np.ascontiguousarray(nu_block[start : start + MAX_SEGMENT])  # bounded pieces
         n = nu.size
-        ks = k0 + np.arange(n)
-        # ν' = ν minus the frozen corrections; the live one's b̂ is fitted on ν'.
-        nu_net = nu.copy()
-        for c in self.corrections:
-            if c.frozen_b is not None:
-                ages = ks - c.onset
-                ok = (ages >= 0) & (ages < sig.length)
-                nu_net[ok] -= sig.rho[ages[ok]] * c.frozen_b
-        residual = nu_net.copy()
+        self.segments += 1
+        self.longest_segment = max(self.longest_segment, n)
+        # The residual r = ν minus the frozen corrections minus the live one's b̂ as known
+        # after the sample before; the live one's b̂ is fitted on ν minus the frozen ones.
+        frozen_onsets, frozen_b, _, _, frozen_until = self.frozen_arrays()
         live = self.live()
-        C_live: FloatArray | None = None
-        if live is not None:
-            ages = ks - live.onset
-            inside = (ages >= 0) & (ages < sig.length)
-            rho_l = np.where(inside, sig.rho[np.clip(ages, 0, sig.length - 1)], 0.0)
-            C_live = live.C + np.cumsum(rho_l * nu_net) / S
-            info = sig.info[np.clip(ages, 0, sig.length - 1)] + live.prior_info
-            info = np.maximum(info, 1e-300)
-            b_live = shrink(C_live, info, live.detected)
-            b_before = np.concatenate([[self.b_hat(live, k0 - 1)[0]], b_live[:-1]])
-            residual -= rho_l * b_before
+        residual = np.empty(n)
+        C_live = np.empty(n)
+        b_live = np.empty(n)
+        var_live = np.empty(n)
+        step_residuals(
+            nu,
+            k0,
+            sig.rho,
+            sig.info,
+            sig.S,
+            frozen_onsets,
+            frozen_b,
+            frozen_until,
+            -1 if live is None else live.onset,
+            0.0 if live is None else live.C,
+            0.0 if live is None else live.prior_info,
+            live is not None and live.detected,
+            0.0 if live is None else self.b_hat(live, k0 - 1)[0],
+            SHRINK,
+            residual,
+            C_live,
+            b_live,
+            var_live,
+        )
         # Candidate statistics for the coarse onsets in the window, on the residuals.
         phase = (-(k0 - WINDOW)) % STRIDE
         first_onset = k0 - WINDOW + phase
-        rho_t, inv_info = self._table(phase, n)
-        onset_abs = first_onset + STRIDE * np.arange(rho_t.shape[0])
-        # In two buffers kept from segment to segment: tables this size are otherwise new
-        # pages to fault in every segment, which costs as much as the arithmetic.
-        C = np.multiply(rho_t, residual[None, :], out=self._scratch(0, rho_t.shape))
-        np.cumsum(C, axis=1, out=C)
-        C += self._carried(first_onset, onset_abs.size)[:, None]
-        T = np.multiply(C, C, out=self._scratch(1, rho_t.shape))
-        T *= inv_info
-        T[: int(np.searchsorted(onset_abs, self.min_onset))] = 0.0
+        rows = -(-(WINDOW - phase + n) // STRIDE)  # coarse onsets up to k0 + n - 1
+        carried = self._carried(first_onset, rows)
+        C_end = np.empty(rows)
         end = n
         event: tuple[str, int, int] | None = None
+        shadow = False
         p = self.pending
         if p is None:
-            hits = T.max(axis=0) > TRACK_THRESHOLD
-            if quiet is not None:
-                hits &= ~quiet[start : start + n]
-            if np.any(hits):
-                i = int(np.argmax(hits))
-                end = i + 1
-                event = ("alarm", i, int(onset_abs[int(np.argmax(T[:, i]))]))
+            end, hit, onset = coarse_scan(
+                residual, n, k0, first_onset, STRIDE, carried, self._rho_over_S,
+                self._inv_info, MIN_AGE, self._max_age, self.min_onset, TRACK_THRESHOLD,
+                True, C_end,
+            )  # fmt: skip
+            if hit >= 0:
+                event = ("alarm", hit, onset)
+                shadow = quiet is not None and bool(quiet[start + hit])
         else:
             # The pending alarm's onset, sample by sample: a posterior over the onsets within
             # ±REFINE of the alarm's that are old enough by then (∝ exp(T/2)); its most
             # likely one decides detection and confirmation, the estimate uses them all (an
             # onset one sample off costs ~28 µN over 50 ms; the mixture hedges).
+            ks = k0 + np.arange(n)
             onsets_r = p.candidates
             C_r = self._refine_sums(onsets_r, residual)
             ages_r = ks[None, :] - onsets_r[:, None]
@@ -500,23 +484,29 @@ class StepDetector:
             out.net[span] = residual[:end] - np.sum(rho_now * wb_prev, axis=1)
             self._pend_prev = wb[-1].copy()
             p.onset = int(onsets_r[pick[end - 1]])
-            self._refine = {int(j): float(C_r[r, end - 1]) for r, j in enumerate(onsets_r)}
+            self._refine = C_r[:, end - 1].copy()
+            coarse_scan(
+                residual, end, k0, first_onset, STRIDE, carried, self._rho_over_S,
+                self._inv_info, MIN_AGE, self._max_age, self.min_onset, TRACK_THRESHOLD,
+                False, C_end,
+            )  # fmt: skip
         # Per-sample records up to `end`.
         span = slice(start, start + end)
         out.residual[span] = residual[:end]
         if p is None:
             out.net[span] = residual[:end]
             self._pend_prev = np.zeros(2 * REFINE + 1)
-        if live is not None and C_live is not None:
+        if live is not None:
             out.live_onset[span] = live.onset
             out.b_live[span] = b_live[:end]
-            out.var_live[span] = 1.0 / info[:end]
-        # Carry the sums (and the residuals) to the sample after the segment.
-        kept = int(np.searchsorted(onset_abs, k0 + end - WINDOW))
-        self._carry = C[kept:, end - 1].copy()
+            out.var_live[span] = var_live[:end]
+        # Carry the sums (and the residuals) to the sample after the segment: the onsets
+        # still inside the window.
+        kept = min(rows, max(0, -(-(k0 + end - WINDOW - first_onset) // STRIDE)))
+        self._carry = C_end[kept:].copy()
         self._carry_first = first_onset + STRIDE * kept
         self._history = np.concatenate([self._history, residual[:end]])[-(WINDOW + REFINE) :]
-        if live is not None and C_live is not None:
+        if live is not None:
             live.C = float(C_live[end - 1])
         self.k = k0 + end
         if event is not None:
@@ -524,17 +514,25 @@ class StepDetector:
             if kind == "alarm":
                 candidates = np.arange(onset - REFINE, onset + REFINE + 1)
                 self.pending = Pending(
-                    alarm=k0 + i, alarm_onset=onset, onset=onset, candidates=candidates
+                    alarm=k0 + i,
+                    alarm_onset=onset,
+                    onset=onset,
+                    candidates=candidates,
+                    shadow=shadow,
                 )
-                self._refine = {}
+                self._refine = None
                 self._pend_prev = np.zeros(2 * REFINE + 1)
-                out.alarms.append(k0 + i)
+                if not shadow:
+                    out.alarms.append(k0 + i)
             elif kind == "confirm":
-                out.confirmed.append(self._confirm())
+                correction = self._confirm()
+                if not correction.shadow:
+                    out.confirmed.append(correction)
             else:
+                assert p is not None
                 self.pending = None  # not a step after all: nothing is kept
-                self._refine = {}
-                self.revoked += 1
+                self._refine = None
+                self.revoked += not p.shadow
         return start + end
 
     def _confirm(self) -> Correction:
@@ -543,16 +541,21 @@ class StepDetector:
         assert self.pending is not None
         onset = self.pending.onset
         detected_at = self.pending.detected if self.pending.detected is not None else self.k
-        C_on = self._refine.get(onset, 0.0)
+        refine = self._refine
+        C_on = 0.0 if refine is None else float(refine[onset - self.pending.candidates[0]])
+        shadow = self.pending.shadow
         self._freeze_live(self.k)
-        correction = Correction(onset=onset, created=self.k, C=C_on, detected_at=detected_at)
-        self.found.append((onset, detected_at))
+        correction = Correction(
+            onset=onset, created=self.k, C=C_on, detected_at=detected_at, shadow=shadow
+        )
+        if not shadow:
+            self.found.append((onset, detected_at))
+            self.steps += 1
         self.corrections.append(correction)
         self.pending = None
         self._carry = np.zeros(0)
-        self._refine = {}
+        self._refine = None
         self.min_onset = onset + 1
-        self.steps += 1
         return correction
 
     def correction_terms(
@@ -564,36 +567,42 @@ class StepDetector:
         lag (φ_L); else they are the posterior (φ, at a drain)."""
         sig = self.sig
         q = sig.post.shape[1]
-        values = np.zeros((m.size, q))
-        var = np.zeros((m.size, q))
+        values = np.empty((m.size, q))
+        var = np.empty((m.size, q))
         if m.size == 0:
             return values, var
         table, offset = (sig.smooth, sig.lag) if full else (sig.post, 0)
-        at_abs = out.start + at
-
-        def add(onsets: npt.NDArray[np.int64], b: FloatArray, bv: FloatArray) -> None:
-            d = m - onsets + offset
-            ok = (onsets >= 0) & (d >= 0) & (d < table.shape[0])
-            if np.any(ok):
-                phi = table[d[ok]]
-                values[ok] += phi * b[ok, None]
-                var[ok] += phi * phi * bv[ok, None]
-
-        for c in self.corrections:
-            if c.frozen_b is not None:
-                frozen = at_abs >= c.frozen_at
-                onsets = np.where(frozen, c.onset, -1)
-                add(onsets, np.full(m.size, c.frozen_b), np.full(m.size, c.frozen_var))
-        add(out.live_onset[at], out.b_live[at], out.var_live[at])
-        # The pending alarm: every candidate onset with its share (variance at the likeliest).
-        cand = out.pend_candidates[at]  # (count, R)
-        d = m[:, None] - cand + offset
-        ok = (cand >= 0) & (d >= 0) & (d < table.shape[0])
-        if np.any(ok):
-            phi = np.where(ok[:, :, None], table[np.clip(d, 0, table.shape[0] - 1)], 0.0)
-            values += np.einsum("crq,cr->cq", phi, out.pend_wb[at])
-        add(out.pend_onset[at], np.zeros(m.size), out.var_pend[at])
+        onsets, b, bv, frozen_at, until = self.frozen_arrays()
+        kernels.correction_terms(
+            np.ascontiguousarray(m, dtype=np.int64),
+            np.ascontiguousarray(at, dtype=np.int64),
+            out.start, table, offset, onsets, b, bv, frozen_at, until,
+            out.live_onset, out.b_live, out.var_live,
+            out.pend_candidates, out.pend_wb, out.pend_onset, out.var_pend,
+            values, var,
+        )  # fmt: skip
         return values, var
+
+    def frozen_arrays(
+        self,
+    ) -> tuple[
+        npt.NDArray[np.int64], FloatArray, FloatArray, npt.NDArray[np.int64], npt.NDArray[np.int64]
+    ]:
+        """The frozen corrections as arrays: onsets, b̂, var(b̂), the sample they froze at,
+        the sample they apply until
+        (rebuilt only when they change)."""
+        frozen = [c for c in self.corrections if c.frozen_b is not None]
+        key = [(c.onset, c.frozen_at, c.frozen_b, c.until) for c in frozen]
+        if key != self._frozen_key:
+            self._frozen_key = key
+            self._frozen_cache = (
+                np.array([c.onset for c in frozen], dtype=np.int64),
+                np.array([c.frozen_b for c in frozen], dtype=np.float64),
+                np.array([c.frozen_var for c in frozen], dtype=np.float64),
+                np.array([c.frozen_at for c in frozen], dtype=np.int64),
+                np.array([c.until for c in frozen], dtype=np.int64),
+            )
+        return self._frozen_cache
 
     def residual_sums(
         self,
@@ -607,65 +616,14 @@ class StepDetector:
     ) -> FloatArray:
         """Σ r² over the `window` samples up to each evaluation e (an index into `out`'s
         block), r = ν minus what the corrections known after e predict there
-        (`innovation_fit`); `history` holds ν from absolute sample `first_abs` on; 0 where
-        not `use`. All evaluations at once: the onsets any of them knows, their ρ over the
-        span the windows cover, one product with each evaluation's amplitudes."""
-        sig = self.sig
-        sums = np.zeros(evals.size)
-        ev = evals[use]
-        if ev.size == 0:
-            return sums
-        hi = ev + (out.start - first_abs + 1)  # each window's end (exclusive), in `history`
-        lo = np.maximum(hi - window, 0)
-        at_abs = out.start + ev
-        onsets_cols: list[npt.NDArray[np.int64]] = []
-        b_cols: list[FloatArray] = []
-        for c in self.corrections:
-            if c.frozen_b is not None:
-                known = at_abs >= c.frozen_at
-                onsets_cols.append(np.where(known, c.onset, -1))
-                b_cols.append(np.where(known, c.frozen_b, 0.0))
-        on = np.column_stack([*onsets_cols, out.live_onset[ev], out.pend_candidates[ev]])
-        b = np.column_stack([*b_cols, out.b_live[ev], out.pend_wb[ev]])
-        valid = (on >= 0) & (b != 0.0)
-        span_lo, span_hi = int(lo.min()), int(hi.max())
-        h = history[span_lo:span_hi]
-        if np.any(valid):
-            onsets, inverse = np.unique(on[valid], return_inverse=True)
-            coef = np.zeros((ev.size, onsets.size))
-            np.add.at(coef, (np.nonzero(valid)[0], inverse), b[valid])
-            ages = (first_abs + np.arange(span_lo, span_hi))[None, :] - onsets[:, None]
-            inside = (ages >= 0) & (ages < sig.length)
-            rho = np.where(inside, sig.rho[np.clip(ages, 0, sig.length - 1)], 0.0)
-            r = h[None, :] - coef @ rho  # (evaluations, span)
-        else:
-            r = np.broadcast_to(h, (ev.size, h.size))
-        index = np.arange(span_lo, span_hi)[None, :]
-        inside_window = (index >= lo[:, None]) & (index < hi[:, None])
-        sums[use] = np.sum(np.where(inside_window, r * r, 0.0), axis=1)
+        (ρ(i - j) b̂ each); `history` holds ν from absolute sample `first_abs` on; 0 where
+        not `use`."""
+        sums = np.empty(evals.size)
+        onsets, b, _, frozen_at, until = self.frozen_arrays()
+        kernels.residual_sums(
+            np.ascontiguousarray(history), first_abs, out.start,
+            np.ascontiguousarray(evals, dtype=np.int64), np.ascontiguousarray(use), window,
+            self.sig.rho, onsets, b, frozen_at, until, out.live_onset, out.b_live,
+            out.pend_candidates, out.pend_wb, sums,
+        )  # fmt: skip
         return sums
-
-    def innovation_fit(
-        self, samples: npt.NDArray[np.int64], at: int, out: StepOutput
-    ) -> FloatArray:
-        """Σ over the corrections known after sample `at` (index into `out`) of ρ(i - j) b̂:
-        what they predict in the innovations of samples i (absolute)."""
-        sig = self.sig
-        fit = np.zeros(samples.size)
-        at_abs = out.start + at
-
-        def add(onset: int, b: float) -> None:
-            if onset < 0:
-                return
-            ages = samples - onset
-            ok = (ages >= 0) & (ages < sig.length)
-            fit[ok] += sig.rho[ages[ok]] * b
-
-        for c in self.corrections:
-            if c.frozen_b is not None and at_abs >= c.frozen_at:
-                add(c.onset, c.frozen_b)
-        add(int(out.live_onset[at]), float(out.b_live[at]))
-        for onset, share in zip(out.pend_candidates[at], out.pend_wb[at], strict=True):
-            if share != 0.0:
-                add(int(onset), float(share))
-        return fit

@@ -1,0 +1,649 @@
+# ruff: noqa: PLR0917  (numba kernels take their arrays positionally: njit has no keyword-only parameters)
+"""Compiled kernels of the multi-member force models (`piecewise`, `switch`): numba, no Python
+per sample.
+
+Each kernel is the per-sample recursion that estimate/steps.py and estimate/pipeline.py
+describe, written as loops over one frame (typed float64/int64 arrays, `@njit(cache=True)`,
+compiled once per machine and kept in numba's cache):
+
+- `run_members`: the members' steady-state filters, x⁻(k+1) = Ā x⁻(k) + Ḡ w(k),
+  y(k) = C̄ x⁻(k) + D̄ w(k), w = (z, u), all members in one call;
+- `step_residuals`: the step filter's innovations net of its corrections (frozen ones, and the
+  live one, whose amplitude b̂ is refitted after every sample);
+- `coarse_scan`: the GLR statistics of the coarse candidate onsets, C(k, j) += ρ(k - j) r(k)/S,
+  T = C²/I(k - j), up to the first alarm;
+- `correction_terms`: the corrections' contribution to each released estimate;
+- `member_weights` (with `residual_sums`): the members' weights from their innovations over
+  the weight window;
+- `mix`: the mixture of the members' estimates; `guard_mask`: the voltage-transient guard.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+from numba import njit
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+
+@njit(cache=True)
+def run_members(
+    At: FloatArray,
+    G: FloatArray,
+    Ct: FloatArray,
+    D: FloatArray,
+    ns: IntArray,
+    X: FloatArray,
+    z: FloatArray,
+    u: FloatArray,
+    V: FloatArray,
+    NU: FloatArray,
+) -> None:
+    """M steady-state filters over the same samples, transposed: At[m, j, i] = Āᵢⱼ (n × n),
+    G (M, n, 2), Ct[m, j, r] = C̄ᵣⱼ (q + 1 outputs), D (M, q + 1, 2); member m uses its first
+    ns[m] states. X (M, n) the priors (updated to those after the last sample); out: V (M, N,
+    q) the output rows, NU (M, N) the innovations (the last output).
+
+    The products run column by column (x⁻' += Āᵢⱼ xⱼ for every i): independent sums, not
+    one dependent chain per row."""
+    M = X.shape[0]
+    q = V.shape[2]
+    N = z.size
+    nmax = X.shape[1]
+    x = np.empty(nmax)
+    nxt = np.empty(nmax)
+    out = np.empty(q + 1)
+    for m in range(M):
+        n = ns[m]
+        for j in range(n):
+            x[j] = X[m, j]
+        xs = x[:n]
+        nx = nxt[:n]
+        G0 = G[m, :n, 0]
+        G1 = G[m, :n, 1]
+        D0 = D[m, :, 0]
+        D1 = D[m, :, 1]
+        for k in range(N):
+            zk = z[k]
+            uk = u[k]
+            for r in range(q + 1):
+                out[r] = D0[r] * zk + D1[r] * uk
+            for i in range(n):
+                nx[i] = G0[i] * zk + G1[i] * uk
+            for j in range(n):
+                xj = xs[j]
+                c_j = Ct[m, j]
+                a_j = At[m, j, :n]
+                for r in range(q + 1):
+                    out[r] += c_j[r] * xj
+                for i in range(n):
+                    nx[i] += a_j[i] * xj
+            for r in range(q):
+                V[m, k, r] = out[r]
+            NU[m, k] = out[q]
+            for i in range(n):
+                xs[i] = nx[i]
+        for j in range(n):
+            X[m, j] = x[j]
+
+
+@njit(cache=True)
+def step_residuals(
+    nu: FloatArray,
+    k0: int,
+    rho: FloatArray,
+    info_table: FloatArray,
+    S: float,
+    frozen_onsets: IntArray,
+    frozen_b: FloatArray,
+    frozen_until: IntArray,
+    live_onset: int,
+    live_C: float,
+    live_prior_info: float,
+    live_detected: bool,
+    b_prev: float,
+    shrink_k: float,
+    residual: FloatArray,
+    C_live: FloatArray,
+    b_live: FloatArray,
+    var_live: FloatArray,
+) -> None:
+    """r = ν - Σ_frozen ρ(k - j) b - ρ(k - j_live) b̂_live(k - 1), and the live correction's
+    C, b̂ (shrunk if detected) and variance after each sample (live_onset < 0: none); a
+    frozen correction applies to the samples before its `frozen_until`."""
+    n = nu.size
+    L = rho.size
+    s = 0.0
+    b_before = b_prev
+    for i in range(n):
+        k = k0 + i
+        v = nu[i]
+        for c in range(frozen_onsets.size):
+            a = k - frozen_onsets[c]
+            if a >= 0 and a < L and k < frozen_until[c]:
+                v -= rho[a] * frozen_b[c]
+        if live_onset >= 0:
+            a = k - live_onset
+            rl = rho[a] if (a >= 0 and a < L) else 0.0
+            s += rl * v
+            Cl = live_C + s / S
+            ac = min(max(a, 0), L - 1)
+            info = max(info_table[ac] + live_prior_info, 1e-300)
+            b = Cl * Cl * Cl / (info * (Cl * Cl + shrink_k * info)) if live_detected else Cl / info
+            residual[i] = v - rl * b_before
+            C_live[i] = Cl
+            b_live[i] = b
+            var_live[i] = 1.0 / info
+            b_before = b
+        else:
+            residual[i] = v
+
+
+def by_phase(table: FloatArray, stride: int) -> FloatArray:
+    """`table` (per age) laid out for `coarse_scan`: out[c, j] = table[c + stride (T - 1 - j)],
+    T = ⌈size / stride⌉ (0 past its end), so that the onsets of one scan, whose ages at a sample
+    fall `stride` apart, read consecutive entries of one row."""
+    T = -(-table.size // stride)
+    out = np.zeros((stride, T))
+    for c in range(stride):
+        column = table[c::stride]
+        out[c, T - column.size :] = column[::-1]
+    return out
+
+
+@njit(cache=True)
+def coarse_scan(
+    residual: FloatArray,
+    count: int,
+    k0: int,
+    first_onset: int,
+    stride: int,
+    carried: FloatArray,
+    rho_over_S: FloatArray,
+    inv_info: FloatArray,
+    min_age: int,
+    max_age: int,
+    min_onset: int,
+    threshold: float,
+    look: bool,
+    C_end: FloatArray,
+) -> tuple[int, int, int]:
+    """C(k, j) = carried(j) + Σ ρ(i - j)/S r(i) over the samples k0 .. of `residual` (at most
+    `count`) for the coarse onsets j = first_onset + stride r (r < carried.size), and
+    T = C² / I(k - j) (onsets aged min_age .. max_age - 1 and from min_onset on; else 0).
+    `rho_over_S` and `inv_info` (1/I, 0 where untested) are laid out `by_phase`.
+
+    `look`: stop at the first sample where max_j T > threshold. Returns (the
+    samples processed, that sample's index or -1, the onset of its largest T or -1); C_end
+    holds each onset's C after the last sample processed."""
+    rows = carried.size
+    T = rho_over_S.shape[1]
+    L = stride * T
+    sums = np.zeros(rows)
+    t_row = np.zeros(rows)
+    # Row r's onset is first_onset + stride r, its age at sample k base - stride r
+    # (base = k - first_onset ≥ 0), entry off + r of phase row base mod stride
+    # (off = T - 1 - base // stride). The rows that gather ρ (age < L) and those tested
+    # (min_age ≤ age < max_age, onset ≥ min_onset) are contiguous ranges.
+    lo_onset = max(0, -(-(min_onset - first_onset) // stride))
+    for i in range(count):
+        base = k0 + i - first_onset
+        x = residual[i]
+        c = base % stride
+        off = T - 1 - base // stride
+        lo = 0 if base < L else (base - L) // stride + 1
+        hi = min(rows, base // stride + 1)
+        # (Loops over views from 0: numba's indices with an offset are not vectorised.)
+        gathered = sums[lo:hi]
+        rho_c = rho_over_S[c, off + lo : off + hi]
+        for r in range(gathered.size):
+            gathered[r] += rho_c[r] * x
+        if not look:
+            continue
+        lo = max(lo_onset, (base - max_age) // stride + 1)
+        hi = min(rows, (base - min_age) // stride + 1) if base >= min_age else 0
+        if hi <= lo:
+            continue
+        tested = sums[lo:hi]
+        carried_t = carried[lo:hi]
+        inv_c = inv_info[c, off + lo : off + hi]
+        t = t_row[: hi - lo]
+        for r in range(t.size):
+            v = tested[r] + carried_t[r]
+            t[r] = v * v * inv_c[r]
+        # The largest T: four running maxima (no one dependent chain), then theirs.
+        b0 = b1 = b2 = b3 = 0.0
+        r = 0
+        while r + 4 <= t.size:
+            b0 = t[r] if t[r] > b0 else b0
+            b1 = t[r + 1] if t[r + 1] > b1 else b1
+            b2 = t[r + 2] if t[r + 2] > b2 else b2
+            b3 = t[r + 3] if t[r + 3] > b3 else b3
+            r += 4
+        while r < t.size:
+            b0 = t[r] if t[r] > b0 else b0
+            r += 1
+        best = max(b0, b1, b2, b3)
+        if best > threshold:
+            for r in range(t.size):
+                if t[r] == best:
+                    for q in range(rows):
+                        C_end[q] = sums[q] + carried[q]
+                    return i + 1, i, first_onset + stride * (lo + r)
+    for r in range(rows):
+        C_end[r] = sums[r] + carried[r]
+    return count, -1, -1
+
+
+@njit(cache=True)
+def correction_terms(
+    m: IntArray,
+    at: IntArray,
+    start: int,
+    table: FloatArray,
+    offset: int,
+    frozen_onsets: IntArray,
+    frozen_b: FloatArray,
+    frozen_var: FloatArray,
+    frozen_at: IntArray,
+    frozen_until: IntArray,
+    live_onset: IntArray,
+    b_live: FloatArray,
+    var_live: FloatArray,
+    pend_candidates: IntArray,
+    pend_wb: FloatArray,
+    pend_onset: IntArray,
+    var_pend: FloatArray,
+    values: FloatArray,
+    var: FloatArray,
+) -> None:
+    """The corrections' terms φ(m - j + offset) b̂ (values) and φ² var(b̂) (var) for each
+    estimate m[s], with what was known after block sample at[s] (absolute start + at[s]):
+    the frozen corrections (from their frozen_at on, for estimates before their
+    frozen_until), the live one, the pending alarm's
+    candidates (each with its share of b̂; the variance at its likeliest onset)."""
+    T, q = table.shape
+    for s in range(m.size):
+        a = at[s]
+        for r in range(q):
+            values[s, r] = 0.0
+            var[s, r] = 0.0
+        for c in range(frozen_onsets.size):
+            if start + a >= frozen_at[c] and m[s] < frozen_until[c]:
+                d = m[s] - frozen_onsets[c] + offset
+                if d >= 0 and d < T:
+                    for r in range(q):
+                        phi = table[d, r]
+                        values[s, r] += phi * frozen_b[c]
+                        var[s, r] += phi * phi * frozen_var[c]
+        j = live_onset[a]
+        if j >= 0:
+            d = m[s] - j + offset
+            if d >= 0 and d < T:
+                for r in range(q):
+                    phi = table[d, r]
+                    values[s, r] += phi * b_live[a]
+                    var[s, r] += phi * phi * var_live[a]
+        for c in range(pend_candidates.shape[1]):
+            j = pend_candidates[a, c]
+            if j >= 0:
+                d = m[s] - j + offset
+                if d >= 0 and d < T:
+                    for r in range(q):
+                        values[s, r] += table[d, r] * pend_wb[a, c]
+        j = pend_onset[a]
+        if j >= 0:
+            d = m[s] - j + offset
+            if d >= 0 and d < T:
+                for r in range(q):
+                    phi = table[d, r]
+                    var[s, r] += phi * phi * var_pend[a]
+
+
+@njit(cache=True)
+def residual_sums(
+    history: FloatArray,
+    first_abs: int,
+    start: int,
+    evals: IntArray,
+    use: npt.NDArray[np.bool_],
+    window: int,
+    rho: FloatArray,
+    frozen_onsets: IntArray,
+    frozen_b: FloatArray,
+    frozen_at: IntArray,
+    frozen_until: IntArray,
+    live_onset: IntArray,
+    b_live: FloatArray,
+    pend_candidates: IntArray,
+    pend_wb: FloatArray,
+    sums: FloatArray,
+) -> None:
+    """Σ r² over the `window` samples up to each evaluation e (block index; `history` holds
+    ν from absolute sample first_abs on, the block from start), r = ν minus what the
+    corrections known after e predict (ρ(i - j) b̂ each); 0 where not `use`."""
+    L = rho.size
+    R = pend_candidates.shape[1]
+    nf = frozen_onsets.size
+    onsets = np.empty(nf + 1 + R, dtype=np.int64)
+    ends = np.empty(nf + 1 + R, dtype=np.int64)
+    coef = np.empty(nf + 1 + R)
+    never = np.int64(2) ** 62
+    for e in range(evals.size):
+        sums[e] = 0.0
+        if not use[e]:
+            continue
+        ev = evals[e]
+        hi = ev + (start - first_abs + 1)
+        lo = max(hi - window, 0)
+        count = 0
+        for c in range(nf):
+            if start + ev >= frozen_at[c] and frozen_b[c] != 0.0:
+                onsets[count] = frozen_onsets[c]
+                ends[count] = frozen_until[c]
+                coef[count] = frozen_b[c]
+                count += 1
+        if live_onset[ev] >= 0 and b_live[ev] != 0.0:
+            onsets[count] = live_onset[ev]
+            ends[count] = never
+            coef[count] = b_live[ev]
+            count += 1
+        for c in range(R):
+            if pend_candidates[ev, c] >= 0 and pend_wb[ev, c] != 0.0:
+                onsets[count] = pend_candidates[ev, c]
+                ends[count] = never
+                coef[count] = pend_wb[ev, c]
+                count += 1
+        total = 0.0
+        for i in range(lo, hi):
+            r = history[i]
+            k = first_abs + i
+            for c in range(count):
+                a = k - onsets[c]
+                if a >= 0 and a < L and k < ends[c]:
+                    r -= coef[c] * rho[a]
+            total += r * r
+        sums[e] = total
+
+
+@njit(cache=True)
+def mix(V: FloatArray, Sg: FloatArray, W: FloatArray, mean: FloatArray, sigma: FloatArray) -> None:
+    """The mixture of M members' estimates: V, Sg (M, count, q) values and σ, W (count, M)
+    weights; mean = Σ wᵢ x̂ᵢ, sigma = √(Σ wᵢ (σᵢ² + (x̂ᵢ - mean)²))."""
+    M, count, q = V.shape
+    for s in range(count):
+        for r in range(q):
+            mu = 0.0
+            for i in range(M):
+                mu += W[s, i] * V[i, s, r]
+            v = 0.0
+            for i in range(M):
+                dev = V[i, s, r] - mu
+                v += W[s, i] * (Sg[i, s, r] * Sg[i, s, r] + dev * dev)
+            mean[s, r] = mu
+            sigma[s, r] = np.sqrt(v)
+
+
+@njit(cache=True)
+def member_weights(
+    hist: FloatArray,
+    hist_len: IntArray,
+    NU: FloatArray,
+    S: FloatArray,
+    evals: IntArray,
+    window: int,
+    temperature: float,
+    previous: FloatArray,
+    det: int,
+    excluded: npt.NDArray[np.bool_],
+    index: int,
+    rho: FloatArray,
+    frozen_onsets: IntArray,
+    frozen_b: FloatArray,
+    frozen_at: IntArray,
+    frozen_until: IntArray,
+    live_onset: IntArray,
+    b_live: FloatArray,
+    pend_candidates: IntArray,
+    pend_wb: FloatArray,
+    per_sample: FloatArray,
+    last: FloatArray,
+    check_previous: FloatArray,
+    check_per_sample: FloatArray,
+    check_last: FloatArray,
+) -> None:
+    """The members' weights after each sample of a block of n (`Pipeline._block_weights`).
+
+    hist (M, window) and hist_len: each member's last innovations before the block (updated
+    to the last `window` after it); NU (M, n) the block's; S (M,) their variances. At each
+    evaluation e (block index) a member's log-likelihood is -½ (Σ ν²/S + count log S) over
+    the `window` samples up to e; for member `det` (the step filter, -1: none) ν net of the
+    corrections known then (`residual_sums`; index: the block's first absolute sample) and
+    -∞ where `excluded` (a fallback). Tempered by `temperature`, normalised; each sample
+    gets the weights of the last evaluation at or before it (`previous` before the first);
+    out: per_sample (n, M), last (M,) the last evaluation's; check_per_sample and
+    check_last the same without the exclusion (from check_previous): which member is the
+    best model of the data, that the model check watches."""
+    M, W = hist.shape
+    n = NU.shape[1]
+    E = evals.size
+    LL = np.empty((E, M))
+    sums = np.empty(E)
+    for m in range(M):
+        length = hist_len[m]
+        total = length + n
+        cat = np.empty(total)
+        cat[:length] = hist[m, :length]
+        cat[length:] = NU[m]
+        if m == det:
+            use = np.ones(E, dtype=np.bool_)
+            residual_sums(
+                cat, index - length, index, evals, use, window, rho, frozen_onsets, frozen_b,
+                frozen_at, frozen_until, live_onset, b_live, pend_candidates, pend_wb, sums,
+            )  # fmt: skip
+        else:
+            cs = np.empty(total + 1)
+            cs[0] = 0.0
+            acc = 0.0
+            for i in range(total):
+                acc += cat[i] * cat[i]
+                cs[i + 1] = acc
+            for e in range(E):
+                hi = length + evals[e] + 1
+                sums[e] = cs[hi] - cs[max(hi - window, 0)]
+        log_S = np.log(S[m])
+        for e in range(E):
+            hi = length + evals[e] + 1
+            count = hi - max(hi - window, 0)
+            LL[e, m] = -0.5 * (sums[e] / S[m] + count * log_S)
+        keep = min(total, W)
+        hist[m, :keep] = cat[total - keep :]
+        hist_len[m] = keep
+    LLc = LL.copy()
+    for e in range(E):
+        if det >= 0 and excluded[e]:
+            LL[e, det] = -np.inf
+    _spread(LL, evals, temperature, previous, per_sample, last)
+    _spread(LLc, evals, temperature, check_previous, check_per_sample, check_last)
+
+
+@njit(cache=True)
+def _spread(
+    LL: FloatArray,
+    evals: IntArray,
+    temperature: float,
+    previous: FloatArray,
+    per_sample: FloatArray,
+    last: FloatArray,
+) -> None:
+    """Weights ∝ exp(temperature LL) at each evaluation, then per sample (the last
+    evaluation at or before it, `previous` before the first)."""
+    E, M = LL.shape
+    n = per_sample.shape[0]
+    Wt = np.empty((E, M))
+    for e in range(E):
+        top = -np.inf
+        for m in range(M):
+            LL[e, m] *= temperature
+            top = max(top, LL[e, m])
+        total_w = 0.0
+        for m in range(M):
+            Wt[e, m] = np.exp(LL[e, m] - top)
+            total_w += Wt[e, m]
+        for m in range(M):
+            Wt[e, m] /= total_w
+    e = -1
+    for s in range(n):
+        while e + 1 < E and evals[e + 1] <= s:
+            e += 1
+        for m in range(M):
+            per_sample[s, m] = previous[m] if e < 0 else Wt[e, m]
+    for m in range(M):
+        last[m] = Wt[E - 1, m]
+
+
+@njit(cache=True)
+def guard_mask(
+    u: FloatArray, previous: float, index: int, step_v: float, hold: int, until: int,
+    mask: npt.NDArray[np.bool_],
+) -> int:  # fmt: skip
+    """Samples inside a voltage transient's hold: an input change of more than step_v from
+    one sample to the next holds for `hold` samples after it (`until`: the last sample held
+    before this block, absolute). Returns the last held sample after the block."""
+    last = previous
+    for i in range(u.size):
+        if abs(u[i] - last) > step_v:
+            until = max(until, index + i + hold)
+        last = u[i]
+        mask[i] = index + i <= until
+    return until
+
+
+@njit(cache=True)
+def published_innovations(
+    NU: FloatArray,
+    S: FloatArray,
+    det: int,
+    net: FloatArray,
+    before: FloatArray,
+    weights: FloatArray,
+    out: FloatArray,
+) -> None:
+    """ν/√S of the member published at each sample: the largest weight when the sample was
+    predicted (`before` for the block's first, weights[s - 1] after; the first of equals);
+    member `det`'s innovations are taken net of its corrections (`net`). NU (M, n)."""
+    M, n = NU.shape
+    for s in range(n):
+        best = 0
+        for m in range(1, M):
+            w_m = before[m] if s == 0 else weights[s - 1, m]
+            w_b = before[best] if s == 0 else weights[s - 1, best]
+            if w_m > w_b:
+                best = m
+        value = net[s] if best == det else NU[best, s]
+        out[s] = value / np.sqrt(S[best])
+
+
+@njit(cache=True)
+def refine_sums(
+    onsets: IntArray,
+    residual: FloatArray,
+    k0: int,
+    rho: FloatArray,
+    S: float,
+    history: FloatArray,
+    carried: bool,
+    start: FloatArray,
+    C: FloatArray,
+) -> None:
+    """C(k, j) = C(k0 - 1, j) + Σ ρ(i - j)/S r(i) over the samples k0 .. of `residual` for
+    the pending alarm's candidate onsets j: from `start` if `carried`, else from the
+    residual `history` (its last sample is k0 - 1). C (len(onsets), n)."""
+    L = rho.size
+    n = residual.size
+    first_abs = k0 - history.size
+    for r in range(onsets.size):
+        j = onsets[r]
+        if carried:
+            c0 = start[r]
+        else:
+            acc = 0.0
+            for i in range(max(j - first_abs, 0), history.size):
+                a = first_abs + i - j
+                if a < L:
+                    acc += rho[a] * history[i]
+            c0 = acc / S
+        acc = 0.0
+        for i in range(n):
+            a = k0 + i - j
+            if a >= 0 and a < L:
+                acc += rho[a] / S * residual[i]
+            C[r, i] = acc + c0
+
+
+@njit(cache=True)
+def release_mix(
+    V: FloatArray,
+    Sg: FloatArray,
+    W: FloatArray,
+    det: int,
+    first: int,
+    lag: int,
+    k0: int,
+    start: int,
+    table: FloatArray,
+    offset: int,
+    frozen_onsets: IntArray,
+    frozen_b: FloatArray,
+    frozen_var: FloatArray,
+    frozen_at: IntArray,
+    frozen_until: IntArray,
+    live_onset: IntArray,
+    b_live: FloatArray,
+    var_live: FloatArray,
+    pend_candidates: IntArray,
+    pend_wb: FloatArray,
+    pend_onset: IntArray,
+    var_pend: FloatArray,
+    mean: FloatArray,
+    sigma: FloatArray,
+) -> None:
+    """The released estimates of samples first .. first + count - 1 (absolute; count =
+    V.shape[1]) of a block of n that starts at k0: member `det`'s (the step filter's) plus
+    its corrections as known after sample m + lag (`correction_terms`, the block's StepOutput
+    from `start`), then the mixture with the weights after that sample (W (n, M))."""
+    M, count, q = V.shape
+    n = W.shape[0]
+    m = np.empty(count, dtype=np.int64)
+    at = np.empty(count, dtype=np.int64)
+    for s in range(count):
+        m[s] = first + s
+        at[s] = min(max(first + s + lag - k0, 0), n - 1)
+    values = np.empty((count, q))
+    var = np.empty((count, q))
+    correction_terms(
+        m, at, start, table, offset, frozen_onsets, frozen_b, frozen_var, frozen_at,
+        frozen_until, live_onset, b_live, var_live, pend_candidates, pend_wb, pend_onset,
+        var_pend, values, var,
+    )  # fmt: skip
+    for s in range(count):
+        a = at[s]
+        for r in range(q):
+            mu = 0.0
+            for i in range(M):
+                x = V[i, s, r] + values[s, r] if i == det else V[i, s, r]
+                mu += W[a, i] * x
+            v = 0.0
+            for i in range(M):
+                if i == det:
+                    x = V[i, s, r] + values[s, r]
+                    s2 = Sg[i, s, r] * Sg[i, s, r] + var[s, r]
+                else:
+                    x = V[i, s, r]
+                    s2 = Sg[i, s, r] * Sg[i, s, r]
+                dev = x - mu
+                v += W[a, i] * (s2 + dev * dev)
+            mean[s, r] = mu
+            sigma[s, r] = np.sqrt(v)
