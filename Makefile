@@ -11,7 +11,7 @@ $(BIN)/microforce: pyproject.toml
 	$(BIN)/pip install --quiet -e '.[dev]'
 	# Compile the estimator's kernels now (numba caches them): no process or test waits for
 	# a compiler later.
-	$(BIN)/python -c 'import microforce.estimate.kernels'
+	$(BIN)/python -m microforce.estimate.warmup
 	touch $(BIN)/microforce
 
 setup: $(BIN)/microforce
