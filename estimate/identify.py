@@ -28,7 +28,7 @@ from typing import Any
 from microforce.bus.cli import parser_for
 from microforce.bus.errors import ConfigError, ModelError, OutputError, RecordingError
 from microforce.bus.model import Model, load_model
-from microforce.bus.process import run_main
+from microforce.bus.process import one_blas_thread, run_main
 from microforce.estimate.noise import input_moves
 from microforce.estimate.sysid import (
     METHODS,
@@ -302,7 +302,9 @@ def _summary(result: Identification, output: Path | None) -> str:
 def run(config: IdentifyConfig) -> int:
     from microforce.bus.progress import busy
 
-    with busy("identify"):
+    # One BLAS thread: the fit's QR factors blocks of 1024 rows, which OpenBLAS's threads
+    # only slow on a busy machine.
+    with busy("identify"), one_blas_thread():
         result = run_identification(config)
     if config.output is not None:
         try:

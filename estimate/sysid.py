@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import math
-from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -204,20 +203,41 @@ class Fit:
 
 
 # --- fitting ------------------------------------------------------------------------------
-def _lags(x: FloatArray, lags: Iterable[int], start: int) -> FloatArray:
-    """Columns x(k − l) for k = start..N−1, one per lag l."""
+QR_BLOCK_ROWS = 1024
+"""Rows per block of `least_squares`'s QR (a block's QR stays in cache)."""
+
+
+def least_squares(M: FloatArray) -> FloatArray:
+    """The x minimising ‖M[:, :p] x − M[:, p]‖ (p = M's columns − 1) for a tall M: what
+    ``np.linalg.lstsq`` gives on the columns scaled to unit RMS (its minimum-norm solution,
+    with its singular-value cutoff), from M's R factor.
+
+    R comes from a QR a block of rows at a time (TSQR: the blocks' R factors stacked and
+    factored again), so the fit never forms Q nor an SVD of the tall matrix: about a tenth
+    of lstsq's time on 250 000 rows. Q being orthonormal, ‖A x − b‖² = ‖R₁ x − r‖² + a
+    constant, the columns' norms are those of R's columns, and R has A's singular values:
+    the small lstsq on R is the tall one's.
+    """
+    rows, columns = M.shape
+    p = columns - 1
+    R = np.vstack(
+        [np.linalg.qr(M[i : i + QR_BLOCK_ROWS], mode="r") for i in range(0, rows, QR_BLOCK_ROWS)]
+    )
+    if R.shape[0] > columns:
+        R = np.linalg.qr(R, mode="r")
+    # Columns differ by orders of magnitude (metres against volts): scale them.
+    scale = np.maximum(np.linalg.norm(R[:, :p], axis=0) / math.sqrt(rows), 1e-300)
+    cutoff = np.finfo(np.float64).eps * max(rows, p)
+    theta, *_ = np.linalg.lstsq(R[:p, :p] / scale, R[:p, p], rcond=cutoff)
+    return np.asarray(theta / scale, dtype=np.float64)
+
+
+def _lag_into(out: FloatArray, x: FloatArray, lag: int, start: int) -> None:
+    """out[k - start] = x(k − lag) for k = start..N−1, zero where k − lag < 0."""
     n = x.size
-    columns = [x[start - lag : n - lag] for lag in lags]
-    if not columns:
-        return np.zeros((n - start, 0))
-    return np.column_stack(columns)
-
-
-def _shift(x: FloatArray, lag: int) -> FloatArray:
-    """x(k − lag), zero before the start."""
-    if lag == 0:
-        return x
-    return np.concatenate([np.zeros(lag), x[: x.size - lag]])
+    first = max(start, lag)
+    out[: first - start] = 0.0
+    out[first - start :] = x[first - lag : n - lag]
 
 
 def _check_data(u: FloatArray, y: FloatArray, orders: Orders) -> tuple[FloatArray, FloatArray]:
@@ -241,15 +261,20 @@ def _regress(
     """Least squares of y on −y lags, u lags, e lags and a constant, from sample `start`."""
     na, nb, nk = orders.na, orders.nb, orders.nk
     nc = 0 if e is None else orders.nc
-    blocks = [_lags(-y, range(1, na + 1), start), _lags(u, range(nk, nk + nb), start)]
-    if e is not None:
-        blocks.append(_lags(e, range(1, nc + 1), start))
-    blocks.append(np.ones((y.size - start, 1)))
-    phi = np.hstack(blocks)
-    # Columns differ by orders of magnitude (metres against volts): scale them.
-    scale = np.maximum(np.sqrt(np.mean(phi**2, axis=0)), 1e-300)
-    theta, *_ = np.linalg.lstsq(phi / scale, y[start:], rcond=None)
-    theta = theta / scale
+    p = na + nb + nc + 1
+    # [regressors | target], column-major: each column is written once, contiguously.
+    M = np.empty((y.size - start, p + 1), order="F")
+    for i in range(na):
+        _lag_into(M[:, i], y, i + 1, start)
+        np.negative(M[:, i], out=M[:, i])
+    for j in range(nb):
+        _lag_into(M[:, na + j], u, nk + j, start)
+    for i in range(nc):
+        assert e is not None
+        _lag_into(M[:, na + nb + i], e, i + 1, start)
+    M[:, p - 1] = 1.0
+    M[:, p] = y[start:]
+    theta = least_squares(M)
     a = np.concatenate([[1.0], theta[:na]])
     b = np.concatenate([np.zeros(nk), theta[na : na + nb]])
     c = np.concatenate([[1.0], theta[na + nb : na + nb + nc]])
@@ -350,23 +375,28 @@ def fit_armax(
     e = _residuals(u, y, a, b, c, d)
     loss = float(e @ e)
     n = y.size
-    ones = np.ones(n)
+    p = orders.n_parameters
+    base = np.empty((4, n))
+    M = np.empty((n, p + 1), order="F")  # [ψ | e], reused by every iteration
     converged = False
     iteration = 0
     for iteration in range(1, max_iterations + 1):  # noqa: B007 - reported after the loop
-        # ψ = −∂e/∂θ, every regressor filtered by 1/C
-        yf = signal.lfilter([1.0], c, y - d)
-        uf = signal.lfilter([1.0], c, u)
-        ef = signal.lfilter([1.0], c, e)
-        onef = signal.lfilter([1.0], c, ones)
-        columns = [-_shift(yf, i) for i in range(1, na + 1)]
-        columns += [_shift(uf, nk + j) for j in range(nb)]
-        columns += [_shift(ef, i) for i in range(1, nc + 1)]
-        columns.append(np.sum(a) * onef)
-        psi = np.column_stack(columns)
-        scale = np.maximum(np.sqrt(np.mean(psi**2, axis=0)), 1e-300)
-        step, *_ = np.linalg.lstsq(psi / scale, e, rcond=None)
-        step = step / scale
+        # ψ = −∂e/∂θ, every regressor filtered by 1/C (one filter call for the four)
+        base[0] = y - d
+        base[1] = u
+        base[2] = e
+        base[3] = 1.0
+        yf, uf, ef, onef = signal.lfilter([1.0], c, base, axis=1)
+        for i in range(na):
+            _lag_into(M[:, i], yf, i + 1, 0)
+            np.negative(M[:, i], out=M[:, i])
+        for j in range(nb):
+            _lag_into(M[:, na + j], uf, nk + j, 0)
+        for i in range(nc):
+            _lag_into(M[:, na + nb + i], ef, i + 1, 0)
+        np.multiply(onef, np.sum(a), out=M[:, p - 1])
+        M[:, p] = e
+        step = least_squares(M)
         theta = np.concatenate([a[1:], b[nk:], c[1:], [d]])
         mu = 1.0
         accepted = False
