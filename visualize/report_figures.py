@@ -8,6 +8,7 @@ session), units on every axis, and a caption (`CAPTIONS`) that says what it show
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -70,12 +71,45 @@ def _style(ax: Any) -> None:
 
 
 def _save(fig: Any, path: Path) -> None:
-    """The PNG at `PNG_DPI` dpi and, beside it, the SVG (text kept as text)."""
+    """The PNG at `PNG_DPI` dpi and, beside it, the SVG (text kept as text). The layout is
+    computed once, for the PNG, and the SVG reuses it (it is in figure fractions, the same at
+    any dpi): laying a figure out again measures every label again."""
     import matplotlib
 
+    fig.savefig(path, format="png", dpi=PNG_DPI)
+    fig.set_layout_engine("none")
     with matplotlib.rc_context({"svg.fonttype": "none"}):
         fig.savefig(path.with_suffix(VECTOR_SUFFIX), format="svg")
-    fig.savefig(path, format="png", dpi=PNG_DPI)
+
+
+_SUPERSCRIPT = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
+_MATHTEXT_POWER = re.compile(r"\$\\mathdefault\{(-?)(?:([0-9.e+]+)\\times)?10\^\{(-?[0-9]+)\}\}\$")
+
+
+def _plain_power(label: str) -> str:
+    """A log axis's mathtext label (``$\\mathdefault{2\\times10^{-3}}$``) as plain text
+    (``2×10⁻³``): it reads the same, and mathtext's parser took a third of the report's
+    drawing time. A label of another form is kept."""
+    found = _MATHTEXT_POWER.fullmatch(label)
+    if found is None:
+        return label
+    sign, factor, power = found.groups()
+    return f"{'−' if sign else ''}{factor + '×' if factor else ''}10{power.translate(_SUPERSCRIPT)}"
+
+
+def _log_axes(ax: Any) -> None:
+    """Both axes logarithmic, their powers of ten labelled as plain text (`_plain_power`)."""
+    from matplotlib import ticker
+
+    class PlainPowers(ticker.LogFormatterSciNotation):
+        def __call__(self, x: float, pos: int | None = None) -> str:
+            return _plain_power(super().__call__(x, pos))
+
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    for axis in (ax.xaxis, ax.yaxis):
+        axis.set_major_formatter(PlainPowers(10.0))
+        axis.set_minor_formatter(PlainPowers(10.0, labelOnlyBase=False))
 
 
 MAX_LINE_POINTS = 8000
@@ -112,30 +146,72 @@ def time_label(data: ReportData, unit: str) -> str:
     return f"time from the step ({unit})" if data.step is not None else f"time ({unit})"
 
 
+BUSY_PX = 3.0
+"""A trace whose samples, bucketed one per pixel column, span at least this many pixels in
+the median column is drawn as the band of each column's range (`band`), not as a line."""
+
+
+def band(
+    t: npt.NDArray[np.float64], y: npt.NDArray[np.float64], columns: int
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """(t, lo, hi) of a band over `columns` buckets of consecutive samples: each bucket's
+    minimum and maximum, held from its first sample's time to its last's."""
+    k = max(1, -(-y.size // max(1, columns)))
+    starts = np.arange(0, y.size, k)
+    lo, hi = np.minimum.reduceat(y, starts), np.maximum.reduceat(y, starts)
+    ends = np.minimum(starts + k, y.size) - 1
+    return (
+        np.column_stack([t[starts], t[ends]]).ravel(),
+        np.repeat(lo, 2),
+        np.repeat(hi, 2),
+    )
+
+
+def _traces(ax: Any, t: npt.NDArray[np.float64], traces: list[tuple[Any, dict[str, Any]]]) -> None:
+    """Plot each (y, line style) over t on ax, in order. A trace with several samples per
+    pixel column that fills a band anyway (`BUSY_PX`) is drawn as that band (a filled
+    polygon edged with the line's width, and a legend entry of the line's style): the
+    picture is the line's, and stroking hundreds of thousands of near-vertical segments was
+    most of the report's drawing time; a smoother or sparser trace is a line (`envelope`)."""
+    fig = ax.get_figure()
+    columns = round(fig.get_figwidth() * PNG_DPI)
+    height_px = fig.get_figheight() * PNG_DPI * ax.get_position().height
+    lows = [float(np.min(y)) for y, _style in traces if y.size]
+    highs = [float(np.max(y)) for y, _style in traces if y.size]
+    span = (max(highs) - min(lows)) if lows else 0.0
+    for y, style in traces:
+        if y.size > 2 * columns and span > 0:
+            tt, lo, hi = band(t, y, columns)
+            if np.median(hi - lo) * height_px / span >= BUSY_PX:
+                ax.plot([], [], **style)  # the legend's entry
+                colour, width = style.get("color"), style.get("lw", 1.0)
+                ax.fill_between(tt, lo, hi, facecolor=colour, edgecolor=colour, lw=width)
+                continue
+        ax.plot(*envelope(t, y), **style)
+
+
 def _deflection_axes(
     ax: Any, data: ReportData, index: slice, *, title: str, scale: float = 1e3, unit: str = "ms"
 ) -> None:
     t = (data.t_s[index] - _origin_s(data)) * scale
-    ax.plot(
-        *envelope(t, data.measured.deflection_m[index] * 1e6),
-        color=COLOURS["measured"],
-        lw=0.6,
-        label="measured (raw gauge)",
-    )
-    ax.plot(
-        *envelope(t, data.kalman.deflection_m[index] * 1e6),
-        color=COLOURS["kalman"],
-        lw=1.2,
-        label="estimated (Kalman)",
-    )
+    traces: list[tuple[Any, dict[str, Any]]] = [
+        (
+            data.measured.deflection_m[index] * 1e6,
+            {"color": COLOURS["measured"], "lw": 0.6, "label": "measured (raw gauge)"},
+        ),
+        (
+            data.kalman.deflection_m[index] * 1e6,
+            {"color": COLOURS["kalman"], "lw": 1.2, "label": "estimated (Kalman)"},
+        ),
+    ]
     if data.truth_m is not None:
-        ax.plot(
-            *envelope(t, data.truth_m[index] * 1e6),
-            color=COLOURS["truth"],
-            lw=0.9,
-            ls="--",
-            label="true (simulation)",
+        traces.append(
+            (
+                data.truth_m[index] * 1e6,
+                {"color": COLOURS["truth"], "lw": 0.9, "ls": "--", "label": "true (simulation)"},
+            )
         )
+    _traces(ax, t, traces)
     ax.set_xlabel(time_label(data, unit))
     ax.set_ylabel("deflection δ (µm)")
     ax.set_title(title)
@@ -183,10 +259,10 @@ def render(data: ReportData, output_dir: Path) -> list[Path]:
     t_ms = (data.t_s[data.static] - _origin_s(data)) * 1e3
     fig = _figure(7.0, 5.0)
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
-    ax1.plot(*envelope(t_ms, raw_noise * 1e6), color=COLOURS["measured"], lw=0.5)
+    _traces(ax1, t_ms, [(raw_noise * 1e6, {"color": COLOURS["measured"], "lw": 0.5})])
     ax1.set_ylabel("measured − true (µm)")
     ax1.set_title(f"Measurement noise (σ = {np.std(raw_noise) * 1e9:.1f} nm)")
-    ax2.plot(*envelope(t_ms, est_noise * 1e9), color=COLOURS["kalman"], lw=0.8)
+    _traces(ax2, t_ms, [(est_noise * 1e9, {"color": COLOURS["kalman"], "lw": 0.8})])
     ax2.set_ylabel("estimated − true (nm)")
     ax2.set_xlabel(time_label(data, "ms"))
     ax2.set_title(f"Kalman estimate's error (σ = {np.std(est_noise) * 1e9:.3g} nm)")
@@ -226,7 +302,8 @@ def render(data: ReportData, output_dir: Path) -> list[Path]:
         (est_noise, COLOURS["kalman"], "estimated − true"),
     ):
         freq, psd = signal.welch(noise, fs=rate, nperseg=nperseg)
-        ax.loglog(freq[1:], psd[1:], color=colour, lw=1.0, label=label)
+        ax.plot(freq[1:], psd[1:], color=colour, lw=1.0, label=label)
+    _log_axes(ax)
     ax.set_xlabel("frequency (Hz)")
     ax.set_ylabel("power spectral density (m²/Hz)")
     ax.set_title("Noise spectrum (Welch)")
@@ -273,8 +350,7 @@ def render(data: ReportData, output_dir: Path) -> list[Path]:
                     ls="none",
                     label=p["filter"],
                 )
-        ax.set_xscale("log")
-        ax.set_yscale("log")
+        _log_axes(ax)
         ax.set_xlabel("static noise σ (µN)")
         ax.set_ylabel(f"RMS error, {TRANSIENT_SECS * 1e3:g} ms after the step (µN)")
         fig.legend(fontsize=FONT_PT - 2, loc="outside lower center", ncols=2)
