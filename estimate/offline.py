@@ -13,9 +13,9 @@ random-walk force filter, or the deflection filter), written for a plant with a 
     Xs(k)   = X(k) + J(k) (Xs(k+1) - X⁻(k+1))
     Ps(k)   = P(k) + J(k) (Ps(k+1) - P⁻(k+1)) J(k)ᵀ
 
-Once the filter has converged J is constant, so the backward pass is itself a linear
-time-invariant recursion and runs vectorised (`BlockLti`, in reverse time); only the
-filter's start-up stretch is smoothed sample by sample.
+J(k) and P⁻(k+1) do not depend on the data: over the filter's start-up stretch they are
+computed once per design (cached), after it they are the steady ones. Both backward passes
+run as compiled per-sample loops (estimate/smoother.py).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import numpy.typing as npt
 
 from microforce.bus.errors import ConfigError
 from microforce.bus.model import Model
-from microforce.estimate.blocklti import BlockLti
+from microforce.estimate import smoother
 from microforce.estimate.design import Design, design
 from microforce.estimate.pipeline import DEFAULT_FORCE_MODEL, Pipeline, Settings
 from microforce.estimate.runner import KalmanRunner
@@ -167,7 +167,10 @@ def _startup_gains(d: Design) -> tuple[FloatArray, FloatArray]:
         priors = d.A @ P @ d.A.T + d.Q  # P⁻(k+1) = A P(k) Aᵀ + Q, (M, n, n)
         # J = P Aᵀ (P⁻)⁻¹  ⇔  P⁻ᵀ Jᵀ = (P Aᵀ)ᵀ = A Pᵀ
         gains_t = np.linalg.solve(np.swapaxes(priors, 1, 2), d.A @ np.swapaxes(P, 1, 2))
-        found = _SMOOTHER_GAINS[d] = (np.swapaxes(gains_t, 1, 2), priors)
+        found = _SMOOTHER_GAINS[d] = (
+            np.ascontiguousarray(np.swapaxes(gains_t, 1, 2)),
+            np.ascontiguousarray(priors),
+        )
     return found
 
 
@@ -175,49 +178,22 @@ def smooth(d: Design, X: FloatArray, u: FloatArray) -> tuple[FloatArray, FloatAr
     """RTS-smooth the posterior states X (N, n) of the filter of `d` driven by u.
 
     Returns the smoothed states (N, n) and the standard deviation of each output row of the
-    design (N, q) from the smoothed covariance.
+    design (N, q) from the smoothed covariance. Both backward passes are compiled loops
+    (estimate/smoother.py): the states' per sample, the covariance's until it has
+    converged (then held back to the filter's start-up stretch, which it runs per sample).
     """
-    N, n = X.shape
-    A, B = d.A, d.B[:, 0]
-    M = min(N, len(d.schedule.K))
-    rows = d.rows
 
-    def post(k: int) -> FloatArray:
-        return d.schedule.P_post[k] if k < M else d.P_post
+    def c(a: FloatArray) -> FloatArray:
+        return np.ascontiguousarray(a, dtype=np.float64)
 
-    Xs = np.empty_like(X)
-    sig = np.empty((N, rows.shape[0]))
-    Xs[-1] = X[-1]
-    P_s = post(N - 1)  # smoothed covariance at the sample after the one being smoothed
-    sig[-1] = d.sigmas(P_s)
-    k = N - 2
-    if k >= M:
-        # Steady stretch M..N-2: J constant, Xs(k) = J Xs(k+1) + (I - J A) X(k) - J B u(k).
-        J = np.asarray(
-            np.linalg.solve(d.P_prior.T, A @ d.P_post.T).T, dtype=np.float64
-        )  # P Aᵀ (P⁻)⁻¹
-        D = X[M : N - 1] @ (np.eye(n) - J @ A).T - np.outer(u[M : N - 1], J @ B)
-        engine = BlockLti(J, np.eye(n), J, np.eye(n), block=50)
-        reversed_inputs = tuple(np.ascontiguousarray(D[::-1, i]) for i in range(n))
-        Y, _ = engine.run(Xs[-1], reversed_inputs)
-        Xs[M : N - 1] = Y[::-1]
-        # Covariance: the same recursion until it has converged, then constant.
-        while k >= M:
-            P_next = d.P_post + J @ (P_s - d.P_prior) @ J.T
-            converged = np.linalg.norm(P_next - P_s) <= SMOOTHER_COV_TOL * np.linalg.norm(P_next)
-            P_s = P_next
-            sig[k] = d.sigmas(P_s)
-            k -= 1
-            if converged:
-                sig[M : k + 1] = sig[k + 1]
-                k = M - 1
-    # Start-up stretch: time-varying gains (data-independent, cached), sample by sample.
+    N, _n = X.shape
+    A, B = c(d.A), c(d.B[:, 0])
+    J = c(np.linalg.solve(d.P_prior.T, A @ d.P_post.T).T)  # steady P Aᵀ (P⁻)⁻¹
     gains, priors = _startup_gains(d)
-    for k in range(min(N - 2, M - 1), -1, -1):
-        P_k = post(k)
-        J, P_prior_next = gains[k], priors[k]
-        x_prior_next = A @ X[k] + B * u[k]
-        Xs[k] = X[k] + J @ (Xs[k + 1] - x_prior_next)
-        P_s = P_k + J @ (P_s - P_prior_next) @ J.T
-        sig[k] = d.sigmas(P_s)
+    Xs = np.empty_like(X)
+    Xs[-1] = X[-1]
+    smoother.backward_states(c(X), c(u), A, B, J, gains, Xs)
+    sig = np.empty((N, d.rows.shape[0]))
+    smoother.backward_sigmas(c(d.rows), c(d.P_post), c(d.P_prior), J, c(d.schedule.P_post),
+                             gains, priors, SMOOTHER_COV_TOL, sig)  # fmt: skip
     return Xs, sig

@@ -167,6 +167,7 @@ class _SmoothJob:
         # window's leading margin (already written)
         self.pending: Derived = []
         self.lead: Derived = []
+        self.pending_samples = 0  # Σ n_samples of `pending`, kept as frames come and go
 
     def take(self, log_time_ns: int, frame: Frame) -> Derived:
         self.frames += 1
@@ -179,7 +180,8 @@ class _SmoothJob:
             out += self.finish()
             self.runs += 1
         self.pending.append((log_time_ns, frame))
-        if sum(f.n_samples for _t, f in self.pending) >= self.window + self.margin:
+        self.pending_samples += frame.n_samples
+        if self.pending_samples >= self.window + self.margin:
             out += self._window(final=False)
         return out
 
@@ -220,12 +222,15 @@ class _SmoothJob:
                     frame, {"force_n": est["force_n"][part], "sigma_n": est["sigma_n"][part]}
                 )))  # fmt: skip
         written, self.pending = self.pending[:emit], self.pending[emit:]
+        self.pending_samples = sum(f.n_samples for _t, f in self.pending)
         lead: Derived = []
+        held = 0
         for item in reversed(self.lead + written):
-            if sum(f.n_samples for _t, f in lead) >= self.margin:
+            if held >= self.margin:
                 break
-            lead.insert(0, item)
-        self.lead = lead
+            lead.append(item)
+            held += item[1].n_samples
+        self.lead = lead[::-1]
         return out
 
     def model(self) -> Model:
