@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy import stats
+from scipy import special
 
 from microforce.estimate import kernels
 
@@ -47,7 +47,8 @@ RECOVER_S = 1.0
 """An episode ends after this long of windows that pass (a model error shows most in
 transients, while the bias it leaves lasts)."""
 MIN_SAMPLES = 1000
-Q_LIMIT = float(stats.chi2.ppf(1 - ALPHA, LAGS))
+# χ²(LAGS)'s upper-ALPHA point (scipy.special: scipy.stats is 0.7 s more of start-up)
+Q_LIMIT = float(special.chdtri(LAGS, ALPHA))
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,6 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from scipy import signal, stats
 
 from microforce.bus.errors import ConfigError
 from microforce.estimate.sysid import Whiteness, whiteness_test
@@ -164,6 +163,10 @@ def channel_noise(
             f"the noise is exactly constant over {n} samples (no noise, or below "
             "the ADC's resolution): nothing to characterise"
         )
+    # Imported here: scipy.signal (and the scipy.stats it imports) is a second of start-up
+    # that every estimate, identify and report process would pay through this module.
+    from scipy import signal, stats
+
     k2, p_k2 = stats.normaltest(x)
     jb = stats.jarque_bera(x)
     nperseg = min(2048, 1 << ((n // 8).bit_length() - 1))  # ≥ 8 segments

@@ -29,8 +29,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
-from scipy import signal, stats
 
+# scipy.signal and scipy.stats are imported where used: together about a second of start-up,
+# which every process importing this module (estimate, report: `read_session`) would pay.
 from microforce.bus.errors import ConfigError, RecordingError
 from microforce.bus.frame import FLAG_CLIPPED
 from microforce.bus.keys import parse_key, stream_key
@@ -114,6 +115,8 @@ def autocorrelation(x: FloatArray, lags: int) -> FloatArray:
 
 def whiteness_test(x: FloatArray, *, lags: int = 25, alpha: float = 0.01) -> Whiteness:
     """Autocorrelation bounds and Ljung–Box test of x."""
+    from scipy import stats
+
     n = int(np.size(x))
     if n <= 2 * lags:
         raise ConfigError(f"whiteness test needs more than {2 * lags} samples, got {n}")
@@ -298,6 +301,8 @@ def _stabilise(c: FloatArray) -> FloatArray:
 def _residuals(  # noqa: PLR0917 - the textbook's polynomials, in the textbook's order
     u: FloatArray, y: FloatArray, a: FloatArray, b: FloatArray, c: FloatArray, d: float
 ) -> FloatArray:
+    from scipy import signal
+
     # e = (A y − B u − A(1) d) / C  ==  (A (y − d) − B u) / C
     w = signal.lfilter(a, [1.0], y - d) - signal.lfilter(b, [1.0], u)
     return np.asarray(signal.lfilter([1.0], c, w), dtype=np.float64)
@@ -321,6 +326,8 @@ def _finish(  # noqa: PLR0917 - private: assembles a Fit from one fitting routin
     iterations: int,
     converged: bool,
 ) -> Fit:
+    from scipy import signal
+
     a, b, c, d = parts
     simulated = np.asarray(signal.lfilter(b, a, u), dtype=np.float64) + d
     return Fit(
@@ -359,6 +366,8 @@ def fit_armax(
     tolerance: float = 1e-9,
 ) -> Fit:
     """ARMAX by the prediction-error method (Hannan–Rissanen start, then Gauss–Newton)."""
+    from scipy import signal
+
     u, y = _check_data(u, y, orders)
     na, nb, nk, nc = orders.na, orders.nb, orders.nk, orders.nc
     if nc == 0:
@@ -447,6 +456,8 @@ def prefilter_lowpass(u: FloatArray, pole: float) -> FloatArray:
     Used when the chain's low-pass is known: since G and the low-pass commute, fitting y on
     the filtered input identifies the cantilever's G alone.
     """
+    from scipy import signal
+
     return np.asarray(signal.lfilter([0.0, 1.0 - pole], [1.0, -pole], u), dtype=np.float64)
 
 
