@@ -32,6 +32,7 @@ from __future__ import annotations
 import html
 import json
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -266,7 +267,8 @@ def _run(config: ReportConfig) -> int:
         config.output_dir.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         raise ConfigError(f"-o {config.output_dir}: {error.strerror}") from error
-    figures = render(data, config.output_dir)
+    # Two processes draw the figures where there are two cores (`render`).
+    figures = render(data, config.output_dir, processes=min(2, len(os.sched_getaffinity(0))))
     page = write_html(data, config.output_dir, figures)
     numbers = data.to_dict()
     # The window reported on, in seconds from the recording's first adc sample (the step

@@ -200,7 +200,9 @@ def compute(
         slice(step, min(n, step + round(TRANSIENT_SECS * rate_hz))) if step is not None else None
     )
 
-    def series(name: str, x: FloatArray, f: FloatArray | None = None) -> Series:
+    def series(
+        name: str, x: FloatArray, f: FloatArray | None = None, *, shape: bool = True
+    ) -> Series:
         err = x[static] - (truth_m[static] if truth_m is not None else np.mean(x[static]))
         if f is not None and truth_force_n is not None:
             worst = float(np.max(np.abs(f[static] - truth_force_n[static])))
@@ -213,13 +215,14 @@ def compute(
             else:
                 e = (x[transient] - truth_m[transient]) / k1
             trans = float(np.sqrt(np.mean(e**2)))
+        shaped = shape and step is not None
         return Series(
             name=name,
             deflection_m=x,
             static_noise_m=float(np.std(err)),
             worst_force_error_n=worst,
-            first_peak_m=first_peak(x, step, period_samples) if step is not None else None,
-            ringing_hz=ringing_frequency(x, step, rate_hz) if step is not None else None,
+            first_peak_m=first_peak(x, step, period_samples) if shaped else None,
+            ringing_hz=ringing_frequency(x, step, rate_hz) if shaped else None,
             transient_rms_n=trans,
             force_n=f,
         )
@@ -246,8 +249,12 @@ def compute(
         for cutoff in cutoffs_hz:
             if cutoff >= 0.5 * rate_hz:
                 raise ConfigError(f"--cutoffs: {cutoff:g} Hz is not below Nyquist")
+            # Only its noise and transient error are shown: no peak nor ringing (a 2²⁰-point
+            # FFT each).
             lp = series(
-                f"low-pass {cutoff:g} Hz", butterworth(paper["measured_m"], cutoff, rate_hz)
+                f"low-pass {cutoff:g} Hz",
+                butterworth(paper["measured_m"], cutoff, rate_hz),
+                shape=False,
             )
             tradeoff.append(
                 {

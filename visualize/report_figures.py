@@ -8,7 +8,10 @@ session), units on every axis, and a caption (`CAPTIONS`) that says what it show
 from __future__ import annotations
 
 import math
+import os
 import re
+import signal as os_signal
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +19,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy import signal
 
+from microforce.bus.errors import OutputError
 from microforce.visualize.report_data import TRANSIENT_SECS, ReportData
 
 PNG_DPI = 200
@@ -226,19 +230,17 @@ def _nothing(fig: Any, text: str) -> None:
     ax.set_axis_off()
 
 
-def render(data: ReportData, output_dir: Path) -> list[Path]:
-    """Write every figure (PNG and SVG) into output_dir; return the PNGs (FIGURES order)."""
-    rate = 1.0 / data.period_s
-    n = data.t_s.size
-    paths = [output_dir / name for name in FIGURES]
-    by_name = dict(zip(FIGURES, paths, strict=True))
-
+def _step_response(data: ReportData) -> Any:
     fig = _figure()
     _deflection_axes(
-        fig.add_subplot(), data, slice(0, n), title="Step response", scale=1.0, unit="s"
-    )
-    _save(fig, by_name["step_response.png"])
+        fig.add_subplot(), data, slice(0, data.t_s.size), title="Step response", scale=1.0,
+        unit="s"
+    )  # fmt: skip
+    return fig
 
+
+def _step_dynamic(data: ReportData) -> Any:
+    rate, n = 1.0 / data.period_s, data.t_s.size
     fig = _figure()
     if data.step is not None:
         lo = max(0, data.step + round(DYNAMIC_ZOOM_SECS[0] * rate))
@@ -246,14 +248,19 @@ def render(data: ReportData, output_dir: Path) -> list[Path]:
         _deflection_axes(fig.add_subplot(), data, slice(lo, hi), title="The step, zoomed")
     else:
         _nothing(fig, "no input step in this session")
-    _save(fig, by_name["step_dynamic.png"])
+    return fig
 
+
+def _step_static(data: ReportData) -> Any:
+    rate = 1.0 / data.period_s
     fig = _figure()
     lo = data.static.start
     hi = min(data.static.stop, lo + round(STATIC_ZOOM_SECS * rate))
     _deflection_axes(fig.add_subplot(), data, slice(lo, hi), title="Static window, zoomed")
-    _save(fig, by_name["step_static.png"])
+    return fig
 
+
+def _noise_time(data: ReportData) -> Any:
     raw_noise = data.noise(data.measured)
     est_noise = data.noise(data.kalman)
     t_ms = (data.t_s[data.static] - _origin_s(data)) * 1e3
@@ -269,8 +276,11 @@ def render(data: ReportData, output_dir: Path) -> list[Path]:
     for ax in (ax1, ax2):
         ax.margins(x=0)
         _style(ax)
-    _save(fig, by_name["noise_time.png"])
+    return fig
 
+
+def _noise_histogram(data: ReportData) -> Any:
+    raw_noise = data.noise(data.measured)
     fig = _figure(6.0, 4.0)
     ax = fig.add_subplot()
     sigma = float(np.std(raw_noise))
@@ -292,8 +302,12 @@ def render(data: ReportData, output_dir: Path) -> list[Path]:
     ax.set_title("Measurement noise: histogram")
     ax.legend(fontsize=FONT_PT - 2)
     _style(ax)
-    _save(fig, by_name["noise_histogram.png"])
+    return fig
 
+
+def _noise_spectrum(data: ReportData) -> Any:
+    raw_noise = data.noise(data.measured)
+    est_noise = data.noise(data.kalman)
     fig = _figure()
     ax = fig.add_subplot()
     nperseg = min(2048, 1 << ((raw_noise.size // 8).bit_length() - 1))
@@ -301,7 +315,7 @@ def render(data: ReportData, output_dir: Path) -> list[Path]:
         (raw_noise, COLOURS["measured"], "measured − true"),
         (est_noise, COLOURS["kalman"], "estimated − true"),
     ):
-        freq, psd = signal.welch(noise, fs=rate, nperseg=nperseg)
+        freq, psd = signal.welch(noise, fs=1.0 / data.period_s, nperseg=nperseg)
         ax.plot(freq[1:], psd[1:], color=colour, lw=1.0, label=label)
     _log_axes(ax)
     ax.set_xlabel("frequency (Hz)")
@@ -309,8 +323,10 @@ def render(data: ReportData, output_dir: Path) -> list[Path]:
     ax.set_title("Noise spectrum (Welch)")
     ax.legend(fontsize=FONT_PT - 2)
     _style(ax)
-    _save(fig, by_name["noise_spectrum.png"])
+    return fig
 
+
+def _tradeoff(data: ReportData) -> Any:
     fig = _figure(6.5, 4.8)
     ax = fig.add_subplot()
     if data.tradeoff:
@@ -358,5 +374,64 @@ def render(data: ReportData, output_dir: Path) -> list[Path]:
     else:
         _nothing(fig, "needs a step and the simulation's truth")
     ax.set_title("Static noise against transient error")
-    _save(fig, by_name["tradeoff.png"])
+    return fig
+
+
+DRAWINGS = {
+    "step_response.png": _step_response,
+    "step_dynamic.png": _step_dynamic,
+    "step_static.png": _step_static,
+    "noise_time.png": _noise_time,
+    "noise_histogram.png": _noise_histogram,
+    "noise_spectrum.png": _noise_spectrum,
+    "tradeoff.png": _tradeoff,
+}
+"""Each figure of `FIGURES` from the data."""
+CHILD_SHARE = ("step_response.png", "step_dynamic.png", "step_static.png", "noise_histogram.png")
+"""The figures a second process draws when `render` has two (about half the drawing)."""
+
+
+def render(data: ReportData, output_dir: Path, *, processes: int = 1) -> list[Path]:
+    """Write every figure (PNG and SVG) into output_dir; return the PNGs (FIGURES order).
+
+    With ``processes=2`` a forked child draws `CHILD_SHARE` while this process draws the
+    rest (matplotlib draws on one core; the figures are independent and the data is already
+    in memory): on two cores the drawing takes about half as long. The child only draws
+    and writes its files (its signals at their defaults, stopped and reaped if this process
+    is interrupted); if it fails, so does `render` (OutputError).
+    """
+    paths = [output_dir / name for name in FIGURES]
+    if processes < 2:
+        for path in paths:
+            _save(DRAWINGS[path.name](data), path)
+        return paths
+    import matplotlib.figure  # noqa: F401 - imported once, before the fork, for both
+
+    child = os.fork()
+    if child == 0:  # pragma: no cover - the child; coverage does not follow a fork
+        status = 1
+        try:
+            os_signal.signal(os_signal.SIGINT, os_signal.SIG_DFL)
+            os_signal.signal(os_signal.SIGTERM, os_signal.SIG_DFL)
+            for name in CHILD_SHARE:
+                _save(DRAWINGS[name](data), output_dir / name)
+            status = 0
+        except BaseException as error:
+            print(f"report: drawing failed: {error}", file=sys.stderr, flush=True)
+        finally:
+            os._exit(status)
+    reaped = False
+    try:
+        for path in paths:
+            if path.name not in CHILD_SHARE:
+                _save(DRAWINGS[path.name](data), path)
+        _pid, status = os.waitpid(child, 0)
+        reaped = True
+    finally:
+        if not reaped:
+            os.kill(child, os_signal.SIGTERM)
+            os.waitpid(child, 0)
+    code = os.waitstatus_to_exitcode(status)
+    if code != 0:
+        raise OutputError(f"{output_dir}: drawing {', '.join(CHILD_SHARE)} failed (status {code})")
     return paths
