@@ -30,12 +30,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
-# scipy.signal and scipy.stats are imported where used: together about a second of start-up,
-# which every process importing this module (estimate, report: `read_session`) would pay.
 from microforce.bus.errors import ConfigError, RecordingError
 from microforce.bus.frame import FLAG_CLIPPED
 from microforce.bus.keys import parse_key, stream_key
 from microforce.bus.model import Matrix, Model, Resonance, canonical_state_space, dominant_resonance
+from microforce.estimate import filters
 
 if TYPE_CHECKING:
     from microforce.record.arrays import StreamArrays
@@ -115,13 +114,13 @@ def autocorrelation(x: FloatArray, lags: int) -> FloatArray:
 
 def whiteness_test(x: FloatArray, *, lags: int = 25, alpha: float = 0.01) -> Whiteness:
     """Autocorrelation bounds and Ljung–Box test of x."""
-    from scipy import stats
+    from scipy import special
 
     n = int(np.size(x))
     if n <= 2 * lags:
         raise ConfigError(f"whiteness test needs more than {2 * lags} samples, got {n}")
     rho = autocorrelation(x, lags)[1:]
-    bound = float(stats.norm.ppf(1 - alpha / 2) / math.sqrt(n))
+    bound = float(special.ndtri(1 - alpha / 2) / math.sqrt(n))
     k = np.arange(1, lags + 1)
     q = float(n * (n + 2) * np.sum(rho**2 / (n - k)))
     return Whiteness(
@@ -131,7 +130,7 @@ def whiteness_test(x: FloatArray, *, lags: int = 25, alpha: float = 0.01) -> Whi
         max_abs_autocorrelation=float(np.max(np.abs(rho))),
         fraction_outside=float(np.mean(np.abs(rho) > bound)),
         ljung_box_q=q,
-        ljung_box_p=float(stats.chi2.sf(q, lags)),
+        ljung_box_p=float(special.chdtrc(lags, q)),
     )
 
 
@@ -301,11 +300,9 @@ def _stabilise(c: FloatArray) -> FloatArray:
 def _residuals(  # noqa: PLR0917 - the textbook's polynomials, in the textbook's order
     u: FloatArray, y: FloatArray, a: FloatArray, b: FloatArray, c: FloatArray, d: float
 ) -> FloatArray:
-    from scipy import signal
-
     # e = (A y − B u − A(1) d) / C  ==  (A (y − d) − B u) / C
-    w = signal.lfilter(a, [1.0], y - d) - signal.lfilter(b, [1.0], u)
-    return np.asarray(signal.lfilter([1.0], c, w), dtype=np.float64)
+    w = filters.lfilter(a, [1.0], y - d) - filters.lfilter(b, [1.0], u)
+    return np.asarray(filters.lfilter([1.0], c, w), dtype=np.float64)
 
 
 def fit_percent(y: FloatArray, simulated: FloatArray) -> float:
@@ -326,10 +323,8 @@ def _finish(  # noqa: PLR0917 - private: assembles a Fit from one fitting routin
     iterations: int,
     converged: bool,
 ) -> Fit:
-    from scipy import signal
-
     a, b, c, d = parts
-    simulated = np.asarray(signal.lfilter(b, a, u), dtype=np.float64) + d
+    simulated = np.asarray(filters.lfilter(b, a, u), dtype=np.float64) + d
     return Fit(
         method=method,
         orders=orders,
@@ -366,8 +361,6 @@ def fit_armax(
     tolerance: float = 1e-9,
 ) -> Fit:
     """ARMAX by the prediction-error method (Hannan–Rissanen start, then Gauss–Newton)."""
-    from scipy import signal
-
     u, y = _check_data(u, y, orders)
     na, nb, nk, nc = orders.na, orders.nb, orders.nk, orders.nc
     if nc == 0:
@@ -395,7 +388,7 @@ def fit_armax(
         base[1] = u
         base[2] = e
         base[3] = 1.0
-        yf, uf, ef, onef = signal.lfilter([1.0], c, base, axis=1)
+        yf, uf, ef, onef = filters.lfilter([1.0], c, base)
         for i in range(na):
             _lag_into(M[:, i], yf, i + 1, 0)
             np.negative(M[:, i], out=M[:, i])
@@ -456,9 +449,7 @@ def prefilter_lowpass(u: FloatArray, pole: float) -> FloatArray:
     Used when the chain's low-pass is known: since G and the low-pass commute, fitting y on
     the filtered input identifies the cantilever's G alone.
     """
-    from scipy import signal
-
-    return np.asarray(signal.lfilter([0.0, 1.0 - pole], [1.0, -pole], u), dtype=np.float64)
+    return np.asarray(filters.lfilter([0.0, 1.0 - pole], [1.0, -pole], u), dtype=np.float64)
 
 
 def modal_realisation(A: Matrix, B: Matrix, C: Matrix) -> tuple[Matrix, Matrix, Matrix]:

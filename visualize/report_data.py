@@ -13,7 +13,6 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from scipy import signal
 
 from microforce.bus.errors import ConfigError, ModelError
 from microforce.bus.model import Model
@@ -44,11 +43,12 @@ def ringing_frequency(x: FloatArray, step: int, rate_hz: float) -> float:
 
 
 def butterworth(x: FloatArray, cutoff_hz: float, rate_hz: float) -> FloatArray:
-    """A causal 2nd-order Butterworth low-pass, started at rest at x[0]."""
-    b, a = signal.butter(2, cutoff_hz, fs=rate_hz)
-    zi = signal.lfilter_zi(b, a) * x[0]
-    y, _ = signal.lfilter(b, a, x, zi=zi)
-    return np.asarray(y, dtype=np.float64)
+    """A causal 2nd-order Butterworth low-pass, started at rest at x[0] (its gain at DC is
+    1: the filter of x − x[0] from rest, plus x[0])."""
+    from microforce.estimate import filters
+
+    b, a = filters.butter2_lowpass(cutoff_hz, rate_hz)
+    return x[0] + filters.lfilter(b, a, x - x[0])
 
 
 @dataclass(frozen=True, eq=False)

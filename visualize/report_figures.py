@@ -10,16 +10,16 @@ from __future__ import annotations
 import math
 import os
 import re
-import signal as os_signal
+import signal
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from scipy import signal
 
 from microforce.bus.errors import OutputError
+from microforce.estimate import filters
 from microforce.visualize.report_data import TRANSIENT_SECS, ReportData
 
 PNG_DPI = 200
@@ -315,7 +315,7 @@ def _noise_spectrum(data: ReportData) -> Any:
         (raw_noise, COLOURS["measured"], "measured − true"),
         (est_noise, COLOURS["kalman"], "estimated − true"),
     ):
-        freq, psd = signal.welch(noise, fs=1.0 / data.period_s, nperseg=nperseg)
+        freq, psd = filters.welch(noise, fs=1.0 / data.period_s, nperseg=nperseg)
         ax.plot(freq[1:], psd[1:], color=colour, lw=1.0, label=label)
     _log_axes(ax)
     ax.set_xlabel("frequency (Hz)")
@@ -411,8 +411,8 @@ def render(data: ReportData, output_dir: Path, *, processes: int = 1) -> list[Pa
     if child == 0:  # pragma: no cover - the child; coverage does not follow a fork
         status = 1
         try:
-            os_signal.signal(os_signal.SIGINT, os_signal.SIG_DFL)
-            os_signal.signal(os_signal.SIGTERM, os_signal.SIG_DFL)
+            signal.signal(signal.SIGINT, signal.SIG_DFL)
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
             for name in CHILD_SHARE:
                 _save(DRAWINGS[name](data), output_dir / name)
             status = 0
@@ -429,7 +429,7 @@ def render(data: ReportData, output_dir: Path, *, processes: int = 1) -> list[Pa
         reaped = True
     finally:
         if not reaped:
-            os.kill(child, os_signal.SIGTERM)
+            os.kill(child, signal.SIGTERM)
             os.waitpid(child, 0)
     code = os.waitstatus_to_exitcode(status)
     if code != 0:
