@@ -10,8 +10,9 @@ $(BIN)/microforce: pyproject.toml
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev]'
 	# Compile the estimator's kernels now (numba caches them): no process or test waits for
-	# a compiler later.
+	# a compiler later. (The offline smoother's are compiled by the warm-up's smoother run.)
 	$(BIN)/python -m microforce.estimate.warmup
+	$(BIN)/python -m microforce.estimate.filters
 	touch $(BIN)/microforce
 
 setup: $(BIN)/microforce

@@ -387,7 +387,13 @@ DRAWINGS = {
     "tradeoff.png": _tradeoff,
 }
 """Each figure of `FIGURES` from the data."""
-CHILD_SHARE = ("step_response.png", "step_dynamic.png", "step_static.png", "noise_histogram.png")
+CHILD_SHARE = (
+    "step_response.png",
+    "step_dynamic.png",
+    "step_static.png",
+    "noise_time.png",
+    "noise_histogram.png",
+)
 """The figures a second process draws when `render` has two (about half the drawing)."""
 
 
