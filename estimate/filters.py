@@ -87,7 +87,8 @@ def welch(x: FloatArray, *, fs: float, nperseg: int) -> tuple[FloatArray, FloatA
         psd[1:] *= 2.0
     else:
         psd[1:-1] *= 2.0
-    return np.fft.rfftfreq(nperseg, 1.0 / fs), psd
+    freq = np.asarray(np.fft.rfftfreq(nperseg, 1.0 / fs), dtype=np.float64)
+    return freq, np.asarray(psd, dtype=np.float64)
 
 
 def warm_up() -> None:

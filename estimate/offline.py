@@ -183,7 +183,7 @@ def smooth(d: Design, X: FloatArray, u: FloatArray) -> tuple[FloatArray, FloatAr
     converged (then held back to the filter's start-up stretch, which it runs per sample).
     """
 
-    def c(a: FloatArray) -> FloatArray:
+    def c(a: npt.ArrayLike) -> FloatArray:
         return np.ascontiguousarray(a, dtype=np.float64)
 
     N, _n = X.shape

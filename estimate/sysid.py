@@ -220,13 +220,15 @@ def least_squares(M: FloatArray) -> FloatArray:
     constant, the columns' norms are those of R's columns, and R has A's singular values:
     the small lstsq on R is the tall one's.
     """
+
+    def r_factor(a: FloatArray) -> FloatArray:
+        return np.asarray(np.linalg.qr(a, mode="r"), dtype=np.float64)
+
     rows, columns = M.shape
     p = columns - 1
-    R = np.vstack(
-        [np.linalg.qr(M[i : i + QR_BLOCK_ROWS], mode="r") for i in range(0, rows, QR_BLOCK_ROWS)]
-    )
+    R = np.vstack([r_factor(M[i : i + QR_BLOCK_ROWS]) for i in range(0, rows, QR_BLOCK_ROWS)])
     if R.shape[0] > columns:
-        R = np.linalg.qr(R, mode="r")
+        R = r_factor(R)
     # Columns differ by orders of magnitude (metres against volts): scale them.
     scale = np.maximum(np.linalg.norm(R[:, :p], axis=0) / math.sqrt(rows), 1e-300)
     cutoff = np.finfo(np.float64).eps * max(rows, p)

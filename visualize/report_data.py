@@ -48,7 +48,7 @@ def butterworth(x: FloatArray, cutoff_hz: float, rate_hz: float) -> FloatArray:
     from microforce.estimate import filters
 
     b, a = filters.butter2_lowpass(cutoff_hz, rate_hz)
-    return x[0] + filters.lfilter(b, a, x - x[0])
+    return np.asarray(x[0] + filters.lfilter(b, a, x - x[0]), dtype=np.float64)
 
 
 @dataclass(frozen=True, eq=False)
@@ -215,14 +215,14 @@ def compute(
             else:
                 e = (x[transient] - truth_m[transient]) / k1
             trans = float(np.sqrt(np.mean(e**2)))
-        shaped = shape and step is not None
+        shaped = step if shape else None
         return Series(
             name=name,
             deflection_m=x,
             static_noise_m=float(np.std(err)),
             worst_force_error_n=worst,
-            first_peak_m=first_peak(x, step, period_samples) if shaped else None,
-            ringing_hz=ringing_frequency(x, step, rate_hz) if shaped else None,
+            first_peak_m=first_peak(x, shaped, period_samples) if shaped is not None else None,
+            ringing_hz=ringing_frequency(x, shaped, rate_hz) if shaped is not None else None,
             transient_rms_n=trans,
             force_n=f,
         )
