@@ -44,10 +44,12 @@ from microforce.visualize.report_data import (
     DEFAULT_CUTOFFS_HZ,
     ReportData,
     Series,
+    complete,
     compute,
+    measure,
     table_rows,
 )
-from microforce.visualize.report_figures import CAPTIONS, FIGURES, render
+from microforce.visualize.report_figures import CAPTIONS, FIGURES, render, render_while
 
 # The window reported on: the estimates, spectra and figures hold ~400 bytes per sample
 # (a 20 s window at 25 kHz peaks near 300 MB); a paper-style step session is seconds long.
@@ -251,15 +253,13 @@ def _run(config: ReportConfig) -> int:
         raise ConfigError(
             f"the model samples at {model.period_s:g} s, the recording at {session.period_s:g} s"
         )
-    data = compute(
+    part = measure(
         model,
         session.v_in_v,
         session.v_out_v,
         truth_deflection_m=session.truth_deflection_m,
-        truth_force_n=session.truth_force_n,
         step_at_s=config.step_at_s,
         static_window_s=config.static_window_s,
-        cutoffs_hz=config.cutoffs_hz,
         recording=str(config.recording),
         sensor=session.sensor,
     )
@@ -267,8 +267,22 @@ def _run(config: ReportConfig) -> int:
         config.output_dir.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         raise ConfigError(f"-o {config.output_dir}: {error.strerror}") from error
-    # Two processes draw the figures where there are two cores (`render`).
-    figures = render(data, config.output_dir, processes=min(2, len(os.sched_getaffinity(0))))
+
+    def finish() -> ReportData:
+        return complete(
+            part,
+            model,
+            session.v_in_v,
+            session.v_out_v,
+            truth_force_n=session.truth_force_n,
+            cutoffs_hz=config.cutoffs_hz,
+        )
+
+    # Where there are two cores, a second process draws most figures while this one runs
+    # the force mode and draws the rest (`render_while`).
+    data, figures = render_while(
+        part, config.output_dir, finish, processes=min(2, len(os.sched_getaffinity(0)))
+    )
     page = write_html(data, config.output_dir, figures)
     numbers = data.to_dict()
     # The window reported on, in seconds from the recording's first adc sample (the step

@@ -7,6 +7,7 @@ How each number is computed is in docs/calibration.md and in `compute`'s docstri
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -75,8 +76,9 @@ class Series:
 
 
 @dataclass(frozen=True, eq=False)
-class ReportData:
-    """Everything the figures and the table show."""
+class PaperData:
+    """The measurement, the paper's filter and the truth: what every figure but the
+    trade-off shows (`measure`; `complete` adds the force mode)."""
 
     recording: str
     sensor: str
@@ -88,9 +90,7 @@ class ReportData:
     truth_m: FloatArray | None
     measured: Series
     kalman: Series
-    force_mode: Series
     truth: Series | None
-    tradeoff: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def noise_reduction(self) -> float:
@@ -102,6 +102,14 @@ class ReportData:
         if self.truth_m is not None:
             return np.asarray(x - self.truth_m[self.static], dtype=np.float64)
         return np.asarray(x - np.mean(x), dtype=np.float64)
+
+
+@dataclass(frozen=True, eq=False)
+class ReportData(PaperData):
+    """Everything the figures and the table show."""
+
+    force_mode: Series
+    tradeoff: list[dict[str, Any]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         columns = {"measured": self.measured, "kalman": self.kalman, "force_mode": self.force_mode}
@@ -154,6 +162,64 @@ def _detect_step(v_in_v: FloatArray) -> int | None:
     return int(np.argmax(moved))
 
 
+class _Scorer:
+    """Each series' figures of merit over one session's windows (see `compute`)."""
+
+    def __init__(
+        self,
+        model: Model,
+        *,
+        n: int,
+        step: int | None,
+        static: slice,
+        truth_m: FloatArray | None,
+        truth_force_n: FloatArray | None,
+    ) -> None:
+        self.rate_hz = 1.0 / model.period_s
+        self.k1 = model.k1_m_per_n
+        try:
+            f_res = model.resonance().frequency_hz
+        except ModelError:
+            f_res = 1000.0
+        self.period_samples = round(self.rate_hz / f_res)
+        self.step, self.static = step, static
+        self.truth_m, self.truth_force_n = truth_m, truth_force_n
+        self.transient = (
+            slice(step, min(n, step + round(TRANSIENT_SECS * self.rate_hz)))
+            if step is not None
+            else None
+        )
+
+    def series(
+        self, name: str, x: FloatArray, f: FloatArray | None = None, *, shape: bool = True
+    ) -> Series:
+        static, truth_m, truth_force_n = self.static, self.truth_m, self.truth_force_n
+        transient, k1 = self.transient, self.k1
+        err = x[static] - (truth_m[static] if truth_m is not None else np.mean(x[static]))
+        if f is not None and truth_force_n is not None:
+            worst = float(np.max(np.abs(f[static] - truth_force_n[static])))
+        else:
+            worst = float(np.max(np.abs(err))) / k1
+        trans = None
+        if transient is not None and truth_m is not None:
+            if f is not None and truth_force_n is not None:
+                e = f[transient] - truth_force_n[transient]
+            else:
+                e = (x[transient] - truth_m[transient]) / k1
+            trans = float(np.sqrt(np.mean(e**2)))
+        step = self.step if shape else None
+        return Series(
+            name=name,
+            deflection_m=x,
+            static_noise_m=float(np.std(err)),
+            worst_force_error_n=worst,
+            first_peak_m=first_peak(x, step, self.period_samples) if step is not None else None,
+            ringing_hz=ringing_frequency(x, step, self.rate_hz) if step is not None else None,
+            transient_rms_n=trans,
+            force_n=f,
+        )
+
+
 def compute(
     model: Model,
     v_in_v: FloatArray,
@@ -178,7 +244,36 @@ def compute(
       mode); the trade-off plot sets it against the static noise / k1.
 
     Noise reduction = static noise of the measurement / static noise of the Kalman estimate.
+    In two steps: `measure` (all but the force mode), then `complete`.
     """
+    part = measure(
+        model,
+        v_in_v,
+        v_out_v,
+        truth_deflection_m=truth_deflection_m,
+        step_at_s=step_at_s,
+        static_window_s=static_window_s,
+        recording=recording,
+        sensor=sensor,
+    )
+    return complete(
+        part, model, v_in_v, v_out_v, truth_force_n=truth_force_n, cutoffs_hz=cutoffs_hz
+    )
+
+
+def measure(
+    model: Model,
+    v_in_v: FloatArray,
+    v_out_v: FloatArray,
+    *,
+    truth_deflection_m: FloatArray | None = None,
+    step_at_s: float | None = None,
+    static_window_s: tuple[float, float] | None = None,
+    recording: str = "",
+    sensor: str = "",
+) -> PaperData:
+    """`compute`'s first step: the step, the windows, the measurement, the paper's filter
+    (the offline deflection-mode estimate) and the truth."""
     from microforce.estimate.offline import estimate_arrays
 
     rate_hz = 1.0 / model.period_s
@@ -188,51 +283,50 @@ def compute(
         raise ConfigError(f"--step-at {step_at_s} s is outside the recording")
     static = _static_window(n, model.period_s, step, static_window_s)
     paper = estimate_arrays(model, v_in_v, v_out_v, mode="deflection")
-    force = estimate_arrays(model, v_in_v, v_out_v, mode="force")
-    k1 = model.k1_m_per_n
-    try:
-        f_res = model.resonance().frequency_hz
-    except ModelError:
-        f_res = 1000.0
-    period_samples = round(rate_hz / f_res)
     truth_m = truth_deflection_m
-    transient = (
-        slice(step, min(n, step + round(TRANSIENT_SECS * rate_hz))) if step is not None else None
+    score = _Scorer(model, n=n, step=step, static=static, truth_m=truth_m, truth_force_n=None)
+    return PaperData(
+        recording=recording,
+        sensor=sensor,
+        model_name=model.name,
+        period_s=model.period_s,
+        t_s=np.arange(n, dtype=np.float64) * model.period_s,
+        step=step,
+        static=static,
+        truth_m=truth_m,
+        measured=score.series("measured", paper["measured_m"]),
+        kalman=score.series("Kalman (paper's filter)", paper["deflection_m"]),
+        truth=score.series("truth", truth_m) if truth_m is not None else None,
     )
 
-    def series(
-        name: str, x: FloatArray, f: FloatArray | None = None, *, shape: bool = True
-    ) -> Series:
-        err = x[static] - (truth_m[static] if truth_m is not None else np.mean(x[static]))
-        if f is not None and truth_force_n is not None:
-            worst = float(np.max(np.abs(f[static] - truth_force_n[static])))
-        else:
-            worst = float(np.max(np.abs(err))) / k1
-        trans = None
-        if transient is not None and truth_m is not None:
-            if f is not None and truth_force_n is not None:
-                e = f[transient] - truth_force_n[transient]
-            else:
-                e = (x[transient] - truth_m[transient]) / k1
-            trans = float(np.sqrt(np.mean(e**2)))
-        shaped = step if shape else None
-        return Series(
-            name=name,
-            deflection_m=x,
-            static_noise_m=float(np.std(err)),
-            worst_force_error_n=worst,
-            first_peak_m=first_peak(x, shaped, period_samples) if shaped is not None else None,
-            ringing_hz=ringing_frequency(x, shaped, rate_hz) if shaped is not None else None,
-            transient_rms_n=trans,
-            force_n=f,
-        )
 
-    measured = series("measured", paper["measured_m"])
-    kalman = series("Kalman (paper's filter)", paper["deflection_m"])
-    force_mode = series("Kalman, force mode", force["deflection_m"], force["force_n"])
-    truth = series("truth", truth_m) if truth_m is not None else None
+def complete(
+    part: PaperData,
+    model: Model,
+    v_in_v: FloatArray,
+    v_out_v: FloatArray,
+    *,
+    truth_force_n: FloatArray | None = None,
+    cutoffs_hz: tuple[float, ...] = DEFAULT_CUTOFFS_HZ,
+) -> ReportData:
+    """`compute`'s second step: the force mode (the offline estimate with the estimator's
+    default force model) and the trade-off against the low-pass filters."""
+    from microforce.estimate.offline import estimate_arrays
+
+    rate_hz = 1.0 / model.period_s
+    force = estimate_arrays(model, v_in_v, v_out_v, mode="force")
+    score = _Scorer(
+        model,
+        n=part.t_s.size,
+        step=part.step,
+        static=part.static,
+        truth_m=part.truth_m,
+        truth_force_n=truth_force_n,
+    )
+    k1, static, measured, kalman = score.k1, part.static, part.measured, part.kalman
+    force_mode = score.series("Kalman, force mode", force["deflection_m"], force["force_n"])
     tradeoff: list[dict[str, Any]] = []
-    if transient is not None and truth_m is not None:
+    if score.transient is not None and part.truth_m is not None:
         for s in (kalman, force_mode, measured):
             tradeoff.append(
                 {
@@ -251,9 +345,9 @@ def compute(
                 raise ConfigError(f"--cutoffs: {cutoff:g} Hz is not below Nyquist")
             # Only its noise and transient error are shown: no peak nor ringing (a 2²⁰-point
             # FFT each).
-            lp = series(
+            lp = score.series(
                 f"low-pass {cutoff:g} Hz",
-                butterworth(paper["measured_m"], cutoff, rate_hz),
+                butterworth(measured.deflection_m, cutoff, rate_hz),
                 shape=False,
             )
             tradeoff.append(
@@ -264,21 +358,8 @@ def compute(
                     "transient_rms_error_n": lp.transient_rms_n,
                 }
             )
-    return ReportData(
-        recording=recording,
-        sensor=sensor,
-        model_name=model.name,
-        period_s=model.period_s,
-        t_s=np.arange(n, dtype=np.float64) * model.period_s,
-        step=step,
-        static=static,
-        truth_m=truth_m,
-        measured=measured,
-        kalman=kalman,
-        force_mode=force_mode,
-        truth=truth,
-        tradeoff=tradeoff,
-    )
+    fields = {f.name: getattr(part, f.name) for f in dataclasses.fields(PaperData)}
+    return ReportData(**fields, force_mode=force_mode, tradeoff=tradeoff)
 
 
 # --- the table -----------------------------------------------------------------------------

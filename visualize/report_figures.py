@@ -12,6 +12,7 @@ import os
 import re
 import signal
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +21,7 @@ import numpy.typing as npt
 
 from microforce.bus.errors import OutputError
 from microforce.estimate import filters
-from microforce.visualize.report_data import TRANSIENT_SECS, ReportData
+from microforce.visualize.report_data import TRANSIENT_SECS, PaperData, ReportData
 
 PNG_DPI = 200
 VECTOR_SUFFIX = ".svg"
@@ -141,12 +142,12 @@ def envelope(
     return np.concatenate([tt, t[m * k :]]), np.concatenate([yy, y[m * k :]])
 
 
-def _origin_s(data: ReportData) -> float:
+def _origin_s(data: PaperData) -> float:
     """Times are shown from the input step (from the session's start without one)."""
     return 0.0 if data.step is None else data.step * data.period_s
 
 
-def time_label(data: ReportData, unit: str) -> str:
+def time_label(data: PaperData, unit: str) -> str:
     return f"time from the step ({unit})" if data.step is not None else f"time ({unit})"
 
 
@@ -195,7 +196,7 @@ def _traces(ax: Any, t: npt.NDArray[np.float64], traces: list[tuple[Any, dict[st
 
 
 def _deflection_axes(
-    ax: Any, data: ReportData, index: slice, *, title: str, scale: float = 1e3, unit: str = "ms"
+    ax: Any, data: PaperData, index: slice, *, title: str, scale: float = 1e3, unit: str = "ms"
 ) -> None:
     t = (data.t_s[index] - _origin_s(data)) * scale
     traces: list[tuple[Any, dict[str, Any]]] = [
@@ -230,7 +231,7 @@ def _nothing(fig: Any, text: str) -> None:
     ax.set_axis_off()
 
 
-def _step_response(data: ReportData) -> Any:
+def _step_response(data: PaperData) -> Any:
     fig = _figure()
     _deflection_axes(
         fig.add_subplot(), data, slice(0, data.t_s.size), title="Step response", scale=1.0,
@@ -239,7 +240,7 @@ def _step_response(data: ReportData) -> Any:
     return fig
 
 
-def _step_dynamic(data: ReportData) -> Any:
+def _step_dynamic(data: PaperData) -> Any:
     rate, n = 1.0 / data.period_s, data.t_s.size
     fig = _figure()
     if data.step is not None:
@@ -251,7 +252,7 @@ def _step_dynamic(data: ReportData) -> Any:
     return fig
 
 
-def _step_static(data: ReportData) -> Any:
+def _step_static(data: PaperData) -> Any:
     rate = 1.0 / data.period_s
     fig = _figure()
     lo = data.static.start
@@ -260,7 +261,7 @@ def _step_static(data: ReportData) -> Any:
     return fig
 
 
-def _noise_time(data: ReportData) -> Any:
+def _noise_time(data: PaperData) -> Any:
     raw_noise = data.noise(data.measured)
     est_noise = data.noise(data.kalman)
     t_ms = (data.t_s[data.static] - _origin_s(data)) * 1e3
@@ -279,7 +280,7 @@ def _noise_time(data: ReportData) -> Any:
     return fig
 
 
-def _noise_histogram(data: ReportData) -> Any:
+def _noise_histogram(data: PaperData) -> Any:
     raw_noise = data.noise(data.measured)
     fig = _figure(6.0, 4.0)
     ax = fig.add_subplot()
@@ -305,7 +306,7 @@ def _noise_histogram(data: ReportData) -> Any:
     return fig
 
 
-def _noise_spectrum(data: ReportData) -> Any:
+def _noise_spectrum(data: PaperData) -> Any:
     raw_noise = data.noise(data.measured)
     est_noise = data.noise(data.kalman)
     fig = _figure()
@@ -377,15 +378,16 @@ def _tradeoff(data: ReportData) -> Any:
     return fig
 
 
-DRAWINGS = {
+PAPER_DRAWINGS: dict[str, Callable[[PaperData], Any]] = {
     "step_response.png": _step_response,
     "step_dynamic.png": _step_dynamic,
     "step_static.png": _step_static,
     "noise_time.png": _noise_time,
     "noise_histogram.png": _noise_histogram,
     "noise_spectrum.png": _noise_spectrum,
-    "tradeoff.png": _tradeoff,
 }
+"""The figures drawn without the force mode."""
+DRAWINGS: dict[str, Callable[[ReportData], Any]] = {**PAPER_DRAWINGS, "tradeoff.png": _tradeoff}
 """Each figure of `FIGURES` from the data."""
 CHILD_SHARE = (
     "step_response.png",
@@ -394,23 +396,38 @@ CHILD_SHARE = (
     "noise_time.png",
     "noise_histogram.png",
 )
-"""The figures a second process draws when `render` has two (about half the drawing)."""
+"""The figures a second process draws when `render_while` has two (about half the drawing,
+none needing the force mode)."""
 
 
 def render(data: ReportData, output_dir: Path, *, processes: int = 1) -> list[Path]:
-    """Write every figure (PNG and SVG) into output_dir; return the PNGs (FIGURES order).
+    """Write every figure (PNG and SVG) into output_dir; return the PNGs (FIGURES order)."""
+    return render_while(data, output_dir, lambda: data, processes=processes)[1]
 
-    With ``processes=2`` a forked child draws `CHILD_SHARE` while this process draws the
-    rest (matplotlib draws on one core; the figures are independent and the data is already
-    in memory): on two cores the drawing takes about half as long. The child only draws
-    and writes its files (its signals at their defaults, stopped and reaped if this process
-    is interrupted); if it fails, so does `render` (OutputError).
+
+def render_while(
+    part: PaperData,
+    output_dir: Path,
+    finish: Callable[[], ReportData],
+    *,
+    processes: int = 1,
+) -> tuple[ReportData, list[Path]]:
+    """`finish()` (the rest of the numbers: the force mode) and every figure (PNG and SVG)
+    into output_dir; return its data and the PNGs (FIGURES order).
+
+    With ``processes=2`` a forked child draws `CHILD_SHARE` from `part` while this process
+    finishes the numbers and draws the rest (matplotlib draws on one core; the figures are
+    independent and the data is already in memory): on two free cores that takes about
+    half as long. The child only draws and writes its files (its signals at their
+    defaults, stopped and reaped if this process is interrupted); if it fails, so does this
+    (OutputError).
     """
     paths = [output_dir / name for name in FIGURES]
     if processes < 2:
+        data = finish()
         for path in paths:
             _save(DRAWINGS[path.name](data), path)
-        return paths
+        return data, paths
     import matplotlib.figure  # noqa: F401 - imported once, before the fork, for both
 
     child = os.fork()
@@ -420,7 +437,7 @@ def render(data: ReportData, output_dir: Path, *, processes: int = 1) -> list[Pa
             signal.signal(signal.SIGINT, signal.SIG_DFL)
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
             for name in CHILD_SHARE:
-                _save(DRAWINGS[name](data), output_dir / name)
+                _save(PAPER_DRAWINGS[name](part), output_dir / name)
             status = 0
         except BaseException as error:
             print(f"report: drawing failed: {error}", file=sys.stderr, flush=True)
@@ -428,6 +445,7 @@ def render(data: ReportData, output_dir: Path, *, processes: int = 1) -> list[Pa
             os._exit(status)
     reaped = False
     try:
+        data = finish()
         for path in paths:
             if path.name not in CHILD_SHARE:
                 _save(DRAWINGS[path.name](data), path)
@@ -440,4 +458,4 @@ def render(data: ReportData, output_dir: Path, *, processes: int = 1) -> list[Pa
     code = os.waitstatus_to_exitcode(status)
     if code != 0:
         raise OutputError(f"{output_dir}: drawing {', '.join(CHILD_SHARE)} failed (status {code})")
-    return paths
+    return data, paths

@@ -53,3 +53,24 @@ def test_the_plotted_envelope_keeps_every_extreme_in_time_order() -> None:
     assert set(yy).issubset(set(y))
     short_t, short_y = envelope(t[:100], y[:100])
     assert short_t is not None and np.array_equal(short_y, y[:100])
+
+
+def test_two_processes_draw_every_figure_while_the_force_mode_runs(tmp_path: Path) -> None:
+    """`render_while` with two processes: the child's figures and the parent's are all
+    written, and the numbers are `compute`'s."""
+    from microforce.visualize.report_data import complete, measure
+    from microforce.visualize.report_figures import render_while
+
+    recording = write_recording(
+        tmp_path / "s.mcap", 0.6, voltage=parse_profile("step:15@0.05"), seed=72
+    )
+    session = read_session(recording)
+    model = paper_model()
+    part = measure(model, session.v_in_v, session.v_out_v)
+    data, paths = render_while(
+        part, tmp_path, lambda: complete(part, model, session.v_in_v, session.v_out_v),
+        processes=2,
+    )  # fmt: skip
+    assert [p.name for p in paths] == list(FIGURES)
+    assert all(p.stat().st_size > 1000 and p.with_suffix(".svg").exists() for p in paths)
+    assert data.to_dict() == compute(model, session.v_in_v, session.v_out_v).to_dict()
