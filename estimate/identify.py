@@ -45,8 +45,8 @@ from microforce.estimate.sysid import (
 
 log = logging.getLogger("microforce")
 # The window of samples read and fitted: the recording itself is read chunk by chunk, so
-# memory depends on the window only (the ARMAX fit holds ~1.2 KB per sample: 10 s peaks at
-# ~450 MB, 20 s at ~760 MB), never on the recording's length.
+# memory depends on the window only (the ARMAX fit holds ~0.4 KB per sample: 10 s peaks at
+# ~290 MB, 20 s at ~390 MB), never on the recording's length.
 DEFAULT_WINDOW_SECS = 10.0
 MAX_WINDOW_SECS = 20.0
 LOWPASS_CHOICES = ("auto", "include", "known")

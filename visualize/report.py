@@ -51,8 +51,8 @@ from microforce.visualize.report_data import (
 )
 from microforce.visualize.report_figures import CAPTIONS, FIGURES, render, render_while
 
-# The window reported on: the estimates, spectra and figures hold ~400 bytes per sample
-# (a 20 s window at 25 kHz peaks near 300 MB); a paper-style step session is seconds long.
+# The window reported on: a 20 s window at 25 kHz peaks near 340 MB, 60 s near 500 MB; a
+# paper-style step session is seconds long.
 DEFAULT_WINDOW_SECS = 20.0
 MAX_WINDOW_SECS = 60.0
 
