@@ -39,12 +39,14 @@ from microforce.bus.window import Window
 log = logging.getLogger("microforce")
 PACES = ("realtime", "max")
 MAX_PACE_SAMPLES = 2500
-REALTIME_AHEAD_SAMPLES = 250
-"""In real time, samples a paced source produces per pass (10 ms at 25 kHz: fifty 0.2 ms
-frames, ten 1 ms frames, one 10 ms frame): the per-call cost of making them is shared (the
-simulator: 22 µs a 1 ms frame two to a pass, 8 µs ten to a pass), and each frame is still put
-at its own deadline; a pass's first frame waits on its simulation (~50 µs) well inside a
-0.2 ms frame."""
+REALTIME_AHEAD_SAMPLES = 1000
+REALTIME_PASS_FRAMES = 50
+"""In real time, a paced source produces up to `REALTIME_AHEAD_SAMPLES` samples (40 ms at
+25 kHz) and up to `REALTIME_PASS_FRAMES` frames per pass (fifty 0.2 ms frames, forty 1 ms
+frames, four 10 ms frames): the per-call cost of making them is shared (the simulator, warm:
+14 µs a 1 ms frame ten to a pass, 8 µs forty to a pass; 7 µs a 0.2 ms frame fifty to a
+pass), and each frame is still put at its own deadline; a pass's simulation (~100 µs) is made
+right after the previous frame's put, inside the frame before its first."""
 
 
 @dataclass(frozen=True)
@@ -286,11 +288,13 @@ def _publish(config: AcquireConfig, source: FrameSource) -> int:
         # exactly when it is published (else t0 ran ms ahead of it).
         start_ns = time.time_ns()
         source.begin(start_ns)
-        # Produce ~0.1 s of samples per pass at --pace max, ~2 ms in real time (the same
-        # samples, less per-call overhead); in real time each frame still waits for its own
-        # deadline (the simulator makes each just before that wait: `FrontEnd.iter_block`).
+        # Produce ~0.1 s of samples per pass at --pace max, up to 40 ms in real time (the
+        # same samples, less per-call overhead); in real time each frame still waits for its
+        # own deadline (the simulator makes each just before that wait: `FrontEnd.iter_block`).
         ahead = REALTIME_AHEAD_SAMPLES if realtime else MAX_PACE_SAMPLES
         per_pass = max(1, ahead // fe_config.frame_samples)
+        if realtime:
+            per_pass = min(per_pass, REALTIME_PASS_FRAMES)
         if realtime:
             precise_timers()  # a deadline's wait ends within ~1 µs of it, not 50 µs
         stopper = node.stopper

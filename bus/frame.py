@@ -46,6 +46,9 @@ MAX_SAMPLES = 1 << 20
 MAX_NAME_LEN = 64
 FIXED_HEADER = struct.Struct("<4sBBHQqqIHBB")
 assert FIXED_HEADER.size == 40
+VARYING = struct.Struct("<HQq")
+"""flags, seq and t0_ns: the header bytes 6..24, all that differs between consecutive frames
+of a stream that keeps its shape."""
 
 FLAG_CLIPPED = 0x0001
 """At least one sample of this frame sat on an ADC rail: the values there are not the signal."""
@@ -149,16 +152,22 @@ def trusted_frame(
     of `n_samples` under fixed names for an id it validated once. At 25 kHz in frames of 5
     samples the checks were a third of a frame's path. tests/unit/test_frame.py checks the
     result equals a checked Frame."""
-    frame = object.__new__(Frame)
-    put = object.__setattr__
-    put(frame, "sensor", sensor)
-    put(frame, "seq", seq)
-    put(frame, "t0_ns", t0_ns)
-    put(frame, "period_ns", period_ns)
-    put(frame, "channels", MappingProxyType(channels))
-    put(frame, "flags", flags)
-    put(frame, "n_samples", n_samples)
+    frame = _new(Frame)
+    # Its fields in one update of its __dict__ (a frozen dataclass's own setattr is refused;
+    # seven object.__setattr__ calls took twice as long).
+    frame.__dict__.update(
+        sensor=sensor,
+        seq=seq,
+        t0_ns=t0_ns,
+        period_ns=period_ns,
+        channels=MappingProxyType(channels),
+        flags=flags,
+        n_samples=n_samples,
+    )
     return frame
+
+
+_new = object.__new__
 
 
 def header_length(sensor: str, channel_names: list[str]) -> int:
@@ -189,28 +198,47 @@ def _encoded_names(sensor: str, names: tuple[str, ...]) -> tuple[int, bytes]:
     return found
 
 
+_F8 = np.dtype("<f8")
+_shapes: dict[tuple[str, tuple[str, ...], int, int], tuple[bytes, bytes]] = {}
+"""Per stream shape (sensor, names, period, length): the header bytes around flags, seq and
+t0 (0..6 and 24..header_len), the same for every frame of that shape."""
+
+
 def encode_frame(frame: Frame) -> bytes:
-    """Serialise a frame to the ``microforce.frame.v1`` wire format."""
+    """Serialise a frame to the ``microforce.frame.v1`` wire format.
+
+    The header is built once per stream shape (`_shapes`): a frame costs the pack of its
+    flags, seq and t0 and one join of its channels' bytes (half of packing the whole header
+    and copying the samples into a fresh array, which the live path paid per frame)."""
     channels = frame.channels
     names = tuple(channels)
-    header_len, names_part = _encoded_names(frame.sensor, names)
-    head = FIXED_HEADER.pack(
-        MAGIC,
-        VERSION,
-        len(names),
-        frame.flags,
-        frame.seq,
-        frame.t0_ns,
-        frame.period_ns,
-        frame.n_samples,
-        header_len,
-        len(frame.sensor),
-        0,
-    )
-    data = np.empty((len(names), frame.n_samples), dtype="<f8")
-    for row, name in enumerate(names):
-        data[row] = channels[name]
-    return head + names_part + data.tobytes()
+    key = (frame.sensor, names, frame.period_ns, frame.n_samples)
+    parts = _shapes.get(key)
+    if parts is None:
+        header_len, names_part = _encoded_names(frame.sensor, names)
+        fixed = FIXED_HEADER.pack(
+            MAGIC,
+            VERSION,
+            len(names),
+            0,
+            0,
+            0,
+            frame.period_ns,
+            frame.n_samples,
+            header_len,
+            len(frame.sensor),
+            0,
+        )
+        parts = (fixed[:6], fixed[24:] + names_part)
+        if len(_shapes) >= _NAMES_CACHE_SIZE:
+            _shapes.clear()
+        _shapes[key] = parts
+    head, tail = parts
+    data = [
+        values.tobytes() if values.dtype == _F8 else values.astype(_F8).tobytes()
+        for values in channels.values()
+    ]
+    return b"".join((head, VARYING.pack(frame.flags, frame.seq, frame.t0_ns), tail, *data))
 
 
 @dataclass(frozen=True)
@@ -322,11 +350,6 @@ def _check_names(
     if any(buf[pos:header_len]):
         raise FrameError("frame: non-zero header padding")
     return sensor, tuple(names)
-
-
-VARYING = struct.Struct("<HQq")
-"""flags, seq and t0_ns: the header bytes 6..24, all that differs between consecutive frames
-of a stream that keeps its shape."""
 
 
 class HeaderDecoder:

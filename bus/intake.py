@@ -39,6 +39,7 @@ from microforce.bus.frame import (
     FrameHeader,
     HeaderDecoder,
     frame_of,
+    trusted_frame,
 )
 from microforce.bus.status import StreamStats
 
@@ -159,6 +160,18 @@ class ContinuityTracker:
         self._end_ns = end_ns = t0_ns + length_ns
         return end_ns
 
+    def place_exact(self, seq: int, t0_ns: int) -> bool:
+        """`place` for a frame of the last accepted one's length and period that is the very
+        next one exactly where expected (seq the next, nothing skipped, t0 where the last
+        ended: `NEXT`): it becomes the last one and True is returned. For anything else
+        nothing changes and False is returned: `place` judges it."""
+        last = self._last_seq
+        if last is None or seq != last + 1 or self._skipped_samples or t0_ns != self._end_ns:
+            return False
+        self._last_seq = seq
+        self._end_ns = t0_ns + self._frame_samples * self._period_ns
+        return True
+
     def place(self, frame: Timed) -> Continuity:
         """How `frame` follows the last accepted one; it becomes the last one."""
         last = self._last_seq
@@ -195,6 +208,58 @@ class ContinuityTracker:
         return result
 
 
+@dataclass(frozen=True, eq=False)
+class _Shape:
+    """What `Intake.accept` knows of a stream's last accepted payload: the bytes of its
+    header that every frame of the same shape repeats, and how to read and check the
+    samples of such a frame."""
+
+    size: int
+    head: bytes  # bytes 0..6
+    tail: bytes  # bytes 24..header_len
+    header_len: int
+    n_samples: int
+    period_ns: int
+    names: tuple[str, ...]
+    latest_t0_ns: int  # the last t0 whose frame ends within int64 ns
+    finite_rows: tuple[int, ...] | None  # the rows whose samples must be finite (None: none)
+
+    @classmethod
+    def of(
+        cls, payload: bytes | bytearray | memoryview, header: FrameHeader, intake: Intake
+    ) -> _Shape:
+        names = header.channel_names
+        rows = None
+        if intake.require_finite:
+            rows = tuple(names.index(name) for name in intake.require or names)
+        return cls(
+            size=len(payload),
+            head=bytes(payload[:6]),
+            tail=bytes(payload[24 : header.header_len]),
+            header_len=header.header_len,
+            n_samples=header.n_samples,
+            period_ns=header.period_ns,
+            names=names,
+            latest_t0_ns=INT64_MAX - header.duration_ns,
+            finite_rows=rows,
+        )
+
+    def samples(self, payload: bytes | bytearray | memoryview) -> npt.NDArray[np.float64] | None:
+        """The payload's samples, one row per channel (read-only views of it); None if a
+        row that must be finite is not (the whole way then says which)."""
+        data = np.frombuffer(
+            payload, dtype="<f8", count=len(self.names) * self.n_samples, offset=self.header_len
+        ).reshape(len(self.names), self.n_samples)
+        rows = self.finite_rows
+        if rows is not None:
+            checked = data if len(rows) == len(self.names) else data[list(rows)]
+            # One isfinite and a count over every row at once (ndarray.all() is a Python
+            # wrapper: it cost more than the check).
+            if np.count_nonzero(np.isfinite(checked)) != checked.size:
+                return None
+        return data
+
+
 class Intake:
     """One stream of one sensor as a consumer takes it in: decode, check, place, count.
 
@@ -229,6 +294,7 @@ class Intake:
         # The last accepted payload's length, bytes 0..6 and 24..header_len, header_len and
         # sample count (`accept_times`).
         self._shape: tuple[int, bytes, bytes, int, int] | None = None
+        self._frame_shape: _Shape | None = None  # the last accepted payload's (`accept`)
         self.rejection: tuple[str, str] | None = None
         """(reason, detail) of the last frame rejected (for a caller that reports it)."""
 
@@ -255,15 +321,53 @@ class Intake:
         return continuity
 
     def accept(self, payload: bytes | bytearray | memoryview) -> Accepted | None:
-        """Decode and accept one payload; None if it was rejected (counted and logged)."""
+        """Decode and accept one payload; None if it was rejected (counted and logged).
+
+        A payload shaped like the last accepted one (its length, and its header but for
+        flags, seq and t0: the same sensor, names, period and length, which passed) is judged
+        on what can differ: t0's range, the clipped flag, the samples' finiteness and its
+        place in the stream, without a `FrameHeader` or a check of its names (a third of
+        the live estimator's intake per frame); anything else, or a frame failing one of
+        those, goes the whole way and is judged and counted there."""
+        shape = self._frame_shape
+        if (
+            shape is not None
+            and len(payload) == shape.size
+            and payload[24 : shape.header_len] == shape.tail
+            and payload[:6] == shape.head
+        ):
+            flags, seq, t0_ns = VARYING.unpack_from(payload, 6)
+            if (
+                0 <= t0_ns <= shape.latest_t0_ns
+                and not (self.reject_clipped and flags & FLAG_CLIPPED)
+                and (data := shape.samples(payload)) is not None
+            ):
+                frame = trusted_frame(
+                    sensor=self.sensor,
+                    seq=seq,
+                    t0_ns=t0_ns,
+                    period_ns=shape.period_ns,
+                    channels=dict(zip(shape.names, data, strict=True)),
+                    n_samples=shape.n_samples,
+                    flags=flags,
+                )
+                stats = self.stats
+                if stats.last_seq == seq - 1 and self.tracker.place_exact(seq, t0_ns):
+                    stats.observe_next(seq, shape.n_samples)
+                    return Accepted(frame, NEXT)
+                return Accepted(frame, self._place(frame))
         try:
             # The stream's header decoder: a frame shaped like the last one has only its
             # seq, t0 and flags read (its names are not checked again, frame after frame).
-            frame = frame_of(payload, self._headers.decode(payload))
+            header = self._headers.decode(payload)
+            frame = frame_of(payload, header)
         except FrameError as error:
             self._reject("malformed", str(error))
             return None
-        return self.accept_frame(frame)
+        accepted = self.accept_frame(frame)
+        if accepted is not None:
+            self._frame_shape = _Shape.of(payload, header, self)
+        return accepted
 
     def accept_frame(self, frame: Frame) -> Accepted | None:
         """Accept an already decoded frame (offline readers); None if it was rejected."""

@@ -34,6 +34,7 @@ dropped by a stop.
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import queue
 import threading
@@ -63,6 +64,8 @@ STATUS_FLUSH_SECS = 2.0
 """How long a process that published only status waits for its last one to reach the
 router (a process that published data waits `FLUSH_SECS`, its tail may be queued)."""
 WAKE_MARK = b"microforce-wake"
+SHORT_WAIT_SECS = 0.02
+"""`Node.sleep`: the longest wait made as a plain sleep, not on an event (see there)."""
 
 
 @dataclass
@@ -195,7 +198,15 @@ class Node:
         return self._session
 
     def running(self) -> None:
-        """The process has started its work: say so now (status ``running``)."""
+        """The process has started its work: say so now (status ``running``).
+
+        On the live path, everything made so far (imports, the model, the filter's design)
+        is moved out of the garbage collector's sight (`gc.freeze`): a full collection of
+        that heap (~70 k objects) stopped the process for 20-170 ms on the 2-core
+        development machine; after the freeze it looks only at what was made since."""
+        if self.live_path:
+            gc.collect()
+            gc.freeze()
         self.board.state = "running"
         if self._status is not None:
             self._status.publish_soon()
@@ -325,17 +336,26 @@ class Node:
 
     def sleep(self, secs: float) -> bool:
         """Wait up to `secs` on the main thread, doing posted work and timers meanwhile;
-        False if a stop was requested (then at once)."""
+        False if a stop was requested (then within `SHORT_WAIT_SECS`).
+
+        A wait of up to `SHORT_WAIT_SECS` is a plain ``time.sleep`` (a pacing loop's wait for
+        its next frame: ~10-15 µs of CPU less per wait than an Event's, measured loaded on 2
+        cores); posted work and a stop request wait for its end. A longer one waits on an
+        event that they set."""
         end = time.monotonic() + max(0.0, secs)
         while not self.stopper.requested:
             self.service()
             now = time.monotonic()
             if now >= end:
                 break
+            wait = min(end, self._next_due) - now
+            if wait <= SHORT_WAIT_SECS:
+                time.sleep(wait)
+                continue
             self._kick.clear()
             if self.pending():
                 continue
-            self._kick.wait(min(end, self._next_due) - now)
+            self._kick.wait(wait)
         self.service()
         return not self.stopper.requested
 

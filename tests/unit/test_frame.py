@@ -199,3 +199,30 @@ def test_the_codec_caches_never_mix_up_streams_and_still_reject_bad_names() -> N
     for _ in range(2):
         with pytest.raises(FrameError, match="invalid sensor id"):
             decode_frame(bytes(bad))
+
+
+def test_the_encoder_gives_the_documented_bytes_whatever_the_stream_shape_or_memory() -> None:
+    # The header is cached per stream shape: frames that differ in period, length, flags,
+    # seq or t0, and channels that are strided views, big-endian or decoded (read-only)
+    # arrays, all encode to the layout of the table, field by field.
+    def reference(frame: Frame) -> bytes:
+        names = list(frame.channels)
+        raw = frame.sensor.encode() + b"".join(bytes([len(n)]) + n.encode() for n in names)
+        header_len = (FIXED_HEADER.size + len(raw) + 7) // 8 * 8
+        head = FIXED_HEADER.pack(
+            b"MFRM", 1, len(names), frame.flags, frame.seq, frame.t0_ns, frame.period_ns,
+            frame.n_samples, header_len, len(frame.sensor), 0,
+        )  # fmt: skip
+        data = np.stack([np.asarray(frame.channels[n], dtype="<f8") for n in names])
+        return head + raw + bytes(header_len - FIXED_HEADER.size - len(raw)) + data.tobytes()
+
+    base = np.arange(20, dtype=np.float64)
+    frames = [
+        make_frame(n=10, channels={"a": base[::2], "b": base[10:]}),
+        make_frame(n=10, channels={"a": base[::2], "b": base[10:]}, period_ns=7, seq=3),
+        make_frame(n=5, channels={"a": base[:5], "b": base[5:10]}, flags=0, t0_ns=-1),
+        make_frame(n=4, channels={"a": np.arange(4, dtype=">f8"), "b": np.ones(4)}),
+    ]
+    frames.append(decode_frame(encode_frame(frames[0])))
+    for frame in frames * 2:
+        assert encode_frame(frame) == reference(frame)

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from microforce.bus.frame import FLAG_CLIPPED, Frame, encode_frame
+from microforce.bus.frame import FLAG_CLIPPED, Frame, FrameError, decode_frame, encode_frame
 from microforce.bus.intake import REASONS, Intake, Link
 from microforce.bus.status import StatusBoard
 from microforce.bus.window import Window
@@ -148,19 +148,18 @@ def test_a_window_keeps_only_the_latest_values() -> None:
     assert window.summary(scale=1e3)["p50"] == 2500.0
 
 
-def test_accept_times_counts_and_places_every_frame_as_accept_header_does() -> None:
-    """The recorder's short path (`accept_times`: the very next frame of an unchanged header
-    judged from seq and t0 alone) accepts, rejects, counts and places a seeded mix of next
-    frames, gaps, repeats, clock jitter and steps, length changes, foreign sensors and
-    garbage exactly as `accept_header`, and returns the same (seq, t0, end)."""
-    rng = np.random.default_rng(21)
+def mixed_payloads(seed: int, count: int = 3000) -> list[bytes]:
+    """A seeded mix of next frames, gaps, repeats, clock jitter and steps, length changes,
+    foreign sensors, garbage, bad times, clipped frames and NaN samples."""
+    rng = np.random.default_rng(seed)
     payloads: list[bytes] = []
     seq, t0 = 0, T0_NS
     n = N
-    for _ in range(3000):
+    for _ in range(count):
         event = rng.choice(
-            12, p=[0.7, 0.04, 0.03, 0.04, 0.03, 0.03, 0.03, 0.02, 0.02, 0.02, 0.02, 0.02]
-        )
+            14, p=[0.66, 0.04, 0.03, 0.04, 0.03, 0.03, 0.03, 0.02, 0.02, 0.02, 0.02, 0.02, 0.02,
+                   0.02]
+        )  # fmt: skip
         if event == 1:  # a gap
             lost = int(rng.integers(1, 4))
             seq, t0 = seq + lost, t0 + lost * n * PERIOD_NS
@@ -184,8 +183,22 @@ def test_accept_times_counts_and_places_every_frame_as_accept_header_does() -> N
             payload = encode_frame(dataclasses.replace(frame, t0_ns=(1 << 63) - 1000))
         elif event == 10:
             payload = bytes(payload[:10]) + bytes(8) + bytes(payload[18:])  # seq 0 in place
+        elif event == 12:
+            payload = encode_frame(dataclasses.replace(frame, flags=FLAG_CLIPPED))
+        elif event == 13:
+            channels = dict(frame.channels)
+            channels["v_out_v" if rng.random() < 0.5 else "v_in_v"] = np.full(n, np.nan)
+            payload = encode_frame(dataclasses.replace(frame, channels=channels))
         payloads.append(payload)
         seq, t0 = seq + 1, t0 + n * PERIOD_NS
+    return payloads
+
+
+def test_accept_times_counts_and_places_every_frame_as_accept_header_does() -> None:
+    """The recorder's short path (`accept_times`: the very next frame of an unchanged header
+    judged from seq and t0 alone) accepts, rejects, counts and places a seeded mix of frames
+    (`mixed_payloads`) exactly as `accept_header`, and returns the same (seq, t0, end)."""
+    payloads = mixed_payloads(21)
     reference = Intake(StatusBoard("a").sensor("s1").stream("adc", "in"), sensor="s1")
     short = Intake(StatusBoard("b").sensor("s1").stream("adc", "in"), sensor="s1")
     accepted = 0
@@ -204,3 +217,44 @@ def test_accept_times_counts_and_places_every_frame_as_accept_header_does() -> N
     a.pop("rate_hz"), b.pop("rate_hz")
     assert a == b
     assert a["gaps"] > 0 and a["out_of_order"] > 0 and a["clock_steps"] > 0 and a["rejected"] > 0
+
+
+@pytest.mark.parametrize("checks", [{}, {"reject_clipped": True, "require_finite": True}])
+def test_accept_judges_counts_and_places_every_payload_as_a_decoded_frame_is(
+    checks: dict[str, bool],
+) -> None:
+    """`accept`'s short path (a payload shaped like the last accepted one, judged on its
+    flags, seq, t0 and samples) accepts, rejects, counts and places a seeded mix of payloads
+    exactly as `accept_frame` does their decoded frames, with the same frames and
+    continuity, whichever checks are on."""
+    payloads = mixed_payloads(22)
+    board = StatusBoard("test")
+    reference = Intake(board.sensor("s1").stream("a", "in"), sensor="s1", period_ns=PERIOD_NS,
+                       require=("v_out_v",), **checks)  # fmt: skip
+    short = Intake(board.sensor("s1").stream("b", "in"), sensor="s1", period_ns=PERIOD_NS,
+                   require=("v_out_v",), **checks)  # fmt: skip
+    accepted = 0
+    for payload in payloads:
+        try:
+            expected = reference.accept_frame(decode_frame(payload))
+        except FrameError:
+            expected = None
+            reference.stats.reject("malformed", "")
+        got = short.accept(payload)
+        assert (got is None) == (expected is None)
+        if got is None or expected is None:
+            continue
+        assert got.continuity == expected.continuity
+        assert repr(got.frame) == repr(expected.frame)
+        for name, values in expected.frame.channels.items():
+            np.testing.assert_array_equal(got.frame.channels[name], values)
+        assert vars(short.tracker) == vars(reference.tracker)
+        accepted += 1
+    assert 1500 < accepted < len(payloads)
+    a, b = reference.stats.snapshot().to_dict(), short.stats.snapshot().to_dict()
+    a.pop("rate_hz"), b.pop("rate_hz")
+    assert a == b
+    assert a["gaps"] > 0 and a["out_of_order"] > 0 and a["clock_steps"] > 0
+    assert set(a["rejected_reasons"]) >= {"malformed", "sensor", "time"} | (
+        {"clipped", "non_finite"} if checks else set()
+    )
