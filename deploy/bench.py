@@ -37,6 +37,7 @@ Without root it runs the same processes on 127.0.0.1 (``"where": "loopback"``).
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import shutil
 import signal
@@ -389,8 +390,11 @@ def run(argv: list[str]) -> dict[str, Any]:
             if time.monotonic() > started + args.secs + 120:
                 raise ConfigError("bench: acquire did not end")
             meter.sample(time.monotonic() - started)
-            if not slice_us and time.monotonic() > started + args.warmup_secs:  # all set up
-                slice_us = {name: _slice_us(p.pid) for name, p in slices.items()}
+            # The last reading while acquire runs: each process sets its slice once its
+            # session opens, which on a loaded machine can be seconds after it started.
+            for name, proc in slices.items():
+                if (reading := _slice_us(proc.pid)) is not None:
+                    slice_us[name] = reading
             time.sleep(CPU_SAMPLE_SECS)
         deadline = time.monotonic() + 30
         while (recv.poll() is None or adc_recv.poll() is None) and time.monotonic() < deadline:
@@ -582,6 +586,8 @@ def _helper(argv: list[str]) -> int:
             return 0 if list(session.info.routers_zid()) else 1
         if args.role == "send":
             pub = keys.declare_bench_publisher(session, args.key)
+            gc.collect()
+            gc.freeze()
             padding = bytes(max(0, args.size - STAMP.size))
             start = time.monotonic()
             for i in range(args.count):
@@ -597,6 +603,10 @@ def _helper(argv: list[str]) -> int:
             while not list(session.info.peers_zid()) and time.monotonic() < deadline:
                 time.sleep(0.02)
         sub = session.declare_subscriber(args.key, zenoh.handlers.FifoChannel(65536))
+        # What the set-up made is no work for the garbage collector, as in the live path's
+        # processes (`Node.running`); the receivers of the baselines are this code too.
+        gc.collect()
+        gc.freeze()
         print("ready", flush=True)
         # Per frame, only what must be read then (its receipt time, its validated header's
         # seq and t0, its stamps): the hops are worked out after the run, so the receiver,
