@@ -44,9 +44,9 @@ REALTIME_PASS_FRAMES = 50
 """In real time, a paced source produces up to `REALTIME_AHEAD_SAMPLES` samples (40 ms at
 25 kHz) and up to `REALTIME_PASS_FRAMES` frames per pass (fifty 0.2 ms frames, forty 1 ms
 frames, four 10 ms frames): the per-call cost of making them is shared (the simulator, warm:
-14 µs a 1 ms frame ten to a pass, 8 µs forty to a pass; 7 µs a 0.2 ms frame fifty to a
-pass), and each frame is still put at its own deadline; a pass's simulation (~100 µs) is made
-right after the previous frame's put, inside the frame before its first."""
+12-13 µs a 1 ms frame ten to a pass, 6-7 µs forty to a pass; 7 µs a 0.2 ms frame fifty to
+a pass), and each frame is still put at its own deadline; a pass's simulation (0.1-0.15 ms) is
+made right after the previous frame's put, inside the frame before its first."""
 
 
 @dataclass(frozen=True)
