@@ -29,18 +29,18 @@ from microforce.bus.errors import ConfigError, MessageError
 from microforce.bus.frame import encode_frame
 from microforce.bus.intake import Accepted
 from microforce.bus.model import Model, load_model
-from microforce.bus.node import Node
+from microforce.bus.node import Inbox, Node
 from microforce.bus.process import host_name, one_blas_thread, run_main
 from microforce.bus.session import ZenohOptions, add_zenoh_arguments, zenoh_options_from_args
 from microforce.bus.stamps import derived_stamps, source_put_ns
-from microforce.bus.status import SensorStatus
+from microforce.bus.status import FORGET_SECS, SensorStatus
 from microforce.bus.window import Window
 from microforce.estimate.adapt import AdaptSettings
 from microforce.estimate.core import Accumulator, Estimates, SensorEstimator
 from microforce.estimate.design import MODES
 from microforce.estimate.estimator import Estimator
 from microforce.estimate.pipeline import DEFAULT_FORCE_MODEL, FORCE_MODELS
-from microforce.estimate.shard import Shard, parse_shard
+from microforce.estimate.shard import Shard, ShardInbox, parse_shard
 
 log = logging.getLogger("microforce")
 PROCESS = "estimate"
@@ -300,7 +300,9 @@ class LiveEstimator:
         self.sensors: dict[str, _Sensor] = {}
         self._publishers: dict[str, tuple[zenoh.Publisher, zenoh.Publisher | None]] = {}
         self.shard = Shard(*config.shard) if config.shard is not None else None
-        self.other_shards_frames = 0  # adc frames of sensors another shard owns
+        self.other_shards_frames = 0  # adc frames of sensors another shard owns (a handover's)
+        self.inbox: ShardInbox | None = None  # a shard's subscriptions (run_live makes it)
+        self._glanced: dict[str, float] = {}  # subscribed sensor -> when a glance last saw it
         self._shard_tokens: dict[str, int] = {}  # live shard tokens: key -> index
         self.own_token = ""  # this shard's token key (run_live declares it)
         self.held: list[object] = []  # its token and the subscriber to the others'
@@ -383,6 +385,7 @@ class LiveEstimator:
                 shard=self.shard.label,
                 live_shards=sorted(self.shard.live),
                 other_shards_frames=self.other_shards_frames,
+                adc_subscriptions=len(self.inbox.sensors) if self.inbox is not None else 0,
             )
         for one in list(self.sensors.values()):
             one.status.info.update(one.estimator.info())
@@ -429,6 +432,30 @@ class LiveEstimator:
         self.busy_secs += (time.perf_counter_ns() - received_ns) * 1e-9
 
     # --- shards ----------------------------------------------------------------------------
+    def take(self, sensor: str) -> None:
+        """Subscribe to `sensor`'s adc frames if this shard owns it (main thread)."""
+        if self.inbox is not None and self.shard is not None and self.shard.owns(sensor):
+            self.inbox.take(sensor)
+            self._glanced[sensor] = time.monotonic()
+
+    def on_seen(self, seen: set[str]) -> None:
+        """The adc keys a glance saw (main thread): the sensors this shard owns are taken;
+        one taken that has sent nothing here and was not seen for `FORGET_SECS` is given up
+        (one that sent frames is forgotten by `Node.forget_idle_sensors`)."""
+        assert self.inbox is not None
+        now = time.monotonic()
+        for key in seen:
+            sensor = self._sensor_of(key)
+            if sensor is None:
+                self.rejected_keys += 1
+            elif sensor in self._glanced:
+                self._glanced[sensor] = now
+            else:
+                self.take(sensor)
+        for sensor in self.inbox.sensors - set(self.sensors):
+            if now - self._glanced.get(sensor, now) > FORGET_SECS:
+                self.forget(sensor)
+
     def on_shard_token(self, key: str, alive: bool) -> None:
         """A shard's liveliness token appeared or went (main thread): the live shards change,
         and with them the sensors this one owns."""
@@ -450,6 +477,12 @@ class LiveEstimator:
         gained, lost = self.shard.set_live(self._shard_tokens.values())
         for sensor in lost:
             self.forget(sensor)
+        if self.inbox is not None:  # the subscriptions follow the shares
+            for sensor in self.inbox.sensors:
+                if not self.shard.owns(sensor):
+                    self.forget(sensor)
+            for sensor in gained:
+                self.take(sensor)
         if self.shard.live != before:
             log.info(
                 "shard %s: live shards %s; took %d sensor(s), gave up %d",
@@ -462,7 +495,11 @@ class LiveEstimator:
     def forget(self, sensor: str) -> None:
         """Drop `sensor`: another shard owns it now, or it went away (idle for minutes,
         `Node.forget_idle_sensors`). Publish what its lag holds, refuse its open calls, then
-        drop its state, its publishers and its status (it starts afresh if it comes back)."""
+        drop its state, its publishers and its status (it starts afresh if it comes back);
+        a shard also drops its subscription to the sensor's adc frames."""
+        if self.inbox is not None:
+            self.inbox.give_up(sensor)
+            self._glanced.pop(sensor, None)
         one = self.sensors.pop(sensor, None)
         if one is None:
             return
@@ -528,6 +565,7 @@ class LiveEstimator:
         if self.shard is not None and not self.shard.owns(call.sensor):
             call.decline()  # its shard answers
             return
+        self.take(call.sensor)  # a shard's: its frames may not have been seen yet
         one = self.sensor(call.sensor)
         est = one.estimator
         name = call.command
@@ -589,13 +627,19 @@ def run_live(config: EstimateConfig) -> int:
     sensors = [] if config.sensor == "*" else [config.sensor]
     one_blas_thread()  # small products (start-up, gaps, swaps): threads would only cost
     # One sensor: a control loop's live path (a short slice, like its express force).
-    with Node(PROCESS, config.zenoh, sensors=sensors, live_path=bool(sensors)) as node:
+    with (
+        Node(PROCESS, config.zenoh, sensors=sensors, live_path=bool(sensors)) as node,
+        contextlib.ExitStack() as stack,  # a shard's inbox, closed before the node
+    ):
         live = LiveEstimator(config, node)
         for sensor in sensors:
             live.sensor(sensor)  # publishers and status from the start (up waits for it)
-        inbox = node.inbox(keys.stream_key(config.sensor, keys.ADC), depth=256)
-        if live.shard is not None:
+        inbox: Inbox | ShardInbox
+        if live.shard is None:
+            inbox = node.inbox(keys.stream_key(config.sensor, keys.ADC), depth=256)
+        else:  # only the sensors this shard owns (after the tokens: the shares come first)
             _join_shards(node, live)
+            inbox = live.inbox = stack.enter_context(ShardInbox(node, live.on_seen))
         node.serve(keys.model_key(config.sensor), live.on_model_query)
         node.serve_control(config.sensor, live.on_control)
         node.every(0.5, live.refresh_info)
