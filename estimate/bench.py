@@ -52,11 +52,16 @@ import numpy as np
 
 from microforce.bus.cli import parser_for
 from microforce.bus.process import stop_child
+from microforce.bus.procinfo import usage
 
 FRAME = 250
 SETTLE_S = 0.5
 FAILOVER_SENSORS = 20
 STEPS = (25, 50, 75, 100, 150, 200, 300)
+REFINE = 2
+"""Halvings of the interval between the last N kept up with and the first failure: the
+sustained figures (and their ratio) to within a quarter of that interval, not a whole step."""
+REFINE_TO = 5
 LAG_LIMIT_MS = 100.0
 SLOW_PUT_S = 1e-3
 """A put that took longer waited for room downstream (a put takes ~10 µs otherwise)."""
@@ -355,18 +360,40 @@ def _estimators(endpoint: str, shards: int) -> list[subprocess.Popen[bytes]]:
     return procs
 
 
-def trial(endpoint: str, sensors: int, seconds: float, *, shards: int = 1) -> dict[str, Any]:
-    """Run `shards` estimators and one N-sensor publisher for `seconds`; did they keep up?"""
+def _cpu_secs(pids: list[int]) -> list[float | None]:
+    """Each process's CPU time so far (user + system, all its threads; None if gone)."""
+    found = [usage(pid) for pid in pids]
+    return [None if one is None else one.cpu_secs for one in found]
+
+
+def _cores(before: list[float | None], after: list[float | None], wall_s: float) -> list[Any]:
+    """The cores each process used between two `_cpu_secs` readings `wall_s` apart."""
+    return [
+        None if a is None or b is None or wall_s <= 0 else round((b - a) / wall_s, 2)
+        for a, b in zip(before, after, strict=True)
+    ]
+
+
+def trial(
+    endpoint: str, sensors: int, seconds: float, *, shards: int = 1, router_pid: int | None = None
+) -> dict[str, Any]:
+    """Run `shards` estimators and one N-sensor publisher for `seconds`; did they keep up?
+    Also the cores each estimator, the publisher and the router (`router_pid`) used while
+    the publisher ran, and the load average: what the machine had left."""
     from microforce.bus import keys
     from microforce.bus.session import ZenohOptions, open_session
     from microforce.bus.watch import StatusWatch
 
     python = sys.executable
     ests = _estimators(endpoint, shards)
+    watched = [est.pid for est in ests] + ([router_pid] if router_pid is not None else [])
     try:
         with open_session(ZenohOptions(mode="client", connect=(endpoint,))) as session:
             watch = StatusWatch(session, keys.status_key("*", "estimate"))
             time.sleep(1.5 + shards)  # they import, subscribe and (shards) find each other
+            load_before = round(os.getloadavg()[0], 2)
+            cpu_before = _cpu_secs(watched)
+            started = time.monotonic()
             pub = subprocess.run(
                 [
                     python,
@@ -385,6 +412,8 @@ def trial(endpoint: str, sensors: int, seconds: float, *, shards: int = 1) -> di
                 timeout=seconds + 60,
                 check=False,
             )
+            pub_wall_s = time.monotonic() - started
+            cores = _cores(cpu_before, _cpu_secs(watched), pub_wall_s)
             published = json.loads(pub.stdout.strip().splitlines()[-1]) if pub.stdout else {}
             final_seq = int(published.get("frames", 0)) - 1
             deadline = time.monotonic() + 5.0
@@ -436,25 +465,53 @@ def trial(endpoint: str, sensors: int, seconds: float, *, shards: int = 1) -> di
         "lag_p99_ms": info.get("lag_p99_ms"),
         "latency_p50_ms": info.get("latency_p50_ms"),
         "latency_p99_ms": info.get("latency_p99_ms"),
+        # While the publisher ran (its import and matching wait included): cores per process.
+        "estimator_cores": cores[:shards],
+        "router_cores": cores[shards] if router_pid is not None else None,
+        "publisher_cores": (
+            round(float(published["cpu_s"]) / pub_wall_s, 2) if "cpu_s" in published else None
+        ),
+        "load_average_1min": load_before,
     }
 
 
 def _sustained(
-    endpoint: str, seconds: float, max_sensors: int, *, shards: int, start_at: int = 0
+    endpoint: str,
+    seconds: float,
+    max_sensors: int,
+    *,
+    shards: int,
+    start_at: int = 0,
+    router_pid: int | None = None,
 ) -> tuple[int, dict[str, Any] | None, list[dict[str, Any]]]:
-    """The largest step of `STEPS` (from `start_at`) that `shards` estimators keep up with."""
+    """The largest N that `shards` estimators keep up with: `start_at` and the `STEPS`
+    above it up to the first failure, then `REFINE` halvings of the interval between the
+    last N kept up with and that failure (to a multiple of `REFINE_TO`)."""
     trials: list[dict[str, Any]] = []
-    best, best_trial = 0, None
-    for n in STEPS:
+    best, best_trial, failed = 0, None, None
+
+    def attempt(n: int) -> bool:
+        nonlocal best, best_trial, failed
+        result = trial(endpoint, n, seconds, shards=shards, router_pid=router_pid)
+        trials.append(result)
+        if result["kept_up"]:
+            best, best_trial = n, result
+        else:
+            failed = n
+        return bool(result["kept_up"])
+
+    for n in sorted({start_at, *STEPS} - {0}):
         if n > max_sensors:
             break
-        if n < start_at:
-            continue
-        result = trial(endpoint, n, seconds, shards=shards)
-        trials.append(result)
-        if not result["kept_up"]:
+        if n >= start_at and not attempt(n):
             break
-        best, best_trial = n, result
+    for _ in range(REFINE):
+        if failed is None:
+            break
+        middle = REFINE_TO * round((best + failed) / 2 / REFINE_TO)
+        if not best < middle < failed:
+            break
+        attempt(middle)
     return best, best_trial, trials
 
 
@@ -548,15 +605,18 @@ def through_zenoh(seconds: float, max_sensors: int, *, shard_trials: bool) -> di
     shards: dict[str, Any] = {}
     try:
         time.sleep(1.0)
-        single = trial(endpoint, 1, seconds)
+        single = trial(endpoint, 1, seconds, router_pid=router.pid)
         trials = [single]
-        best, best_trial, more = _sustained(endpoint, seconds, max_sensors, shards=1)
+        best, best_trial, more = _sustained(
+            endpoint, seconds, max_sensors, shards=1, router_pid=router.pid
+        )
         trials += more
         if best == 0 and single["kept_up"]:
             best, best_trial = 1, single
         if shard_trials:
+            # From the one-process figure up: two shards must at least match it.
             best2, _trial2, more2 = _sustained(
-                endpoint, seconds, max_sensors, shards=2, start_at=best
+                endpoint, seconds, max_sensors, shards=2, start_at=best, router_pid=router.pid
             )
             trials += more2
             shards = {
@@ -594,10 +654,16 @@ def run(argv: list[str]) -> dict[str, Any]:
     parser.add_argument("--max-sensors", type=int, default=300)
     parser.add_argument("--in-process-only", action="store_true", help="skip the Zenoh trials")
     parser.add_argument("--no-shards", action="store_true", help="skip the shard trials")
+    parser.add_argument(
+        "--zenoh-only", action="store_true", help="skip the in-process figures (frame path)"
+    )
     args = parser.parse_args(argv)
+    if args.zenoh_only and args.in_process_only:
+        parser.error("--zenoh-only and --in-process-only exclude each other")
     seconds = args.seconds or (2.0 if args.quick else 4.0)
     result: dict[str, Any] = {"load_average_1min": round(os.getloadavg()[0], 2)}
-    result |= frame_path(4.0 if args.quick else 10.0, 10_000 if args.quick else 25_000)
+    if not args.zenoh_only:
+        result |= frame_path(4.0 if args.quick else 10.0, 10_000 if args.quick else 25_000)
     if not args.in_process_only:
         result.update(through_zenoh(seconds, args.max_sensors, shard_trials=not args.no_shards))
     result["load_average_1min_end"] = round(os.getloadavg()[0], 2)

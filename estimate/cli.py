@@ -300,7 +300,6 @@ class LiveEstimator:
         self.sensors: dict[str, _Sensor] = {}
         self._publishers: dict[str, tuple[zenoh.Publisher, zenoh.Publisher | None]] = {}
         self.shard = Shard(*config.shard) if config.shard is not None else None
-        self.other_shards_frames = 0  # adc frames of sensors another shard owns (a handover's)
         self.inbox: ShardInbox | None = None  # a shard's subscriptions (run_live makes it)
         self._glanced: dict[str, float] = {}  # subscribed sensor -> when a glance last saw it
         self._shard_tokens: dict[str, int] = {}  # live shard tokens: key -> index
@@ -384,7 +383,6 @@ class LiveEstimator:
             board.info.update(
                 shard=self.shard.label,
                 live_shards=sorted(self.shard.live),
-                other_shards_frames=self.other_shards_frames,
                 adc_subscriptions=len(self.inbox.sensors) if self.inbox is not None else 0,
             )
         for one in list(self.sensors.values()):
@@ -404,9 +402,6 @@ class LiveEstimator:
             sensor = self._one_sensor or self._sensor_of(str(sample.key_expr))
             if sensor is None:
                 self.rejected_keys += 1
-                continue
-            if self.shard is not None and not self.shard.owns(sensor):
-                self.other_shards_frames += 1
                 continue
             one = self.sensor(sensor)
             accepted = self.estimator.accept(sample.payload.to_bytes(), sensor=sensor)

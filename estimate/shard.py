@@ -42,6 +42,8 @@ SENSOR_DEPTH = 32
 """Each owned sensor's FIFO of adc samples (a full one holds back its BLOCK publisher)."""
 IDLE_POLL_SECS = 0.001
 """How long the main thread waits when every owned sensor's FIFO was empty."""
+IDLE_NONE_SECS = 0.2
+"""How long it waits while it owns no sensor (a glance's keys wake it)."""
 
 
 def parse_shard(text: str) -> tuple[int, int]:
@@ -173,7 +175,8 @@ class ShardInbox:
             batch = self._sweep(limit)
             if batch:
                 yield batch
-            elif not node.sleep(IDLE_POLL_SECS):  # woken early by posted work or a stop
+            # Woken early by posted work (a glance's keys, a shard's token) or a stop.
+            elif not node.sleep(IDLE_POLL_SECS if self._order else IDLE_NONE_SECS):
                 break
         for _ in range(SENSOR_DEPTH + 1):
             batch = self._sweep(limit)

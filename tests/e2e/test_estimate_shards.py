@@ -45,9 +45,13 @@ def test_two_shards_split_the_fleet_and_a_dead_shards_sensors_move(
         StatusWatch(session, keys.status_key("*", "estimate")) as watch,
     ):
 
-        def live_shards_of(pid: int) -> list[int] | None:
+        def info_of(pid: int, name: str) -> object:
+            """`name` in the newest status of estimator `pid` (None before it is seen)."""
             found = [s for s in watch.all() if s.pid == pid]
-            return found[0].info.get("live_shards") if found else None
+            return max(found, key=lambda s: s.time_ns).info.get(name) if found else None
+
+        def live_shards_of(pid: int) -> object:
+            return info_of(pid, "live_shards")
 
         for shard in shards:  # both know of both before the first frame
             wait_until(lambda sh=shard: "live shards [0, 1]" in sh.stderr(), 60, "both shards")
@@ -75,6 +79,13 @@ def test_two_shards_split_the_fleet_and_a_dead_shards_sensors_move(
                 assert by[sensor] == {pid_of[owner(sensor, {0, 1})]}, (sensor, by[sensor])
             moved = [s for s in SENSORS if owner(s, {0, 1}) == 1]
             assert moved and len(moved) < len(SENSORS)  # both shards have a share
+            # Each shard subscribes to the adc frames of its own sensors only.
+            for i, count in ((0, len(SENSORS) - len(moved)), (1, len(moved))):
+                wait_until(
+                    lambda i=i, count=count: info_of(pid_of[i], "adc_subscriptions") == count,
+                    30,
+                    f"shard {i} subscribed to its {count} sensors",
+                )
 
             shards[1].stop(signal.SIGKILL)
 
@@ -90,6 +101,11 @@ def test_two_shards_split_the_fleet_and_a_dead_shards_sensors_move(
 
             statuses = wait_until(taken_over, 30, "shard 0 estimating shard 1's sensors")
             assert live_shards_of(pid_of[0]) == [0]
+            wait_until(
+                lambda: info_of(pid_of[0], "adc_subscriptions") == len(SENSORS),
+                30,
+                "shard 0 subscribed to every sensor",
+            )
             for status in statuses:
                 adc = status.stream("adc")
                 assert adc is not None and adc.gaps == 0 and adc.lost_frames == 0, adc
