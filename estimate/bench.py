@@ -38,14 +38,18 @@ Options: ``--quick`` (a shorter run), ``--seconds S`` per trial, ``--max-sensors
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import pickle
 import signal
 import struct
 import subprocess
 import sys
+import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -267,11 +271,19 @@ def publish_main(argv: list[str]) -> int:
     parser.add_argument("--connect", required=True)
     parser.add_argument("--sensors", type=int, required=True)
     parser.add_argument("--seconds", type=float, required=True)
+    parser.add_argument("--pool", type=Path, default=None, help="the frames to cycle (pickled)")
     args = parser.parse_args(argv)
     from microforce.bus import keys
     from microforce.bus.session import ZenohOptions, flush, open_session
 
-    pool = _frames(1.0, settled=True)  # one second of frames, re-labelled and cycled
+    # One second of frames, re-labelled and cycled: the bench builds them once for all its
+    # publishers (`pool_file`), which then start at once and spend no CPU beside the trial's.
+    if args.pool is not None:
+        from microforce.bus.frame import decode_frame
+
+        pool = [decode_frame(payload) for payload in pickle.loads(args.pool.read_bytes())]
+    else:
+        pool = _frames(1.0, settled=True)
     sensors = [f"b{i:03d}" for i in range(args.sensors)]
     payload = _payloads(pool, sensors)
     n_frames = round(args.seconds / (FRAME * 4e-5))
@@ -311,6 +323,18 @@ def publish_main(argv: list[str]) -> int:
     summary |= {"blocked_s": round(blocked_s, 3), "cpu_s": round(time.process_time() - cpu0, 3)}
     print(json.dumps(summary))
     return 0
+
+
+@contextlib.contextmanager
+def pool_file() -> Iterator[Path]:
+    """The publisher's frames, built once and kept (encoded, pickled) in a temporary file for
+    `--pool`."""
+    from microforce.bus.frame import encode_frame
+
+    with tempfile.TemporaryDirectory(prefix="microforce-bench-") as tmp:
+        path = Path(tmp) / "pool.pickle"
+        path.write_bytes(pickle.dumps([encode_frame(f) for f in _frames(1.0, settled=True)]))
+        yield path
 
 
 def _payloads(pool: list[Any], sensors: list[str]) -> Callable[[int, int, int], bytes]:
@@ -375,7 +399,13 @@ def _cores(before: list[float | None], after: list[float | None], wall_s: float)
 
 
 def trial(
-    endpoint: str, sensors: int, seconds: float, *, shards: int = 1, router_pid: int | None = None
+    endpoint: str,
+    sensors: int,
+    seconds: float,
+    *,
+    shards: int = 1,
+    router_pid: int | None = None,
+    pool: Path | None = None,
 ) -> dict[str, Any]:
     """Run `shards` estimators and one N-sensor publisher for `seconds`; did they keep up?
     Also the cores each estimator, the publisher and the router (`router_pid`) used while
@@ -406,6 +436,7 @@ def trial(
                     str(sensors),
                     "--seconds",
                     str(seconds),
+                    *(["--pool", str(pool)] if pool is not None else []),
                 ],
                 capture_output=True,
                 text=True,
@@ -483,6 +514,7 @@ def _sustained(
     shards: int,
     start_at: int = 0,
     router_pid: int | None = None,
+    pool: Path | None = None,
 ) -> tuple[int, dict[str, Any] | None, list[dict[str, Any]]]:
     """The largest N that `shards` estimators keep up with: `start_at` and the `STEPS`
     above it up to the first failure, then `REFINE` halvings of the interval between the
@@ -492,7 +524,7 @@ def _sustained(
 
     def attempt(n: int) -> bool:
         nonlocal best, best_trial, failed
-        result = trial(endpoint, n, seconds, shards=shards, router_pid=router_pid)
+        result = trial(endpoint, n, seconds, shards=shards, router_pid=router_pid, pool=pool)
         trials.append(result)
         if result["kept_up"]:
             best, best_trial = n, result
@@ -527,7 +559,7 @@ def _limited_by(trials: list[dict[str, Any]], *, shards: int) -> str | None:
     return None
 
 
-def failover(endpoint: str) -> dict[str, Any]:
+def failover(endpoint: str, pool: Path | None = None) -> dict[str, Any]:
     """Two shards, FAILOVER_SENSORS sensors; one shard killed: how long until each of its
     sensors' force frames flowed again (from the other), timed from their receipt here."""
     import threading
@@ -559,10 +591,20 @@ def failover(endpoint: str) -> dict[str, Any]:
             time.sleep(3.0)  # they import, subscribe and find each other
             publisher = subprocess.Popen(
                 [sys.executable, "-m", "microforce.estimate.bench", "publish", "--connect",
-                 endpoint, "--sensors", str(len(sensors)), "--seconds", "14"],
+                 endpoint, "--sensors", str(len(sensors)), "--seconds", "40",
+                 *(["--pool", str(pool)] if pool is not None else [])],
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
             )  # fmt: skip
-            time.sleep(6.0)
+
+            def flowing() -> bool:  # every sensor's force frames in the last half second
+                now = time.monotonic()
+                with lock:
+                    return all(times and times[-1] > now - 0.5 for times in received.values())
+
+            deadline = time.monotonic() + 30.0  # the publisher imports and builds its frames
+            while not flowing() and time.monotonic() < deadline:
+                time.sleep(0.1)
+            time.sleep(1.0)  # steady state
             ests[1].send_signal(signal.SIGKILL)
             killed = time.monotonic()
             time.sleep(6.0)
@@ -603,12 +645,14 @@ def through_zenoh(seconds: float, max_sensors: int, *, shard_trials: bool) -> di
         stderr=subprocess.DEVNULL,
     )
     shards: dict[str, Any] = {}
+    stack = contextlib.ExitStack()
     try:
         time.sleep(1.0)
-        single = trial(endpoint, 1, seconds, router_pid=router.pid)
+        pool = stack.enter_context(pool_file())
+        single = trial(endpoint, 1, seconds, router_pid=router.pid, pool=pool)
         trials = [single]
         best, best_trial, more = _sustained(
-            endpoint, seconds, max_sensors, shards=1, router_pid=router.pid
+            endpoint, seconds, max_sensors, shards=1, router_pid=router.pid, pool=pool
         )
         trials += more
         if best == 0 and single["kept_up"]:
@@ -616,7 +660,13 @@ def through_zenoh(seconds: float, max_sensors: int, *, shard_trials: bool) -> di
         if shard_trials:
             # From the one-process figure up: two shards must at least match it.
             best2, _trial2, more2 = _sustained(
-                endpoint, seconds, max_sensors, shards=2, start_at=best, router_pid=router.pid
+                endpoint,
+                seconds,
+                max_sensors,
+                shards=2,
+                start_at=best,
+                router_pid=router.pid,
+                pool=pool,
             )
             trials += more2
             shards = {
@@ -624,9 +674,10 @@ def through_zenoh(seconds: float, max_sensors: int, *, shard_trials: bool) -> di
                 "sensors_sustained_2_shards_limited_by": _limited_by(more2, shards=2),
                 "shards_ratio": round(best2 / best, 2) if best else None,
                 "shards_ratio_goal": 1.8,
-                **failover(endpoint),
+                **failover(endpoint, pool),
             }
     finally:
+        stack.close()
         os.kill(router.pid, signal.SIGTERM)
         router.wait(timeout=10)
     best_trial = best_trial or single

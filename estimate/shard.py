@@ -40,8 +40,10 @@ that the oldest go (their keys are seen again in the next glance)."""
 GLANCE_LOOK_SECS = 0.02
 SENSOR_DEPTH = 32
 """Each owned sensor's FIFO of adc samples (a full one holds back its BLOCK publisher)."""
-IDLE_POLL_SECS = 0.001
-"""How long the main thread waits when every owned sensor's FIFO was empty."""
+SWEEP_SECS = 0.001
+"""The main thread sweeps its sensors' FIFOs (a ``try_recv`` each) at most once in this time
+unless the last sweep filled a batch: a frame waits at most this long, and a sweep's cost
+is shared by the frames that gathered meanwhile."""
 IDLE_NONE_SECS = 0.2
 """How long it waits while it owns no sensor (a glance's keys wake it)."""
 
@@ -119,7 +121,7 @@ class ShardInbox:
 
     There is no channel that waits on several subscriptions at once without a Python call per
     sample on another thread, so the main thread sweeps the FIFOs with ``try_recv`` and waits
-    `IDLE_POLL_SECS` (or until posted work or a stop wakes it) when all were empty."""
+    out the rest of `SWEEP_SECS` (or until posted work or a stop wakes it) when it caught up."""
 
     def __init__(self, node: Node, on_seen: Callable[[set[str]], None]) -> None:
         self._node = node
@@ -172,12 +174,16 @@ class ShardInbox:
                 node.service()
             if node.stopper.requested:
                 break
+            started = time.monotonic()
             batch = self._sweep(limit)
             if batch:
                 yield batch
-            # Woken early by posted work (a glance's keys, a shard's token) or a stop.
-            elif not node.sleep(IDLE_POLL_SECS if self._order else IDLE_NONE_SECS):
-                break
+            if len(batch) < limit:  # caught up: let the next frames gather
+                period = SWEEP_SECS if self._order else IDLE_NONE_SECS
+                wait = period - (time.monotonic() - started)
+                # Woken early by posted work (a glance's keys, a shard's token) or a stop.
+                if wait > 0 and not node.sleep(wait):
+                    break
         for _ in range(SENSOR_DEPTH + 1):
             batch = self._sweep(limit)
             if not batch:
