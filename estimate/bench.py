@@ -78,6 +78,14 @@ ESTIMATE += ["--lag-ms", "2"]
 """The Zenoh trials run the fastest force model with a 2 ms lag: their figure is capacity."""
 
 
+def trial_sensor(i: int) -> str:
+    """The name of the publisher's sensor `i`. Over two shards s000... split as a fleet
+    typically does (the larger share 50-53 % from 50 sensors up, against about
+    0.5 + 0.4/sqrt(N) expected): b000... gave 58-66 %, which alone capped `shards_ratio` at
+    1.5-1.7 (the larger shard is the one that falls behind)."""
+    return f"s{i:03d}"
+
+
 def _frames(
     seconds: float, *, sensor: str = "s1", seed: int = 1, settled: bool = False
 ) -> list[Any]:
@@ -284,7 +292,7 @@ def publish_main(argv: list[str]) -> int:
         pool = [decode_frame(payload) for payload in pickle.loads(args.pool.read_bytes())]
     else:
         pool = _frames(1.0, settled=True)
-    sensors = [f"b{i:03d}" for i in range(args.sensors)]
+    sensors = [trial_sensor(i) for i in range(args.sensors)]
     payload = _payloads(pool, sensors)
     n_frames = round(args.seconds / (FRAME * 4e-5))
     late = 0
@@ -450,7 +458,7 @@ def trial(
             deadline = time.monotonic() + 5.0
             done = False
             while time.monotonic() < deadline:
-                seen = [watch.last_seq("estimate", "adc", f"b{i:03d}") for i in range(sensors)]
+                seen = [watch.last_seq("estimate", "adc", trial_sensor(i)) for i in range(sensors)]
                 if all(s == final_seq for s in seen):
                     done = True
                     break
@@ -480,9 +488,15 @@ def trial(
     publisher_kept_time = worst_late_ms is not None and worst_late_ms < LAG_LIMIT_MS
     blocked_s = float(published.get("blocked_s", 0.0))
     pushed_back = blocked_s > BLOCKED_LIMIT * seconds
+    from microforce.estimate.shard import owner
+
+    split = [0] * shards
+    for i in range(sensors):
+        split[owner(trial_sensor(i), range(shards)) or 0] += 1
     return {
         "sensors": sensors,
         "shards": shards,
+        "sensors_per_shard": split,
         "kept_up": kept_up,
         "publisher_kept_time": publisher_kept_time,
         "publisher_blocked_s": blocked_s,
@@ -570,7 +584,7 @@ def failover(endpoint: str, pool: Path | None = None) -> dict[str, Any]:
     from microforce.bus.session import ZenohOptions, open_session
     from microforce.estimate.shard import owner
 
-    sensors = [f"b{i:03d}" for i in range(FAILOVER_SENSORS)]
+    sensors = [trial_sensor(i) for i in range(FAILOVER_SENSORS)]
     moved = [s for s in sensors if owner(s, {0, 1}) == 1]
     received: dict[str, list[float]] = {s: [] for s in sensors}
     lock = threading.Lock()

@@ -16,11 +16,12 @@ from microforce.bus import keys
 from microforce.bus.messages import Status
 from microforce.bus.session import ZenohOptions, open_session
 from microforce.bus.watch import StatusWatch
+from microforce.estimate.bench import trial_sensor
 from microforce.estimate.shard import owner
 from tests.conftest import Launcher, Router, wait_until
 
 pytestmark = pytest.mark.e2e
-SENSORS = [f"b{i:03d}" for i in range(8)]  # the bench publisher's names
+SENSORS = [trial_sensor(i) for i in range(8)]  # the bench publisher's names
 
 
 def test_two_shards_split_the_fleet_and_a_dead_shards_sensors_move(
