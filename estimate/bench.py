@@ -57,6 +57,7 @@ import numpy as np
 from microforce.bus.cli import parser_for
 from microforce.bus.process import stop_child
 from microforce.bus.procinfo import usage
+from microforce.bus.window import DEFAULT_SIZE as WINDOW_SIZE
 
 FRAME = 250
 SETTLE_S = 0.5
@@ -66,6 +67,10 @@ REFINE = 2
 """Halvings of the interval between the last N kept up with and the first failure: the
 sustained figures (and their ratio) to within a quarter of that interval, not a whole step."""
 REFINE_TO = 5
+WARMUP_S = 2.0
+"""The start of a trial, whose lags (every filter starting at once) are not judged."""
+LAG_WINDOW = WINDOW_SIZE
+"""The estimator's lag percentiles are over its last this many frames (`bus.window`)."""
 LAG_LIMIT_MS = 100.0
 SLOW_PUT_S = 1e-3
 """A put that took longer waited for room downstream (a put takes ~10 µs otherwise)."""
@@ -406,6 +411,18 @@ def _cores(before: list[float | None], after: list[float | None], wall_s: float)
     ]
 
 
+def _trial_seconds(seconds: float, sensors: int, busiest: int) -> float:
+    """How long a trial of `sensors` publishes when its busiest estimator has `busiest` of
+    them: at least `seconds`, and for a capacity trial (more than one sensor) long enough that the
+    estimator's lag window (its last `LAG_WINDOW` frames) fills after `WARMUP_S`: every
+    trial's lag is then judged on the steady state, whatever its frames per process (a
+    window that also held the start-up, where every filter starts at once, failed two
+    shards of 20-25 sensors each that one process of 45 passed)."""
+    if sensors <= 1:
+        return seconds
+    return round(max(seconds, WARMUP_S + LAG_WINDOW / (busiest / (FRAME * 4e-5))), 1)
+
+
 def trial(
     endpoint: str,
     sensors: int,
@@ -421,7 +438,12 @@ def trial(
     from microforce.bus import keys
     from microforce.bus.session import ZenohOptions, open_session
     from microforce.bus.watch import StatusWatch
+    from microforce.estimate.shard import owner
 
+    split = [0] * shards
+    for i in range(sensors):
+        split[owner(trial_sensor(i), range(shards)) or 0] += 1
+    run_s = _trial_seconds(seconds, sensors, max(split))
     python = sys.executable
     ests = _estimators(endpoint, shards)
     watched = [est.pid for est in ests] + ([router_pid] if router_pid is not None else [])
@@ -443,12 +465,12 @@ def trial(
                     "--sensors",
                     str(sensors),
                     "--seconds",
-                    str(seconds),
+                    str(run_s),
                     *(["--pool", str(pool)] if pool is not None else []),
                 ],
                 capture_output=True,
                 text=True,
-                timeout=seconds + 60,
+                timeout=run_s + 60,
                 check=False,
             )
             pub_wall_s = time.monotonic() - started
@@ -487,16 +509,12 @@ def trial(
     worst_late_ms = published.get("worst_late_ms")
     publisher_kept_time = worst_late_ms is not None and worst_late_ms < LAG_LIMIT_MS
     blocked_s = float(published.get("blocked_s", 0.0))
-    pushed_back = blocked_s > BLOCKED_LIMIT * seconds
-    from microforce.estimate.shard import owner
-
-    split = [0] * shards
-    for i in range(sensors):
-        split[owner(trial_sensor(i), range(shards)) or 0] += 1
+    pushed_back = blocked_s > BLOCKED_LIMIT * run_s
     return {
         "sensors": sensors,
         "shards": shards,
         "sensors_per_shard": split,
+        "seconds": run_s,
         "kept_up": kept_up,
         "publisher_kept_time": publisher_kept_time,
         "publisher_blocked_s": blocked_s,
