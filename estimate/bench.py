@@ -18,8 +18,11 @@ Figures (units in the names; baselines measured in the same run, these machines 
   handled every frame (the last seq of every sensor in its status within DRAIN_LIMIT_S of the
   publisher's end) with a median data lag (publication minus acquisition of the frame's last
   sample, on the sensor clock) under LAG_LIMIT_MS (goal >= 150); N in 1, 25, 50, 75, 100,
-  150, 200, 300, stopping at the first failure. The publisher's payloads are pre-encoded
-  (`_payloads`) so that it stays cheaper than what it feeds; each trial says whether it kept
+  150, 200, 300 up to the first failure, then `REFINE` halvings between the last N kept up
+  with and that failure. Each trial runs long enough for its lag to be judged on the
+  steady state (`_trial_seconds`) and says the cores each process used. The publisher's
+  payloads are pre-encoded (`_payloads`, from frames built once per run: `pool_file`) so
+  that it stays cheaper than what it feeds; each trial says whether it kept
   real time (``publisher_kept_time``), and ``sensors_sustained_limited_by`` whether the
   first failure was the estimator's or the publisher's (then the figure is a lower bound).
 - ``latency_p50_ms`` / ``latency_p99_ms``: adc frame receipt to force frame publication,
@@ -27,12 +30,13 @@ Figures (units in the names; baselines measured in the same run, these machines 
 - ``sensors_sustained_2_shards``: the same with two estimator processes on this host,
   ``--shard 0/2`` and ``1/2`` (each the owner's status must show its sensors' last seq), from
   the one-process figure up; ``shards_ratio`` = that over ``sensors_sustained`` (goal 1.8).
+  The sensors are named `trial_sensor` (they split over two shards as a fleet does).
 - ``shard_failover_s``: two shards estimating ``FAILOVER_SENSORS`` sensors, one killed
   (SIGKILL): how long after the kill the last of its sensors' force frames flowed again,
   from the other shard (goal 3 s), timed from force frames received here.
 
 Options: ``--quick`` (a shorter run), ``--seconds S`` per trial, ``--max-sensors N``,
-``--no-shards`` (skip the shard trials).
+``--no-shards`` (skip the shard trials), ``--in-process-only`` / ``--zenoh-only``.
 """
 
 from __future__ import annotations

@@ -48,3 +48,22 @@ def test_a_shard_always_counts_itself_and_the_flag_is_checked() -> None:
     for bad in ("1", "4/4", "-1/2", "a/b", "0/0", "0/65"):
         with pytest.raises(ConfigError, match="--shard"):
             parse_shard(bad)
+
+
+def test_the_bench_sensors_split_over_two_shards_as_a_fleet_does() -> None:
+    from microforce.estimate.bench import STEPS, trial_sensor
+
+    for n in [s for s in STEPS if s >= 50]:
+        ones = sum(owner(trial_sensor(i), {0, 1}) == 1 for i in range(n))
+        assert max(ones, n - ones) / n < 0.535, (n, ones)  # 50-53 %
+
+
+def test_a_bench_trial_fills_the_lag_window_after_its_warm_up() -> None:
+    from microforce.estimate.bench import FRAME, LAG_WINDOW, WARMUP_S, _trial_seconds
+
+    frames_per_s = 1 / (FRAME * 4e-5)
+    for sensors, busiest in ((25, 25), (45, 25), (20, 11), (100, 52), (300, 300)):
+        seconds = _trial_seconds(4.0, sensors, busiest)
+        assert seconds >= 4.0
+        assert (seconds - WARMUP_S) * busiest * frames_per_s >= LAG_WINDOW * 0.99
+    assert _trial_seconds(4.0, 1, 1) == 4.0  # the one-sensor latency trial
