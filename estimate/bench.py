@@ -44,6 +44,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import pickle
 import signal
@@ -415,16 +416,16 @@ def _cores(before: list[float | None], after: list[float | None], wall_s: float)
     ]
 
 
-def _trial_seconds(seconds: float, sensors: int, busiest: int) -> float:
-    """How long a trial of `sensors` publishes when its busiest estimator has `busiest` of
-    them: at least `seconds`, and for a capacity trial (more than one sensor) long enough that the
+def _trial_seconds(seconds: float, sensors: int, fewest: int) -> float:
+    """How long a trial of `sensors` publishes when its least busy estimator has `fewest` of
+    them: at least `seconds`, and for a capacity trial (more than one sensor) long enough that each
     estimator's lag window (its last `LAG_WINDOW` frames) fills after `WARMUP_S`: every
     trial's lag is then judged on the steady state, whatever its frames per process (a
     window that also held the start-up, where every filter starts at once, failed two
     shards of 20-25 sensors each that one process of 45 passed)."""
     if sensors <= 1:
         return seconds
-    return round(max(seconds, WARMUP_S + LAG_WINDOW / (busiest / (FRAME * 4e-5))), 1)
+    return max(seconds, math.ceil(10 * (WARMUP_S + LAG_WINDOW * FRAME * 4e-5 / fewest)) / 10)
 
 
 def trial(
@@ -447,7 +448,7 @@ def trial(
     split = [0] * shards
     for i in range(sensors):
         split[owner(trial_sensor(i), range(shards)) or 0] += 1
-    run_s = _trial_seconds(seconds, sensors, max(split))
+    run_s = _trial_seconds(seconds, sensors, min(split))
     python = sys.executable
     ests = _estimators(endpoint, shards)
     watched = [est.pid for est in ests] + ([router_pid] if router_pid is not None else [])

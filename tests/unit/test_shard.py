@@ -62,8 +62,8 @@ def test_a_bench_trial_fills_the_lag_window_after_its_warm_up() -> None:
     from microforce.estimate.bench import FRAME, LAG_WINDOW, WARMUP_S, _trial_seconds
 
     frames_per_s = 1 / (FRAME * 4e-5)
-    for sensors, busiest in ((25, 25), (45, 25), (20, 11), (100, 52), (300, 300)):
-        seconds = _trial_seconds(4.0, sensors, busiest)
+    for sensors, fewest in ((25, 25), (45, 20), (20, 9), (100, 47), (300, 300)):
+        seconds = _trial_seconds(4.0, sensors, fewest)
         assert seconds >= 4.0
-        assert (seconds - WARMUP_S) * busiest * frames_per_s >= LAG_WINDOW * 0.99
+        assert (seconds - WARMUP_S) * fewest * frames_per_s >= LAG_WINDOW * 0.99
     assert _trial_seconds(4.0, 1, 1) == 4.0  # the one-sensor latency trial
