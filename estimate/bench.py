@@ -18,8 +18,11 @@ Figures (units in the names; baselines measured in the same run, these machines 
   handled every frame (the last seq of every sensor in its status within DRAIN_LIMIT_S of the
   publisher's end) with a median data lag (publication minus acquisition of the frame's last
   sample, on the sensor clock) under LAG_LIMIT_MS (goal >= 150); N in 1, 25, 50, 75, 100,
-  150, 200, 300, stopping at the first failure. The publisher's payloads are pre-encoded
-  (`_payloads`) so that it stays cheaper than what it feeds; each trial says whether it kept
+  150, 200, 300 up to the first failure, then `REFINE` halvings between the last N kept up
+  with and that failure. Each trial runs long enough for its lag to be judged on the
+  steady state (`_trial_seconds`) and says the cores each process used. The publisher's
+  payloads are pre-encoded (`_payloads`, from frames built once per run: `pool_file`) so
+  that it stays cheaper than what it feeds; each trial says whether it kept
   real time (``publisher_kept_time``), and ``sensors_sustained_limited_by`` whether the
   first failure was the estimator's or the publisher's (then the figure is a lower bound).
 - ``latency_p50_ms`` / ``latency_p99_ms``: adc frame receipt to force frame publication,
@@ -27,36 +30,52 @@ Figures (units in the names; baselines measured in the same run, these machines 
 - ``sensors_sustained_2_shards``: the same with two estimator processes on this host,
   ``--shard 0/2`` and ``1/2`` (each the owner's status must show its sensors' last seq), from
   the one-process figure up; ``shards_ratio`` = that over ``sensors_sustained`` (goal 1.8).
+  The sensors are named `trial_sensor` (they split over two shards as a fleet does).
 - ``shard_failover_s``: two shards estimating ``FAILOVER_SENSORS`` sensors, one killed
   (SIGKILL): how long after the kill the last of its sensors' force frames flowed again,
   from the other shard (goal 3 s), timed from force frames received here.
 
 Options: ``--quick`` (a shorter run), ``--seconds S`` per trial, ``--max-sensors N``,
-``--no-shards`` (skip the shard trials).
+``--no-shards`` (skip the shard trials), ``--in-process-only`` / ``--zenoh-only``.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import math
 import os
+import pickle
 import signal
 import struct
 import subprocess
 import sys
+import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from microforce.bus.cli import parser_for
 from microforce.bus.process import stop_child
+from microforce.bus.procinfo import usage
+from microforce.bus.window import DEFAULT_SIZE as WINDOW_SIZE
 
 FRAME = 250
 SETTLE_S = 0.5
 FAILOVER_SENSORS = 20
 STEPS = (25, 50, 75, 100, 150, 200, 300)
+REFINE = 2
+"""Halvings of the interval between the last N kept up with and the first failure: the
+sustained figures (and their ratio) to within a quarter of that interval, not a whole step."""
+REFINE_TO = 5
+WARMUP_S = 2.0
+"""The start of a trial, whose lags (every filter starting at once) are not judged."""
+LAG_WINDOW = WINDOW_SIZE
+"""The estimator's lag percentiles are over its last this many frames (`bus.window`)."""
 LAG_LIMIT_MS = 100.0
 SLOW_PUT_S = 1e-3
 """A put that took longer waited for room downstream (a put takes ~10 µs otherwise)."""
@@ -67,6 +86,14 @@ TRIAL_FORCE_MODEL = "random-walk"
 ESTIMATE = [sys.executable, "-m", "microforce", "estimate", "--force-model", TRIAL_FORCE_MODEL]
 ESTIMATE += ["--lag-ms", "2"]
 """The Zenoh trials run the fastest force model with a 2 ms lag: their figure is capacity."""
+
+
+def trial_sensor(i: int) -> str:
+    """The name of the publisher's sensor `i`. Over two shards s000... split as a fleet
+    typically does (the larger share 50-53 % from 50 sensors up, against about
+    0.5 + 0.4/sqrt(N) expected): b000... gave 58-66 %, which alone capped `shards_ratio` at
+    1.5-1.7 (the larger shard is the one that falls behind)."""
+    return f"s{i:03d}"
 
 
 def _frames(
@@ -262,12 +289,20 @@ def publish_main(argv: list[str]) -> int:
     parser.add_argument("--connect", required=True)
     parser.add_argument("--sensors", type=int, required=True)
     parser.add_argument("--seconds", type=float, required=True)
+    parser.add_argument("--pool", type=Path, default=None, help="the frames to cycle (pickled)")
     args = parser.parse_args(argv)
     from microforce.bus import keys
     from microforce.bus.session import ZenohOptions, flush, open_session
 
-    pool = _frames(1.0, settled=True)  # one second of frames, re-labelled and cycled
-    sensors = [f"b{i:03d}" for i in range(args.sensors)]
+    # One second of frames, re-labelled and cycled: the bench builds them once for all its
+    # publishers (`pool_file`), which then start at once and spend no CPU beside the trial's.
+    if args.pool is not None:
+        from microforce.bus.frame import decode_frame
+
+        pool = [decode_frame(payload) for payload in pickle.loads(args.pool.read_bytes())]
+    else:
+        pool = _frames(1.0, settled=True)
+    sensors = [trial_sensor(i) for i in range(args.sensors)]
     payload = _payloads(pool, sensors)
     n_frames = round(args.seconds / (FRAME * 4e-5))
     late = 0
@@ -306,6 +341,18 @@ def publish_main(argv: list[str]) -> int:
     summary |= {"blocked_s": round(blocked_s, 3), "cpu_s": round(time.process_time() - cpu0, 3)}
     print(json.dumps(summary))
     return 0
+
+
+@contextlib.contextmanager
+def pool_file() -> Iterator[Path]:
+    """The publisher's frames, built once and kept (encoded, pickled) in a temporary file for
+    `--pool`."""
+    from microforce.bus.frame import encode_frame
+
+    with tempfile.TemporaryDirectory(prefix="microforce-bench-") as tmp:
+        path = Path(tmp) / "pool.pickle"
+        path.write_bytes(pickle.dumps([encode_frame(f) for f in _frames(1.0, settled=True)]))
+        yield path
 
 
 def _payloads(pool: list[Any], sensors: list[str]) -> Callable[[int, int, int], bytes]:
@@ -355,18 +402,63 @@ def _estimators(endpoint: str, shards: int) -> list[subprocess.Popen[bytes]]:
     return procs
 
 
-def trial(endpoint: str, sensors: int, seconds: float, *, shards: int = 1) -> dict[str, Any]:
-    """Run `shards` estimators and one N-sensor publisher for `seconds`; did they keep up?"""
+def _cpu_secs(pids: list[int]) -> list[float | None]:
+    """Each process's CPU time so far (user + system, all its threads; None if gone)."""
+    found = [usage(pid) for pid in pids]
+    return [None if one is None else one.cpu_secs for one in found]
+
+
+def _cores(before: list[float | None], after: list[float | None], wall_s: float) -> list[Any]:
+    """The cores each process used between two `_cpu_secs` readings `wall_s` apart."""
+    return [
+        None if a is None or b is None or wall_s <= 0 else round((b - a) / wall_s, 2)
+        for a, b in zip(before, after, strict=True)
+    ]
+
+
+def _trial_seconds(seconds: float, sensors: int, fewest: int) -> float:
+    """How long a trial of `sensors` publishes when its least busy estimator has `fewest` of
+    them: at least `seconds`, and for a capacity trial (more than one sensor) long enough that each
+    estimator's lag window (its last `LAG_WINDOW` frames) fills after `WARMUP_S`: every
+    trial's lag is then judged on the steady state, whatever its frames per process (a
+    window that also held the start-up, where every filter starts at once, failed two
+    shards of 20-25 sensors each that one process of 45 passed)."""
+    if sensors <= 1:
+        return seconds
+    return max(seconds, math.ceil(10 * (WARMUP_S + LAG_WINDOW * FRAME * 4e-5 / fewest)) / 10)
+
+
+def trial(
+    endpoint: str,
+    sensors: int,
+    seconds: float,
+    *,
+    shards: int = 1,
+    router_pid: int | None = None,
+    pool: Path | None = None,
+) -> dict[str, Any]:
+    """Run `shards` estimators and one N-sensor publisher for `seconds`; did they keep up?
+    Also the cores each estimator, the publisher and the router (`router_pid`) used while
+    the publisher ran, and the load average: what the machine had left."""
     from microforce.bus import keys
     from microforce.bus.session import ZenohOptions, open_session
     from microforce.bus.watch import StatusWatch
+    from microforce.estimate.shard import owner
 
+    split = [0] * shards
+    for i in range(sensors):
+        split[owner(trial_sensor(i), range(shards)) or 0] += 1
+    run_s = _trial_seconds(seconds, sensors, min(split))
     python = sys.executable
     ests = _estimators(endpoint, shards)
+    watched = [est.pid for est in ests] + ([router_pid] if router_pid is not None else [])
     try:
         with open_session(ZenohOptions(mode="client", connect=(endpoint,))) as session:
             watch = StatusWatch(session, keys.status_key("*", "estimate"))
             time.sleep(1.5 + shards)  # they import, subscribe and (shards) find each other
+            load_before = round(os.getloadavg()[0], 2)
+            cpu_before = _cpu_secs(watched)
+            started = time.monotonic()
             pub = subprocess.run(
                 [
                     python,
@@ -378,19 +470,22 @@ def trial(endpoint: str, sensors: int, seconds: float, *, shards: int = 1) -> di
                     "--sensors",
                     str(sensors),
                     "--seconds",
-                    str(seconds),
+                    str(run_s),
+                    *(["--pool", str(pool)] if pool is not None else []),
                 ],
                 capture_output=True,
                 text=True,
-                timeout=seconds + 60,
+                timeout=run_s + 60,
                 check=False,
             )
+            pub_wall_s = time.monotonic() - started
+            cores = _cores(cpu_before, _cpu_secs(watched), pub_wall_s)
             published = json.loads(pub.stdout.strip().splitlines()[-1]) if pub.stdout else {}
             final_seq = int(published.get("frames", 0)) - 1
             deadline = time.monotonic() + 5.0
             done = False
             while time.monotonic() < deadline:
-                seen = [watch.last_seq("estimate", "adc", f"b{i:03d}") for i in range(sensors)]
+                seen = [watch.last_seq("estimate", "adc", trial_sensor(i)) for i in range(sensors)]
                 if all(s == final_seq for s in seen):
                     done = True
                     break
@@ -419,10 +514,12 @@ def trial(endpoint: str, sensors: int, seconds: float, *, shards: int = 1) -> di
     worst_late_ms = published.get("worst_late_ms")
     publisher_kept_time = worst_late_ms is not None and worst_late_ms < LAG_LIMIT_MS
     blocked_s = float(published.get("blocked_s", 0.0))
-    pushed_back = blocked_s > BLOCKED_LIMIT * seconds
+    pushed_back = blocked_s > BLOCKED_LIMIT * run_s
     return {
         "sensors": sensors,
         "shards": shards,
+        "sensors_per_shard": split,
+        "seconds": run_s,
         "kept_up": kept_up,
         "publisher_kept_time": publisher_kept_time,
         "publisher_blocked_s": blocked_s,
@@ -436,25 +533,54 @@ def trial(endpoint: str, sensors: int, seconds: float, *, shards: int = 1) -> di
         "lag_p99_ms": info.get("lag_p99_ms"),
         "latency_p50_ms": info.get("latency_p50_ms"),
         "latency_p99_ms": info.get("latency_p99_ms"),
+        # While the publisher ran (its import and matching wait included): cores per process.
+        "estimator_cores": cores[:shards],
+        "router_cores": cores[shards] if router_pid is not None else None,
+        "publisher_cores": (
+            round(float(published["cpu_s"]) / pub_wall_s, 2) if "cpu_s" in published else None
+        ),
+        "load_average_1min": load_before,
     }
 
 
 def _sustained(
-    endpoint: str, seconds: float, max_sensors: int, *, shards: int, start_at: int = 0
+    endpoint: str,
+    seconds: float,
+    max_sensors: int,
+    *,
+    shards: int,
+    start_at: int = 0,
+    router_pid: int | None = None,
+    pool: Path | None = None,
 ) -> tuple[int, dict[str, Any] | None, list[dict[str, Any]]]:
-    """The largest step of `STEPS` (from `start_at`) that `shards` estimators keep up with."""
+    """The largest N that `shards` estimators keep up with: `start_at` and the `STEPS`
+    above it up to the first failure, then `REFINE` halvings of the interval between the
+    last N kept up with and that failure (to a multiple of `REFINE_TO`)."""
     trials: list[dict[str, Any]] = []
-    best, best_trial = 0, None
-    for n in STEPS:
+    best, best_trial, failed = 0, None, None
+
+    def attempt(n: int) -> bool:
+        nonlocal best, best_trial, failed
+        result = trial(endpoint, n, seconds, shards=shards, router_pid=router_pid, pool=pool)
+        trials.append(result)
+        if result["kept_up"]:
+            best, best_trial = n, result
+        else:
+            failed = n
+        return bool(result["kept_up"])
+
+    for n in sorted({start_at, *STEPS} - {0}):
         if n > max_sensors:
             break
-        if n < start_at:
-            continue
-        result = trial(endpoint, n, seconds, shards=shards)
-        trials.append(result)
-        if not result["kept_up"]:
+        if n >= start_at and not attempt(n):
             break
-        best, best_trial = n, result
+    for _ in range(REFINE):
+        if failed is None:
+            break
+        middle = REFINE_TO * round((best + failed) / 2 / REFINE_TO)
+        if not best < middle < failed:
+            break
+        attempt(middle)
     return best, best_trial, trials
 
 
@@ -470,7 +596,7 @@ def _limited_by(trials: list[dict[str, Any]], *, shards: int) -> str | None:
     return None
 
 
-def failover(endpoint: str) -> dict[str, Any]:
+def failover(endpoint: str, pool: Path | None = None) -> dict[str, Any]:
     """Two shards, FAILOVER_SENSORS sensors; one shard killed: how long until each of its
     sensors' force frames flowed again (from the other), timed from their receipt here."""
     import threading
@@ -481,7 +607,7 @@ def failover(endpoint: str) -> dict[str, Any]:
     from microforce.bus.session import ZenohOptions, open_session
     from microforce.estimate.shard import owner
 
-    sensors = [f"b{i:03d}" for i in range(FAILOVER_SENSORS)]
+    sensors = [trial_sensor(i) for i in range(FAILOVER_SENSORS)]
     moved = [s for s in sensors if owner(s, {0, 1}) == 1]
     received: dict[str, list[float]] = {s: [] for s in sensors}
     lock = threading.Lock()
@@ -502,10 +628,20 @@ def failover(endpoint: str) -> dict[str, Any]:
             time.sleep(3.0)  # they import, subscribe and find each other
             publisher = subprocess.Popen(
                 [sys.executable, "-m", "microforce.estimate.bench", "publish", "--connect",
-                 endpoint, "--sensors", str(len(sensors)), "--seconds", "14"],
+                 endpoint, "--sensors", str(len(sensors)), "--seconds", "40",
+                 *(["--pool", str(pool)] if pool is not None else [])],
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
             )  # fmt: skip
-            time.sleep(6.0)
+
+            def flowing() -> bool:  # every sensor's force frames in the last half second
+                now = time.monotonic()
+                with lock:
+                    return all(times and times[-1] > now - 0.5 for times in received.values())
+
+            deadline = time.monotonic() + 30.0  # the publisher imports and builds its frames
+            while not flowing() and time.monotonic() < deadline:
+                time.sleep(0.1)
+            time.sleep(1.0)  # steady state
             ests[1].send_signal(signal.SIGKILL)
             killed = time.monotonic()
             time.sleep(6.0)
@@ -546,17 +682,28 @@ def through_zenoh(seconds: float, max_sensors: int, *, shard_trials: bool) -> di
         stderr=subprocess.DEVNULL,
     )
     shards: dict[str, Any] = {}
+    stack = contextlib.ExitStack()
     try:
         time.sleep(1.0)
-        single = trial(endpoint, 1, seconds)
+        pool = stack.enter_context(pool_file())
+        single = trial(endpoint, 1, seconds, router_pid=router.pid, pool=pool)
         trials = [single]
-        best, best_trial, more = _sustained(endpoint, seconds, max_sensors, shards=1)
+        best, best_trial, more = _sustained(
+            endpoint, seconds, max_sensors, shards=1, router_pid=router.pid, pool=pool
+        )
         trials += more
         if best == 0 and single["kept_up"]:
             best, best_trial = 1, single
         if shard_trials:
+            # From the one-process figure up: two shards must at least match it.
             best2, _trial2, more2 = _sustained(
-                endpoint, seconds, max_sensors, shards=2, start_at=best
+                endpoint,
+                seconds,
+                max_sensors,
+                shards=2,
+                start_at=best,
+                router_pid=router.pid,
+                pool=pool,
             )
             trials += more2
             shards = {
@@ -564,9 +711,10 @@ def through_zenoh(seconds: float, max_sensors: int, *, shard_trials: bool) -> di
                 "sensors_sustained_2_shards_limited_by": _limited_by(more2, shards=2),
                 "shards_ratio": round(best2 / best, 2) if best else None,
                 "shards_ratio_goal": 1.8,
-                **failover(endpoint),
+                **failover(endpoint, pool),
             }
     finally:
+        stack.close()
         os.kill(router.pid, signal.SIGTERM)
         router.wait(timeout=10)
     best_trial = best_trial or single
@@ -594,10 +742,16 @@ def run(argv: list[str]) -> dict[str, Any]:
     parser.add_argument("--max-sensors", type=int, default=300)
     parser.add_argument("--in-process-only", action="store_true", help="skip the Zenoh trials")
     parser.add_argument("--no-shards", action="store_true", help="skip the shard trials")
+    parser.add_argument(
+        "--zenoh-only", action="store_true", help="skip the in-process figures (frame path)"
+    )
     args = parser.parse_args(argv)
+    if args.zenoh_only and args.in_process_only:
+        parser.error("--zenoh-only and --in-process-only exclude each other")
     seconds = args.seconds or (2.0 if args.quick else 4.0)
     result: dict[str, Any] = {"load_average_1min": round(os.getloadavg()[0], 2)}
-    result |= frame_path(4.0 if args.quick else 10.0, 10_000 if args.quick else 25_000)
+    if not args.zenoh_only:
+        result |= frame_path(4.0 if args.quick else 10.0, 10_000 if args.quick else 25_000)
     if not args.in_process_only:
         result.update(through_zenoh(seconds, args.max_sensors, shard_trials=not args.no_shards))
     result["load_average_1min_end"] = round(os.getloadavg()[0], 2)
