@@ -352,6 +352,15 @@ def _check_names(
     return sensor, tuple(names)
 
 
+def repeats_header(
+    payload: bytes | bytearray | memoryview, size: int, head: bytes, tail: bytes, header_len: int
+) -> bool:
+    """Whether `payload` has a known frame's shape: its length `size`, its bytes 0..6 `head`
+    and 24..header_len `tail` (all of a header but flags, seq and t0, `VARYING`), so that
+    only those need reading."""
+    return len(payload) == size and payload[24:header_len] == tail and payload[:6] == head
+
+
 class HeaderDecoder:
     """`decode_header` for one stream, fast on a stream whose frames keep their shape.
 
@@ -372,11 +381,8 @@ class HeaderDecoder:
 
     def decode(self, payload: bytes | bytearray | memoryview) -> FrameHeader:
         last = self._last
-        if (
-            last is not None
-            and len(payload) == self._size
-            and payload[24 : last.header_len] == self._tail
-            and payload[:6] == self._head
+        if last is not None and repeats_header(
+            payload, self._size, self._head, self._tail, last.header_len
         ):
             flags, seq, t0_ns = VARYING.unpack_from(payload, 6)
             return FrameHeader(

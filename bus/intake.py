@@ -39,6 +39,7 @@ from microforce.bus.frame import (
     FrameHeader,
     HeaderDecoder,
     frame_of,
+    repeats_header,
     trusted_frame,
 )
 from microforce.bus.status import StreamStats
@@ -330,11 +331,8 @@ class Intake:
         the live estimator's intake per frame); anything else, or a frame failing one of
         those, goes the whole way and is judged and counted there."""
         shape = self._frame_shape
-        if (
-            shape is not None
-            and len(payload) == shape.size
-            and payload[24 : shape.header_len] == shape.tail
-            and payload[:6] == shape.head
+        if shape is not None and repeats_header(
+            payload, shape.size, shape.head, shape.tail, shape.header_len
         ):
             flags, seq, t0_ns = VARYING.unpack_from(payload, 6)
             if (
@@ -415,12 +413,7 @@ class Intake:
         header or a `Continuity` (which cost more than the rest of the recorder's frame).
         None if rejected (counted and logged)."""
         shape = self._shape
-        if (
-            shape is not None
-            and len(payload) == shape[0]
-            and payload[24 : shape[3]] == shape[2]
-            and payload[:6] == shape[1]
-        ):
+        if shape is not None and repeats_header(payload, shape[0], shape[1], shape[2], shape[3]):
             _flags, seq, t0_ns = VARYING.unpack_from(payload, 6)
             stats = self.stats
             if (

@@ -501,11 +501,9 @@ class Pipeline:
         self._last_u = float(u[-1])
         self.index += n
         self.out_index += release
-        excess = self.check.excess()
-        if excess:
-            extra = excess * self.check_design.innovation_var_m2 * self._row_scale**2
-            inflated = np.sqrt(np.square(steady_sigmas) + extra)
-            return values, tuple(inflated.tolist())
+        if self.check.excess():
+            inflated = self._inflate(np.array(steady_sigmas)[None, :])
+            return values, tuple(inflated[0].tolist())
         return values, steady_sigmas
 
     def release_single(
