@@ -44,6 +44,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -55,7 +56,7 @@ from microforce.estimate.design import Design, ForceSpec, check_mode, design, tr
 from microforce.estimate.lag import LagLine, lag_gains
 from microforce.estimate.modelcheck import ModelCheck
 from microforce.estimate.runner import FilterOutput, KalmanRunner
-from microforce.estimate.steps import REFERENCE_Q_N2, StepDetector, StepOutput
+from microforce.estimate.steps import REFERENCE_Q_N2, REFINE, StepDetector, StepOutput
 from microforce.estimate.steps_kernels import (
     guard_mask,
     member_weights,
@@ -63,6 +64,7 @@ from microforce.estimate.steps_kernels import (
     published_innovations,
     release_mix,
     run_members,
+    switch_frame,
 )
 
 log = logging.getLogger("microforce")
@@ -188,22 +190,35 @@ class _MemberStack:
         self.X = np.zeros((M, n))
         self._views: list[FloatArray | None] = [None] * M
 
-    def run(
-        self, runners: list[KalmanRunner], u: FloatArray, z: FloatArray
-    ) -> tuple[list[FilterOutput], FloatArray]:
-        M, N = len(runners), int(u.size)
+    def prepare(self, runners: list[KalmanRunner]) -> FloatArray:
+        """X with every runner's prior in its row: each runner's prior is a view of its row,
+        which the kernels update in place (a runner given another state since, by
+        start_converged or its own pass, is copied in again)."""
         X = self.X
-        # Each runner's prior is a view of its row of X, which the kernel updates in place
-        # (a runner given another state since, by start_converged or its own pass, is
-        # copied in again).
         for i, r in enumerate(runners):
             if r.x_prior is not self._views[i]:
                 assert r.x_prior is not None
                 X[i, : self.ns[i]] = r.x_prior
                 r.x_prior = self._views[i] = X[i, : self.ns[i]]
+        return X
+
+    def run(
+        self, runners: list[KalmanRunner], u: FloatArray, z: FloatArray
+    ) -> tuple[list[FilterOutput], FloatArray]:
+        M, N = len(runners), int(u.size)
+        X = self.prepare(runners)
         V = np.empty((M, N, self.q))
         NU = np.empty((M, N))
         run_members(self.At, self.G, self.Ct, self.D, self.ns, X, z, u, V, NU)
+        for r in runners:
+            r.k += N
+        return self.outputs(runners, V, NU), NU
+
+    def outputs(
+        self, runners: list[KalmanRunner], V: FloatArray, NU: FloatArray
+    ) -> list[FilterOutput]:
+        """The members' outputs of a block (V (M, N, q), NU (M, N))."""
+        N = NU.shape[1]
         tiles = self._tiles.get(N)
         if tiles is None:
             tiles = [np.tile(s, (N, 1)) for s in self.sigmas]
@@ -211,11 +226,7 @@ class _MemberStack:
                 t.flags.writeable = False
             if len(self._tiles) < 16:
                 self._tiles[N] = tiles
-        outs = []
-        for i, r in enumerate(runners):
-            r.k += N
-            outs.append(FilterOutput(V[i], tiles[i], NU[i], 0))
-        return outs, NU
+        return [FilterOutput(V[i], tiles[i], NU[i], 0) for i in range(len(runners))]
 
 
 def _member_specs(settings: Settings, model: Model) -> list[tuple[str, ForceSpec | None, bool]]:
@@ -260,10 +271,16 @@ class Pipeline:
         self._last_u: float | None = None
         self._weights: FloatArray = np.full(len(self.members), 1.0 / len(self.members))
         self._check_weights = self._weights.copy()
-        self._last_steps: StepOutput | None = None
+        self._last_steps: StepOutput | tuple[int, int, float, float] | None = None
+        """The last block's detector records (a tuple: its last sample's, `_switch_frame`)."""
         self._fallback = False
         self._reseed_due = False
         self._steady_consts: tuple[object, float, float, tuple[float, ...]] | None = None
+        self.frame_kernel = True
+        self.one_call_frames = 0
+        """Frames `_switch_frame` took."""
+        """Whether a `switch` frame with no alarm runs in one call (`_switch_frame`); off:
+        every frame takes the general path (which the tests compare it with)."""
 
     # --- construction --------------------------------------------------------------------
     def _build(self, model: Model) -> None:
@@ -286,6 +303,9 @@ class Pipeline:
         self._history = np.zeros((len(self.members), WEIGHT_WINDOW))
         self._history_len = np.zeros(len(self.members), dtype=np.int64)
         self._S = np.array([m.S for m in self.members])
+        self._lag0_sigmas = np.array([m.line.gains.sigmas[0] for m in self.members])
+        self._frame_consts: dict[int, tuple[FloatArray, ...]] = {}
+        self._guard_hold = round(GUARD_HOLD_S * model.rate_hz)
         self.started = False
         self.q = self.primary_design.rows.shape[0]
         # Per metre of unexplained deflection: metres of deflection, newtons of static force.
@@ -535,7 +555,12 @@ class Pipeline:
             return self._push_single(u, z)
         n = int(u.size)
         k0 = self.index
-        outs, NU = self._run_members(u, z)
+        if self._frame_ready(n):
+            done, outs, NU = self._switch_frame(np.ascontiguousarray(u), z)
+            if done is not None:
+                return done
+        else:
+            outs, NU = self._run_members(u, z)
         steady = np.ones(n, dtype=bool)
         guard = self._guard(u)
         cluster = self._cluster_mask(n)
@@ -583,6 +608,89 @@ class Pipeline:
         self.out_index += count
         confirmed = [c.onset for c in steps_out.confirmed] if steps_out is not None else []
         return Released(start, values, self._inflate(sigmas), confirmed)
+
+    def _frame_ready(self, n: int) -> bool:
+        """Whether `_switch_frame` takes the next n samples: the `switch` model with its
+        members steady-state, no lag, no alarm pending or cluster, at most one segment."""
+        det = self.detector
+        return (
+            self.frame_kernel
+            and self._stack is not None
+            and self.out_index == self.index
+            and det is not None
+            and self.settings.force_model == "switch"
+            and self.lag == 0
+            and self._cluster_until < self.index
+            and det.frame_ready(n)
+            and all(m.runner.x_prior is not None and m.runner.converged for m in self.members)
+        )
+
+    def _switch_frame(
+        self, u: FloatArray, z: FloatArray
+    ) -> tuple[Released | None, list[FilterOutput], FloatArray]:
+        """`_push_members` in one compiled call (`steps_kernels.switch_frame`) when no alarm
+        is raised in the frame; else (None, the members' outputs, their innovations) for
+        the general path to carry on from."""
+        stack, det = self._stack, self.detector
+        assert stack is not None and det is not None
+        n, M, q = int(u.size), len(self.members), self.q
+        runners = [m.runner for m in self.members]
+        X = stack.prepare(runners)
+        V = np.empty((M, n, q))
+        NU = np.empty((M, n))
+        consts = self._frame_consts.get(n)
+        if consts is None:
+            R = 2 * REFINE + 1
+            consts = (
+                np.ascontiguousarray(np.broadcast_to(self._lag0_sigmas[:, None, :], (M, n, q))),
+                np.full((n, R), -1, dtype=np.int64),
+                np.zeros((n, R)),
+                np.full(n, -1, dtype=np.int64),
+                np.zeros(n),
+            )
+            if len(self._frame_consts) < 16:
+                self._frame_consts[n] = consts
+        Sg, pend_candidates, pend_wb, pend_onset, var_pend = consts
+        weights, check_weights = np.empty(M), np.empty(M)
+        mean, sigma, stream = np.empty((n, q)), np.empty((n, q)), np.empty(n)
+        out_i, out_f = np.empty(6, dtype=np.int64), np.empty(3)
+        previous_u = self._last_u if self._last_u is not None else float(u[0])
+        sig = det.sig
+        args: tuple[Any, ...] = (
+            stack.At, stack.G, stack.Ct, stack.D, stack.ns, X, np.ascontiguousarray(z), u, V, NU,
+            previous_u, self.index, GUARD_STEP_V, self._guard_hold, self._guard_until,
+            *det.frame_args(),
+            self._history, self._history_len, self._S, WEIGHT_EVERY, WEIGHT_WINDOW,
+            WEIGHT_TEMPERATURE, self._weights, self._check_weights, self._i_dm, weights,
+            check_weights, sig.smooth, sig.lag, Sg, pend_candidates, pend_wb, pend_onset,
+            var_pend, mean, sigma, stream, out_i, out_f,
+        )  # fmt: skip
+        done = switch_frame(*args)
+        for r in runners:
+            r.k += n
+        if not done:
+            return None, stack.outputs(runners, V, NU), NU
+        det.frame_done(n, out_i, out_f)
+        self.one_call_frames += 1
+        live = det.live()
+        self._last_steps = (
+            self.index + n - 1,
+            -1 if live is None else live.onset,
+            float(out_f[1]),
+            float(out_f[2]),
+        )
+        self._guard_until = int(out_i[0])
+        self._last_u = float(u[-1])
+        self._weights, self._check_weights = weights, check_weights
+        cm = self._i_cm
+        self.last_check_innovations = self.last_innovations = NU[cm]
+        self.check_design = self.check_member.design
+        self._check_changed(self.check.update(stream))
+        self._count_fallback(int(out_i[4]), bool(out_i[5]))
+        start = self.index
+        self.index += n
+        self.out_index += n
+        return Released(start, mean, self._inflate(sigma)), [], NU
 
     def _release(
         self,
@@ -707,11 +815,14 @@ class Pipeline:
         return mask
 
     def _track_fallback(self, fallback: BoolArray, n: int) -> None:
+        self._count_fallback(int(np.count_nonzero(fallback)), bool(fallback[-1]))
+
+    def _count_fallback(self, samples: int, active: bool) -> None:
+        """A block had `samples` in the fallback, its last one if `active`."""
         if self.detector_member is None:
             return
-        active = bool(fallback[-1])
-        self.fallback_samples += int(np.count_nonzero(fallback))
-        if np.any(fallback) and not self._fallback:
+        self.fallback_samples += samples
+        if samples and not self._fallback:
             self._fallback = True
             self.fallback_episodes += 1
             log.info(
@@ -758,6 +869,8 @@ class Pipeline:
         if dm is not None and dm.detector is not None and self._last_steps is not None:
             i_dm = self.members.index(dm)
             last = self._last_steps
+            if isinstance(last, tuple):
+                last = StepOutput.last_sample(*last)
             at = np.full(count, last.residual.size - 1)
             corr, corr_var = dm.detector.correction_terms(m_abs, at, last, full=False)
             # The drained samples are released at their posterior (no lag) plus corrections:

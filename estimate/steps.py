@@ -40,7 +40,7 @@ from __future__ import annotations
 import weakref
 from collections import deque
 from dataclasses import dataclass, field
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -95,6 +95,10 @@ MAX_CORRECTIONS = 8
 MAX_SEGMENT = 1024
 """Longer frames are taken this many samples at a time (the per-segment arrays, a pending
 alarm's (2 REFINE + 1, n) sums among them, stay bounded)."""
+
+
+_NO_PENDING = np.zeros(2 * REFINE + 1)
+_NO_PENDING.flags.writeable = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -224,6 +228,24 @@ class StepOutput:
     alarms: list[int] = field(default_factory=list)  # absolute samples of alarms
     confirmed: list[Correction] = field(default_factory=list)
 
+    @staticmethod
+    def last_sample(k: int, live_onset: int, b_live: float, var_live: float) -> StepOutput:
+        """The record of sample k alone, with no alarm pending (what a drain reads of the
+        last block when `StepDetector.frame_done` ran it)."""
+        R = 2 * REFINE + 1
+        return StepOutput(
+            start=k,
+            residual=np.zeros(1),
+            net=np.zeros(1),
+            live_onset=np.array([live_onset], dtype=np.int64),
+            b_live=np.array([b_live]),
+            var_live=np.array([var_live]),
+            pend_onset=np.full(1, -1, dtype=np.int64),
+            pend_candidates=np.full((1, R), -1, dtype=np.int64),
+            pend_wb=np.zeros((1, R)),
+            var_pend=np.zeros(1),
+        )
+
 
 class StepDetector:
     """The GLR step detector and its corrections, for one reference filter and lag."""
@@ -261,6 +283,12 @@ class StepDetector:
         self.segments = 0
         self.longest_segment = 0
         """Segments processed, and the longest (at most `MAX_SEGMENT` samples)."""
+        # `frame_args`' output buffers (the history, the carried sums), two pairs used in
+        # turn: a frame reads the arrays the one before wrote.
+        rows = -(-(WINDOW + MAX_SEGMENT) // STRIDE) + 1
+        self._frame_buffers = [(np.empty(WINDOW + REFINE), np.empty(rows)) for _ in range(2)]
+        self._frame_turn = 0
+        self._frame_live: Correction | None = None
 
     # --- corrections -------------------------------------------------------------------
     def live(self) -> Correction | None:
@@ -534,6 +562,44 @@ class StepDetector:
                 self._refine = None
                 self.revoked += not p.shadow
         return start + end
+
+    # --- one frame in one call (steps_kernels.switch_frame) ----------------------------------
+    def frame_ready(self, n: int) -> bool:
+        """Whether `switch_frame` can run the next n samples: no alarm pending, one segment."""
+        return self.pending is None and n <= MAX_SEGMENT
+
+    def frame_args(self) -> tuple[Any, ...]:
+        """The detector's arguments of `steps_kernels.switch_frame` for the next frame (its
+        signatures, corrections, carried sums and history; the output buffers)."""
+        self._trim()
+        sig = self.sig
+        live = self._frame_live = self.live()
+        if live is None:
+            live_args: tuple[Any, ...] = (-1, 0.0, 0.0, False, 0.0)
+        else:
+            b_prev = self.b_hat(live, self.k - 1)[0]
+            live_args = (live.onset, live.C, live.prior_info, live.detected, b_prev)
+        self._frame_turn ^= 1
+        history_out, carry_out = self._frame_buffers[self._frame_turn]
+        return (
+            sig.rho, sig.info, sig.S, *self.frozen_arrays(), *live_args, SHRINK, self._carry,
+            self._carry_first, self._rho_over_S, self._inv_info, MIN_AGE, self._max_age,
+            self.min_onset, TRACK_THRESHOLD, WINDOW, STRIDE, self._history, history_out,
+            carry_out,
+        )  # fmt: skip
+
+    def frame_done(self, n: int, out_i: npt.NDArray[np.int64], out_f: FloatArray) -> None:
+        """`switch_frame` ran the n samples (no alarm): carry its sums and history on."""
+        self.segments += 1
+        self.longest_segment = max(self.longest_segment, n)
+        history_out, carry_out = self._frame_buffers[self._frame_turn]
+        self._carry_first = int(out_i[1])
+        self._carry = carry_out[: out_i[2]]
+        self._history = history_out[: out_i[3]]
+        self._pend_prev = _NO_PENDING
+        if self._frame_live is not None:
+            self._frame_live.C = float(out_f[0])
+        self.k += n
 
     def _confirm(self) -> Correction:
         """The pending alarm becomes the live correction (from the next sample on); the

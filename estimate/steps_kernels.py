@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
-from numba import njit
+from numba import njit, types
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -647,3 +647,202 @@ def release_mix(
                 v += W[a, i] * (s2 + dev * dev)
             mean[s, r] = mu
             sigma[s, r] = np.sqrt(v)
+
+
+_IN1 = types.Array(types.float64, 1, "C", readonly=True)
+_F1 = types.float64[::1]
+_F2 = types.float64[:, ::1]
+_F3 = types.float64[:, :, ::1]
+_I1 = types.int64[::1]
+_I2 = types.int64[:, ::1]
+_I8 = types.int64
+_F8 = types.float64
+
+
+@njit(
+    _I8(
+        _F3, _F3, _F3, _F3, _I1, _F2, _IN1, _IN1, _F3, _F2,  # the members
+        _F8, _I8, _F8, _I8, _I8,  # the guard
+        _F1, _F1, _F8, _I1, _F1, _F1, _I1, _I1,  # the signatures, the frozen corrections
+        _I8, _F8, _F8, types.boolean, _F8, _F8,  # the live correction
+        _F1, _I8, _F2, _F2, _I8, _I8, _I8, _F8, _I8, _I8, _F1, _F1, _F1,  # the scan
+        _F2, _I1, _F1, _I8, _I8, _F8, _F1, _F1, _I8, _F1, _F1,  # the weights
+        _F2, _I8, _F3, _I2, _F2, _I1, _F1,  # the release
+        _F2, _F2, _F1, _I1, _F1,  # out
+    ),
+    cache=True,
+)  # fmt: skip
+def switch_frame(
+    At: FloatArray,
+    G: FloatArray,
+    Ct: FloatArray,
+    D: FloatArray,
+    ns: IntArray,
+    X: FloatArray,
+    z: FloatArray,
+    u: FloatArray,
+    V: FloatArray,
+    NU: FloatArray,
+    last_u: float,
+    index: int,
+    step_v: float,
+    hold: int,
+    guard_until: int,
+    rho: FloatArray,
+    info_table: FloatArray,
+    S: float,
+    frozen_onsets: IntArray,
+    frozen_b: FloatArray,
+    frozen_var: FloatArray,
+    frozen_at: IntArray,
+    frozen_until: IntArray,
+    live_onset: int,
+    live_C: float,
+    live_prior_info: float,
+    live_detected: bool,
+    b_prev: float,
+    shrink_k: float,
+    carry: FloatArray,
+    carry_first: int,
+    rho_over_S: FloatArray,
+    inv_info: FloatArray,
+    min_age: int,
+    max_age: int,
+    min_onset: int,
+    threshold: float,
+    window: int,
+    stride: int,
+    history: FloatArray,
+    history_out: FloatArray,
+    carry_out: FloatArray,
+    w_hist: FloatArray,
+    w_hist_len: IntArray,
+    S_members: FloatArray,
+    weight_every: int,
+    weight_window: int,
+    temperature: float,
+    weights: FloatArray,
+    check_weights: FloatArray,
+    det: int,
+    weights_out: FloatArray,
+    check_out: FloatArray,
+    table: FloatArray,
+    offset: int,
+    Sg: FloatArray,
+    pend_candidates: IntArray,
+    pend_wb: FloatArray,
+    pend_onset: IntArray,
+    var_pend: FloatArray,
+    mean: FloatArray,
+    sigma: FloatArray,
+    stream: FloatArray,
+    out_i: IntArray,
+    out_f: FloatArray,
+) -> int:  # pragma: no cover - compiled
+    """One frame of the `switch` force model with no alarm pending, in one call: what
+    `Pipeline._push_members` does with the kernels above (in their order, so the numbers are
+    the same), for a frame of at most one segment, no lag and no alarm cluster.
+
+    The members run first (X updated; V, NU written). Then the step filter's residuals and
+    the coarse scan (`StepDetector._segment`) from the carried sums `carry` (onsets from
+    `carry_first` on, every `stride`) and the residual `history`: if the scan raises an
+    alarm, returns 0 with nothing else changed (the caller takes the frame's members' outputs
+    on the general path). Else the guard, the weights (`member_weights`: w_hist, w_hist_len
+    updated; weights_out, check_out the last evaluation's, or the previous ones if the frame
+    has none), the model check's stream (`published_innovations`), the release of every
+    sample (`release_mix`: mean, sigma (N, q)); the carried sums from out_i[1] on
+    (carry_out[:out_i[2]]), the history (history_out[:out_i[3]]), out_i[0] the guard's last
+    held sample, out_i[4] the samples in the fallback and out_i[5] whether the last is;
+    out_f: the live correction's C, b̂ and var(b̂) after the last sample. Returns 1."""
+    M = X.shape[0]
+    N = z.size
+    run_members(At, G, Ct, D, ns, X, z, u, V, NU)
+    nu = NU[det]
+    residual = np.empty(N)
+    C_live = np.empty(N)
+    b_live = np.empty(N)
+    var_live = np.empty(N)
+    step_residuals(
+        nu, index, rho, info_table, S, frozen_onsets, frozen_b, frozen_until, live_onset,
+        live_C, live_prior_info, live_detected, b_prev, shrink_k, residual, C_live, b_live,
+        var_live,
+    )  # fmt: skip
+    # The coarse onsets in the window (StepDetector._segment, _carried).
+    phase = (-(index - window)) % stride
+    first_onset = index - window + phase
+    rows = -(-(window - phase + N) // stride)
+    carried = np.zeros(rows)
+    if carry.size:
+        shift = (first_onset - carry_first) // stride
+        src = max(shift, 0)
+        dst = max(-shift, 0)
+        take = min(carry.size - src, rows - dst)
+        for i in range(max(take, 0)):
+            carried[dst + i] = carry[src + i]
+    C_end = np.empty(rows)
+    _end, hit, _onset = coarse_scan(
+        residual, N, index, first_onset, stride, carried, rho_over_S, inv_info, min_age,
+        max_age, min_onset, threshold, True, C_end,
+    )  # fmt: skip
+    if hit >= 0:
+        return 0
+    # The guard (Pipeline._guard) and the fallback (no cluster: the caller made sure).
+    fallback = np.empty(N, dtype=np.bool_)
+    out_i[0] = guard_mask(u, last_u, index, step_v, hold, guard_until, fallback)
+    count = 0
+    for i in range(N):
+        count += fallback[i]
+    out_i[4] = count
+    out_i[5] = fallback[N - 1]
+    # The detector's per-sample records (a StepOutput with no alarm pending).
+    live_arr = np.full(N, live_onset)
+    if live_onset < 0:
+        b_live[:] = 0.0
+        var_live[:] = 0.0
+    # The weights (Pipeline._block_weights), evaluated after every weight_every-th sample.
+    first = (-(index + 1)) % weight_every
+    E = 0 if first >= N else (N - 1 - first) // weight_every + 1
+    per_sample = np.empty((N, M))
+    check = np.empty((N, M))
+    if E == 0:
+        for s in range(N):
+            for m in range(M):
+                per_sample[s, m] = weights[m]
+                check[s, m] = check_weights[m]
+        weights_out[:] = weights
+        check_out[:] = check_weights
+    else:
+        evals = np.empty(E, dtype=np.int64)
+        excluded = np.empty(E, dtype=np.bool_)
+        for e in range(E):
+            evals[e] = first + weight_every * e
+            excluded[e] = fallback[evals[e]]
+        member_weights(
+            w_hist, w_hist_len, NU, S_members, evals, weight_window, temperature, weights, det,
+            excluded, index, rho, frozen_onsets, frozen_b, frozen_at, frozen_until, live_arr,
+            b_live, pend_candidates, pend_wb, per_sample, weights_out, check_weights, check,
+            check_out,
+        )  # fmt: skip
+    published_innovations(NU, S_members, det, residual, check_weights, check, stream)
+    release_mix(
+        V, Sg, per_sample, det, index, 0, index, index, table, offset, frozen_onsets, frozen_b,
+        frozen_var, frozen_at, frozen_until, live_arr, b_live, var_live, pend_candidates,
+        pend_wb, pend_onset, var_pend, mean, sigma,
+    )  # fmt: skip
+    # What the detector carries to the next frame (StepDetector._segment).
+    kept = min(rows, max(0, -(-(index + N - window - first_onset) // stride)))
+    out_i[1] = first_onset + stride * kept
+    out_i[2] = rows - kept
+    for r in range(kept, rows):
+        carry_out[r - kept] = C_end[r]
+    keep = min(history.size + N, history_out.size)
+    from_history = max(keep - N, 0)
+    for i in range(from_history):
+        history_out[i] = history[history.size - from_history + i]
+    for i in range(keep - from_history):
+        history_out[from_history + i] = residual[N - (keep - from_history) + i]
+    out_i[3] = keep
+    out_f[0] = C_live[N - 1]
+    out_f[1] = b_live[N - 1]
+    out_f[2] = var_live[N - 1]
+    return 1

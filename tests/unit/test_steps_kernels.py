@@ -1,0 +1,88 @@
+"""The `switch` force model's one-call frame (`steps_kernels.switch_frame`, `Pipeline._switch_frame`)
+gives what its general path gives: the same estimates, σ and steps, sample by sample."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from microforce.acquire.frontend import FrontEnd, FrontEndConfig
+from microforce.acquire.profiles import parse_profile
+from microforce.bus.model import paper_model
+from microforce.estimate.pipeline import Pipeline, Released, Settings
+
+pytestmark = pytest.mark.unit
+
+MODEL = paper_model()
+
+
+def samples(voltage: str, force: str, seed: int, frames: int) -> tuple[np.ndarray, np.ndarray]:
+    config = FrontEndConfig(voltage=parse_profile(voltage), force=parse_profile(force),
+                            seed=seed, frame_samples=250)  # fmt: skip
+    adc = [a for a, _ in FrontEnd(config, start_ns=10**18).next_block(frames)]
+    return (np.concatenate([a.channels["v_in_v"] for a in adc]),
+            np.concatenate([a.channels["v_out_v"] for a in adc]))  # fmt: skip
+
+
+def run(
+    u: np.ndarray, v_out: np.ndarray, sizes: list[int], *, one_call: bool
+) -> tuple[list[Released], Pipeline]:
+    """The samples pushed in pieces of `sizes` (cycled), a gap bridged a third of the way, a
+    reset two thirds, the rest drained."""
+    p = Pipeline(MODEL, Settings())
+    p.frame_kernel = one_call
+    z = p.primary_design.measurement_m(v_out)
+    out: list[Released] = []
+    start, i = 0, 0
+    gap, reset = u.size // 3, 2 * u.size // 3
+    while start < u.size:
+        n = sizes[i % len(sizes)]
+        i += 1
+        if start <= gap < start + n:
+            out.append(p.bridge(300, u_hold=float(u[start]), input_var_v2=1e-6))
+        if start <= reset < start + n:
+            out.append(p.reset())
+        out.append(p.push(u[start : start + n], z[start : start + n]))
+        start += n
+    out.append(p.drain())
+    return out, p
+
+
+SCENARIOS = [
+    # voltage, force, seed, the least share of 250-sample frames taken in one call: the
+    # bench's recording (a transient guard all along: shadow steps), one voltage step and
+    # force steps every 0.1 s (published steps, frozen corrections), force steps in clusters
+    # (the fallback: the general path), a smooth force (alarms most of the time).
+    ("prbs:10", "step:1e-3@0.1", 11, 0.8),
+    ("step:15@0.05", "square:1e-3:5", 3, 0.6),
+    ("step:15@0.05", "square:5e-4:5", 4, 0.6),
+    ("step:15@0.05", "square:1e-3:10", 5, 0.05),
+    ("step:15@0.05", "square:1e-3:40", 5, 0.0),
+    ("sine:2:3", "sine:1e-3:7", 6, 0.03),
+]
+
+
+@pytest.mark.parametrize(("voltage", "force", "seed", "share"), SCENARIOS)
+@pytest.mark.parametrize("sizes", [[250], [250, 17, 1500, 96]])
+def test_the_one_call_frame_gives_the_general_paths_estimates(
+    voltage: str, force: str, seed: int, share: float, sizes: list[int]
+) -> None:
+    u, v_out = samples(voltage, force, seed, 900)
+    got, fast = run(u, v_out, sizes, one_call=True)
+    want, general = run(u, v_out, sizes, one_call=False)
+    if sizes == [250]:
+        assert fast.one_call_frames >= share * len(got)
+    assert general.one_call_frames == 0
+    assert [(r.start, r.count, r.steps) for r in got] == [(r.start, r.count, r.steps) for r in want]
+    for a, b in zip(got, want, strict=True):
+        # The same kernels in the same order: the same numbers, not only to rounding.
+        np.testing.assert_array_equal(a.values, b.values)
+        np.testing.assert_array_equal(a.sigmas, b.sigmas)
+    assert fast.force_steps == general.force_steps
+    assert fast.info() == general.info()
+    assert (fast.fallback_samples, fast.fallback_episodes) == (
+        general.fallback_samples,
+        general.fallback_episodes,
+    )
+    assert fast.check.status() == general.check.status()
+    np.testing.assert_array_equal(fast.last_innovations, general.last_innovations)
