@@ -168,7 +168,7 @@ class _MemberStack:
     """The members' steady-state filters stacked for `steps_kernels.run_members` (each
     padded to the largest state, using its own ns[m] states)."""
 
-    def __init__(self, members: list[Member]) -> None:
+    def __init__(self, members: list[Member], *, modal: bool = True) -> None:
         lti = [m.runner.engine.lti for m in members]
         self.ns = np.array([t.n for t in lti], dtype=np.int64)
         n, p = int(self.ns.max()), lti[0].q
@@ -182,6 +182,11 @@ class _MemberStack:
             self.G[i, : t.n] = t.Gbar
             self.C[i, :, : t.n] = t.Cbar
             self.D[i] = t.Dbar
+        # Each member's modal form where it has one (`steps_kernels.run_members`).
+        modals = [m.runner.engine.modal for m in members] if modal else []
+        self.modal = np.concatenate([np.zeros(0)] + [f.ravel() for f in modals])
+        sizes = [f.size for f in modals] if modal else [0] * M
+        self.modal_at = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
         self.At = np.ascontiguousarray(self.A.transpose(0, 2, 1))
         self.Ct = np.ascontiguousarray(self.C.transpose(0, 2, 1))
         self.q = p - 1
@@ -209,7 +214,8 @@ class _MemberStack:
         X = self.prepare(runners)
         V = np.empty((M, N, self.q))
         NU = np.empty((M, N))
-        run_members(self.At, self.G, self.Ct, self.D, self.ns, X, z, u, V, NU)
+        run_members(self.At, self.G, self.Ct, self.D, self.ns, self.modal, self.modal_at, X, z, u,
+                    V, NU)  # fmt: skip
         for r in runners:
             r.k += N
         return self.outputs(runners, V, NU), NU
@@ -657,7 +663,8 @@ class Pipeline:
         previous_u = self._last_u if self._last_u is not None else float(u[0])
         sig = det.sig
         args: tuple[Any, ...] = (
-            stack.At, stack.G, stack.Ct, stack.D, stack.ns, X, np.ascontiguousarray(z), u, V, NU,
+            stack.At, stack.G, stack.Ct, stack.D, stack.ns, stack.modal, stack.modal_at, X,
+            np.ascontiguousarray(z), u, V, NU,
             previous_u, self.index, GUARD_STEP_V, self._guard_hold, self._guard_until,
             *det.frame_args(),
             self._history, self._history_len, self._S, WEIGHT_EVERY, WEIGHT_WINDOW,

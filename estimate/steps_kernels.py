@@ -24,6 +24,8 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit, types
 
+from microforce.estimate.kernels import _modal_recursion
+
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
@@ -35,6 +37,8 @@ def run_members(
     Ct: FloatArray,
     D: FloatArray,
     ns: IntArray,
+    modal: FloatArray,
+    modal_at: IntArray,
     X: FloatArray,
     z: FloatArray,
     u: FloatArray,
@@ -46,8 +50,11 @@ def run_members(
     ns[m] states. X (M, n) the priors (updated to those after the last sample); out: V (M, N,
     q) the output rows, NU (M, N) the innovations (the last output).
 
-    The products run column by column (x⁻' += Āᵢⱼ xⱼ for every i): independent sums, not
-    one dependent chain per row."""
+    A member whose recursion has a modal form (`runner.modal_form`: its packed rows in
+    modal[modal_at[m]:modal_at[m + 1]], none if empty) runs in it (`kernels._modal_recursion`:
+    each state reads itself and at most one other, the sums to rounding); the others dense,
+    the products column by column (x⁻' += Āᵢⱼ xⱼ for every i): independent sums, not one
+    dependent chain per row."""
     M = X.shape[0]
     q = V.shape[2]
     N = z.size
@@ -60,6 +67,13 @@ def run_members(
         for j in range(n):
             x[j] = X[m, j]
         xs = x[:n]
+        if modal_at[m + 1] > modal_at[m]:
+            rows = 5 + q + 1 + 2 * n
+            packed = modal[modal_at[m] : modal_at[m + 1]].reshape((rows, n + 2))
+            _modal_recursion(packed, xs, z, u, V[m], NU[m], 0)
+            for j in range(n):
+                X[m, j] = xs[j]
+            continue
         nx = nxt[:n]
         G0 = G[m, :n, 0]
         G1 = G[m, :n, 1]
@@ -661,7 +675,7 @@ _F8 = types.float64
 
 @njit(
     _I8(
-        _F3, _F3, _F3, _F3, _I1, _F2, _IN1, _IN1, _F3, _F2,  # the members
+        _F3, _F3, _F3, _F3, _I1, _F1, _I1, _F2, _IN1, _IN1, _F3, _F2,  # the members
         _F8, _I8, _F8, _I8, _I8,  # the guard
         _F1, _F1, _F8, _I1, _F1, _F1, _I1, _I1,  # the signatures, the frozen corrections
         _I8, _F8, _F8, types.boolean, _F8, _F8,  # the live correction
@@ -678,6 +692,8 @@ def switch_frame(
     Ct: FloatArray,
     D: FloatArray,
     ns: IntArray,
+    modal: FloatArray,
+    modal_at: IntArray,
     X: FloatArray,
     z: FloatArray,
     u: FloatArray,
@@ -756,7 +772,7 @@ def switch_frame(
     out_f: the live correction's C, b̂ and var(b̂) after the last sample. Returns 1."""
     M = X.shape[0]
     N = z.size
-    run_members(At, G, Ct, D, ns, X, z, u, V, NU)
+    run_members(At, G, Ct, D, ns, modal, modal_at, X, z, u, V, NU)
     nu = NU[det]
     residual = np.empty(N)
     C_live = np.empty(N)

@@ -1,5 +1,6 @@
-"""The `switch` force model's one-call frame (`steps_kernels.switch_frame`, `Pipeline._switch_frame`)
-gives what its general path gives: the same estimates, σ and steps, sample by sample."""
+"""The `switch` force model's one-call frame (`steps_kernels.switch_frame`,
+`Pipeline._switch_frame`) gives what its general path gives: the same estimates, σ and steps,
+sample by sample; the members' modal recursion is their dense one to rounding."""
 
 from __future__ import annotations
 
@@ -86,3 +87,28 @@ def test_the_one_call_frame_gives_the_general_paths_estimates(
     )
     assert fast.check.status() == general.check.status()
     np.testing.assert_array_equal(fast.last_innovations, general.last_innovations)
+
+
+def test_the_members_modal_recursion_is_the_dense_one_to_rounding() -> None:
+    """`run_members` in each member's modal coordinates gives its dense recursion's outputs."""
+    from microforce.estimate.pipeline import _MemberStack
+    from microforce.estimate.steps_kernels import run_members
+
+    p = Pipeline(MODEL, Settings())
+    modal, dense = _MemberStack(p.members), _MemberStack(p.members, modal=False)
+    assert np.all(np.diff(modal.modal_at) > 0)  # every member of the paper's sensor has one
+    assert dense.modal.size == 0
+    rng = np.random.default_rng(1)
+    N = 700
+    u, z = rng.normal(size=N), rng.normal(size=N) * 1e-7
+    x0 = rng.normal(size=modal.X.shape) * 1e-7
+    outputs = []
+    for stack in (modal, dense):
+        X = x0.copy()
+        V, NU = np.empty((len(p.members), N, p.q)), np.empty((len(p.members), N))
+        run_members(stack.At, stack.G, stack.Ct, stack.D, stack.ns, stack.modal, stack.modal_at,
+                    X, z, u, V, NU)  # fmt: skip
+        outputs.append((X, V, NU))
+    for got, want in zip(*outputs, strict=True):
+        scale = float(np.max(np.abs(want)))
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-11 * scale)
