@@ -56,7 +56,7 @@ from microforce.estimate.design import Design, ForceSpec, check_mode, design, tr
 from microforce.estimate.lag import LagLine, lag_gains
 from microforce.estimate.modelcheck import ModelCheck
 from microforce.estimate.runner import FilterOutput, KalmanRunner
-from microforce.estimate.steps import REFERENCE_Q_N2, REFINE, StepDetector, StepOutput
+from microforce.estimate.steps import REFERENCE_Q_N2, StepDetector, StepOutput
 from microforce.estimate.steps_kernels import (
     guard_mask,
     member_weights,
@@ -646,11 +646,11 @@ class Pipeline:
         NU = np.empty((M, n))
         consts = self._frame_consts.get(n)
         if consts is None:
-            R = 2 * REFINE + 1
+            # No alarm pending: no candidate onsets (their loops have nothing to do).
             consts = (
                 np.ascontiguousarray(np.broadcast_to(self._lag0_sigmas[:, None, :], (M, n, q))),
-                np.full((n, R), -1, dtype=np.int64),
-                np.zeros((n, R)),
+                np.zeros((n, 0), dtype=np.int64),
+                np.zeros((n, 0)),
                 np.full(n, -1, dtype=np.int64),
                 np.zeros(n),
             )

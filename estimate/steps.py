@@ -142,9 +142,7 @@ def signatures(d: Design, lag: int) -> Signatures:
     peak = 0.0
     for _ in range(64):
         block = np.empty((chunk, n))
-        for i in range(chunk):
-            block[i] = x
-            x = F @ x
+        kernels.iterate(F, x, block)
         rho_parts.append(block @ d.H[0])
         post_parts.append(block @ (rows @ I_KH).T)
         peak = max(peak, float(np.max(np.abs(post_parts[-1][:, 1]))))

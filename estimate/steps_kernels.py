@@ -15,7 +15,10 @@ compiled once per machine and kept in numba's cache):
 - `correction_terms`: the corrections' contribution to each released estimate;
 - `member_weights` (with `residual_sums`): the members' weights from their innovations over
   the weight window;
-- `mix`: the mixture of the members' estimates; `guard_mask`: the voltage-transient guard.
+- `mix`: the mixture of the members' estimates; `guard_mask`: the voltage-transient guard;
+- `switch_frame`: one frame of the `switch` model with no alarm pending or raised, all of the
+  above in one call (the frame's Python glue cost more than its arithmetic);
+- `iterate`: a signature's responses Fⁱ x (estimate/steps.py, at start-up).
 """
 
 from __future__ import annotations
@@ -153,6 +156,24 @@ def step_residuals(
             b_before = b
         else:
             residual[i] = v
+
+
+@njit(cache=True)
+def iterate(F: FloatArray, x: FloatArray, out: FloatArray) -> None:
+    """out[i] = Fⁱ x for i < len(out), then x ← F^len(out) x (in place): a signature's
+    responses (`steps.signatures`)."""
+    n = x.size
+    nxt = np.empty(n)
+    for k in range(out.shape[0]):
+        for i in range(n):
+            out[k, i] = x[i]
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += F[i, j] * x[j]
+            nxt[i] = s
+        for i in range(n):
+            x[i] = nxt[i]
 
 
 def by_phase(table: FloatArray, stride: int) -> FloatArray:
