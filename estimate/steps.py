@@ -167,11 +167,6 @@ def signatures(d: Design, lag: int) -> Signatures:
     return found
 
 
-def publish_gain(T: FloatArray) -> FloatArray:
-    """How much of a followed candidate's b̂ is published (see `PUBLISH_MID`)."""
-    return np.asarray(1.0 / (1.0 + np.exp(-(T - PUBLISH_MID) / PUBLISH_WIDTH)), dtype=np.float64)
-
-
 def shrink(C: ArrayOrFloat, info: ArrayOrFloat, detected: bool) -> ArrayOrFloat:
     """b̂ = C / I, shrunk by T/(T + SHRINK) for a detected step (see `SHRINK`)."""
     if not detected:
@@ -470,47 +465,27 @@ class StepDetector:
             # ±REFINE of the alarm's that are old enough by then (∝ exp(T/2)); its most
             # likely one decides detection and confirmation, the estimate uses them all (an
             # onset one sample off costs ~28 µN over 50 ms; the mixture hedges).
-            ks = k0 + np.arange(n)
             onsets_r = p.candidates
             C_r = self._refine_sums(onsets_r, residual)
-            ages_r = ks[None, :] - onsets_r[:, None]
-            info_r = np.maximum(sig.info[np.clip(ages_r, 0, sig.length - 1)], 1e-300)
-            usable = (ages_r >= REFINE_MIN_AGE) & (onsets_r[:, None] >= self.min_onset)
-            T_r = np.where(usable, C_r * C_r / info_r, -1.0)
-            pick = np.argmax(T_r, axis=0)
-            Tp = T_r[pick, np.arange(n)]
-            crossed = Tp >= self.threshold
-            if p.detected is None and np.any(crossed):
-                p.detected = k0 + int(np.argmax(crossed))
-            detected_by = np.zeros(n, dtype=bool) if p.detected is None else ks >= p.detected
-            confirm = detected_by & (ks >= p.alarm + self.confirm)
-            revoke = (~detected_by) & ((Tp < REVOKE_THRESHOLD) | (ks >= p.alarm + MAX_PENDING))
-            if np.any(confirm | revoke):
-                i = int(np.argmax(confirm | revoke))
-                end = i + 1
-                event = ("confirm" if confirm[i] else "revoke", i, -1)
-            log_w = np.where(usable[:, :end], 0.5 * (T_r[:, :end] - Tp[None, :end]), -np.inf)
-            w = np.exp(log_w)
-            w /= np.maximum(w.sum(axis=0, keepdims=True), 1e-300)  # (R, end)
-            b_r = C_r[:, :end] / info_r[:, :end]
-            gain = publish_gain(Tp[:end])
-            wb = (w * b_r * gain[None, :]).T  # (end, R)
-            mean_b = wb.sum(axis=1)
-            second = (gain[None, :] * w * (1.0 / info_r[:, :end] + b_r**2)).sum(axis=0)
-            span = slice(start, start + end)
-            out.pend_onset[span] = onsets_r[pick[:end]]
-            out.pend_candidates[span] = onsets_r[None, :]
-            out.pend_wb[span] = wb
-            out.var_pend[span] = np.maximum(second - mean_b**2, 0.0)
-            # What the pending alarm predicted for each sample, from the one before it.
-            ages_now = ks[:end, None] - onsets_r[None, :]  # (end, R)
-            inside = (ages_now >= 0) & (ages_now < sig.length)
-            rho_now = np.where(inside, sig.rho[np.clip(ages_now, 0, sig.length - 1)], 0.0)
-            wb_prev = np.vstack([self._pend_prev[None, :], wb[:-1]])
-            out.net[span] = residual[:end] - np.sum(rho_now * wb_prev, axis=1)
-            self._pend_prev = wb[-1].copy()
-            p.onset = int(onsets_r[pick[end - 1]])
-            self._refine = C_r[:, end - 1].copy()
+            span = slice(start, start + n)
+            pend_prev = self._pend_prev.copy()
+            refine = np.empty(onsets_r.size)
+            result = np.empty(4, dtype=np.int64)
+            kernels.pending_segment(
+                residual, k0, onsets_r, C_r, sig.info, sig.rho, REFINE_MIN_AGE, self.min_onset,
+                self.threshold, -1 if p.detected is None else p.detected, p.alarm, self.confirm,
+                REVOKE_THRESHOLD, MAX_PENDING, PUBLISH_MID, PUBLISH_WIDTH, pend_prev,
+                out.pend_onset[span], out.pend_candidates[span], out.pend_wb[span],
+                out.var_pend[span], out.net[span], refine, result,
+            )  # fmt: skip
+            end, kind = int(result[0]), int(result[1])
+            if kind:
+                event = ("confirm" if kind == 1 else "revoke", end - 1, -1)
+            if result[2] >= 0:
+                p.detected = int(result[2])
+            self._pend_prev = pend_prev
+            p.onset = int(result[3])
+            self._refine = refine
             coarse_scan(
                 residual, end, k0, first_onset, STRIDE, carried, self._rho_over_S,
                 self._inv_info, MIN_AGE, self._max_age, self.min_onset, TRACK_THRESHOLD,

@@ -619,6 +619,116 @@ def refine_sums(
 
 
 @njit(cache=True)
+def pending_segment(
+    residual: FloatArray,
+    k0: int,
+    onsets: IntArray,
+    C: FloatArray,
+    info_table: FloatArray,
+    rho: FloatArray,
+    min_age: int,
+    min_onset: int,
+    threshold: float,
+    detected: int,
+    alarm: int,
+    confirm: int,
+    revoke_threshold: float,
+    max_pending: int,
+    publish_mid: float,
+    publish_width: float,
+    pend_prev: FloatArray,
+    pend_onset: IntArray,
+    pend_candidates: IntArray,
+    pend_wb: FloatArray,
+    var_pend: FloatArray,
+    net: FloatArray,
+    refine: FloatArray,
+    out_i: IntArray,
+) -> None:
+    """A segment of samples k0 .. k0 + n - 1 (n = len(residual)) while an alarm is pending
+    (`StepDetector._segment`): the posterior over its candidate onsets (∝ exp(T/2), those
+    aged min_age or more and from min_onset on), C (R, n) their sums. Up to the first sample
+    where the alarm is confirmed (`confirm` samples after `alarm`, once detected) or revoked
+    (T below revoke_threshold or max_pending samples, not detected): the likeliest onset,
+    the candidates, each one's published share of b̂ (pend_wb (n, R)), the variance, the
+    residual net of what the alarm predicted from the sample before (`pend_prev` for the
+    first). out_i: the samples taken (end), the event (0 none, 1 confirm, 2 revoke), the
+    sample where T first crossed `threshold` (`detected`: -1 if not yet), the likeliest
+    onset after the last sample taken; refine: each candidate's C there, pend_prev its
+    shares."""
+    R, n = C.shape
+    L = rho.size
+    T = np.empty((R, n))
+    inv = np.empty((R, n))
+    pick = np.empty(n, dtype=np.int64)
+    Tp = np.empty(n)
+    for i in range(n):
+        best = 0
+        for c in range(R):
+            age = k0 + i - onsets[c]
+            info = max(info_table[min(max(age, 0), L - 1)], 1e-300)
+            inv[c, i] = info
+            if age >= min_age and onsets[c] >= min_onset:
+                T[c, i] = C[c, i] * C[c, i] / info
+            else:
+                T[c, i] = -1.0
+            if T[c, i] > T[best, i]:
+                best = c
+        pick[i] = best
+        Tp[i] = T[best, i]
+    if detected < 0:
+        for i in range(n):
+            if Tp[i] >= threshold:
+                detected = k0 + i
+                break
+    end = n
+    event = 0
+    for i in range(n):
+        k = k0 + i
+        by = detected >= 0 and k >= detected
+        if by and k >= alarm + confirm:
+            end, event = i + 1, 1
+            break
+        if not by and (Tp[i] < revoke_threshold or k >= alarm + max_pending):
+            end, event = i + 1, 2
+            break
+    w = np.empty(R)
+    for i in range(end):
+        total = 0.0
+        for c in range(R):
+            usable = k0 + i - onsets[c] >= min_age and onsets[c] >= min_onset
+            w[c] = np.exp(0.5 * (T[c, i] - Tp[i])) if usable else 0.0
+            total += w[c]
+        total = max(total, 1e-300)
+        gain = 1.0 / (1.0 + np.exp(-(Tp[i] - publish_mid) / publish_width))
+        mean_b = 0.0
+        second = 0.0
+        for c in range(R):
+            wc = w[c] / total
+            b = C[c, i] / inv[c, i]
+            wb = wc * b * gain
+            pend_wb[i, c] = wb
+            mean_b += wb
+            second += gain * wc * (1.0 / inv[c, i] + b * b)
+            pend_candidates[i, c] = onsets[c]
+        pend_onset[i] = onsets[pick[i]]
+        var_pend[i] = max(second - mean_b * mean_b, 0.0)
+        predicted = 0.0
+        for c in range(R):
+            age = k0 + i - onsets[c]
+            if age >= 0 and age < L:
+                predicted += rho[age] * (pend_prev[c] if i == 0 else pend_wb[i - 1, c])
+        net[i] = residual[i] - predicted
+    for c in range(R):
+        pend_prev[c] = pend_wb[end - 1, c]
+        refine[c] = C[c, end - 1]
+    out_i[0] = end
+    out_i[1] = event
+    out_i[2] = detected
+    out_i[3] = onsets[pick[end - 1]]
+
+
+@njit(cache=True)
 def release_mix(
     V: FloatArray,
     Sg: FloatArray,
