@@ -478,9 +478,9 @@ class StepDetector:
                 out.pend_onset[span], out.pend_candidates[span], out.pend_wb[span],
                 out.var_pend[span], out.net[span], refine, result,
             )  # fmt: skip
-            end, kind = int(result[0]), int(result[1])
-            if kind:
-                event = ("confirm" if kind == 1 else "revoke", end - 1, -1)
+            end, outcome = int(result[0]), int(result[1])
+            if outcome:
+                event = ("confirm" if outcome == 1 else "revoke", end - 1, -1)
             if result[2] >= 0:
                 p.detected = int(result[2])
             self._pend_prev = pend_prev
