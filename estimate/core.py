@@ -188,7 +188,39 @@ class SensorEstimator:
         """Filter one frame an intake accepted, as it follows the last one."""
         if accepted.continuity.link is Link.NEXT and self.steady_path():
             return self._process_steady(accepted.frame)
+        if accepted.continuity.link is Link.NEXT and self._frame_path():
+            return self._process_members(accepted.frame)
         return self.process_run([accepted])
+
+    def _frame_path(self) -> bool:
+        """Whether the next frame that follows is released whole by the pipeline's push
+        (several filters, no lag: `_process_members`), nothing held or pending here."""
+        return (
+            not self._restart
+            and not self._pending
+            and self.adapter is None
+            and not self._chunks
+            and not self._step_onsets
+            and not self._queue
+            and self.pipeline.releases_whole()
+        )
+
+    def _process_members(self, frame: Frame) -> Batch:
+        """`process_run` of one frame that the pipeline releases whole (`_frame_path`): its
+        derived frames straight from the push, no queue."""
+        p = self.pipeline
+        start = p.index
+        self.frames += 1
+        u = np.ascontiguousarray(frame.channels["v_in_v"], dtype=np.float64)
+        released = p.push(u, self.design.measurement_m(frame.channels["v_out_v"]))
+        self._last_u = u
+        if released.start != start or released.count != frame.n_samples:
+            self._queue.append(_Queued(frame, start))  # not whole after all: as process_run
+            return Batch(self._collect(released), False)
+        self._step_onsets += released.steps
+        self._buffer_start = start + frame.n_samples
+        return Batch((self._estimates(_Queued(frame, start), released.values, released.sigmas),),
+                     False)  # fmt: skip
 
     def process_frames(self, run: list[Accepted]) -> Batch:
         """`process_run`, on the steady path frame by frame where it applies (the live

@@ -463,6 +463,11 @@ class Pipeline:
         limit = None if release_to is None else release_to - self.out_index
         return self.release_single(self.members[0].runner.process(u, z), u, limit=limit)
 
+    def releases_whole(self) -> bool:
+        """Whether `push` releases exactly the samples it is given: several filters running
+        (started), no lag, nothing held."""
+        return self.started and len(self.members) > 1 and self.lag == 0 and self.held == 0
+
     def steady_ready(self) -> bool:
         """Whether `push_steady` takes the next samples: one filter, steady-state, its lag
         line holding steady-state samples only."""

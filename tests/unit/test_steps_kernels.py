@@ -112,3 +112,42 @@ def test_the_members_modal_recursion_is_the_dense_one_to_rounding() -> None:
     for got, want in zip(*outputs, strict=True):
         scale = float(np.max(np.abs(want)))
         np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-11 * scale)
+
+
+@pytest.mark.parametrize(
+    ("voltage", "force", "seed"),
+    [("prbs:10", "step:1e-3@0.1", 11), ("step:15@0.05", "square:1e-3:5", 3)],
+)
+def test_the_cores_frame_path_gives_the_general_paths_frames(
+    voltage: str, force: str, seed: int
+) -> None:
+    """The estimator core frame by frame (`_process_members` once the filters run) against
+    runs of one frame through the general path, across a bridged gap, with steps flagged."""
+    from microforce.estimate.core import new_estimator
+
+    config = FrontEndConfig(voltage=parse_profile(voltage), force=parse_profile(force),
+                            seed=seed, frame_samples=250)  # fmt: skip
+    frames = [a for a, _ in FrontEnd(config, start_ns=10**18).next_block(400)]
+    frames = [f for f in frames if f.seq not in (200, 201)]
+    fast = new_estimator("s1", MODEL, "force")
+    general = new_estimator("s1", MODEL, "force")
+    got, want = [], []
+    frame_path = 0
+    for frame in frames:
+        frame_path += fast._frame_path()
+        got += fast.process_frame(frame).estimates  # type: ignore[union-attr]
+        accepted = general.own_intake.accept_frame(frame)
+        assert accepted is not None
+        want += general.process_run([accepted]).estimates
+    got += fast.flush().estimates
+    want += general.flush().estimates
+    assert frame_path > 300  # the core's frame path did run (after the start-up and the gap)
+    assert [e.deflection.seq for e in got] == [f.seq for f in frames]
+    assert [e.deflection.seq for e in want] == [f.seq for f in frames]
+    for a, b in zip(got, want, strict=True):
+        assert a.force is not None and b.force is not None
+        assert a.force.flags == b.force.flags
+        for x, y in ((a.deflection, b.deflection), (a.force, b.force)):
+            assert x.channels.keys() == y.channels.keys()
+            for name in x.channels:
+                np.testing.assert_array_equal(x.channels[name], y.channels[name])
