@@ -305,6 +305,7 @@ class Pipeline:
                 self.members.append(Member(name, d, self.lag, s.block, steps=steps))
         self.shared = self.members == [primary]
         self._stack = _MemberStack(self.members) if len(self.members) > 1 else None
+        self._runners = [m.runner for m in self.members]
         # Each member's last WEIGHT_WINDOW innovations (the first _history_len[i] of row i).
         self._history = np.zeros((len(self.members), WEIGHT_WINDOW))
         self._history_len = np.zeros(len(self.members), dtype=np.int64)
@@ -633,7 +634,7 @@ class Pipeline:
             and self.lag == 0
             and self._cluster_until < self.index
             and det.frame_ready(n)
-            and all(m.runner.x_prior is not None and m.runner.converged for m in self.members)
+            and all(r.converged for r in self._runners)
         )
 
     def _switch_frame(
@@ -645,7 +646,7 @@ class Pipeline:
         stack, det = self._stack, self.detector
         assert stack is not None and det is not None
         n, M, q = int(u.size), len(self.members), self.q
-        runners = [m.runner for m in self.members]
+        runners = self._runners
         X = stack.prepare(runners)
         V = np.empty((M, n, q))
         NU = np.empty((M, n))
@@ -682,15 +683,9 @@ class Pipeline:
             r.k += n
         if not done:
             return None, stack.outputs(runners, V, NU), NU
-        det.frame_done(n, out_i, out_f)
+        live_onset = det.frame_done(n, out_i, out_f)
         self.one_call_frames += 1
-        live = det.live()
-        self._last_steps = (
-            self.index + n - 1,
-            -1 if live is None else live.onset,
-            float(out_f[1]),
-            float(out_f[2]),
-        )
+        self._last_steps = (self.index + n - 1, live_onset, float(out_f[1]), float(out_f[2]))
         self._guard_until = int(out_i[0])
         self._last_u = float(u[-1])
         self._weights, self._check_weights = weights, check_weights

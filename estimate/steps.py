@@ -561,8 +561,9 @@ class StepDetector:
             carry_out,
         )  # fmt: skip
 
-    def frame_done(self, n: int, out_i: npt.NDArray[np.int64], out_f: FloatArray) -> None:
-        """`switch_frame` ran the n samples (no alarm): carry its sums and history on."""
+    def frame_done(self, n: int, out_i: npt.NDArray[np.int64], out_f: FloatArray) -> int:
+        """`switch_frame` ran the n samples (no alarm): carry its sums and history on.
+        Returns the live correction's onset (-1: none)."""
         self.segments += 1
         self.longest_segment = max(self.longest_segment, n)
         history_out, carry_out = self._frame_buffers[self._frame_turn]
@@ -570,9 +571,11 @@ class StepDetector:
         self._carry = carry_out[: out_i[2]]
         self._history = history_out[: out_i[3]]
         self._pend_prev = _NO_PENDING
-        if self._frame_live is not None:
-            self._frame_live.C = float(out_f[0])
         self.k += n
+        if self._frame_live is None:
+            return -1
+        self._frame_live.C = float(out_f[0])
+        return self._frame_live.onset
 
     def _confirm(self) -> Correction:
         """The pending alarm becomes the live correction (from the next sample on); the
@@ -630,6 +633,8 @@ class StepDetector:
         """The frozen corrections as arrays: onsets, b̂, var(b̂), the sample they froze at,
         the sample they apply until
         (rebuilt only when they change)."""
+        if not self.corrections and not self._frozen_key:
+            return self._frozen_cache  # none, as cached
         frozen = [c for c in self.corrections if c.frozen_b is not None]
         key = [(c.onset, c.frozen_at, c.frozen_b, c.until) for c in frozen]
         if key != self._frozen_key:
