@@ -472,7 +472,7 @@ def member_weights(
         cat = np.empty(total)
         cat[:length] = hist[m, :length]
         cat[length:] = NU[m]
-        if m == det:
+        if m == det and _corrected(evals, frozen_onsets, live_onset, pend_candidates):
             use = np.ones(E, dtype=np.bool_)
             residual_sums(
                 cat, index - length, index, evals, use, window, rho, frozen_onsets, frozen_b,
@@ -502,6 +502,23 @@ def member_weights(
             LL[e, det] = -np.inf
     _spread(LL, evals, temperature, previous, per_sample, last)
     _spread(LLc, evals, temperature, check_previous, check_per_sample, check_last)
+
+
+@njit(cache=True)
+def _corrected(
+    evals: IntArray, frozen_onsets: IntArray, live_onset: IntArray, pend_candidates: IntArray
+) -> bool:
+    """Whether any correction is known at any evaluation (else the step filter's residuals
+    are its innovations, summed as the other members' are)."""
+    if frozen_onsets.size:
+        return True
+    for e in range(evals.size):
+        if live_onset[evals[e]] >= 0:
+            return True
+        for c in range(pend_candidates.shape[1]):
+            if pend_candidates[evals[e], c] >= 0:
+                return True
+    return False
 
 
 @njit(cache=True)
