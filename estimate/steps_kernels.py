@@ -455,8 +455,8 @@ def member_weights(
     to the last `window` after it); NU (M, n) the block's; S (M,) their variances. At each
     evaluation e (block index) a member's log-likelihood is -½ (Σ ν²/S + count log S) over
     the `window` samples up to e; for member `det` (the step filter, -1: none) ν net of the
-    corrections known then (`residual_sums`; index: the block's first absolute sample) and
-    -∞ where `excluded` (a fallback). Tempered by `temperature`, normalised; each sample
+    corrections known then (`residual_sums`, when any is; index: the block's first absolute
+    sample) and -∞ where `excluded` (a fallback). Tempered by `temperature`, normalised; each sample
     gets the weights of the last evaluation at or before it (`previous` before the first);
     out: per_sample (n, M), last (M,) the last evaluation's; check_per_sample and
     check_last the same without the exclusion (from check_previous): which member is the
