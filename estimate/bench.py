@@ -10,7 +10,10 @@ Figures (units in the names; baselines measured in the same run, these machines 
   ``switch_samples_per_s`` (the default) with the 2 ms lag.
 - ``many_sensors``: `MANY_SENSORS` random-walk sensors (2 ms lag) whose frames arrive
   together, each through its intake and its steady path: samples/s of all of
-  them per process, against the same filterpy baseline (``ratio``).
+  them per process, against the same filterpy baseline (``ratio``); ``us_per_frame`` (the
+  median round's) and ``after_pause_us_per_frame``: the CPU of a frame when each step of
+  the sensors follows a 10 ms sleep, as in the live process between bursts
+  (``after_pause_over_warm``: their ratio).
 - ``startup_samples_per_s``: the time-varying start-up phase (a prefix scan, precomputed gains).
 - ``sensors_sustained`` (with `TRIAL_FORCE_MODEL` and a 2 ms lag): the largest N of 25 kHz
   sensors for which one estimator process,
@@ -174,8 +177,11 @@ def frame_path(seconds: float, baseline_samples: int, rounds: int = 5) -> dict[s
     ours_s: dict[str, list[float]] = {name: [] for name in CONFIGS}
     theirs_s = []
     many_s: list[float] = []
+    paused_s: list[float] = []
     for r in range(rounds):
-        many_s.append(many.time_round(r, rounds))
+        # Each on frames of its own (a frame fed twice would be a seq going back).
+        many_s.append(many.time_round(2 * r, 2 * rounds))
+        paused_s.append(many.time_round_after_pause(2 * r + 1, 2 * rounds))
         for name, e in estimators.items():
             t = time.perf_counter()
             for frame in steady[r * per_frame : (r + 1) * per_frame]:
@@ -199,6 +205,8 @@ def frame_path(seconds: float, baseline_samples: int, rounds: int = 5) -> dict[s
     }
     for figures in by_model.values():
         figures["ratio"] = round(figures["samples_per_s"] / baseline, 1)
+    warm_us = 1e6 * FRAME * float(np.median(many_s))
+    paused_us = 1e6 * float(np.median(paused_s))
     many_sensors = {
         "sensors": MANY_SENSORS,
         "samples_per_s": round(1.0 / min(many_s)),
@@ -206,6 +214,10 @@ def frame_path(seconds: float, baseline_samples: int, rounds: int = 5) -> dict[s
         "us_per_sample": round(1e6 * min(many_s), 4),
         "median_ratio": round(float(np.median(theirs_s) / np.median(many_s)), 1),
         "with": "--force-model random-walk --lag-ms 2",
+        "us_per_frame": round(warm_us, 1),
+        "after_pause_us_per_frame": round(paused_us, 1),
+        "pause_ms": PAUSE_S * 1e3,
+        "after_pause_over_warm": round(paused_us / warm_us, 2),
     }
     head = by_model[next(iter(CONFIGS))]
     return {
@@ -227,6 +239,8 @@ def frame_path(seconds: float, baseline_samples: int, rounds: int = 5) -> dict[s
 
 
 MANY_SENSORS = 100
+PAUSE_S = 0.01
+"""The sleep before each step of `time_round_after_pause`: one frame length (10 ms)."""
 
 
 class _ManySensors:
@@ -266,12 +280,28 @@ class _ManySensors:
     def time_round(self, r: int, rounds: int) -> float:
         """Seconds per sample (per sensor) over round r's frames (a tenth of the frame
         path's: each is MANY_SENSORS frames)."""
-        per = max(1, len(self.steady) // rounds // 10)
-        frames = self.steady[r * per : (r + 1) * per]
+        frames = self._round(r, rounds)
         t = time.perf_counter()
         for frame in frames:
             self._step(frame)
         return (time.perf_counter() - t) / (len(frames) * FRAME * MANY_SENSORS)
+
+    def time_round_after_pause(self, r: int, rounds: int) -> float:
+        """CPU seconds per frame (per sensor) over round r's frames when each step follows a
+        `PAUSE_S` sleep, as in the live process, which sleeps between its sensors' bursts
+        of frames: what the step costs once the machine has run other work meanwhile."""
+        cpu_s = 0.0
+        frames = self._round(r, rounds)
+        for frame in frames:
+            time.sleep(PAUSE_S)
+            t = time.thread_time()
+            self._step(frame)
+            cpu_s += time.thread_time() - t
+        return cpu_s / (len(frames) * MANY_SENSORS)
+
+    def _round(self, r: int, rounds: int) -> list[Any]:
+        per = max(1, len(self.steady) // rounds // 10)
+        return self.steady[r * per : (r + 1) * per]
 
 
 def _many_sensors(warmup: list[Any], steady: list[Any]) -> _ManySensors:
