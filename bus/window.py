@@ -42,7 +42,7 @@ class Window:
     def percentile(self, q: float) -> float | None:
         """The q-th percentile (0..100) of the window, or None while it is empty."""
         n = min(self.count, self._values.size)
-        return float(np.percentile(self._values[:n], q)) if n else None
+        return percentiles(self._values[:n], (q,))[0] if n else None
 
     def summary(self, scale: float = 1.0, digits: int = 4) -> dict[str, float | None]:
         """p50, p99 and max, each times `scale` (e.g. 1e3 for seconds to ms), rounded."""
@@ -51,9 +51,25 @@ class Window:
             return None if value is None else round(value * scale, digits)
 
         n = min(self.count, self._values.size)
-        p50, p99 = np.percentile(self._values[:n], (50, 99)) if n else (None, None)
-        return {
-            "p50": scaled(None if p50 is None else float(p50)),
-            "p99": scaled(None if p99 is None else float(p99)),
-            "max": scaled(self.maximum),
-        }
+        p50, p99 = percentiles(self._values[:n], (50, 99)) if n else (None, None)
+        return {"p50": scaled(p50), "p99": scaled(p99), "max": scaled(self.maximum)}
+
+
+def percentiles(values: npt.NDArray[np.float64], qs: tuple[float, ...]) -> list[float]:
+    """`np.percentile(values, qs)` (its default, linear interpolation), bit for bit, from a
+    partial sort around the order statistics it needs: a status refresh runs on a live
+    process's main thread, where the full percentile of a 10 000-value window took 0.3-0.4 ms
+    (a 1 ms frame's receipt waited for it) and this takes about half."""
+    n = values.size
+    positions = [q / 100 * (n - 1) for q in qs]
+    kth = sorted({min(int(p) + d, n - 1) for p in positions for d in (0, 1)})
+    ordered = np.partition(values, kth)
+    out = []
+    for p in positions:
+        lo = int(p)
+        t = p - lo
+        a = float(ordered[lo])
+        b = float(ordered[min(lo + 1, n - 1)])
+        # numpy's lerp: from the nearer end, so that t = 1 gives b exactly.
+        out.append(b - (b - a) * (1 - t) if t >= 0.5 else a + (b - a) * t)
+    return out

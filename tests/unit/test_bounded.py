@@ -9,7 +9,7 @@ import pytest
 
 from microforce.bus.frame import Frame, encode_frame
 from microforce.bus.status import StatusBoard
-from microforce.bus.window import Window
+from microforce.bus.window import Window, percentiles
 from microforce.record.recorder import Recorder, SegmentedWriter
 
 pytestmark = pytest.mark.unit
@@ -76,3 +76,25 @@ def test_a_window_holds_its_size_however_many_values_it_sees() -> None:
     assert window.values().shape == (100,)
     assert window.values()[0] == 99_900.0 and window.maximum == 99_999.0
     assert window._values.nbytes == 800
+
+
+def test_a_window_s_percentiles_are_numpy_s_bit_for_bit() -> None:
+    """The partial-sort percentiles equal `np.percentile` (linear) exactly, from one value to
+    a wrapped window, whatever the values' scale and ties."""
+    rng = np.random.default_rng(7)
+    for n in [*range(1, 60), 99, 100, 101, 10_000]:
+        values = rng.random(n) * 10.0 ** rng.uniform(-9, 3)
+        if n % 3 == 0:
+            values = np.round(values, 2)  # ties
+        want = np.percentile(values, (0, 1, 50, 99, 99.9, 100))
+        assert percentiles(values, (0, 1, 50, 99, 99.9, 100)) == [float(w) for w in want]
+    window = Window(size=100)
+    for value in rng.random(250):
+        window.add(float(value))
+    expected = np.percentile(window.values(), (50, 99))
+    assert window.summary() == {
+        "p50": round(float(expected[0]), 4),
+        "p99": round(float(expected[1]), 4),
+        "max": round(float(window.maximum or 0.0), 4),
+    }
+    assert window.percentile(99) == float(expected[1])
