@@ -66,6 +66,10 @@ router (a process that published data waits `FLUSH_SECS`, its tail may be queued
 WAKE_MARK = b"microforce-wake"
 SHORT_WAIT_SECS = 0.02
 """`Node.sleep`: the longest wait made as a plain sleep, not on an event (see there)."""
+DATA_GRACE_SECS = 0.05
+"""A timer that comes due while data samples flow (one handed over within this long) waits
+for the receive loop to come round after the sample it handles, instead of being woken for
+at once (see `Node._tick`)."""
 
 
 @dataclass
@@ -106,6 +110,7 @@ class Node:
         self._posted: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
         self._timers: list[_Timer] = []
         self._next_due = float("inf")
+        self.handed_at = 0.0  # monotonic time an inbox last handed a data sample over
         self._kick = threading.Event()  # wakes `sleep` (a node with no inbox)
         self._inboxes: list[Inbox] = []
         self._calls: list[ControlCall] = []
@@ -375,7 +380,19 @@ class Node:
             wait = TICK_SECS if due == signalled else max(0.0, due - time.monotonic())
             if self._closing.wait(min(TICK_SECS, wait)):
                 return
-            if time.monotonic() >= self._next_due:
+            now = time.monotonic()
+            if now >= self._next_due:
+                if (
+                    self._next_due != signalled
+                    and now - self.handed_at < DATA_GRACE_SECS
+                    and now - self._next_due < DATA_GRACE_SECS
+                ):
+                    # Data flows: the receive loop runs the timer when it comes round after
+                    # the sample it handles, in the gap before the next one. Woken now, it
+                    # would run it at any point of that gap, and a frame arriving meanwhile
+                    # would wait for a status refresh (0.1-0.8 ms of the main thread).
+                    self._closing.wait(DATA_GRACE_SECS / 5)
+                    continue
                 signalled = self._next_due
             for inbox in self._inboxes:
                 inbox.wake()
@@ -465,6 +482,7 @@ class Inbox:
             self._waiting = False
             if sample.attachment is not None and is_wake(sample):
                 continue
+            node.handed_at = time.monotonic()
             yield sample
 
     def batches(self, limit: int) -> Iterator[list[zenoh.Sample]]:

@@ -45,3 +45,58 @@ def test_a_due_timer_the_main_thread_is_running_is_not_signalled_in_a_spin(
             assert time.monotonic() < deadline
     # At most one wake-up a tick while the work ran (0.6 s / 0.2 s = 3), not thousands.
     assert len(wakes_during_work) <= work_secs / TICK_SECS + 1, len(wakes_during_work)
+
+
+def test_a_timer_due_while_data_flows_runs_after_a_sample_not_on_a_wake_up(
+    router: Router,
+) -> None:
+    """While samples keep coming, a due timer is run by the receive loop when it comes round
+    after handling one (the gap before the next sample), not by waking the main thread at
+    whatever point of that gap it falls due: the ticker's wake-ups stay at one a tick."""
+    run_secs = 3.0
+    period_secs = 0.05
+    ticker_wakes: list[float] = []
+    runs: list[float] = []
+    stop = threading.Event()
+    key = keys.bench_key("ticker-data")
+    with (
+        Node("ticker-test", ZenohOptions(connect=(router.endpoint,))) as node,
+        Node("ticker-pub", ZenohOptions(connect=(router.endpoint,))) as pub_node,
+    ):
+        inbox = node.inbox(key)
+        original = inbox.wake
+
+        def counted_wake() -> None:
+            if threading.current_thread() is not threading.main_thread():
+                ticker_wakes.append(time.monotonic())
+            original()
+
+        inbox.wake = counted_wake  # type: ignore[method-assign]
+        publisher = pub_node.session.declare_publisher(key)
+
+        def publish() -> None:  # a sample every 2 ms, well within DATA_GRACE_SECS
+            end = time.monotonic() + run_secs + 5
+            while not stop.is_set() and time.monotonic() < end:
+                publisher.put(b"x")
+                time.sleep(0.002)
+
+        thread = threading.Thread(target=publish, daemon=True)
+        thread.start()
+        node.every(period_secs, lambda: runs.append(time.monotonic()))
+        deadline = time.monotonic() + 20
+        started = None
+        for _ in inbox:
+            assert time.monotonic() < deadline
+            if started is None:
+                started = time.monotonic()
+                ticker_wakes.clear()
+                runs.clear()
+            elif time.monotonic() - started > run_secs:
+                break
+        stop.set()
+        thread.join(timeout=5)
+    # The timer kept its period (about 60 runs) ...
+    assert len(runs) >= run_secs / period_secs / 3, len(runs)
+    # ... but the ticker hardly woke the main thread (3-4 times here, 17-22 when it woke it
+    # for its due times): a few, where a sample came late on a loaded machine.
+    assert len(ticker_wakes) <= run_secs / TICK_SECS / 2, len(ticker_wakes)
