@@ -12,6 +12,7 @@ import os
 import re
 import signal
 import sys
+import weakref
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -23,7 +24,22 @@ from microforce.bus.errors import OutputError
 from microforce.estimate import filters
 from microforce.visualize.report_data import TRANSIENT_SECS, PaperData, ReportData
 
-PNG_DPI = 200
+PNG_DPI = 150
+FONT_PT = 10
+PNG_COMPRESSION = 3
+"""zlib level of the PNGs (PIL's default is 6: a fifth larger files, twice the encoding time)."""
+BOTTOM_IN = 0.6
+"""Below the axes: a line of tick labels and the axis label (inches)."""
+TITLE_IN = 0.38
+"""Above an axes: its title (inches)."""
+RIGHT_IN = 0.25
+TITLE_PAD_PT = 6.0
+OFFSET_PT = 1.4 * (FONT_PT - 1)
+"""A title above its axis's offset text is raised by this much (points)."""
+LEGEND_IN = 0.48
+"""Below the trade-off plot's axis label: its legend, two rows."""
+CHAR_EM = 0.65
+"""Width of a tick label's character (em): DejaVu Sans's digits are 0.64 em, its minus 0.84."""
 VECTOR_SUFFIX = ".svg"
 DYNAMIC_ZOOM_SECS = (-0.002, 0.025)
 STATIC_ZOOM_SECS = 0.02
@@ -57,14 +73,64 @@ CAPTIONS = {
 
 
 COLOURS = {"measured": "#9a9a9a", "kalman": "#1f5fbf", "force": "#d97a00", "truth": "#000000"}
-FONT_PT = 10
 
 
-def _figure(width: float = 7.0, height: float = 3.8) -> Any:
+_BOTTOMS: weakref.WeakKeyDictionary[Any, float] = weakref.WeakKeyDictionary()
+"""Each figure's bottom margin (inches), for `_fit`."""
+
+
+def _figure(width: float = 7.0, height: float = 3.8, *, bottom_in: float = BOTTOM_IN) -> Any:
+    """A figure without a layout engine: its margins are set in `_save` (`_fit`)."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(width, height), dpi=PNG_DPI, layout="constrained")
+    fig = Figure(figsize=(width, height), dpi=PNG_DPI)
+    _BOTTOMS[fig] = bottom_in
     return fig
+
+
+def _fit(fig: Any) -> None:
+    """Margins for the figure's labels, in inches, without measuring its artists: the left
+    one from the longest y tick label's characters (at `CHAR_EM` em each), the others fixed
+    (one line of tick labels and an axis label below, a title above). Matplotlib's
+    constrained layout measured every label of a figure to do the same, and drawing each
+    figure once more for it was a third of the report's drawing time."""
+    width, height = fig.get_size_inches()
+    axes = [ax for ax in fig.axes if ax.axison]
+    chars = 1
+    for ax in axes:
+        axis = ax.yaxis
+        low, high = sorted(ax.get_ylim())
+        ticks = [t for t in axis.get_major_locator()() if low <= t <= high]
+        formatter = axis.get_major_formatter()
+        labels = formatter.format_ticks(ticks)
+        chars = max(chars, *(len(label) for label in labels), 1)
+        if ax.get_title() and formatter.get_offset():
+            # The axis's offset (``1e-5``, ``−1.225e3``) is drawn over its top left corner:
+            # the title goes a line higher.
+            size = ax.title.get_fontsize()
+            ax.set_title(ax.get_title(), y=1.0, pad=TITLE_PAD_PT + OFFSET_PT, fontsize=size)
+    tick_pt = FONT_PT - 1
+    left_pt = 3.5 + 3.5 + chars * CHAR_EM * tick_pt + 4.0 + 1.3 * FONT_PT + 6.0
+    raised = [ax.title.get_text() != "" and ax.yaxis.get_major_formatter().get_offset() != ""
+              for ax in axes]  # fmt: skip
+    tops = [(TITLE_IN if ax.get_title() else 0.15) + (OFFSET_PT / 72 if up else 0.0)
+            for ax, up in zip(axes, raised, strict=True)]  # fmt: skip
+    top_in = tops[0] if tops else TITLE_IN
+    gap_in = max(tops[1:], default=0.15)
+    bottom_in = _BOTTOMS.get(fig, BOTTOM_IN)
+    fig.subplots_adjust(
+        left=left_pt / 72 / width,
+        right=1 - RIGHT_IN / width,
+        bottom=bottom_in / height,
+        top=1 - top_in / height,
+        hspace=gap_in / ((height - bottom_in - top_in) / max(1, len(axes))),
+    )
+
+
+def _title(ax: Any, text: str) -> None:
+    """The axes' title, at its top (y=1: matplotlib does not search for a place above the
+    axes' decorations, which measured them again at every draw; none is above the axes)."""
+    ax.set_title(text, y=1.0, pad=TITLE_PAD_PT)
 
 
 def _style(ax: Any) -> None:
@@ -76,13 +142,12 @@ def _style(ax: Any) -> None:
 
 
 def _save(fig: Any, path: Path) -> None:
-    """The PNG at `PNG_DPI` dpi and, beside it, the SVG (text kept as text). The layout is
-    computed once, for the PNG, and the SVG reuses it (it is in figure fractions, the same at
-    any dpi): laying a figure out again measures every label again."""
+    """The PNG at `PNG_DPI` dpi and, beside it, the SVG (text kept as text), both with the
+    margins of `_fit` (in figure fractions: the same in both)."""
     import matplotlib
 
-    fig.savefig(path, format="png", dpi=PNG_DPI)
-    fig.set_layout_engine("none")
+    _fit(fig)
+    fig.savefig(path, format="png", dpi=PNG_DPI, pil_kwargs={"compress_level": PNG_COMPRESSION})
     with matplotlib.rc_context({"svg.fonttype": "none"}):
         fig.savefig(path.with_suffix(VECTOR_SUFFIX), format="svg")
 
@@ -118,7 +183,7 @@ def _log_axes(ax: Any) -> None:
 
 
 MAX_LINE_POINTS = 8000
-"""Points drawn per line at most (`envelope`): a 6-inch figure at 200 dpi is 1200 pixels."""
+"""Points drawn per line at most (`envelope`): a 7-inch figure at 150 dpi is 1050 pixels."""
 
 
 def envelope(
@@ -219,7 +284,7 @@ def _deflection_axes(
     _traces(ax, t, traces)
     ax.set_xlabel(time_label(data, unit))
     ax.set_ylabel("deflection δ (µm)")
-    ax.set_title(title)
+    _title(ax, title)
     ax.margins(x=0)
     _style(ax)
     ax.legend(loc="best", fontsize=FONT_PT - 2, framealpha=0.9)
@@ -269,11 +334,11 @@ def _noise_time(data: PaperData) -> Any:
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
     _traces(ax1, t_ms, [(raw_noise * 1e6, {"color": COLOURS["measured"], "lw": 0.5})])
     ax1.set_ylabel("measured − true (µm)")
-    ax1.set_title(f"Measurement noise (σ = {np.std(raw_noise) * 1e9:.1f} nm)")
+    _title(ax1, f"Measurement noise (σ = {np.std(raw_noise) * 1e9:.1f} nm)")
     _traces(ax2, t_ms, [(est_noise * 1e9, {"color": COLOURS["kalman"], "lw": 0.8})])
     ax2.set_ylabel("estimated − true (nm)")
     ax2.set_xlabel(time_label(data, "ms"))
-    ax2.set_title(f"Kalman estimate's error (σ = {np.std(est_noise) * 1e9:.3g} nm)")
+    _title(ax2, f"Kalman estimate's error (σ = {np.std(est_noise) * 1e9:.3g} nm)")
     for ax in (ax1, ax2):
         ax.margins(x=0)
         _style(ax)
@@ -288,6 +353,7 @@ def _noise_histogram(data: PaperData) -> Any:
     ax.hist(
         raw_noise * 1e6,
         bins=80,
+        histtype="stepfilled",  # the bars as one polygon, not 80 patches
         density=True,
         color=COLOURS["measured"],
         alpha=0.7,
@@ -300,7 +366,7 @@ def _noise_histogram(data: PaperData) -> Any:
     ax.plot(grid * 1e6, pdf * 1e-6, color="#b00000", lw=1.2, label="Gaussian, same σ")
     ax.set_xlabel("noise (µm)")
     ax.set_ylabel("probability density (1/µm)")
-    ax.set_title("Measurement noise: histogram")
+    _title(ax, "Measurement noise: histogram")
     ax.legend(fontsize=FONT_PT - 2)
     _style(ax)
     return fig
@@ -321,14 +387,14 @@ def _noise_spectrum(data: PaperData) -> Any:
     _log_axes(ax)
     ax.set_xlabel("frequency (Hz)")
     ax.set_ylabel("power spectral density (m²/Hz)")
-    ax.set_title("Noise spectrum (Welch)")
+    _title(ax, "Noise spectrum (Welch)")
     ax.legend(fontsize=FONT_PT - 2)
     _style(ax)
     return fig
 
 
 def _tradeoff(data: ReportData) -> Any:
-    fig = _figure(6.5, 4.8)
+    fig = _figure(6.5, 4.8, bottom_in=BOTTOM_IN + LEGEND_IN)
     ax = fig.add_subplot()
     if data.tradeoff:
         lows = [p for p in data.tradeoff if p["cutoff_hz"] is not None]
@@ -370,11 +436,11 @@ def _tradeoff(data: ReportData) -> Any:
         _log_axes(ax)
         ax.set_xlabel("static noise σ (µN)")
         ax.set_ylabel(f"RMS error, {TRANSIENT_SECS * 1e3:g} ms after the step (µN)")
-        fig.legend(fontsize=FONT_PT - 2, loc="outside lower center", ncols=2)
+        fig.legend(fontsize=FONT_PT - 2, loc="lower center", ncols=2, bbox_to_anchor=(0.5, 0.01))
         _style(ax)
     else:
         _nothing(fig, "needs a step and the simulation's truth")
-    ax.set_title("Static noise against transient error")
+    _title(ax, "Static noise against transient error")
     return fig
 
 
@@ -394,7 +460,6 @@ CHILD_SHARE = (
     "step_dynamic.png",
     "step_static.png",
     "noise_time.png",
-    "noise_histogram.png",
 )
 """The figures a second process draws when `render_while` has two (about half the drawing,
 none needing the force mode)."""
@@ -416,11 +481,12 @@ def render_while(
     into output_dir; return its data and the PNGs (FIGURES order).
 
     With ``processes=2`` a forked child draws `CHILD_SHARE` from `part` while this process
-    finishes the numbers and draws the rest (matplotlib draws on one core; the figures are
-    independent and the data is already in memory): on two free cores that takes about
-    half as long. The child only draws and writes its files (its signals at their
-    defaults, stopped and reaped if this process is interrupted); if it fails, so does this
-    (OutputError).
+    draws the rest of the figures `part` has, then finishes the numbers (`finish` may wait
+    for a force mode computed elsewhere) and draws the trade-off (matplotlib draws on one
+    core; the figures are independent and the data is already in memory): on two free
+    cores that takes about half as long. The child only draws and writes its files (its
+    signals at their defaults, stopped and reaped if this process is interrupted); if it
+    fails, so does this (OutputError).
     """
     paths = [output_dir / name for name in FIGURES]
     if processes < 2:
@@ -445,9 +511,14 @@ def render_while(
             os._exit(status)
     reaped = False
     try:
+        # This process's share: first what needs no force mode (`finish` may wait for it).
+        own = [path for path in paths if path.name not in CHILD_SHARE]
+        for path in own:
+            if path.name in PAPER_DRAWINGS:
+                _save(PAPER_DRAWINGS[path.name](part), path)
         data = finish()
-        for path in paths:
-            if path.name not in CHILD_SHARE:
+        for path in own:
+            if path.name not in PAPER_DRAWINGS:
                 _save(DRAWINGS[path.name](data), path)
         _pid, status = os.waitpid(child, 0)
         reaped = True

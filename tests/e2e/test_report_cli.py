@@ -35,7 +35,7 @@ def check_report(out: Path, numbers: dict) -> None:
         head = figure.read_bytes()[:24]
         assert head[:8] == PNG_MAGIC, name
         width_px = int.from_bytes(head[16:20], "big")
-        assert width_px >= 6 * PNG_DPI, (name, width_px)  # 200 dpi, at least 6 inches wide
+        assert width_px >= 6 * PNG_DPI, (name, width_px)  # at least 6 inches wide
         vector = figure.with_suffix(".svg").read_text(encoding="utf-8")
         assert vector.lstrip().startswith("<?xml") and "<svg" in vector, name
         assert f'src="{name}"' in page and f'href="{figure.stem}.svg"' in page
