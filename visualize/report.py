@@ -17,7 +17,7 @@ Re-estimates the recording offline with the estimator's own filter
 - ``index.html`` (the table, and every figure with its caption) and ``report.json`` (the same
   numbers).
 
-Every figure is a 200 dpi PNG and an SVG of the same name (`visualize.report_figures`), its
+Every figure is a 150 dpi PNG and an SVG of the same name (`visualize.report_figures`), its
 times counted from the input step. The numbers are computed apart from their rendering
 (`visualize.report_data`); how each is computed is in docs/calibration.md and in
 `compute`'s docstring. The report covers one window of the session, ``--start`` (default 0,
@@ -29,19 +29,26 @@ memory and time depend on the window, never on the recording's length.
 
 from __future__ import annotations
 
+import contextlib
 import html
 import json
 import math
 import os
+import pickle
+import signal
+import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from microforce.bus.cli import parser_for
-from microforce.bus.errors import ConfigError
+from microforce.bus.errors import ConfigError, OutputError
 from microforce.bus.model import Model, load_model, paper_model
 from microforce.bus.process import one_blas_thread, run_main
 from microforce.visualize.report_data import (
     DEFAULT_CUTOFFS_HZ,
+    FloatArray,
     ReportData,
     Series,
     complete,
@@ -227,6 +234,75 @@ def recording_model(path: Path, sensor: str) -> Model | None:
     return recorded_model(read_metadata(path), sensor, source=path)
 
 
+def _force_mode(
+    estimate: Callable[..., dict[str, FloatArray]],
+    model: Model,
+    v_in_v: FloatArray,
+    v_out_v: FloatArray,
+) -> dict[str, FloatArray]:
+    """The force-mode estimate's two series `complete` uses (what crosses the pipe)."""
+    force = estimate(model, v_in_v, v_out_v, mode="force")
+    return {"deflection_m": force["deflection_m"], "force_n": force["force_n"]}
+
+
+class Forked:
+    """`fn()` in a forked child, its result pickled back through a pipe (`result`).
+
+    The child only computes and writes (its signals at their defaults); `close` stops and
+    reaps it if its result was not taken (this process interrupted or failed). An exception
+    in the child is raised again here (as OutputError if it does not survive pickling).
+    """
+
+    def __init__(self, fn: Callable[[], object]) -> None:
+        read_fd, write_fd = os.pipe()
+        self._pid = os.fork()
+        if self._pid == 0:  # pragma: no cover - the child; coverage does not follow a fork
+            os.close(read_fd)
+            status = 1
+            try:
+                signal.signal(signal.SIGINT, signal.SIG_DFL)
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)
+                with os.fdopen(write_fd, "wb") as pipe:
+                    try:
+                        outcome: tuple[bool, object] = (True, fn())
+                    except Exception as error:  # raised again in the parent
+                        outcome = (False, error)
+                    try:
+                        payload = pickle.dumps(outcome, protocol=pickle.HIGHEST_PROTOCOL)
+                    except Exception as error:  # an exception that does not pickle
+                        payload = pickle.dumps((False, OutputError(f"report: {error}")))
+                    pipe.write(payload)
+                status = 0
+            except BaseException as error:
+                print(f"report: {error}", file=sys.stderr, flush=True)
+            finally:
+                os._exit(status)
+        os.close(write_fd)
+        self._pipe = os.fdopen(read_fd, "rb")
+        self._reaped = False
+
+    def result(self) -> Any:
+        payload = self._pipe.read()
+        self._pipe.close()
+        _pid, status = os.waitpid(self._pid, 0)
+        self._reaped = True
+        code = os.waitstatus_to_exitcode(status)
+        if code != 0 or not payload:
+            raise OutputError(f"report: the force-mode estimate failed (status {code})")
+        ok, value = pickle.loads(payload)
+        if not ok:
+            raise value
+        return value
+
+    def close(self) -> None:
+        if not self._reaped:
+            self._pipe.close()
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self._pid, signal.SIGTERM)
+            os.waitpid(self._pid, 0)
+            self._reaped = True
+
+
 def run(config: ReportConfig) -> int:
     from microforce.bus.progress import busy
 
@@ -237,6 +313,8 @@ def run(config: ReportConfig) -> int:
 
 
 def _run(config: ReportConfig) -> int:
+    # The compiled kernels are loaded here, once, before any fork: both processes use them.
+    from microforce.estimate.offline import estimate_arrays
     from microforce.estimate.sysid import read_session
 
     duration_s = DEFAULT_WINDOW_SECS if config.duration_s is None else config.duration_s
@@ -253,36 +331,46 @@ def _run(config: ReportConfig) -> int:
         raise ConfigError(
             f"the model samples at {model.period_s:g} s, the recording at {session.period_s:g} s"
         )
-    part = measure(
-        model,
-        session.v_in_v,
-        session.v_out_v,
-        truth_deflection_m=session.truth_deflection_m,
-        step_at_s=config.step_at_s,
-        static_window_s=config.static_window_s,
-        recording=str(config.recording),
-        sensor=session.sensor,
+    processes = min(2, len(os.sched_getaffinity(0)))
+    # Where there are two cores, the force mode (the longer of the two estimates) runs in a
+    # forked process while this one runs the paper's filter; then a second child draws most
+    # figures while this one finishes the numbers and draws the rest (`render_while`).
+    force = (
+        Forked(lambda: _force_mode(estimate_arrays, model, session.v_in_v, session.v_out_v))
+        if processes >= 2
+        else None
     )
     try:
-        config.output_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise ConfigError(f"-o {config.output_dir}: {error.strerror}") from error
-
-    def finish() -> ReportData:
-        return complete(
-            part,
+        part = measure(
             model,
             session.v_in_v,
             session.v_out_v,
-            truth_force_n=session.truth_force_n,
-            cutoffs_hz=config.cutoffs_hz,
+            truth_deflection_m=session.truth_deflection_m,
+            step_at_s=config.step_at_s,
+            static_window_s=config.static_window_s,
+            recording=str(config.recording),
+            sensor=session.sensor,
         )
+        try:
+            config.output_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise ConfigError(f"-o {config.output_dir}: {error.strerror}") from error
 
-    # Where there are two cores, a second process draws most figures while this one runs
-    # the force mode and draws the rest (`render_while`).
-    data, figures = render_while(
-        part, config.output_dir, finish, processes=min(2, len(os.sched_getaffinity(0)))
-    )
+        def finish() -> ReportData:
+            return complete(
+                part,
+                model,
+                session.v_in_v,
+                session.v_out_v,
+                truth_force_n=session.truth_force_n,
+                cutoffs_hz=config.cutoffs_hz,
+                force_estimate=None if force is None else force.result(),
+            )
+
+        data, figures = render_while(part, config.output_dir, finish, processes=processes)
+    finally:
+        if force is not None:
+            force.close()
     page = write_html(data, config.output_dir, figures)
     numbers = data.to_dict()
     # The window reported on, in seconds from the recording's first adc sample (the step

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -308,13 +309,17 @@ def complete(
     *,
     truth_force_n: FloatArray | None = None,
     cutoffs_hz: tuple[float, ...] = DEFAULT_CUTOFFS_HZ,
+    force_estimate: Mapping[str, FloatArray] | None = None,
 ) -> ReportData:
     """`compute`'s second step: the force mode (the offline estimate with the estimator's
-    default force model) and the trade-off against the low-pass filters."""
-    from microforce.estimate.offline import estimate_arrays
-
+    default force model: its ``deflection_m`` and ``force_n``, computed here unless given
+    as `force_estimate`) and the trade-off against the low-pass filters."""
     rate_hz = 1.0 / model.period_s
-    force = estimate_arrays(model, v_in_v, v_out_v, mode="force")
+    if force_estimate is None:
+        from microforce.estimate.offline import estimate_arrays
+
+        force_estimate = estimate_arrays(model, v_in_v, v_out_v, mode="force")
+    force = force_estimate
     score = _Scorer(
         model,
         n=part.t_s.size,
