@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import importlib
 import sys
 from typing import NoReturn
@@ -78,7 +79,16 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 2
     module = importlib.import_module(COMMANDS[command][0])
+    whole_process = argv is None  # the console script, `python -m microforce`; not a test
+    if whole_process:
+        # What the imports built (numba's typing registries, scipy's, matplotlib's: hundreds
+        # of thousands of objects) lives as long as the process: frozen, the collector's full
+        # passes during the run, and its last one at exit, no longer walk it (~0.15 s of an
+        # offline command's start-up and exit).
+        gc.freeze()
     result: int = module.main(rest)
+    if whole_process:
+        gc.freeze()  # and what the command left behind: the exit does not collect it either
     return result
 
 
