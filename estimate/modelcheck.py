@@ -31,7 +31,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy import special
 
 from microforce.estimate import kernels
 
@@ -47,8 +46,9 @@ RECOVER_S = 1.0
 """An episode ends after this long of windows that pass (a model error shows most in
 transients, while the bias it leaves lasts)."""
 MIN_SAMPLES = 1000
-# χ²(LAGS)'s upper-ALPHA point (scipy.special: scipy.stats is 0.7 s more of start-up)
-Q_LIMIT = float(special.chdtri(LAGS, ALPHA))
+Q_LIMIT = 46.863046846784385
+"""χ²(LAGS)'s upper-ALPHA point, ``scipy.special.chdtri(LAGS, ALPHA)`` (a test holds them
+equal): importing scipy.special was ~45 ms of every estimating command's start-up."""
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,6 @@ import numpy as np
 import numpy.typing as npt
 
 from microforce.bus.errors import OutputError
-from microforce.estimate import filters
 from microforce.visualize.report_data import TRANSIENT_SECS, PaperData, ReportData
 
 PNG_DPI = 150
@@ -373,6 +372,8 @@ def _noise_histogram(data: PaperData) -> Any:
 
 
 def _noise_spectrum(data: PaperData) -> Any:
+    from microforce.estimate import filters  # numba's: not for `report --help`
+
     raw_noise = data.noise(data.measured)
     est_noise = data.noise(data.kalman)
     fig = _figure()
