@@ -166,8 +166,15 @@ def _plain_power(label: str) -> str:
     return f"{'−' if sign else ''}{factor + '×' if factor else ''}10{power.translate(_SUPERSCRIPT)}"
 
 
+SPARSE_MINOR_DECADES = 2.0
+"""A log axis spanning at least this many decades has minor ticks at 2 and 5 only (not 2-9:
+each tick, with its grid line, is a dozen artists to draw; the trade-off plot's eight decades
+made it the report's slowest figure)."""
+
+
 def _log_axes(ax: Any) -> None:
-    """Both axes logarithmic, their powers of ten labelled as plain text (`_plain_power`)."""
+    """Both axes logarithmic, their powers of ten labelled as plain text (`_plain_power`),
+    minor ticks at 2 and 5 over a wide span (`SPARSE_MINOR_DECADES`)."""
     from matplotlib import ticker
 
     class PlainPowers(ticker.LogFormatterSciNotation):
@@ -176,9 +183,12 @@ def _log_axes(ax: Any) -> None:
 
     ax.set_xscale("log")
     ax.set_yscale("log")
-    for axis in (ax.xaxis, ax.yaxis):
+    for axis, limits in ((ax.xaxis, ax.get_xlim()), (ax.yaxis, ax.get_ylim())):
         axis.set_major_formatter(PlainPowers(10.0))
         axis.set_minor_formatter(PlainPowers(10.0, labelOnlyBase=False))
+        low, high = sorted(limits)
+        if low > 0 and math.log10(high / low) >= SPARSE_MINOR_DECADES:
+            axis.set_minor_locator(ticker.LogLocator(10.0, subs=(2.0, 5.0)))
 
 
 MAX_LINE_POINTS = 8000
