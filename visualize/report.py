@@ -282,14 +282,19 @@ class Forked:
         self._reaped = False
 
     def result(self) -> Any:
-        payload = self._pipe.read()
-        self._pipe.close()
-        _pid, status = os.waitpid(self._pid, 0)
-        self._reaped = True
+        outcome: tuple[bool, Any] | None = None
+        try:
+            outcome = pickle.load(self._pipe)  # read as it arrives: no copy of the bytes
+        except (EOFError, pickle.UnpicklingError):
+            outcome = None  # the child died before it wrote all of it
+        finally:
+            self._pipe.close()
+            _pid, status = os.waitpid(self._pid, 0)
+            self._reaped = True
         code = os.waitstatus_to_exitcode(status)
-        if code != 0 or not payload:
+        if code != 0 or outcome is None:
             raise OutputError(f"report: the force-mode estimate failed (status {code})")
-        ok, value = pickle.loads(payload)
+        ok, value = outcome
         if not ok:
             raise value
         return value
