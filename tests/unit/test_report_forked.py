@@ -11,6 +11,8 @@ import pytest
 from microforce.bus.errors import ConfigError, OutputError
 from microforce.visualize.report import Forked
 
+pytestmark = pytest.mark.unit
+
 
 def test_the_childs_arrays_come_back_whole() -> None:
     values = np.arange(1_000_000, dtype=np.float64)  # larger than a pipe's buffer

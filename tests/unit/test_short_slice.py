@@ -10,6 +10,8 @@ import pytest
 
 from microforce.bus.process import SHORT_SLICE_NS, short_slice
 
+pytestmark = pytest.mark.unit
+
 
 def _slice_ns(tid: int) -> int | None:
     for line in Path(f"/proc/self/task/{tid}/sched").read_text().splitlines():

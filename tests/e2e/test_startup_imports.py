@@ -12,6 +12,8 @@ from scipy import special
 
 from microforce.estimate import modelcheck
 
+pytestmark = pytest.mark.e2e
+
 
 def test_the_model_checks_limit_is_scipys_chi2_point() -> None:
     expected = float(special.chdtri(modelcheck.LAGS, modelcheck.ALPHA))
