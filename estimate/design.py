@@ -316,27 +316,25 @@ def steady_state_prior(
 
 def gain_schedule(d: Design, P_start: FloatArray) -> Schedule:
     """Gains and covariances of the time-varying filter from the prior P_start until
-    K(k) ≈ K∞ (`Design.switch_tol`), or MAX_SCHEDULE samples for a design that slow."""
-    P = np.array(P_start, dtype=np.float64)
+    K(k) ≈ K∞ (`Design.switch_tol`), or MAX_SCHEDULE samples for a design that slow:
+    filterpy's Joseph update and predict, step by step, in one compiled call
+    (`kernels.gain_schedule_run`; in numpy, a deflection design's 11 800 steps took 0.35 s
+    of every command that built one, and a live estimator bridging a gap builds one)."""
+    from microforce.estimate import kernels  # numba: only where a filter is built
+
     K_norm = float(np.linalg.norm(d.K))
-    tol = d.switch_tol * K_norm
-    gains: list[FloatArray] = []
-    posts: list[FloatArray] = []
-    error = 0.0
-    for _ in range(MAX_SCHEDULE):
-        K, P_post = joseph_update(P, d.H, d.R)
-        error = float(np.linalg.norm(K - d.K))
-        if error <= tol:
-            break
-        gains.append(K)
-        posts.append(P_post)
-        P = d.A @ P_post @ d.A.T + d.Q  # filterpy's predict: P = F P Fᵀ + Q
-    n = d.n
-    return Schedule(
-        K=np.array(gains).reshape(-1, n),
-        P_post=np.array(posts).reshape(-1, n, n),
-        switch_error=error / K_norm,
+    c = np.ascontiguousarray
+    gains, posts, error = kernels.gain_schedule_run(
+        c(d.A, dtype=np.float64),
+        c(d.Q, dtype=np.float64),
+        c(d.H[0], dtype=np.float64),
+        float(d.R),
+        c(P_start, dtype=np.float64),
+        c(d.K, dtype=np.float64),
+        d.switch_tol * K_norm,
+        MAX_SCHEDULE,
     )
+    return Schedule(K=gains, P_post=posts, switch_error=error / K_norm)
 
 
 def prior_covariance(A: FloatArray, B: FloatArray, input_var_v2: float) -> FloatArray:

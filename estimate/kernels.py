@@ -288,3 +288,82 @@ def ljung_box(
         q += rho * rho / max(count - (i + 1), 1)
         max_rho = max(max_rho, abs(rho))
     return count * (count + 2) * q, max_rho
+
+
+@njit(
+    types.Tuple((_OUT2, types.float64[:, :, ::1], _F8))(_IN2, _IN2, _IN1, _F8, _IN2, _IN1, _F8,
+                                                        _INT),
+    cache=True,
+    nogil=True,
+)  # fmt: skip
+def gain_schedule_run(
+    A: FloatArray,
+    Q: FloatArray,
+    h: FloatArray,
+    R: float,
+    P_start: FloatArray,
+    K_inf: FloatArray,
+    tol: float,
+    max_steps: int,
+) -> tuple[FloatArray, FloatArray, float]:  # pragma: no cover - compiled
+    """`design.gain_schedule`'s recursion (filterpy's Joseph update, then its predict) from
+    P_start until ‖K - K∞‖ ≤ tol or `max_steps`: the gains and posterior covariances before
+    that, and the last ‖K - K∞‖. `h`: the measurement row."""
+    n = A.shape[0]
+    gains = np.empty((max_steps, n))
+    posts = np.empty((max_steps, n, n))
+    P = P_start.copy()
+    K = np.empty(n)
+    PH = np.empty(n)
+    I_KH = np.empty((n, n))
+    T = np.empty((n, n))
+    P_post = np.empty((n, n))
+    count = 0
+    error = 0.0
+    for _ in range(max_steps):
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc += P[i, j] * h[j]
+            PH[i] = acc
+        S = R
+        for i in range(n):
+            S += h[i] * PH[i]
+        error = 0.0
+        for i in range(n):
+            K[i] = PH[i] / S
+            error += (K[i] - K_inf[i]) ** 2
+        error = np.sqrt(error)
+        if error <= tol:
+            break
+        for i in range(n):
+            for j in range(n):
+                I_KH[i, j] = (1.0 if i == j else 0.0) - K[i] * h[j]
+        for i in range(n):  # T = (I - K h) P
+            for j in range(n):
+                acc = 0.0
+                for m in range(n):
+                    acc += I_KH[i, m] * P[m, j]
+                T[i, j] = acc
+        for i in range(n):  # P_post = T (I - K h)ᵀ + K R Kᵀ
+            for j in range(n):
+                acc = 0.0
+                for m in range(n):
+                    acc += T[i, m] * I_KH[j, m]
+                P_post[i, j] = acc + K[i] * R * K[j]
+        gains[count] = K
+        posts[count] = P_post
+        count += 1
+        for i in range(n):  # T = A P_post
+            for j in range(n):
+                acc = 0.0
+                for m in range(n):
+                    acc += A[i, m] * P_post[m, j]
+                T[i, j] = acc
+        for i in range(n):  # P = T Aᵀ + Q
+            for j in range(n):
+                acc = 0.0
+                for m in range(n):
+                    acc += T[i, m] * A[j, m]
+                P[i, j] = acc + Q[i, j]
+    return gains[:count].copy(), posts[:count].copy(), error

@@ -12,7 +12,7 @@ from microforce.acquire.profiles import parse_profile
 from microforce.bus.model import paper_model
 from microforce.estimate import kernels
 from microforce.estimate.core import Estimates, new_estimator
-from microforce.estimate.design import design
+from microforce.estimate.design import MAX_SCHEDULE, Design, design, gain_schedule, joseph_update
 from microforce.estimate.lag import fir, lag_gains
 from microforce.estimate.runner import engine_for
 
@@ -146,3 +146,39 @@ def test_lag_products_pair_each_new_sample_with_the_ones_before_it(tail: int, co
         for lag in range(11)
     ]
     close(kernels.lag_products(before, e, 10), np.array(expected))
+
+
+def _numpy_schedule(d: Design, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """The time-varying filter's gains, step by step in numpy (filterpy's update and
+    predict), until K is within the design's tolerance of K∞."""
+    tol = d.switch_tol * float(np.linalg.norm(d.K))
+    gains, posts, error = [], [], 0.0
+    for _ in range(MAX_SCHEDULE):
+        K, P_post = joseph_update(P, d.H, d.R)
+        error = float(np.linalg.norm(K - d.K))
+        if error <= tol:
+            break
+        gains.append(K)
+        posts.append(P_post)
+        P = d.A @ P_post @ d.A.T + d.Q
+    return np.array(gains), np.array(posts), error
+
+
+@pytest.mark.parametrize(
+    ("mode", "force_model"), [("force", "random-walk"), ("force", "smooth"), ("deflection", None)]
+)
+def test_the_compiled_gain_schedule_is_filterpys_recursion(
+    mode: str, force_model: str | None
+) -> None:
+    """From the prior and from a gap's grown covariance: the same number of steps, the same
+    gains and covariances to rounding."""
+    model = paper_model()
+    est = new_estimator("s1", model, mode, force_model=force_model)
+    d = est.design
+    for P_start in (d.P0, d.A @ d.P_prior @ d.A.T + 50 * d.Q):
+        schedule = gain_schedule(d, P_start)
+        gains, posts, error = _numpy_schedule(d, np.array(P_start))
+        assert schedule.K.shape == gains.shape and len(gains) > 10
+        assert_allclose(schedule.K, gains, rtol=1e-9, atol=1e-12 * np.abs(gains).max())
+        assert_allclose(schedule.P_post, posts, rtol=1e-9, atol=1e-12 * np.abs(posts).max())
+        assert schedule.switch_error == pytest.approx(error / np.linalg.norm(d.K), rel=1e-6)
