@@ -40,7 +40,7 @@ from __future__ import annotations
 import weakref
 from collections import deque
 from dataclasses import dataclass, field
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -97,6 +97,10 @@ MAX_SEGMENT = 1024
 alarm's (2 REFINE + 1, n) sums among them, stay bounded)."""
 
 
+_NO_PENDING = np.zeros(2 * REFINE + 1)
+_NO_PENDING.flags.writeable = False
+
+
 @dataclass(frozen=True, eq=False)
 class Signatures:
     """The data-independent responses of one design (and lag) to a unit force step."""
@@ -138,9 +142,7 @@ def signatures(d: Design, lag: int) -> Signatures:
     peak = 0.0
     for _ in range(64):
         block = np.empty((chunk, n))
-        for i in range(chunk):
-            block[i] = x
-            x = F @ x
+        kernels.iterate(F, x, block)
         rho_parts.append(block @ d.H[0])
         post_parts.append(block @ (rows @ I_KH).T)
         peak = max(peak, float(np.max(np.abs(post_parts[-1][:, 1]))))
@@ -163,11 +165,6 @@ def signatures(d: Design, lag: int) -> Signatures:
     found = Signatures(rho=rho, info=info, post=post, smooth=smooth, lag=lag, S=S)
     per_design[lag] = found
     return found
-
-
-def publish_gain(T: FloatArray) -> FloatArray:
-    """How much of a followed candidate's b̂ is published (see `PUBLISH_MID`)."""
-    return np.asarray(1.0 / (1.0 + np.exp(-(T - PUBLISH_MID) / PUBLISH_WIDTH)), dtype=np.float64)
 
 
 def shrink(C: ArrayOrFloat, info: ArrayOrFloat, detected: bool) -> ArrayOrFloat:
@@ -224,6 +221,24 @@ class StepOutput:
     alarms: list[int] = field(default_factory=list)  # absolute samples of alarms
     confirmed: list[Correction] = field(default_factory=list)
 
+    @staticmethod
+    def last_sample(k: int, live_onset: int, b_live: float, var_live: float) -> StepOutput:
+        """The record of sample k alone, with no alarm pending (what a drain reads of the
+        last block when `StepDetector.frame_done` ran it)."""
+        R = 2 * REFINE + 1
+        return StepOutput(
+            start=k,
+            residual=np.zeros(1),
+            net=np.zeros(1),
+            live_onset=np.array([live_onset], dtype=np.int64),
+            b_live=np.array([b_live]),
+            var_live=np.array([var_live]),
+            pend_onset=np.full(1, -1, dtype=np.int64),
+            pend_candidates=np.full((1, R), -1, dtype=np.int64),
+            pend_wb=np.zeros((1, R)),
+            var_pend=np.zeros(1),
+        )
+
 
 class StepDetector:
     """The GLR step detector and its corrections, for one reference filter and lag."""
@@ -261,6 +276,12 @@ class StepDetector:
         self.segments = 0
         self.longest_segment = 0
         """Segments processed, and the longest (at most `MAX_SEGMENT` samples)."""
+        # `frame_args`' output buffers (the history, the carried sums), two pairs used in
+        # turn: a frame reads the arrays the one before wrote.
+        rows = -(-(WINDOW + MAX_SEGMENT) // STRIDE) + 1
+        self._frame_buffers = [(np.empty(WINDOW + REFINE), np.empty(rows)) for _ in range(2)]
+        self._frame_turn = 0
+        self._frame_live: Correction | None = None
 
     # --- corrections -------------------------------------------------------------------
     def live(self) -> Correction | None:
@@ -444,47 +465,27 @@ class StepDetector:
             # ±REFINE of the alarm's that are old enough by then (∝ exp(T/2)); its most
             # likely one decides detection and confirmation, the estimate uses them all (an
             # onset one sample off costs ~28 µN over 50 ms; the mixture hedges).
-            ks = k0 + np.arange(n)
             onsets_r = p.candidates
             C_r = self._refine_sums(onsets_r, residual)
-            ages_r = ks[None, :] - onsets_r[:, None]
-            info_r = np.maximum(sig.info[np.clip(ages_r, 0, sig.length - 1)], 1e-300)
-            usable = (ages_r >= REFINE_MIN_AGE) & (onsets_r[:, None] >= self.min_onset)
-            T_r = np.where(usable, C_r * C_r / info_r, -1.0)
-            pick = np.argmax(T_r, axis=0)
-            Tp = T_r[pick, np.arange(n)]
-            crossed = Tp >= self.threshold
-            if p.detected is None and np.any(crossed):
-                p.detected = k0 + int(np.argmax(crossed))
-            detected_by = np.zeros(n, dtype=bool) if p.detected is None else ks >= p.detected
-            confirm = detected_by & (ks >= p.alarm + self.confirm)
-            revoke = (~detected_by) & ((Tp < REVOKE_THRESHOLD) | (ks >= p.alarm + MAX_PENDING))
-            if np.any(confirm | revoke):
-                i = int(np.argmax(confirm | revoke))
-                end = i + 1
-                event = ("confirm" if confirm[i] else "revoke", i, -1)
-            log_w = np.where(usable[:, :end], 0.5 * (T_r[:, :end] - Tp[None, :end]), -np.inf)
-            w = np.exp(log_w)
-            w /= np.maximum(w.sum(axis=0, keepdims=True), 1e-300)  # (R, end)
-            b_r = C_r[:, :end] / info_r[:, :end]
-            gain = publish_gain(Tp[:end])
-            wb = (w * b_r * gain[None, :]).T  # (end, R)
-            mean_b = wb.sum(axis=1)
-            second = (gain[None, :] * w * (1.0 / info_r[:, :end] + b_r**2)).sum(axis=0)
-            span = slice(start, start + end)
-            out.pend_onset[span] = onsets_r[pick[:end]]
-            out.pend_candidates[span] = onsets_r[None, :]
-            out.pend_wb[span] = wb
-            out.var_pend[span] = np.maximum(second - mean_b**2, 0.0)
-            # What the pending alarm predicted for each sample, from the one before it.
-            ages_now = ks[:end, None] - onsets_r[None, :]  # (end, R)
-            inside = (ages_now >= 0) & (ages_now < sig.length)
-            rho_now = np.where(inside, sig.rho[np.clip(ages_now, 0, sig.length - 1)], 0.0)
-            wb_prev = np.vstack([self._pend_prev[None, :], wb[:-1]])
-            out.net[span] = residual[:end] - np.sum(rho_now * wb_prev, axis=1)
-            self._pend_prev = wb[-1].copy()
-            p.onset = int(onsets_r[pick[end - 1]])
-            self._refine = C_r[:, end - 1].copy()
+            span = slice(start, start + n)
+            pend_prev = self._pend_prev.copy()
+            refine = np.empty(onsets_r.size)
+            result = np.empty(4, dtype=np.int64)
+            kernels.pending_segment(
+                residual, k0, onsets_r, C_r, sig.info, sig.rho, REFINE_MIN_AGE, self.min_onset,
+                self.threshold, -1 if p.detected is None else p.detected, p.alarm, self.confirm,
+                REVOKE_THRESHOLD, MAX_PENDING, PUBLISH_MID, PUBLISH_WIDTH, pend_prev,
+                out.pend_onset[span], out.pend_candidates[span], out.pend_wb[span],
+                out.var_pend[span], out.net[span], refine, result,
+            )  # fmt: skip
+            end, outcome = int(result[0]), int(result[1])
+            if outcome:
+                event = ("confirm" if outcome == 1 else "revoke", end - 1, -1)
+            if result[2] >= 0:
+                p.detected = int(result[2])
+            self._pend_prev = pend_prev
+            p.onset = int(result[3])
+            self._refine = refine
             coarse_scan(
                 residual, end, k0, first_onset, STRIDE, carried, self._rho_over_S,
                 self._inv_info, MIN_AGE, self._max_age, self.min_onset, TRACK_THRESHOLD,
@@ -534,6 +535,47 @@ class StepDetector:
                 self._refine = None
                 self.revoked += not p.shadow
         return start + end
+
+    # --- one frame in one call (steps_kernels.switch_frame) ----------------------------------
+    def frame_ready(self, n: int) -> bool:
+        """Whether `switch_frame` can run the next n samples: no alarm pending, one segment."""
+        return self.pending is None and n <= MAX_SEGMENT
+
+    def frame_args(self) -> tuple[Any, ...]:
+        """The detector's arguments of `steps_kernels.switch_frame` for the next frame (its
+        signatures, corrections, carried sums and history; the output buffers)."""
+        self._trim()
+        sig = self.sig
+        live = self._frame_live = self.live()
+        if live is None:
+            live_args: tuple[Any, ...] = (-1, 0.0, 0.0, False, 0.0)
+        else:
+            b_prev = self.b_hat(live, self.k - 1)[0]
+            live_args = (live.onset, live.C, live.prior_info, live.detected, b_prev)
+        self._frame_turn ^= 1
+        history_out, carry_out = self._frame_buffers[self._frame_turn]
+        return (
+            sig.rho, sig.info, sig.S, *self.frozen_arrays(), *live_args, SHRINK, self._carry,
+            self._carry_first, self._rho_over_S, self._inv_info, MIN_AGE, self._max_age,
+            self.min_onset, TRACK_THRESHOLD, WINDOW, STRIDE, self._history, history_out,
+            carry_out,
+        )  # fmt: skip
+
+    def frame_done(self, n: int, out_i: npt.NDArray[np.int64], out_f: FloatArray) -> int:
+        """`switch_frame` ran the n samples (no alarm): carry its sums and history on.
+        Returns the live correction's onset (-1: none)."""
+        self.segments += 1
+        self.longest_segment = max(self.longest_segment, n)
+        history_out, carry_out = self._frame_buffers[self._frame_turn]
+        self._carry_first = int(out_i[1])
+        self._carry = carry_out[: out_i[2]]
+        self._history = history_out[: out_i[3]]
+        self._pend_prev = _NO_PENDING
+        self.k += n
+        if self._frame_live is None:
+            return -1
+        self._frame_live.C = float(out_f[0])
+        return self._frame_live.onset
 
     def _confirm(self) -> Correction:
         """The pending alarm becomes the live correction (from the next sample on); the
@@ -591,6 +633,8 @@ class StepDetector:
         """The frozen corrections as arrays: onsets, b̂, var(b̂), the sample they froze at,
         the sample they apply until
         (rebuilt only when they change)."""
+        if not self.corrections and not self._frozen_key:
+            return self._frozen_cache  # none, as cached
         frozen = [c for c in self.corrections if c.frozen_b is not None]
         key = [(c.onset, c.frozen_at, c.frozen_b, c.until) for c in frozen]
         if key != self._frozen_key:

@@ -15,14 +15,19 @@ compiled once per machine and kept in numba's cache):
 - `correction_terms`: the corrections' contribution to each released estimate;
 - `member_weights` (with `residual_sums`): the members' weights from their innovations over
   the weight window;
-- `mix`: the mixture of the members' estimates; `guard_mask`: the voltage-transient guard.
+- `mix`: the mixture of the members' estimates; `guard_mask`: the voltage-transient guard;
+- `switch_frame`: one frame of the `switch` model with no alarm pending or raised, all of the
+  above in one call (the frame's Python glue cost more than its arithmetic);
+- `iterate`: a signature's responses Fⁱ x (estimate/steps.py, at start-up).
 """
 
 from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
-from numba import njit
+from numba import njit, types
+
+from microforce.estimate.kernels import _modal_recursion
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -35,6 +40,8 @@ def run_members(
     Ct: FloatArray,
     D: FloatArray,
     ns: IntArray,
+    modal: FloatArray,
+    modal_at: IntArray,
     X: FloatArray,
     z: FloatArray,
     u: FloatArray,
@@ -46,8 +53,11 @@ def run_members(
     ns[m] states. X (M, n) the priors (updated to those after the last sample); out: V (M, N,
     q) the output rows, NU (M, N) the innovations (the last output).
 
-    The products run column by column (x⁻' += Āᵢⱼ xⱼ for every i): independent sums, not
-    one dependent chain per row."""
+    A member whose recursion has a modal form (`runner.modal_form`: its packed rows in
+    modal[modal_at[m]:modal_at[m + 1]], none if empty) runs in it (`kernels._modal_recursion`:
+    each state reads itself and at most one other, the sums to rounding); the others dense,
+    the products column by column (x⁻' += Āᵢⱼ xⱼ for every i): independent sums, not one
+    dependent chain per row."""
     M = X.shape[0]
     q = V.shape[2]
     N = z.size
@@ -60,6 +70,13 @@ def run_members(
         for j in range(n):
             x[j] = X[m, j]
         xs = x[:n]
+        if modal_at[m + 1] > modal_at[m]:
+            rows = 5 + q + 1 + 2 * n
+            packed = modal[modal_at[m] : modal_at[m + 1]].reshape((rows, n + 2))
+            _modal_recursion(packed, xs, z, u, V[m], NU[m], 0)
+            for j in range(n):
+                X[m, j] = xs[j]
+            continue
         nx = nxt[:n]
         G0 = G[m, :n, 0]
         G1 = G[m, :n, 1]
@@ -139,6 +156,24 @@ def step_residuals(
             b_before = b
         else:
             residual[i] = v
+
+
+@njit(cache=True)
+def iterate(F: FloatArray, x: FloatArray, out: FloatArray) -> None:
+    """out[i] = Fⁱ x for i < len(out), then x ← F^len(out) x (in place): a signature's
+    responses (`steps.signatures`)."""
+    n = x.size
+    nxt = np.empty(n)
+    for k in range(out.shape[0]):
+        for i in range(n):
+            out[k, i] = x[i]
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += F[i, j] * x[j]
+            nxt[i] = s
+        for i in range(n):
+            x[i] = nxt[i]
 
 
 def by_phase(table: FloatArray, stride: int) -> FloatArray:
@@ -420,8 +455,8 @@ def member_weights(
     to the last `window` after it); NU (M, n) the block's; S (M,) their variances. At each
     evaluation e (block index) a member's log-likelihood is -½ (Σ ν²/S + count log S) over
     the `window` samples up to e; for member `det` (the step filter, -1: none) ν net of the
-    corrections known then (`residual_sums`; index: the block's first absolute sample) and
-    -∞ where `excluded` (a fallback). Tempered by `temperature`, normalised; each sample
+    corrections known then (`residual_sums`, when any is; index: the block's first absolute
+    sample) and -∞ where `excluded` (a fallback). Tempered by `temperature`, normalised; each sample
     gets the weights of the last evaluation at or before it (`previous` before the first);
     out: per_sample (n, M), last (M,) the last evaluation's; check_per_sample and
     check_last the same without the exclusion (from check_previous): which member is the
@@ -437,7 +472,7 @@ def member_weights(
         cat = np.empty(total)
         cat[:length] = hist[m, :length]
         cat[length:] = NU[m]
-        if m == det:
+        if m == det and _corrected(evals, frozen_onsets, live_onset, pend_candidates):
             use = np.ones(E, dtype=np.bool_)
             residual_sums(
                 cat, index - length, index, evals, use, window, rho, frozen_onsets, frozen_b,
@@ -467,6 +502,23 @@ def member_weights(
             LL[e, det] = -np.inf
     _spread(LL, evals, temperature, previous, per_sample, last)
     _spread(LLc, evals, temperature, check_previous, check_per_sample, check_last)
+
+
+@njit(cache=True)
+def _corrected(
+    evals: IntArray, frozen_onsets: IntArray, live_onset: IntArray, pend_candidates: IntArray
+) -> bool:
+    """Whether any correction is known at any evaluation (else the step filter's residuals
+    are its innovations, summed as the other members' are)."""
+    if frozen_onsets.size:
+        return True
+    for e in range(evals.size):
+        if live_onset[evals[e]] >= 0:
+            return True
+        for c in range(pend_candidates.shape[1]):
+            if pend_candidates[evals[e], c] >= 0:
+                return True
+    return False
 
 
 @njit(cache=True)
@@ -584,6 +636,116 @@ def refine_sums(
 
 
 @njit(cache=True)
+def pending_segment(
+    residual: FloatArray,
+    k0: int,
+    onsets: IntArray,
+    C: FloatArray,
+    info_table: FloatArray,
+    rho: FloatArray,
+    min_age: int,
+    min_onset: int,
+    threshold: float,
+    detected: int,
+    alarm: int,
+    confirm: int,
+    revoke_threshold: float,
+    max_pending: int,
+    publish_mid: float,
+    publish_width: float,
+    pend_prev: FloatArray,
+    pend_onset: IntArray,
+    pend_candidates: IntArray,
+    pend_wb: FloatArray,
+    var_pend: FloatArray,
+    net: FloatArray,
+    refine: FloatArray,
+    out_i: IntArray,
+) -> None:
+    """A segment of samples k0 .. k0 + n - 1 (n = len(residual)) while an alarm is pending
+    (`StepDetector._segment`): the posterior over its candidate onsets (∝ exp(T/2), those
+    aged min_age or more and from min_onset on), C (R, n) their sums. Up to the first sample
+    where the alarm is confirmed (`confirm` samples after `alarm`, once detected) or revoked
+    (T below revoke_threshold or max_pending samples, not detected): the likeliest onset,
+    the candidates, each one's published share of b̂ (pend_wb (n, R)), the variance, the
+    residual net of what the alarm predicted from the sample before (`pend_prev` for the
+    first). out_i: the samples taken (end), the event (0 none, 1 confirm, 2 revoke), the
+    sample where T first crossed `threshold` (`detected`: -1 if not yet), the likeliest
+    onset after the last sample taken; refine: each candidate's C there, pend_prev its
+    shares."""
+    R, n = C.shape
+    L = rho.size
+    T = np.empty((R, n))
+    inv = np.empty((R, n))
+    pick = np.empty(n, dtype=np.int64)
+    Tp = np.empty(n)
+    for i in range(n):
+        best = 0
+        for c in range(R):
+            age = k0 + i - onsets[c]
+            info = max(info_table[min(max(age, 0), L - 1)], 1e-300)
+            inv[c, i] = info
+            if age >= min_age and onsets[c] >= min_onset:
+                T[c, i] = C[c, i] * C[c, i] / info
+            else:
+                T[c, i] = -1.0
+            if T[c, i] > T[best, i]:
+                best = c
+        pick[i] = best
+        Tp[i] = T[best, i]
+    if detected < 0:
+        for i in range(n):
+            if Tp[i] >= threshold:
+                detected = k0 + i
+                break
+    end = n
+    event = 0
+    for i in range(n):
+        k = k0 + i
+        by = detected >= 0 and k >= detected
+        if by and k >= alarm + confirm:
+            end, event = i + 1, 1
+            break
+        if not by and (Tp[i] < revoke_threshold or k >= alarm + max_pending):
+            end, event = i + 1, 2
+            break
+    w = np.empty(R)
+    for i in range(end):
+        total = 0.0
+        for c in range(R):
+            usable = k0 + i - onsets[c] >= min_age and onsets[c] >= min_onset
+            w[c] = np.exp(0.5 * (T[c, i] - Tp[i])) if usable else 0.0
+            total += w[c]
+        total = max(total, 1e-300)
+        gain = 1.0 / (1.0 + np.exp(-(Tp[i] - publish_mid) / publish_width))
+        mean_b = 0.0
+        second = 0.0
+        for c in range(R):
+            wc = w[c] / total
+            b = C[c, i] / inv[c, i]
+            wb = wc * b * gain
+            pend_wb[i, c] = wb
+            mean_b += wb
+            second += gain * wc * (1.0 / inv[c, i] + b * b)
+            pend_candidates[i, c] = onsets[c]
+        pend_onset[i] = onsets[pick[i]]
+        var_pend[i] = max(second - mean_b * mean_b, 0.0)
+        predicted = 0.0
+        for c in range(R):
+            age = k0 + i - onsets[c]
+            if age >= 0 and age < L:
+                predicted += rho[age] * (pend_prev[c] if i == 0 else pend_wb[i - 1, c])
+        net[i] = residual[i] - predicted
+    for c in range(R):
+        pend_prev[c] = pend_wb[end - 1, c]
+        refine[c] = C[c, end - 1]
+    out_i[0] = end
+    out_i[1] = event
+    out_i[2] = detected
+    out_i[3] = onsets[pick[end - 1]]
+
+
+@njit(cache=True)
 def release_mix(
     V: FloatArray,
     Sg: FloatArray,
@@ -647,3 +809,204 @@ def release_mix(
                 v += W[a, i] * (s2 + dev * dev)
             mean[s, r] = mu
             sigma[s, r] = np.sqrt(v)
+
+
+_IN1 = types.Array(types.float64, 1, "C", readonly=True)
+_F1 = types.float64[::1]
+_F2 = types.float64[:, ::1]
+_F3 = types.float64[:, :, ::1]
+_I1 = types.int64[::1]
+_I2 = types.int64[:, ::1]
+_I8 = types.int64
+_F8 = types.float64
+
+
+@njit(
+    _I8(
+        _F3, _F3, _F3, _F3, _I1, _F1, _I1, _F2, _IN1, _IN1, _F3, _F2,  # the members
+        _F8, _I8, _F8, _I8, _I8,  # the guard
+        _F1, _F1, _F8, _I1, _F1, _F1, _I1, _I1,  # the signatures, the frozen corrections
+        _I8, _F8, _F8, types.boolean, _F8, _F8,  # the live correction
+        _F1, _I8, _F2, _F2, _I8, _I8, _I8, _F8, _I8, _I8, _F1, _F1, _F1,  # the scan
+        _F2, _I1, _F1, _I8, _I8, _F8, _F1, _F1, _I8, _F1, _F1,  # the weights
+        _F2, _I8, _F3, _I2, _F2, _I1, _F1,  # the release
+        _F2, _F2, _F1, _I1, _F1,  # out
+    ),
+    cache=True,
+)  # fmt: skip
+def switch_frame(
+    At: FloatArray,
+    G: FloatArray,
+    Ct: FloatArray,
+    D: FloatArray,
+    ns: IntArray,
+    modal: FloatArray,
+    modal_at: IntArray,
+    X: FloatArray,
+    z: FloatArray,
+    u: FloatArray,
+    V: FloatArray,
+    NU: FloatArray,
+    last_u: float,
+    index: int,
+    step_v: float,
+    hold: int,
+    guard_until: int,
+    rho: FloatArray,
+    info_table: FloatArray,
+    S: float,
+    frozen_onsets: IntArray,
+    frozen_b: FloatArray,
+    frozen_var: FloatArray,
+    frozen_at: IntArray,
+    frozen_until: IntArray,
+    live_onset: int,
+    live_C: float,
+    live_prior_info: float,
+    live_detected: bool,
+    b_prev: float,
+    shrink_k: float,
+    carry: FloatArray,
+    carry_first: int,
+    rho_over_S: FloatArray,
+    inv_info: FloatArray,
+    min_age: int,
+    max_age: int,
+    min_onset: int,
+    threshold: float,
+    window: int,
+    stride: int,
+    history: FloatArray,
+    history_out: FloatArray,
+    carry_out: FloatArray,
+    w_hist: FloatArray,
+    w_hist_len: IntArray,
+    S_members: FloatArray,
+    weight_every: int,
+    weight_window: int,
+    temperature: float,
+    weights: FloatArray,
+    check_weights: FloatArray,
+    det: int,
+    weights_out: FloatArray,
+    check_out: FloatArray,
+    table: FloatArray,
+    offset: int,
+    Sg: FloatArray,
+    pend_candidates: IntArray,
+    pend_wb: FloatArray,
+    pend_onset: IntArray,
+    var_pend: FloatArray,
+    mean: FloatArray,
+    sigma: FloatArray,
+    stream: FloatArray,
+    out_i: IntArray,
+    out_f: FloatArray,
+) -> int:  # pragma: no cover - compiled
+    """One frame of the `switch` force model with no alarm pending, in one call: what
+    `Pipeline._push_members` does with the kernels above (in their order, so the numbers are
+    the same), for a frame of at most one segment, no lag and no alarm cluster.
+
+    The members run first (X updated; V, NU written). Then the step filter's residuals and
+    the coarse scan (`StepDetector._segment`) from the carried sums `carry` (onsets from
+    `carry_first` on, every `stride`) and the residual `history`: if the scan raises an
+    alarm, returns 0 with nothing else changed (the caller takes the frame's members' outputs
+    on the general path). Else the guard, the weights (`member_weights`: w_hist, w_hist_len
+    updated; weights_out, check_out the last evaluation's, or the previous ones if the frame
+    has none), the model check's stream (`published_innovations`), the release of every
+    sample (`release_mix`: mean, sigma (N, q)); the carried sums from out_i[1] on
+    (carry_out[:out_i[2]]), the history (history_out[:out_i[3]]), out_i[0] the guard's last
+    held sample, out_i[4] the samples in the fallback and out_i[5] whether the last is;
+    out_f: the live correction's C, b̂ and var(b̂) after the last sample. Returns 1."""
+    M = X.shape[0]
+    N = z.size
+    run_members(At, G, Ct, D, ns, modal, modal_at, X, z, u, V, NU)
+    nu = NU[det]
+    residual = np.empty(N)
+    C_live = np.empty(N)
+    b_live = np.empty(N)
+    var_live = np.empty(N)
+    step_residuals(
+        nu, index, rho, info_table, S, frozen_onsets, frozen_b, frozen_until, live_onset,
+        live_C, live_prior_info, live_detected, b_prev, shrink_k, residual, C_live, b_live,
+        var_live,
+    )  # fmt: skip
+    # The coarse onsets in the window (StepDetector._segment, _carried).
+    phase = (-(index - window)) % stride
+    first_onset = index - window + phase
+    rows = -(-(window - phase + N) // stride)
+    carried = np.zeros(rows)
+    if carry.size:
+        shift = (first_onset - carry_first) // stride
+        src = max(shift, 0)
+        dst = max(-shift, 0)
+        take = min(carry.size - src, rows - dst)
+        for i in range(max(take, 0)):
+            carried[dst + i] = carry[src + i]
+    C_end = np.empty(rows)
+    _end, hit, _onset = coarse_scan(
+        residual, N, index, first_onset, stride, carried, rho_over_S, inv_info, min_age,
+        max_age, min_onset, threshold, True, C_end,
+    )  # fmt: skip
+    if hit >= 0:
+        return 0
+    # The guard (Pipeline._guard) and the fallback (no cluster: the caller made sure).
+    fallback = np.empty(N, dtype=np.bool_)
+    out_i[0] = guard_mask(u, last_u, index, step_v, hold, guard_until, fallback)
+    count = 0
+    for i in range(N):
+        count += fallback[i]
+    out_i[4] = count
+    out_i[5] = fallback[N - 1]
+    # The detector's per-sample records (a StepOutput with no alarm pending).
+    live_arr = np.full(N, live_onset)
+    if live_onset < 0:
+        b_live[:] = 0.0
+        var_live[:] = 0.0
+    # The weights (Pipeline._block_weights), evaluated after every weight_every-th sample.
+    first = (-(index + 1)) % weight_every
+    E = 0 if first >= N else (N - 1 - first) // weight_every + 1
+    per_sample = np.empty((N, M))
+    check = np.empty((N, M))
+    if E == 0:
+        for s in range(N):
+            for m in range(M):
+                per_sample[s, m] = weights[m]
+                check[s, m] = check_weights[m]
+        weights_out[:] = weights
+        check_out[:] = check_weights
+    else:
+        evals = np.empty(E, dtype=np.int64)
+        excluded = np.empty(E, dtype=np.bool_)
+        for e in range(E):
+            evals[e] = first + weight_every * e
+            excluded[e] = fallback[evals[e]]
+        member_weights(
+            w_hist, w_hist_len, NU, S_members, evals, weight_window, temperature, weights, det,
+            excluded, index, rho, frozen_onsets, frozen_b, frozen_at, frozen_until, live_arr,
+            b_live, pend_candidates, pend_wb, per_sample, weights_out, check_weights, check,
+            check_out,
+        )  # fmt: skip
+    published_innovations(NU, S_members, det, residual, check_weights, check, stream)
+    release_mix(
+        V, Sg, per_sample, det, index, 0, index, index, table, offset, frozen_onsets, frozen_b,
+        frozen_var, frozen_at, frozen_until, live_arr, b_live, var_live, pend_candidates,
+        pend_wb, pend_onset, var_pend, mean, sigma,
+    )  # fmt: skip
+    # What the detector carries to the next frame (StepDetector._segment).
+    kept = min(rows, max(0, -(-(index + N - window - first_onset) // stride)))
+    out_i[1] = first_onset + stride * kept
+    out_i[2] = rows - kept
+    for r in range(kept, rows):
+        carry_out[r - kept] = C_end[r]
+    keep = min(history.size + N, history_out.size)
+    from_history = max(keep - N, 0)
+    for i in range(from_history):
+        history_out[i] = history[history.size - from_history + i]
+    for i in range(keep - from_history):
+        history_out[from_history + i] = residual[N - (keep - from_history) + i]
+    out_i[3] = keep
+    out_f[0] = C_live[N - 1]
+    out_f[1] = b_live[N - 1]
+    out_f[2] = var_live[N - 1]
+    return 1
