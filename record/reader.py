@@ -7,6 +7,7 @@ for message in read_messages("session.mcap", keys=["microforce/s1/force"]):
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import struct
@@ -16,8 +17,11 @@ from pathlib import Path
 from typing import IO, Any
 
 import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
+from mcap.records import Chunk, Message
+from mcap.stream_reader import breakup_chunk
 
 from microforce.bus.errors import ConfigError, FrameError, RecordingError
 from microforce.bus.frame import Frame, decode_frame
@@ -156,9 +160,19 @@ def read_messages(
                     _check_encoding(
                         path, channel.topic, channel.message_encoding, _schema_of(summary, channel)
                     )
-            for schema, channel, message in reader.iter_messages(
-                topics=wanted, starting_at=start_time_ns, ending_before=end_time_ns
-            ):
+            ordered = (
+                None
+                if summary is None
+                else _chunk_ordered(handle, summary, wanted, start_time_ns, end_time_ns)
+            )
+            messages = (
+                reader.iter_messages(
+                    topics=wanted, starting_at=start_time_ns, ending_before=end_time_ns
+                )
+                if ordered is None
+                else ordered
+            )
+            for schema, channel, message in messages:
                 encoding = channel.message_encoding
                 if summary is None:
                     name = None if schema is None else str(schema.name)
@@ -245,6 +259,55 @@ def read_info(path: str | Path) -> RecordingInfo:
 def read_summary(path: str | Path) -> dict[str, int]:
     """Message count per key of a finished recording (from its summary, or by reading it)."""
     return read_info(path).counts
+
+
+def _chunk_ordered(
+    handle: IO[bytes],
+    summary: Any,
+    wanted: set[str] | None,
+    start_ns: int | None,
+    end_ns: int | None,
+) -> Iterator[tuple[Any, Any, Any]] | None:
+    """The messages in log-time order as `McapReader.iter_messages` yields them (ties in file
+    order), for a file whose chunks follow each other in time (each ends no later than the
+    next begins: what every microforce writer makes); None for any other file, which then
+    goes through the library's own ordering. That one keeps a heap of every message of the
+    open chunks, ordered by Python comparisons: ~15 % of reading a recording, where a chunk
+    at a time sorted by its log times (a stable sort: file order for equal times) gives the
+    same sequence."""
+    chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    if not chunks or any(
+        a.message_end_time > b.message_start_time for a, b in itertools.pairwise(chunks)
+    ):
+        return None
+    channels = summary.channels
+    ids = None if wanted is None else {i for i, c in channels.items() if c.topic in wanted}
+
+    def messages() -> Iterator[tuple[Any, Any, Any]]:
+        for index in chunks:
+            if start_ns is not None and index.message_end_time < start_ns:
+                continue
+            if end_ns is not None and index.message_start_time >= end_ns:
+                continue
+            if ids is not None and not ids & set(index.message_index_offsets):
+                continue
+            handle.seek(index.chunk_start_offset + 1 + 8)
+            chunk = Chunk.read(ReadDataStream(handle))
+            found = [
+                record
+                for record in breakup_chunk(chunk, validate_crc=True)
+                if isinstance(record, Message)
+                and (ids is None or record.channel_id in ids)
+                and (start_ns is None or record.log_time >= start_ns)
+                and (end_ns is None or record.log_time < end_ns)
+            ]
+            found.sort(key=lambda record: record.log_time)
+            for record in found:
+                channel = channels[record.channel_id]
+                schema = None if channel.schema_id == 0 else summary.schemas[channel.schema_id]
+                yield schema, channel, record
+
+    return messages()
 
 
 def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:

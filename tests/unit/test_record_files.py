@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from microforce import record
@@ -18,7 +19,7 @@ from microforce.bus.messages import ControlRequest, Status
 from microforce.bus.status import StatusBoard
 from microforce.record.cli import parse_args as parse_record_args
 from microforce.record.export import csv_path, write_csv, write_npz
-from microforce.record.reader import read_messages, read_metadata, read_summary
+from microforce.record.reader import _chunk_ordered, read_messages, read_metadata, read_summary
 from microforce.record.recorder import Recorder, Rotation, SegmentedWriter, parse_size, segment_path
 from microforce.record.recover import recover
 from microforce.record.timeline import Timeline, apply_command, by_publish_time
@@ -412,3 +413,65 @@ def test_read_session_reads_only_its_window_and_refuses_a_gap_inside_it(tmp_path
     assert window.truth_deflection_m is None  # no truth channels of that name here
     with pytest.raises(RecordingError, match="gap"):
         read_session(path, start_s=0.0, duration_s=6000 * period_s)
+
+
+def _library_order(path: Path, **kwargs: Any) -> list[tuple[str, int, bytes]]:
+    """What the mcap library's own reader yields, in its log-time order."""
+    with path.open("rb") as handle:
+        reader = make_reader(handle)
+        return [
+            (channel.topic, message.log_time, bytes(message.data))
+            for _schema, channel, message in reader.iter_messages(**kwargs)
+        ]
+
+
+def _ours(path: Path, **kwargs: Any) -> list[tuple[str, int, bytes]]:
+    return [(m.key, m.log_time_ns, m.payload) for m in read_messages(path, **kwargs)]
+
+
+def test_messages_come_in_the_libraries_log_time_order_chunk_after_chunk(
+    tmp_path: Path,
+) -> None:
+    """A file whose chunks follow each other in time is read a chunk at a time, sorted by
+    log time (ties in file order): the library's order exactly, with keys and a time range;
+    a file whose chunks overlap in time goes through the library's ordering."""
+    path = tmp_path / "s.mcap"
+    with SessionWriter(path, chunk_size=200_000) as writer:  # several chunks
+        for seq in range(120):
+            for sensor in ("s1", "s2"):
+                f = frame(seq, sensor=sensor)
+                # Equal log times across streams, and two frames logged before the ones
+                # written just ahead of them, inside the first chunk: there, log-time order
+                # is not file order.
+                log_ns = f.t0_ns - (sensor == "s2" and seq in (5, 6)) * 5_000_000
+                writer.write_frame(f"microforce/{sensor}/adc", encode_frame(f), log_time_ns=log_ns,
+                                   frame=f)  # fmt: skip
+    with path.open("rb") as handle:
+        summary = make_reader(handle).get_summary()
+        assert summary is not None and len(summary.chunk_indexes) >= 4
+        assert _chunk_ordered(handle, summary, None, None, None) is not None  # the short way
+    assert _ours(path) == _library_order(path)
+    times = [t for _k, t, _p in _ours(path)]
+    assert times == sorted(times)
+    middle = T0_NS + 40 * 250 * PERIOD_NS
+    assert _ours(path, keys=["microforce/s2/adc"], start_time_ns=middle) == _library_order(
+        path, topics=["microforce/s2/adc"], starting_at=middle
+    )
+    assert _ours(path, end_time_ns=middle) == _library_order(path, ending_before=middle)
+
+    overlapping = tmp_path / "o.mcap"
+    with overlapping.open("wb") as out:
+        raw = Writer(out, chunk_size=5_000)
+        raw.start()
+        schema = raw.register_schema("", "", b"")  # 0: none
+        channel = raw.register_channel("microforce/s1/status", "json", schema)
+        for i in range(300):  # log times jump back and forth across chunks
+            log_ns = T0_NS + ((i * 7919) % 300) * 1_000_000
+            raw.add_message(channel, log_ns, json.dumps({"i": i, "pad": "x" * 40}).encode(),
+                            log_ns)  # fmt: skip
+        raw.finish()
+    with overlapping.open("rb") as handle:
+        summary = make_reader(handle).get_summary()
+        assert _chunk_ordered(handle, summary, None, None, None) is None  # the library's way
+    assert _ours(overlapping) == _library_order(overlapping)
+    assert [json.loads(p)["i"] for _k, _t, p in _ours(overlapping)] != list(range(300))
