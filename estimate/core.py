@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
@@ -228,10 +229,7 @@ class SensorEstimator:
         if run and run[0].continuity.link is Link.NEXT and self.steady_path():
             if len(run) == 1:
                 return self._process_steady(run[0].frame)
-            estimates: list[Estimates] = []
-            for one in run:
-                estimates += self._process_steady(one.frame).estimates
-            return Batch(tuple(estimates), False)
+            return self._process_steady_run([one.frame for one in run])
         return self.process_run(run)
 
     def steady_path(self) -> bool:
@@ -253,21 +251,36 @@ class SensorEstimator:
         """`process_run` of one frame on the steady path: the filter, its lag and the model
         check in one compiled call (`Pipeline.push_steady`), released in whole frames, each
         derived frame's channels views of the result."""
-        p = self.pipeline
-        start = p.index
-        n = frame.n_samples
-        self._queue.append(_Queued(frame, start))
-        self.frames += 1
         c = np.ascontiguousarray  # the kernel is compiled for contiguous float64 arrays
-        u = c(frame.channels["v_in_v"], dtype=np.float64)
-        first = p.out_index
-        release_to = self._release_to(start + n)
-        values, sigmas = p.push_steady(
-            c(frame.channels["v_out_v"], dtype=np.float64), u, release_to - first
+        return self._push_steady(
+            (frame,),
+            c(frame.channels["v_in_v"], dtype=np.float64),
+            c(frame.channels["v_out_v"], dtype=np.float64),
         )
-        self._last_u = u
-        out = []
+
+    def _process_steady_run(self, frames: list[Frame]) -> Batch:
+        """`_process_steady` of frames that follow each other, in one compiled call: the same
+        estimates as frame by frame (the recursion and the lag run sample by sample either
+        way), at one call's cost, so that an estimator that fell behind (1 ms or shorter
+        frames queued up) catches up instead of paying its per-frame cost on each."""
+        u = np.concatenate([f.channels["v_in_v"] for f in frames])
+        z = np.concatenate([f.channels["v_out_v"] for f in frames])
+        return self._push_steady(frames, u, z)
+
+    def _push_steady(self, frames: Sequence[Frame], u: FloatArray, v_out_v: FloatArray) -> Batch:
+        p = self.pipeline
+        first = p.out_index
+        at = p.index
         queue = self._queue
+        for frame in frames:
+            queue.append(_Queued(frame, at))
+            at += frame.n_samples
+        self.frames += len(frames)
+        release_to = self._release_to(at)
+        values, sigmas = p.push_steady(v_out_v, u, release_to - first)
+        last = frames[-1]
+        self._last_u = u if len(frames) == 1 else u[u.size - last.n_samples :]
+        out = []
         while queue and queue[0].start + queue[0].frame.n_samples <= release_to:
             head = queue.popleft()
             a = head.start - first

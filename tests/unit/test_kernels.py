@@ -75,10 +75,10 @@ def test_steady_frame_is_the_block_recursion_then_the_fir(
     close(seq_nu, all_nu)
 
 
-def frames_of(seed: int, n: int) -> list:  # type: ignore[type-arg]
+def frames_of(seed: int, n: int, *, samples: int = 250) -> list:  # type: ignore[type-arg]
     config = FrontEndConfig(voltage=parse_profile("step:15@0.05"),
                             force=parse_profile("step:1e-3@0.2"), seed=seed,
-                            frame_samples=250)  # fmt: skip
+                            frame_samples=samples)  # fmt: skip
     return [adc for adc, _ in FrontEnd(config, start_ns=10**18).next_block(n)]
 
 
@@ -182,3 +182,35 @@ def test_the_compiled_gain_schedule_is_filterpys_recursion(
         assert_allclose(schedule.K, gains, rtol=1e-9, atol=1e-12 * np.abs(gains).max())
         assert_allclose(schedule.P_post, posts, rtol=1e-9, atol=1e-12 * np.abs(posts).max())
         assert schedule.switch_error == pytest.approx(error / np.linalg.norm(d.K), rel=1e-6)
+
+
+@pytest.mark.parametrize(("force_model", "lag"), [("random-walk", 0), ("random-walk", 50)])
+def test_frames_that_arrived_together_take_the_steady_path_in_one_call(
+    force_model: str, lag: int
+) -> None:
+    """Runs of 1 ms frames (an estimator that fell behind) in one steady call each give what
+    the frames one at a time give, to rounding (the start-up's runs go the general way, whose
+    sums group differently)."""
+    frames = frames_of(5, 400, samples=25)
+    one = new_estimator("s1", paper_model(), "force", force_model=force_model, lag_samples=lag)
+    runs = new_estimator("s1", paper_model(), "force", force_model=force_model, lag_samples=lag)
+    got: list[Estimates] = []
+    want: list[Estimates] = []
+    batched = 0
+    for start in range(0, len(frames), 7):
+        run = []
+        for frame in frames[start : start + 7]:
+            accepted = one.own_intake.accept_frame(frame)
+            assert accepted is not None
+            want += one.process_frames([accepted]).estimates
+            again = runs.own_intake.accept_frame(frame)
+            assert again is not None
+            run.append(again)
+        batched += runs.steady_path()
+        got += runs.process_frames(run).estimates
+    assert batched >= 40  # most runs took the one-call steady path
+    assert [e.deflection.seq for e in got] == [e.deflection.seq for e in want]
+    a, b = channels(got), channels(want)
+    assert a.keys() == b.keys()
+    for name in a:
+        close(a[name], b[name])
