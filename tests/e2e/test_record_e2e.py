@@ -17,7 +17,7 @@ from mcap.stream_reader import StreamReader
 
 from microforce.bus import keys
 from microforce.bus.control import ask
-from microforce.bus.errors import CommandRefusedError
+from microforce.bus.errors import CommandRefusedError, NoAnswerError
 from microforce.bus.frame import Frame, encode_frame
 from microforce.bus.messages import ControlRequest, Status
 from microforce.bus.process import host_name
@@ -363,7 +363,14 @@ def test_replay_obeys_pause_seek_speed_and_stop_while_running(
         statuses = Statuses(session)
         replay = launcher.start("replay", str(path), "--loop", "--connect", router.endpoint)
         wait_until(lambda: alive(session, "replay", replay.pid), 20, "the replay")
-        wait_until(lambda: command(session)["published"] > 20, 20, "the replay under way")
+
+        def published() -> int:
+            try:
+                return int(command(session)["published"])
+            except NoAnswerError:  # its token is up before its control key (a loaded machine)
+                return 0
+
+        wait_until(lambda: published() > 20, 20, "the replay under way")
         # From a shell: one JSON line per replay that answered.
         cli = launcher.run("replay", "--control", "pause", "--connect", router.endpoint)
         assert cli.returncode == 0, cli.stderr
