@@ -390,7 +390,7 @@ class Node:
                     # Data flows: the receive loop runs the timer when it comes round after
                     # the sample it handles, in the gap before the next one. Woken now, it
                     # would run it at any point of that gap, and a frame arriving meanwhile
-                    # would wait for a status refresh (0.1-0.8 ms of the main thread).
+                    # would wait for a status refresh (0.1-0.4 ms of the main thread).
                     self._closing.wait(DATA_GRACE_SECS / 5)
                     continue
                 signalled = self._next_due

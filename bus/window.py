@@ -57,9 +57,9 @@ class Window:
 
 def percentiles(values: npt.NDArray[np.float64], qs: tuple[float, ...]) -> list[float]:
     """`np.percentile(values, qs)` (its default, linear interpolation), bit for bit, from a
-    partial sort around the order statistics it needs: a status refresh runs on a live
-    process's main thread, where the full percentile of a 10 000-value window took 0.3-0.4 ms
-    (a 1 ms frame's receipt waited for it) and this takes about half."""
+    partial sort around the order statistics it needs, about a quarter of `np.percentile`'s
+    time on a 10 000-value window: a status refresh runs on a live process's main thread,
+    between two frames."""
     n = values.size
     positions = [q / 100 * (n - 1) for q in qs]
     kth = sorted({min(int(p) + d, n - 1) for p in positions for d in (0, 1)})

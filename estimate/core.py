@@ -196,14 +196,17 @@ class SensorEstimator:
     def _frame_path(self) -> bool:
         """Whether the next frame that follows is released whole by the pipeline's push
         (several filters, no lag: `_process_members`), nothing held or pending here."""
+        return self._settled() and not self._queue and self.pipeline.releases_whole()
+
+    def _settled(self) -> bool:
+        """No restart, command, adaptation, held chunk or step onset pending here: what both
+        one-call paths (`steady_path`, `_frame_path`) need before their own conditions."""
         return (
             not self._restart
             and not self._pending
             and self.adapter is None
             and not self._chunks
             and not self._step_onsets
-            and not self._queue
-            and self.pipeline.releases_whole()
         )
 
     def _process_members(self, frame: Frame) -> Batch:
@@ -238,11 +241,7 @@ class SensorEstimator:
         restart or adaptation pending."""
         p = self.pipeline
         return (
-            not self._restart
-            and not self._pending
-            and self.adapter is None
-            and not self._chunks
-            and not self._step_onsets
+            self._settled()
             and (not self._queue or self._queue[0].start == p.out_index)
             and p.steady_ready()
         )

@@ -318,8 +318,8 @@ def gain_schedule(d: Design, P_start: FloatArray) -> Schedule:
     """Gains and covariances of the time-varying filter from the prior P_start until
     K(k) ≈ K∞ (`Design.switch_tol`), or MAX_SCHEDULE samples for a design that slow:
     filterpy's Joseph update and predict, step by step, in one compiled call
-    (`kernels.gain_schedule_run`; in numpy, a deflection design's 11 800 steps took 0.35 s
-    of every command that built one, and a live estimator bridging a gap builds one)."""
+    (`kernels.gain_schedule_run`: a deflection design takes ~12 000 steps, each a handful of
+    tiny matrix products, and a live estimator bridging a gap builds a schedule too)."""
     from microforce.estimate import kernels  # numba: only where a filter is built
 
     K_norm = float(np.linalg.norm(d.K))
