@@ -25,8 +25,8 @@ received its input; docs/latency.md measures what each hop costs). Everything el
 must run on the main thread (queries, commands, replies to our own queries, timers, a stop
 request) wakes that ``recv()`` with an empty sample put on a key of the subscription and
 marked by its attachment, with ``SESSION_LOCAL`` destination: it never leaves this session
-and is never handed to the loop. A ticker wakes it at least every
-`TICK_SECS`, so every wait is bounded and Ctrl-C is honoured, without spinning. A stop ends
+and is never handed to the loop. A ticker wakes it at least every `TICK_SECS` while no
+sample comes, so every wait is bounded and Ctrl-C is honoured, without spinning. A stop ends
 the iteration after the samples already received have been handed over: nothing received is
 dropped by a stop.
 """
@@ -381,10 +381,11 @@ class Node:
             if self._closing.wait(min(TICK_SECS, wait)):
                 return
             now = time.monotonic()
+            flowing = now - self.handed_at < DATA_GRACE_SECS
             if now >= self._next_due:
                 if (
                     self._next_due != signalled
-                    and now - self.handed_at < DATA_GRACE_SECS
+                    and flowing
                     and now - self._next_due < DATA_GRACE_SECS
                 ):
                     # Data flows: the receive loop runs the timer when it comes round after
@@ -394,6 +395,10 @@ class Node:
                     self._closing.wait(DATA_GRACE_SECS / 5)
                     continue
                 signalled = self._next_due
+            elif flowing:
+                # Nothing due (the main thread may have run it since `due` was read): samples
+                # bring the loop round to its timers and a stop request without a wake-up.
+                continue
             for inbox in self._inboxes:
                 inbox.wake()
 

@@ -6,10 +6,11 @@ from __future__ import annotations
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from microforce.bus import keys
-from microforce.bus.node import TICK_SECS, Node
+from microforce.bus.node import DATA_GRACE_SECS, TICK_SECS, Node
 from microforce.bus.session import ZenohOptions
 from tests.conftest import Router
 
@@ -85,18 +86,26 @@ def test_a_timer_due_while_data_flows_runs_after_a_sample_not_on_a_wake_up(
         node.every(period_secs, lambda: runs.append(time.monotonic()))
         deadline = time.monotonic() + 20
         started = None
+        handed: list[float] = []
         for _ in inbox:
-            assert time.monotonic() < deadline
+            now = time.monotonic()
+            assert now < deadline
             if started is None:
-                started = time.monotonic()
+                started = now
                 ticker_wakes.clear()
                 runs.clear()
-            elif time.monotonic() - started > run_secs:
+            elif now - started > run_secs:
                 break
+            handed.append(now)
         stop.set()
         thread.join(timeout=5)
     # The timer kept its period (about 60 runs) ...
     assert len(runs) >= run_secs / period_secs / 3, len(runs)
-    # ... but the ticker hardly woke the main thread (3-4 times here, 17-22 when it woke it
-    # for its due times): a few, where a sample came late on a loaded machine.
-    assert len(ticker_wakes) <= run_secs / TICK_SECS / 2, len(ticker_wakes)
+    # ... but the ticker woke the main thread only in the gaps where no sample came for about
+    # DATA_GRACE_SECS (a loaded machine makes a few): at most one wake-up per timer period of
+    # such a gap, and one more for its start. Woken for every due time, an idle machine's
+    # 2 ms samples saw 17-22 wake-ups in these 3 s, none of them in a gap.
+    gaps = np.diff(np.asarray(handed))
+    late = gaps[gaps > DATA_GRACE_SECS / 2]
+    allowed = int(np.sum(np.ceil(late / period_secs) + 1)) + 2
+    assert len(ticker_wakes) <= allowed, (len(ticker_wakes), np.round(late, 3).tolist())
