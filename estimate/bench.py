@@ -71,9 +71,9 @@ FRAME = 250
 SETTLE_S = 0.5
 FAILOVER_SENSORS = 20
 STEPS = (25, 50, 75, 100, 150, 200, 300)
-REFINE = 2
+REFINE = 3
 """Halvings of the interval between the last N kept up with and the first failure: the
-sustained figures (and their ratio) to within a quarter of that interval, not a whole step."""
+sustained figures (and their ratio) to within an eighth of that interval, not a whole step."""
 REFINE_TO = 5
 WARMUP_S = 2.0
 """The start of a trial, whose lags (every filter starting at once) are not judged."""
