@@ -321,6 +321,14 @@ class Intake:
             self.stats.clock_step(frame.seq, continuity.t0_error_ns)
         return continuity
 
+    def repeats_last(self, payload: bytes | bytearray | memoryview) -> bool:
+        """Whether `payload` is shaped like the last payload `accept` took (its length, and
+        its header but for flags, seq and t0): then `accept` judges it on what can differ."""
+        shape = self._frame_shape
+        return shape is not None and repeats_header(
+            payload, shape.size, shape.head, shape.tail, shape.header_len
+        )
+
     def accept(self, payload: bytes | bytearray | memoryview) -> Accepted | None:
         """Decode and accept one payload; None if it was rejected (counted and logged).
 

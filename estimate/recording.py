@@ -39,7 +39,7 @@ from microforce.bus.model import Model, paper_model
 from microforce.bus.process import one_blas_thread
 from microforce.bus.status import StreamStats
 from microforce.estimate.adapt import AdaptSettings
-from microforce.estimate.core import ADC_CHANNELS, Batch, Rejection, SensorEstimator, derived_frame
+from microforce.estimate.core import ADC_CHANNELS, Batch, SensorEstimator, derived_frame
 from microforce.estimate.design import design
 from microforce.estimate.offline import estimate_arrays
 from microforce.estimate.pipeline import DEFAULT_FORCE_MODEL, Settings
@@ -96,11 +96,16 @@ class _CausalJob:
     def stats(self) -> StreamStats:
         return self.est.own_intake.stats
 
-    def take(self, log_time_ns: int, frame: Frame) -> Derived:
+    def take(self, log_time_ns: int, message: RecordedMessage) -> Derived:
         self.frames += 1
         self.last_time = log_time_ns
-        result = self.est.process_frame(frame)
-        if isinstance(result, Rejection):
+        payload = message.payload
+        if not self.est.own_intake.repeats_last(payload):
+            message.frame()  # a payload that is no frame ends the run (RecordingError)
+        # The live intake's way: a frame shaped like the last one is judged on what can
+        # differ, without decoding and checking its header again (~20 µs a frame).
+        result = self.est.accept(payload)
+        if result is None:
             return []
         self.accepted += 1
         return self._keep(result, log_time_ns)
@@ -169,8 +174,9 @@ class _SmoothJob:
         self.lead: Derived = []
         self.pending_samples = 0  # Σ n_samples of `pending`, kept as frames come and go
 
-    def take(self, log_time_ns: int, frame: Frame) -> Derived:
+    def take(self, log_time_ns: int, message: RecordedMessage) -> Derived:
         self.frames += 1
+        frame = message.frame()
         accepted = self.intake.accept_frame(frame)
         if accepted is None:
             return self.finish()  # the rejected frame's samples are missing: a new run
@@ -345,7 +351,7 @@ def _reestimate(
                 summary.copied_messages += 1
                 adc_of = adc_keys.get(message.key)
                 if adc_of is not None:
-                    taken = jobs[adc_of].take(message.log_time_ns, message.frame())
+                    taken = jobs[adc_of].take(message.log_time_ns, message)
                     write_derived(taken, adc_of)
             for sensor, job in jobs.items():
                 write_derived(job.finish(), sensor)

@@ -258,3 +258,21 @@ def test_accept_judges_counts_and_places_every_payload_as_a_decoded_frame_is(
     assert set(a["rejected_reasons"]) >= {"malformed", "sensor", "time"} | (
         {"clipped", "non_finite"} if checks else set()
     )
+
+
+def test_repeats_last_says_whether_accept_takes_a_payload_on_its_short_path() -> None:
+    """A payload repeats the last accepted one when only its flags, seq and t0 differ (what
+    an offline reader checks before handing a recorded payload over undecoded); another
+    length, sensor or channel layout, or nothing accepted yet, does not."""
+    take = intake()
+    first = encode_frame(adc(0))
+    assert not take.repeats_last(first)
+    assert take.accept(first) is not None
+    assert take.repeats_last(encode_frame(adc(1)))
+    assert take.repeats_last(encode_frame(dataclasses.replace(adc(7), flags=FLAG_CLIPPED)))
+    assert not take.repeats_last(encode_frame(adc(1, n=N - 1)))
+    assert not take.repeats_last(encode_frame(adc(1, sensor="s2")))
+    other_layout = Frame(sensor="s1", seq=1, t0_ns=T0_NS + N * PERIOD_NS, period_ns=PERIOD_NS,
+                         channels={"v_out_v": np.full(N, 0.1), "v_in_v": np.zeros(N)})  # fmt: skip
+    assert not take.repeats_last(encode_frame(other_layout))
+    assert not take.repeats_last(first[:-8])
