@@ -833,6 +833,7 @@ _F8 = types.float64
         _F2, _F2, _F1, _I1, _F1,  # out
     ),
     cache=True,
+    nogil=True,
 )  # fmt: skip
 def switch_frame(
     At: FloatArray,
