@@ -324,10 +324,15 @@ class Intake:
     def repeats_last(self, payload: bytes | bytearray | memoryview) -> bool:
         """Whether `payload` is shaped like the last payload `accept` took (its length, and
         its header but for flags, seq and t0): then `accept` judges it on what can differ."""
+        return self._repeated_shape(payload) is not None
+
+    def _repeated_shape(self, payload: bytes | bytearray | memoryview) -> _Shape | None:
         shape = self._frame_shape
-        return shape is not None and repeats_header(
+        if shape is not None and repeats_header(
             payload, shape.size, shape.head, shape.tail, shape.header_len
-        )
+        ):
+            return shape
+        return None
 
     def accept(self, payload: bytes | bytearray | memoryview) -> Accepted | None:
         """Decode and accept one payload; None if it was rejected (counted and logged).
@@ -338,10 +343,8 @@ class Intake:
         place in the stream, without a `FrameHeader` or a check of its names (a third of
         the live estimator's intake per frame); anything else, or a frame failing one of
         those, goes the whole way and is judged and counted there."""
-        shape = self._frame_shape
-        if shape is not None and repeats_header(
-            payload, shape.size, shape.head, shape.tail, shape.header_len
-        ):
+        shape = self._repeated_shape(payload)
+        if shape is not None:
             flags, seq, t0_ns = VARYING.unpack_from(payload, 6)
             if (
                 0 <= t0_ns <= shape.latest_t0_ns

@@ -103,7 +103,7 @@ class _CausalJob:
         if not self.est.own_intake.repeats_last(payload):
             message.frame()  # a payload that is no frame ends the run (RecordingError)
         # The live intake's way: a frame shaped like the last one is judged on what can
-        # differ, without decoding and checking its header again (~20 µs a frame).
+        # differ, without decoding and checking its header again.
         result = self.est.accept(payload)
         if result is None:
             return []
